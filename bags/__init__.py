@@ -1,0 +1,1 @@
+"""nuScenes -> MCAP rosbag2 conversion, replay and offline bag evaluation."""

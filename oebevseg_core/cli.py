@@ -1,0 +1,100 @@
+"""The `oebevseg` command line. Each subcommand imports what it needs when it runs."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"image size must look like 1600x900, got {text!r}")
+    return w, h
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from oebevseg_core.synth.config import SynthConfig
+    from oebevseg_core.synth.generate import generate
+
+    w, h = args.image_size
+    cfg = SynthConfig(scenes=args.scenes, samples_per_scene=args.samples_per_scene,
+                      seed=args.seed, image_width=w, image_height=h, version=args.version,
+                      val_fraction=args.val_fraction, vehicles_per_lane=args.vehicles_per_lane,
+                      parked_per_side=args.parked_per_side, pedestrians=args.pedestrians,
+                      write_masks=args.masks, workers=args.workers)
+    out = generate(cfg, Path(args.out), force=args.force, progress=not args.quiet)
+    print(f"wrote {cfg.scenes} scenes x {cfg.samples_per_scene} keyframes to {out}")
+    return 0
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from oebevseg_core.data.check import check_dataset
+
+    report = check_dataset(Path(args.dataroot), args.version, samples=args.samples)
+    print(report.summary())
+    return 0 if report.ok else 1
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from oebevseg_core.data.picture import render_sample_picture
+
+    path = render_sample_picture(Path(args.dataroot), args.version, Path(args.out),
+                                 split=args.split, index=args.index)
+    print(f"wrote {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="oebevseg", description="OE-BevSeg for ROS 2: tools.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("synth", help="write a synthetic world in the nuScenes format")
+    s.add_argument("--out", required=True, help="dataroot to create")
+    s.add_argument("--scenes", type=int, default=4)
+    s.add_argument("--samples-per-scene", type=int, default=10, help="keyframes per scene")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--image-size", type=_image_size, default=(1600, 900), metavar="WxH")
+    s.add_argument("--version", default="v1.0-mini")
+    s.add_argument("--val-fraction", type=float, default=0.25)
+    s.add_argument("--vehicles-per-lane", type=int, default=6)
+    s.add_argument("--parked-per-side", type=int, default=5)
+    s.add_argument("--pedestrians", type=int, default=10)
+    s.add_argument("--masks", action="store_true",
+                   help="also write instance-id PNGs under synth_debug/")
+    s.add_argument("--workers", type=int, default=0, help="processes (0: one per core)")
+    s.add_argument("--force", action="store_true", help="replace an existing output")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_synth)
+
+    c = sub.add_parser("check-dataset", help="load a nuScenes dataroot with the devkit and "
+                                             "verify every table link and sensor file")
+    c.add_argument("--dataroot", required=True)
+    c.add_argument("--version", default="v1.0-mini")
+    c.add_argument("--samples", type=int, default=2,
+                   help="samples to push through the training loader")
+    c.set_defaults(func=_cmd_check)
+
+    r = sub.add_parser("render-sample", help="picture of one sample: six cameras + BEV target")
+    r.add_argument("--dataroot", required=True)
+    r.add_argument("--version", default="v1.0-mini")
+    r.add_argument("--split", default="train")
+    r.add_argument("--index", type=int, default=0)
+    r.add_argument("--out", required=True, help="PNG path")
+    r.set_defaults(func=_cmd_render)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileExistsError, FileNotFoundError) as e:
+        print(f"oebevseg {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

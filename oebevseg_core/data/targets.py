@@ -1,0 +1,88 @@
+"""BEV training/evaluation targets from 3-D boxes in base_link.
+
+Used by the dataset, by the bag converter's ground-truth topic and by bag evaluation, so every
+consumer scores against exactly the same grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from oebevseg_core.grid import BevGrid
+from oebevseg_core.types import BevTarget
+
+
+
+@dataclass(frozen=True)
+class EgoBox:
+    """A vehicle box in base_link: centre (x, y, z), nuScenes size (w, l, h), yaw, visibility."""
+
+    center: tuple[float, float, float]
+    size: tuple[float, float, float]
+    yaw: float
+    visibility: int  # nuScenes level 1..4
+
+    def footprint(self) -> np.ndarray:
+        """The four ground corners (4, 2) in base_link."""
+        w, length, _ = self.size
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        local = np.array([[length, w], [length, -w], [-length, -w], [-length, w]]) / 2
+        return local @ np.array([[c, s], [-s, c]]) + np.asarray(self.center[:2])
+
+
+def footprint_mask(grid: BevGrid, box: EgoBox) -> np.ndarray:
+    """Bool [Y, X]: cells whose centre lies inside the box footprint."""
+    ny, nx = grid.shape
+    mask = np.zeros((ny, nx), dtype=bool)
+    fp = box.footprint()
+    (r_lo, c_lo), (r_hi, c_hi) = (grid.xy_to_cell(*fp.min(axis=0)),
+                                  grid.xy_to_cell(*fp.max(axis=0)))
+    r0, r1 = max(int(r_lo), 0), min(int(r_hi) + 1, ny)
+    c0, c1 = max(int(c_lo), 0), min(int(c_hi) + 1, nx)
+    if r0 >= r1 or c0 >= c1:
+        return mask
+    x, y = grid.cell_to_xy(*np.mgrid[r0:r1, c0:c1])
+    dx, dy = x - box.center[0], y - box.center[1]
+    c, s = np.cos(box.yaw), np.sin(box.yaw)
+    w, length, _ = box.size
+    eps = 1e-9
+    mask[r0:r1, c0:c1] = (np.abs(c * dx + s * dy) <= length / 2 + eps) & (
+        np.abs(-s * dx + c * dy) <= w / 2 + eps)
+    return mask
+
+
+def make_target(grid: BevGrid, boxes: list[EgoBox], center_sigma_cells: float = 3.0) -> BevTarget:
+    """Rasterise vehicle boxes onto the grid (ARCHITECTURE.md order: [Y, X], origin xmin, ymin).
+
+    A cell belongs to a box when its centre lies in the box footprint (boundary included).
+    Overlaps keep the later box; boxes are drawn in increasing
+    visibility so a cell shared by a hidden and a visible vehicle counts as visible.
+    """
+    ny, nx = grid.shape
+    vehicle = np.zeros((ny, nx), dtype=np.float32)
+    visibility = np.zeros((ny, nx), dtype=np.uint8)
+    center = np.zeros((ny, nx), dtype=np.float32)
+    offset = np.zeros((2, ny, nx), dtype=np.float32)
+    instance = np.zeros((ny, nx), dtype=np.int32)
+    rows, cols = np.mgrid[0:ny, 0:nx].astype(np.float32)
+    order = sorted(range(len(boxes)), key=lambda i: boxes[i].visibility)
+    radius = int(np.ceil(4 * center_sigma_cells))
+    for inst_id, i in enumerate(order, start=1):
+        box = boxes[i]
+        m = footprint_mask(grid, box)
+        rc, cc = grid.xy_to_cell_float(box.center[0], box.center[1])
+        vehicle[m] = 1.0
+        visibility[m] = box.visibility
+        instance[m] = inst_id
+        offset[0][m] = cc - cols[m]
+        offset[1][m] = rc - rows[m]
+        r0, r1 = max(int(rc) - radius, 0), min(int(rc) + radius + 1, ny)
+        c0, c1 = max(int(cc) - radius, 0), min(int(cc) + radius + 1, nx)
+        if r0 < r1 and c0 < c1:
+            d2 = (rows[r0:r1, c0:c1] - rc) ** 2 + (cols[r0:r1, c0:c1] - cc) ** 2
+            g = np.exp(-d2 / (2 * center_sigma_cells ** 2)).astype(np.float32)
+            np.maximum(center[r0:r1, c0:c1], g, out=center[r0:r1, c0:c1])
+    return BevTarget(vehicle=vehicle, visibility=visibility, center=center, offset=offset,
+                     instance=instance)

@@ -1,0 +1,52 @@
+"""Pictures for people. Only here is a BEV array flipped (forward up, left on the left)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from oebevseg_core.grid import ZONE_BOUNDS_M, BevGrid
+from oebevseg_core.types import CAMERA_ORDER, BevTarget
+
+# Visibility level 1..4 colours (RGB): hidden vehicles red, fully visible ones green.
+_VIS_COLORS = np.array([[40, 40, 40], [220, 50, 50], [240, 150, 40], [230, 220, 60],
+                        [60, 200, 90]], dtype=np.uint8)
+
+
+def bev_to_picture(bev: np.ndarray) -> np.ndarray:
+    """[Y, X, ...] grid-order array -> picture order (row 0 = farthest forward, col 0 = left)."""
+    return np.ascontiguousarray(np.swapaxes(bev, 0, 1)[::-1, ::-1])
+
+
+def target_picture(target: BevTarget, grid: BevGrid, scale: int = 3) -> np.ndarray:
+    """RGB picture of a BevTarget: vehicles by visibility, centerness glow, zones, ego."""
+    img = _VIS_COLORS[target.visibility].astype(np.float32)
+    glow = target.center[..., None] * np.array([90, 140, 255], dtype=np.float32)
+    img = np.clip(img * (1 - 0.6 * target.center[..., None]) + 0.6 * glow, 0, 255)
+    pic = bev_to_picture(img.astype(np.uint8))
+    pic = cv2.resize(pic, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    h, w = pic.shape[:2]
+    cx = (0 - grid.ymin) / (grid.ymax - grid.ymin)  # ego column (y = 0) from the right
+    cy = (0 - grid.xmin) / (grid.xmax - grid.xmin)  # ego row (x = 0) from the bottom
+    ego = (int(w * (1 - cx)), int(h * (1 - cy)))
+    px_per_m = h / (grid.xmax - grid.xmin)
+    for d in ZONE_BOUNDS_M[1:]:
+        r = int(d * px_per_m)
+        cv2.rectangle(pic, (ego[0] - r, ego[1] - r), (ego[0] + r, ego[1] + r), (90, 90, 110), 1)
+    cv2.fillPoly(pic, [np.array([[ego[0], ego[1] - 8], [ego[0] - 5, ego[1] + 6],
+                                 [ego[0] + 5, ego[1] + 6]], dtype=np.int32)], (255, 255, 255))
+    return pic
+
+
+def cameras_picture(images: np.ndarray, width: int = 480) -> np.ndarray:
+    """The six cameras as a 2 x 3 mosaic (front row, back row), labelled."""
+    tiles = []
+    for im, name in zip(images, CAMERA_ORDER):
+        h = int(round(im.shape[0] * width / im.shape[1]))
+        t = cv2.resize(im, (width, h), interpolation=cv2.INTER_AREA)
+        cv2.putText(t, name, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+        tiles.append(t)
+    # Back cameras: BACK_RIGHT, BACK, BACK_LEFT left to right reads like a rear-view mirror.
+    return np.concatenate([np.concatenate(tiles[:3], axis=1),
+                           np.concatenate(tiles[3:][::-1], axis=1)], axis=0)

@@ -1,0 +1,30 @@
+"""ament_python package `oebevseg_ros`: the OE-BevSeg model, adapters, bag tools and node."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "oebevseg_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(include=["oebevseg_core*", "msg_adapters*", "oebevseg_ros*", "bags*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.py")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="OE-BevSeg ROS 2 maintainers",
+    maintainer_email="oebevseg@example.org",
+    description="OE-BevSeg BEV vehicle segmentation for ROS 2 Jazzy",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "oebevseg = oebevseg_core.cli:main",
+        ],
+    },
+)

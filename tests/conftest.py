@@ -1,0 +1,26 @@
+"""Shared fixtures: one small synthetic nuScenes world per test session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from oebevseg_core.synth.config import SynthConfig
+from oebevseg_core.synth.generate import generate
+
+SMALL = SynthConfig(scenes=2, samples_per_scene=3, seed=3, image_width=480, image_height=270,
+                    write_masks=True, val_fraction=0.5, workers=1)
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory) -> Path:
+    """A 2-scene x 3-keyframe world at 480x270 with instance masks (about 5 s)."""
+    return generate(SMALL, tmp_path_factory.mktemp("synth") / "nuscenes", progress=False)
+
+
+@pytest.fixture(scope="session")
+def nusc(synth_root):
+    from nuscenes.nuscenes import NuScenes
+
+    return NuScenes(version=SMALL.version, dataroot=str(synth_root), verbose=False)

@@ -1,0 +1,41 @@
+"""The `oebevseg` command line as a user types it."""
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+
+EXE = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
+
+
+def run(*args):
+    return subprocess.run([EXE, *args], capture_output=True, text=True)
+
+
+def test_help_lists_only_working_subcommands():
+    out = run("--help")
+    assert out.returncode == 0
+    for cmd in ("synth", "check-dataset", "render-sample"):
+        assert cmd in out.stdout
+
+
+def test_bad_arguments_get_a_clear_error(tmp_path):
+    out = run("synth", "--out", str(tmp_path / "x"), "--scenes", "0")
+    assert out.returncode == 2 and "scenes=0" in out.stderr
+    out = run("synth", "--out", str(tmp_path / "x"), "--image-size", "big")
+    assert out.returncode == 2 and "1600x900" in out.stderr
+    out = run("check-dataset", "--dataroot", str(tmp_path / "nowhere"))
+    assert out.returncode == 2 and "does not exist" in out.stderr
+
+
+def test_check_and_render_on_the_synthetic_world(synth_root, tmp_path):
+    out = run("check-dataset", "--dataroot", str(synth_root), "--samples", "1")
+    assert out.returncode == 0, out.stderr
+    assert "OK: every reference resolves" in out.stdout and "split val" in out.stdout
+    png = tmp_path / "s.png"
+    out = run("render-sample", "--dataroot", str(synth_root), "--out", str(png))
+    assert out.returncode == 0, out.stderr
+    img = cv2.imread(str(png))
+    assert img.shape[0] > 100 and img.shape[1] > 2 * img.shape[0] and img.std() > 10
