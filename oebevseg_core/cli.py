@@ -47,6 +47,14 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_summary(args: argparse.Namespace) -> int:
+    from oebevseg_core.models.summary import format_table, table_ii, to_json
+
+    rows = table_ii(args.preset, args.modality)
+    print(to_json(rows) if args.json else format_table(rows, args.preset))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="oebevseg", description="OE-BevSeg for ROS 2: tools.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -84,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--index", type=int, default=0)
     r.add_argument("--out", required=True, help="PNG path")
     r.set_defaults(func=_cmd_render)
+
+    m = sub.add_parser("model-summary", help="parameter count of every paper Table II row")
+    m.add_argument("--preset", default="paper", choices=("paper", "tiny"))
+    m.add_argument("--modality", default="c", choices=("c", "cr", "cl"))
+    m.add_argument("--json", action="store_true", help="a JSON list instead of a table")
+    m.set_defaults(func=_cmd_summary)
     return p
 
 
@@ -94,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileExistsError, FileNotFoundError) as e:
         print(f"oebevseg {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. piped into `head`
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

@@ -126,14 +126,16 @@ def project_points(pix_T_cam: np.ndarray, points_cam: np.ndarray,
 
 
 def scale_intrinsics(pix_T_cam: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """Intrinsics for an image resized by (sx, sy), pixel centres kept consistent.
+    """Intrinsics for an image resized by (sx, sy) (new size / old size).
 
-    With pixel centres at integer+0.5, a resize maps u -> sx * u, so fx, cx scale by sx
-    (the continuous-coordinate convention cv2.resize uses with INTER_LINEAR/AREA).
+    OpenCV convention, as nuScenes calibrations use: pixel i has its centre at coordinate i,
+    so a resize maps u -> sx * (u + 0.5) - 0.5 (what cv2.resize does to pixel centres).
     """
     K = np.array(pix_T_cam, dtype=np.float64, copy=True)
     K[..., 0, :] *= sx
     K[..., 1, :] *= sy
+    K[..., 0, 2] += 0.5 * sx - 0.5
+    K[..., 1, 2] += 0.5 * sy - 0.5
     return K
 
 

@@ -132,8 +132,8 @@ def render_camera(world: SceneWorld, t_us: int, ego_T_cam: np.ndarray, pix_T_cam
     """Render one camera at time ``t_us``: RGB, instance ids, per-actor pixel counts."""
     T = road_T_sensor(world, t_us, ego_T_cam)
     R, o = T[:3, :3], T[:3, 3]
-    u, v = np.meshgrid(np.arange(width, dtype=np.float32) + 0.5,
-                       np.arange(height, dtype=np.float32) + 0.5)
+    # OpenCV convention: pixel (u, v) has its centre at (u, v).
+    u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
     rays_cam = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(pix_T_cam).T.astype(
         np.float32)
     d = rays_cam @ R.T.astype(np.float32)  # (H, W, 3) road frame; t = optical depth

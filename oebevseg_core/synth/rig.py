@@ -58,7 +58,8 @@ def optical_rotation(yaw: float) -> np.ndarray:
 
 def camera_intrinsic(width: int, height: int, hfov_deg: float) -> np.ndarray:
     f = (width / 2.0) / np.tan(np.radians(hfov_deg) / 2.0)
-    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+    # Principal point at the image centre in OpenCV pixel coordinates (centre of pixel 0 is 0).
+    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
 
 
 def build_rig(width: int, height: int) -> list[SensorMount]:

@@ -17,7 +17,7 @@ def run(*args):
 def test_help_lists_only_working_subcommands():
     out = run("--help")
     assert out.returncode == 0
-    for cmd in ("synth", "check-dataset", "render-sample"):
+    for cmd in ("synth", "check-dataset", "render-sample", "model-summary"):
         assert cmd in out.stdout
 
 
@@ -39,3 +39,15 @@ def test_check_and_render_on_the_synthetic_world(synth_root, tmp_path):
     assert out.returncode == 0, out.stderr
     img = cv2.imread(str(png))
     assert img.shape[0] > 100 and img.shape[1] > 2 * img.shape[0] and img.std() > 10
+
+
+def test_model_summary_json_lists_every_table_ii_row():
+    import json
+
+    out = run("model-summary", "--preset", "tiny", "--json")
+    assert out.returncode == 0, out.stderr
+    rows = json.loads(out.stdout)
+    assert [r["row"] for r in rows] == ["baseline", "normal", "normal+bev", "surround",
+                                        "surround+bev", "surround+bev+pv"]
+    assert set(rows[0]) == {"row", "ebc", "cioe_bev", "cioe_pv", "params"}
+    assert rows[0]["params"] < rows[1]["params"] < rows[3]["params"] < rows[5]["params"]

@@ -73,10 +73,24 @@ def test_scaled_and_cropped_intrinsics_follow_the_pixels():
     K = np.array([[1000.0, 0, 800], [0, 1000.0, 450], [0, 0, 1]])
     p = np.array([[2.0, -1.0, 10.0]])
     uv = project_points(K, p)[0][0]
-    uv_s = project_points(scale_intrinsics(K, 0.5, 0.5), p)[0][0]
-    np.testing.assert_allclose(uv_s, uv * 0.5)
+    uv_s = project_points(scale_intrinsics(K, 0.5, 0.25), p)[0][0]
+    np.testing.assert_allclose(uv_s, [0.5 * (uv[0] + 0.5) - 0.5, 0.25 * (uv[1] + 0.5) - 0.5])
     uv_c = project_points(crop_intrinsics(K, 100, 46), p)[0][0]
     np.testing.assert_allclose(uv_c, uv - [100, 46])
+
+
+def test_scaled_intrinsics_match_a_real_resize():
+    """A bright pixel stays where the scaled intrinsics say after cv2.resize."""
+    import cv2
+
+    K = np.array([[400.0, 0, 321.0], [0, 400.0, 181.0], [0, 0, 1]])
+    img = np.zeros((360, 640), np.float32)
+    img[180:184, 320:324] = 1.0  # a 4x4 blob centred at (321.5, 181.5)
+    small = cv2.resize(img, (160, 90), interpolation=cv2.INTER_AREA)
+    r, c = np.unravel_index(np.argmax(small), small.shape)
+    Ks = scale_intrinsics(K, 0.25, 0.25)
+    u, v = project_points(Ks, np.array([[0.5 / 400 * 10, 0.5 / 400 * 10, 10.0]]))[0][0]
+    assert (round(u), round(v)) == (c, r)
 
 
 def test_box_corners_and_points_in_box_match_devkit():

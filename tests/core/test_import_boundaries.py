@@ -7,7 +7,8 @@ import sys
 CODE = """
 import json, sys
 import oebevseg_core, oebevseg_core.data, oebevseg_core.synth.generate, oebevseg_core.cli
-import oebevseg_core.viz, oebevseg_core.data.check
+import oebevseg_core.viz, oebevseg_core.data.check, oebevseg_core.models, oebevseg_core.ops
+import oebevseg_core.preprocess, oebevseg_core.checkpoint, oebevseg_core.models.summary
 import msg_adapters
 bad = sorted(m for m in sys.modules
              if m.split('.')[0] in ('rclpy', 'rosbags', 'mcap', 'mcap_ros2')

@@ -1,0 +1,136 @@
+"""Center-Informed Object Enhancement: BEV spatial attention and PV deformable cross-attention.
+
+Choices where the paper is silent, and why:
+
+* BEV enhance. The center mask is sigmoid(conv7x7([max_c(C_F), mean_c(C_F)])) over the center
+  feature C_F (the conv block of the center head). It re-weights the decoder features entering
+  the segmentation head, followed by a two-layer conv3x3 refinement and a residual, so that a
+  mask near zero early in training cannot starve the segmentation head. The refinement is
+  what the paper's +0.29 M parameters for this row (Table II) fits: two 128->128 conv3x3.
+* PV enhance. Queries are one per BEV cell: a learned positional embedding (one vector per
+  cell, as BEVFormer's BEV queries; 200 x 200 x 256 = 10.24 M parameters, which is where
+  Table II's +10.39 M comes from) concatenated with the center head's confidence at that cell,
+  projected by w_q. Reference points are each cell's pillar at ``pv_anchors`` heights from
+  0.25 m to 2.5 m above the road (where vehicles are) projected into every camera's feature
+  map; keys/values are the per-camera stride-8 image features (the ones that were lifted).
+  Each head samples ``pv_points`` learned offsets around every anchor with ``grid_sample``
+  (pure PyTorch); attention weights are a softmax over anchors x points, anchors that fall
+  outside a camera get weight zero, and cameras are averaged over those that see the query.
+  As in BEVFormer the query is added back to the attended result (a residual; it also gives
+  the query projection a gradient while the offset and weight layers start at zero). The sum
+  is projected to the BEV width and added to the decoder feature that feeds both
+  the center and the segmentation heads (the center head is then evaluated again on the
+  enriched feature, so its supervision trains the attention).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.checkpoint import checkpoint
+
+from oebevseg_core.grid import BevGrid
+from oebevseg_core.models.layers import ConvNormAct, NormFn, instance_norm
+from oebevseg_core.models.lifting import project_to_features
+
+
+class BEVEnhance(nn.Module):
+    def __init__(self, channels: int, *, norm: NormFn = instance_norm) -> None:
+        super().__init__()
+        self.spatial = nn.Conv2d(2, 1, 7, padding=3)
+        self.refine = nn.Sequential(ConvNormAct(channels, channels, norm=norm),
+                                    ConvNormAct(channels, channels, norm=norm))
+
+    def mask(self, center_feat: torch.Tensor) -> torch.Tensor:
+        pooled = torch.cat([center_feat.amax(1, keepdim=True), center_feat.mean(1, keepdim=True)],
+                           dim=1)
+        return torch.sigmoid(self.spatial(pooled))
+
+    def forward(self, seg_feat: torch.Tensor, center_feat: torch.Tensor) -> torch.Tensor:
+        return seg_feat + self.refine(seg_feat * self.mask(center_feat))
+
+
+class PVEnhance(nn.Module):
+    """Center queries attend to the six cameras' features (BEVFormer-style, no custom op)."""
+
+    def __init__(self, grid: BevGrid, img_channels: int, bev_channels: int, *, dim: int = 256,
+                 heads: int = 8, anchors: int = 4, points: int = 2,
+                 query_chunk: int = 10000) -> None:
+        super().__init__()
+        if dim % heads:
+            raise ValueError(f"pv_dim {dim} must be divisible by pv_heads {heads}")
+        self.heads, self.anchors, self.points, self.query_chunk = heads, anchors, points, query_chunk
+        ny, nx = grid.shape
+        self.pos = nn.Parameter(torch.randn(ny * nx, dim) * 0.02)
+        self.q_proj = nn.Linear(dim + 1, dim)
+        self.offsets = nn.Linear(dim, heads * anchors * points * 2)
+        self.weights = nn.Linear(dim, heads * anchors * points)
+        self.value = nn.Linear(img_channels, dim)
+        self.out = nn.Linear(dim, bev_channels)
+        # BEVFormer-style start: zero weights, offsets spread on a small ring per head.
+        nn.init.zeros_(self.offsets.weight)
+        nn.init.zeros_(self.weights.weight)
+        nn.init.zeros_(self.weights.bias)
+        theta = torch.arange(heads, dtype=torch.float32) * (2 * math.pi / heads)
+        ring = torch.stack([theta.cos(), theta.sin()], -1)[:, None, None, :]  # (h, 1, 1, 2)
+        scale = torch.arange(1, points + 1, dtype=torch.float32)[None, None, :, None]
+        with torch.no_grad():
+            self.offsets.bias.copy_((ring * scale).expand(heads, anchors, points, 2).flatten())
+        x, y = grid.cell_centers()
+        # Vehicles stand on the road (z = 0 in base_link) and are a few metres tall.
+        z = torch.linspace(0.25, 2.5, anchors) if anchors > 1 else torch.tensor([1.0])
+        z = z.clamp(min=grid.zmin, max=grid.zmax)
+        xy = torch.stack([torch.from_numpy(x), torch.from_numpy(y)], -1).reshape(-1, 2).float()
+        pillars = torch.cat([xy[:, None].expand(-1, anchors, 2),
+                             z[None, :, None].expand(xy.shape[0], anchors, 1)], -1)
+        self.register_buffer("pillars", pillars.reshape(-1, 3), persistent=False)  # (Q*A, 3)
+
+    def forward(self, heat: torch.Tensor, img_feats: torch.Tensor, pix_T_cams: torch.Tensor,
+                ego_T_cams: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+        """heat (B, 1, Y, X) center confidence, img_feats (B, S, C, Hf, Wf) -> (B, C_bev, Y, X)."""
+        b, _, ny, nx = heat.shape
+        s, hf, wf = img_feats.shape[1], img_feats.shape[3], img_feats.shape[4]
+        q_count, a, p, h = ny * nx, self.anchors, self.points, self.heads
+        query = self.q_proj(torch.cat([self.pos.expand(b, -1, -1),
+                                       heat.flatten(2).transpose(1, 2)], dim=-1))  # (B, Q, dim)
+        coords, valid = project_to_features(self.pillars, pix_T_cams.float(), ego_T_cams.float(),
+                                            (hf, wf), image_hw)
+        coords = coords.view(b, s, q_count, a, 2)
+        valid = valid.view(b, s, q_count, a)
+        value = self.value(img_feats.flatten(3).transpose(2, 3))  # (B, S, Hf*Wf, dim)
+        value = value.transpose(2, 3).reshape(b * s * h, -1, hf, wf)  # (B*S*h, dim/h, Hf, Wf)
+        outs = []
+        for q0 in range(0, q_count, self.query_chunk):
+            sl = slice(q0, min(q0 + self.query_chunk, q_count))
+            args = (query[:, sl], coords[:, :, sl], valid[:, :, sl], value, (hf, wf))
+            if torch.is_grad_enabled():
+                outs.append(checkpoint(self._attend, *args, use_reentrant=False))
+            else:
+                outs.append(self._attend(*args))
+        # BEVFormer's residual: the query (position + center confidence) joins the result.
+        out = self.out(torch.cat(outs, dim=1) + query)  # (B, Q, C_bev)
+        return out.transpose(1, 2).reshape(b, -1, ny, nx)
+
+    def _attend(self, query, coords, valid, value, feat_hw):
+        b, qc, _ = query.shape
+        s = coords.shape[1]
+        h, a, p = self.heads, self.anchors, self.points
+        hf, wf = feat_hw
+        off = self.offsets(query).view(b, qc, h, a, p, 2)
+        off = off / torch.tensor([wf, hf], dtype=off.dtype, device=off.device) * 2  # pixels -> norm
+        w = self.weights(query).view(b, qc, h, a * p).softmax(-1).view(b, 1, qc, h, a, p)
+        w = w * valid.view(b, s, qc, 1, a, 1).to(w.dtype)  # anchors a camera cannot see
+        loc = coords.view(b, s, qc, 1, a, 1, 2) + off.view(b, 1, qc, h, a, p, 2)
+        loc = loc.permute(0, 1, 3, 2, 4, 5, 6).reshape(b * s * h, qc, a * p, 2)
+        sampled = F.grid_sample(value, loc.to(value.dtype), mode="bilinear",
+                                padding_mode="zeros", align_corners=False)  # (BSh, ch, qc, ap)
+        sampled = sampled.view(b, s, h, -1, qc, a * p)
+        wt = w.permute(0, 1, 3, 2, 4, 5).reshape(b, s, h, 1, qc, a * p)
+        per_cam = (sampled * wt.to(sampled.dtype)).sum(-1)  # (B, S, h, ch, qc)
+        seen = valid.any(-1).to(per_cam.dtype)  # (B, S, qc)
+        total = (per_cam * seen[:, :, None, None]).sum(1)  # (B, h, ch, qc)
+        total = total / seen.sum(1).clamp(min=1.0)[:, None, None]
+        return total.reshape(b, -1, qc).transpose(1, 2)  # (B, qc, dim)

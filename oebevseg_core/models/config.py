@@ -1,0 +1,128 @@
+"""The model's one typed config, saved inside every checkpoint, and its presets."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+from oebevseg_core.grid import BevGrid
+from oebevseg_core.types import RADAR_FEATURES
+
+EBC_MODES = ("none", "normal", "surround")
+MODALITIES = ("c", "cr", "cl")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    grid: BevGrid = field(default_factory=BevGrid)
+    image_hw: tuple[int, int] = (448, 800)
+    # VoVNetV2 encoder (stages 2-4 of V2-99) and its stride-8 neck.
+    stem_channels: tuple[int, int, int] = (64, 64, 128)
+    stage_conv: tuple[int, ...] = (128, 160, 192)
+    stage_out: tuple[int, ...] = (256, 512, 768)
+    stage_blocks: tuple[int, ...] = (1, 3, 9)
+    layers_per_block: int = 5
+    # eSE after every OSA block (VoVNet-detectron2 / PETR's V2-99, and what the paper's 62.27 M
+    # baseline counts); False gives timm's ese_vovnet99b layout (eSE on each stage's last block).
+    ese_every_block: bool = True
+    neck_channels: int = 512
+    feat_channels: int = 128  # image features lifted to BEV
+    bev_channels: int = 128
+    decoder_channels: tuple[int, int, int] = (64, 128, 256)  # ResNet-18 layer1-3
+    # Ablation switches (paper Table II) and the fusion modality (Table V).
+    modality: str = "c"  # c | cr (camera + radar) | cl (camera + LiDAR)
+    ebc: str = "surround"  # none | normal (forward branch) | surround (all three branches)
+    cioe_bev: bool = True
+    cioe_pv: bool = True
+    # EBC (Mamba) sizes.
+    ebc_patch: int = 2
+    ebc_expand: int = 2
+    ebc_d_state: int = 16
+    ebc_d_conv: int = 4
+    ebc_scan_chunk: int = 100
+    # CIOE PV enhance (multi-view deformable cross-attention).
+    pv_dim: int = 256
+    pv_heads: int = 8
+    pv_anchors: int = 4  # heights of the pillar each BEV query projects into the cameras
+    pv_points: int = 2  # sampling points per anchor, per head
+    pv_query_chunk: int = 10000  # queries sampled at once (bounds memory)
+
+    def __post_init__(self) -> None:
+        if self.modality not in MODALITIES:
+            raise ValueError(f"ModelConfig.modality must be one of {MODALITIES}, "
+                             f"got {self.modality!r}")
+        if self.ebc not in EBC_MODES:
+            raise ValueError(f"ModelConfig.ebc must be one of {EBC_MODES}, got {self.ebc!r}")
+        ny, nx = self.grid.shape
+        if ny % (4 * self.ebc_patch) or nx % 8:
+            raise ValueError(f"grid {ny}x{nx} must be divisible by 8 (decoder) and by the "
+                             f"EBC patch {self.ebc_patch}")
+        if self.image_hw[0] % 16 or self.image_hw[1] % 16:
+            raise ValueError(f"image_hw {self.image_hw} must be multiples of 16")
+        if len(self.stage_conv) != 3 or len(self.stage_out) != 3 or len(self.stage_blocks) != 3:
+            raise ValueError("the encoder has exactly three stages (VoVNet stages 2-4)")
+
+    @property
+    def point_channels(self) -> int:
+        """BEV channels contributed by radar or LiDAR rasterisation."""
+        if self.modality == "cr":
+            return len(RADAR_FEATURES) * self.grid.z_bins
+        if self.modality == "cl":
+            return self.grid.z_bins
+        return 0
+
+    @property
+    def fused_channels(self) -> int:
+        """Channels of the fused, height-folded BEV features (EBC's d_model)."""
+        return self.feat_channels * self.grid.z_bins + self.point_channels
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["grid"] = self.grid.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        d = dict(d)
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown keys {sorted(unknown)}")
+        d["grid"] = BevGrid.from_dict(d["grid"]) if "grid" in d else BevGrid()
+        for k, v in d.items():
+            if isinstance(v, list):
+                d[k] = tuple(v)
+        return cls(**d)
+
+
+def paper() -> ModelConfig:
+    """The paper's model: 448x800 input, V2-99 stages 2-4, 200x200x8 grid, 128 channels."""
+    return ModelConfig()
+
+
+def tiny() -> ModelConfig:
+    """Same structure and grid, small widths: a 6-camera forward well under a second on CPU."""
+    return ModelConfig(
+        image_hw=(224, 400), stem_channels=(16, 16, 24), stage_conv=(16, 24, 32),
+        stage_out=(32, 48, 64), stage_blocks=(1, 1, 2), layers_per_block=3, neck_channels=64,
+        feat_channels=16, bev_channels=32, decoder_channels=(16, 32, 64), ebc_expand=1,
+        ebc_d_state=4, pv_dim=32, pv_heads=2, pv_anchors=2, pv_points=2)
+
+
+PRESETS = {"paper": paper, "tiny": tiny}
+
+
+def preset(name: str, **overrides) -> ModelConfig:
+    """A named preset with field overrides, e.g. ``preset("tiny", ebc="none", modality="cr")``."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    return replace(PRESETS[name](), **overrides)
+
+
+# Paper Table II rows: (row name, ebc, cioe_bev, cioe_pv).
+TABLE_II_ROWS = (
+    ("baseline", "none", False, False),
+    ("normal", "normal", False, False),
+    ("normal+bev", "normal", True, False),
+    ("surround", "surround", False, False),
+    ("surround+bev", "surround", True, False),
+    ("surround+bev+pv", "surround", True, True),
+)

@@ -1,0 +1,76 @@
+"""Parameter-free lifting (SimpleBEV): bilinearly sample image features at voxel centres."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from oebevseg_core.grid import BevGrid
+
+
+def scale_intrinsics_t(pix_T_cam: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
+    """Torch twin of geometry.scale_intrinsics (OpenCV pixel centres)."""
+    K = pix_T_cam.clone()
+    K[..., 0, :] = K[..., 0, :] * sx
+    K[..., 1, :] = K[..., 1, :] * sy
+    K[..., 0, 2] = K[..., 0, 2] + 0.5 * sx - 0.5
+    K[..., 1, 2] = K[..., 1, 2] + 0.5 * sy - 0.5
+    return K
+
+
+def project_to_features(xyz_ego: torch.Tensor, pix_T_cams: torch.Tensor,
+                        ego_T_cams: torch.Tensor, feat_hw: tuple[int, int],
+                        image_hw: tuple[int, int], min_depth: float = 0.1):
+    """Project base_link points (N, 3) into each camera's feature map.
+
+    Returns ``grid`` (B, S, N, 2) in grid_sample's normalised coordinates (align_corners
+    False) and ``valid`` (B, S, N): in front of the camera and inside the image.
+    """
+    hf, wf = feat_hw
+    K = scale_intrinsics_t(pix_T_cams, wf / image_hw[1], hf / image_hw[0])  # (B, S, 3, 3)
+    cam_T_ego = torch.linalg.inv(ego_T_cams)
+    pts = torch.einsum("bsij,nj->bsni", cam_T_ego[..., :3, :3], xyz_ego) + cam_T_ego[
+        ..., None, :3, 3]
+    z = pts[..., 2]
+    uvw = torch.einsum("bsij,bsnj->bsni", K, pts)
+    zs = z.clamp(min=min_depth)
+    u, v = uvw[..., 0] / zs, uvw[..., 1] / zs
+    gx = (u + 0.5) / wf * 2 - 1
+    gy = (v + 0.5) / hf * 2 - 1
+    valid = (z > min_depth) & (gx > -1) & (gx < 1) & (gy > -1) & (gy < 1)
+    return torch.stack([gx, gy], dim=-1), valid
+
+
+class BilinearLifting(nn.Module):
+    """(B, S, C, Hf, Wf) camera features -> (B, C * Z, Y, X) height-folded BEV features.
+
+    Every voxel centre of the grid is projected into every camera; features are sampled
+    bilinearly, zeroed outside the image or behind the camera, and averaged over the cameras
+    that see the voxel. The height bins are then folded into channels (channel c, bin z ->
+    c * Z + z).
+    """
+
+    def __init__(self, grid: BevGrid) -> None:
+        super().__init__()
+        self.grid = grid
+        centres = torch.from_numpy(grid.voxel_centers()).reshape(-1, 3)  # (Z * Y * X, 3)
+        self.register_buffer("voxels", centres, persistent=False)
+
+    def forward(self, feats: torch.Tensor, pix_T_cams: torch.Tensor, ego_T_cams: torch.Tensor,
+                image_hw: tuple[int, int]) -> torch.Tensor:
+        b, s, c, hf, wf = feats.shape
+        coords, valid = project_to_features(self.voxels, pix_T_cams.float(), ego_T_cams.float(),
+                                            (hf, wf), image_hw)
+        n = self.voxels.shape[0]
+        total = feats.new_zeros(b, c, n)
+        count = feats.new_zeros(b, 1, n)
+        for i in range(s):
+            sampled = F.grid_sample(feats[:, i], coords[:, i, :, None, :].to(feats.dtype),
+                                    mode="bilinear", padding_mode="zeros", align_corners=False)
+            m = valid[:, i, None, :].to(feats.dtype)
+            total = total + sampled[..., 0] * m
+            count = count + m
+        bev = total / count.clamp(min=1.0)
+        z, ny, nx = self.grid.z_bins, *self.grid.shape
+        return bev.reshape(b, c * z, ny, nx)

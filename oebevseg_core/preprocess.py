@@ -1,0 +1,51 @@
+"""The one preprocessing path: SensorFrame -> model inputs (training, evaluation, node)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from oebevseg_core.geometry import crop_intrinsics, scale_intrinsics
+from oebevseg_core.models.config import ModelConfig
+from oebevseg_core.models.rasterize import rasterize_lidar, rasterize_radar
+from oebevseg_core.types import SensorFrame
+
+
+def resize_crop_plan(in_hw: tuple[int, int], out_hw: tuple[int, int]):
+    """Scale so the output is covered, then crop: centred horizontally, the top (sky) rows
+    vertically. Returns (scale, resized (h, w), crop (x0, y0))."""
+    (h, w), (oh, ow) = in_hw, out_hw
+    s = max(ow / w, oh / h)
+    rh, rw = int(round(h * s)), int(round(w * s))
+    return s, (rh, rw), ((rw - ow) // 2, rh - oh)
+
+
+def prepare_frame(frame: SensorFrame, cfg: ModelConfig) -> dict[str, np.ndarray]:
+    """Resize/crop the six images to ``cfg.image_hw`` (intrinsics follow), rasterise points.
+
+    Returns float32 arrays: images (6, 3, H, W) in [0, 1], pix_T_cams (6, 3, 3), ego_T_cams
+    (6, 4, 4) and, for radar/LiDAR modalities, points_bev (P, Y, X).
+    """
+    oh, ow = cfg.image_hw
+    s, (rh, rw), (x0, y0) = resize_crop_plan(frame.image_hw, (oh, ow))
+    sx, sy = rw / frame.image_hw[1], rh / frame.image_hw[0]
+    images = np.empty((len(frame.images), 3, oh, ow), dtype=np.float32)
+    for i, im in enumerate(frame.images):
+        r = cv2.resize(im, (rw, rh), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
+        images[i] = r[y0:y0 + oh, x0:x0 + ow].transpose(2, 0, 1) / np.float32(255.0)
+    K = crop_intrinsics(scale_intrinsics(frame.intrinsics, sx, sy), x0, y0)
+    out = {"images": images, "pix_T_cams": K.astype(np.float32),
+           "ego_T_cams": frame.ego_T_cams.astype(np.float32)}
+    if cfg.modality == "cr":
+        out["points_bev"] = rasterize_radar(cfg.grid, frame.radar)
+    elif cfg.modality == "cl":
+        out["points_bev"] = rasterize_lidar(cfg.grid, frame.lidar)
+    return out
+
+
+def collate(prepared: list[dict[str, np.ndarray]], device: str | torch.device = "cpu"
+            ) -> dict[str, torch.Tensor]:
+    """Stack prepared frames into a batch of tensors on ``device``."""
+    keys = prepared[0].keys()
+    return {k: torch.from_numpy(np.stack([p[k] for p in prepared])).to(device) for k in keys}

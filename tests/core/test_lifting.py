@@ -1,0 +1,66 @@
+"""Lifting geometry: a feature where a 3-D point projects lands in that point's BEV cell."""
+
+import numpy as np
+import pytest
+import torch
+
+from oebevseg_core.geometry import invert_rigid, project_points, scale_intrinsics, transform_points
+from oebevseg_core.grid import BevGrid
+from oebevseg_core.models.lifting import BilinearLifting
+from oebevseg_core.synth.rig import build_rig
+from oebevseg_core.types import CAMERA_ORDER
+
+IMG_HW = (224, 400)
+FEAT_HW = (28, 50)
+
+
+@pytest.mark.parametrize("cam", range(6))
+def test_feature_at_projection_lands_in_the_points_cell(cam):
+    grid = BevGrid()
+    rig = build_rig(IMG_HW[1], IMG_HW[0])[:6]
+    assert rig[cam].channel == CAMERA_ORDER[cam]
+    ego_T_cam = rig[cam].ego_T_sensor
+    # A voxel centre 15 m out along the camera's optical axis, 1.25 m up.
+    axis = ego_T_cam[:3, 2]
+    x, y = grid.cell_to_xy(*grid.xy_to_cell(*(ego_T_cam[:2, 3] + 15 * axis[:2])))
+    zb = grid.z_to_bin(1.25)
+    z = grid.zmin + (zb + 0.5) * grid.z_resolution
+    p_ego = np.array([[float(x), float(y), float(z)]])
+    K_feat = scale_intrinsics(rig[cam].intrinsic, FEAT_HW[1] / IMG_HW[1], FEAT_HW[0] / IMG_HW[0])
+    (u, v), = project_points(K_feat, transform_points(invert_rigid(ego_T_cam), p_ego))[0]
+    feats = torch.zeros(1, 6, 1, *FEAT_HW)
+    feats[0, cam, 0, int(round(v)), int(round(u))] = 1.0
+    K = torch.tensor(np.stack([m.intrinsic for m in rig])).float()[None]
+    E = torch.tensor(np.stack([m.ego_T_sensor for m in rig])).float()[None]
+    bev = BilinearLifting(grid)(feats, K, E, IMG_HW)  # (1, 1 * Z, Y, X)
+    r, c = grid.xy_to_cell(x, y)
+    assert bev[0, zb, r, c] > 0.3  # bilinear weight of the spike at this voxel
+    # Lifting has no depth: the feature spreads along the camera ray through the point, and
+    # only there. Every responding cell lies within about a feature pixel of that ray.
+    rows, cols = torch.nonzero(bev[0, zb] > 0.05, as_tuple=True)
+    cx, cy = grid.cell_to_xy(rows.numpy(), cols.numpy())
+    o = ego_T_cam[:2, 3]
+    ray = (p_ego[0, :2] - o) / np.linalg.norm(p_ego[0, :2] - o)
+    rel = np.stack([cx - o[0], cy - o[1]], 1)
+    along = rel @ ray
+    across = np.abs(rel[:, 0] * ray[1] - rel[:, 1] * ray[0])
+    assert np.all(along > 0)  # in front of the camera only
+    assert np.all(across < 0.75 + 0.06 * along)
+
+
+def test_voxels_seen_by_no_camera_are_zero_and_averages_are_over_seeing_cameras():
+    grid = BevGrid()
+    rig = build_rig(IMG_HW[1], IMG_HW[0])[:6]
+    K = torch.tensor(np.stack([m.intrinsic for m in rig])).float()[None]
+    E = torch.tensor(np.stack([m.ego_T_sensor for m in rig])).float()[None]
+    feats = torch.ones(1, 6, 2, *FEAT_HW)
+    bev = BilinearLifting(grid)(feats, K, E, IMG_HW)
+    assert bev.shape == (1, 2 * grid.z_bins, 200, 200)
+    # Features of 1 average to 1 where cameras see the voxel (less only at image borders,
+    # where bilinear sampling meets the zero padding), and 0 where none does.
+    assert bev.min() >= 0 and bev.max() <= 1 + 1e-5
+    assert (bev == 0).any() and (bev > 0.999).float().mean() > 0.3
+    # Every ground voxel around the car within 20 m is seen (the rig covers 360 degrees).
+    x, y = grid.cell_centers()
+    near = torch.from_numpy((np.abs(x) < 20) & (np.abs(y) < 20) & (np.hypot(x, y) > 6))
+    assert (bev[0, grid.z_to_bin(0.5)][near] > 0.5).all()

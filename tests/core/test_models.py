@@ -1,0 +1,120 @@
+"""Every preset x ablation x modality: shapes, finiteness, gradients, determinism."""
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from oebevseg_core.models import OEBevSeg, preset
+from oebevseg_core.models.config import MODALITIES, TABLE_II_ROWS, ModelConfig
+from oebevseg_core.models.losses import OEBevSegLoss, balanced_mse
+from oebevseg_core.synth.rig import build_rig
+
+ROWS = [r[1:] for r in TABLE_II_ROWS]
+
+
+def rig_tensors(cfg: ModelConfig, cams=6):
+    h, w = cfg.image_hw
+    rig = build_rig(w, h)[:6]
+    K = torch.tensor(np.stack([m.intrinsic for m in rig])).float()[None, :cams]
+    E = torch.tensor(np.stack([m.ego_T_sensor for m in rig])).float()[None, :cams]
+    return K, E
+
+
+def inputs(cfg: ModelConfig, seed=0, cams=6):
+    g = torch.Generator().manual_seed(seed)
+    h, w = cfg.image_hw
+    K, E = rig_tensors(cfg, cams)
+    pts = None
+    if cfg.point_channels:
+        pts = (torch.rand(1, cfg.point_channels, *cfg.grid.shape, generator=g) > 0.98).float()
+    return torch.rand(1, cams, 3, h, w, generator=g), K, E, pts
+
+
+def check_forward_backward(cfg: ModelConfig):
+    torch.manual_seed(0)
+    model = OEBevSeg(cfg)
+    out = model(*inputs(cfg))
+    ny, nx = cfg.grid.shape
+    assert out["seg"].shape == (1, 1, ny, nx) and out["center"].shape == (1, 1, ny, nx)
+    assert out["offset"].shape == (1, 2, ny, nx)
+    for k, v in out.items():
+        assert torch.isfinite(v).all(), k
+    (out["seg"].mean() + out["center"].mean() + out["offset"].mean()).backward()
+    no_grad = [n for n, p in model.named_parameters()
+               if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0]
+    assert no_grad == [], f"parameters without a gradient: {no_grad[:10]}"
+
+
+@pytest.mark.parametrize("row,modality", list(itertools.product(ROWS, MODALITIES)))
+def test_tiny_every_ablation_and_modality(row, modality):
+    ebc, bev, pv = row
+    check_forward_backward(preset("tiny", ebc=ebc, cioe_bev=bev, cioe_pv=pv, modality=modality))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("row,modality", [(ROWS[0], "c"), (ROWS[0], "cr"), (ROWS[0], "cl"),
+                                          (ROWS[-1], "c")])
+def test_paper_widths(row, modality):
+    """The paper preset's full widths and grid, on small images so a CPU can run it."""
+    ebc, bev, pv = row
+    check_forward_backward(preset("paper", image_hw=(64, 112), ebc=ebc, cioe_bev=bev,
+                                  cioe_pv=pv, modality=modality))
+
+
+@pytest.mark.parametrize("modality", MODALITIES)
+def test_paper_every_ablation_builds(modality):
+    for ebc, bev, pv in ROWS:
+        m = OEBevSeg(preset("paper", ebc=ebc, cioe_bev=bev, cioe_pv=pv, modality=modality))
+        assert (m.ebc is None) == (ebc == "none") and (m.pv_enhance is None) == (not pv)
+        if m.ebc is not None:
+            assert len(m.ebc.branches) == (3 if ebc == "surround" else 1)
+            assert m.ebc.norm.normalized_shape == (m.cfg.fused_channels,)
+
+
+def test_eval_mode_is_deterministic():
+    cfg = preset("tiny", modality="cr")
+    torch.manual_seed(1)
+    model = OEBevSeg(cfg).eval()
+    x = inputs(cfg)
+    with torch.no_grad():
+        a, b = model(*x), model(*x)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_black_camera_single_camera_and_empty_points():
+    cfg = preset("tiny", modality="cl")
+    torch.manual_seed(2)
+    model = OEBevSeg(cfg).eval()
+    img, K, E, pts = inputs(cfg)
+    with torch.no_grad():
+        black = model(torch.zeros_like(img), K, E, torch.zeros_like(pts))
+        one = model(*inputs(cfg, cams=1)[:3], torch.zeros_like(pts))
+    for out in (black, one):
+        assert all(torch.isfinite(v).all() for v in out.values())
+        assert ((out["center"] >= 0) & (out["center"] <= 1)).all()
+    with pytest.raises(ValueError, match="points_bev"):
+        model(img, K, E, None)
+    with pytest.raises(ValueError, match="preprocess"):
+        model(img[..., :-16], K, E, pts)
+
+
+def test_loss_weights_start_at_the_paper_combination():
+    loss = OEBevSegLoss()
+    out = {"seg": torch.zeros(1, 1, 4, 4), "center": torch.full((1, 1, 4, 4), 0.5),
+           "offset": torch.zeros(1, 2, 4, 4)}
+    veh = torch.zeros(1, 1, 4, 4)
+    veh[..., 1, 1] = 1
+    tgt = {"vehicle": veh, "valid": torch.ones_like(veh), "center": veh.clone(),
+           "offset": torch.ones(1, 2, 4, 4)}
+    total, parts = loss(out, tgt)
+    ce = (2.13 * np.log(2) * 1 + np.log(2) * 15) / 16
+    assert parts["ce"].item() == pytest.approx(ce, rel=1e-5)
+    assert parts["center"].item() == pytest.approx(0.25)  # both halves (0.5 - 1)^2, (0.5 - 0)^2
+    assert parts["offset"].item() == pytest.approx(1.0)
+    assert total.item() == pytest.approx(10 * ce + 0.5 * 0.25 + 0.5 * 1.0, rel=1e-5)
+    total.backward()
+    assert loss.log_vars.grad is not None and torch.isfinite(loss.log_vars.grad).all()
+    assert balanced_mse(torch.zeros(3), torch.zeros(3)).item() == 0.0

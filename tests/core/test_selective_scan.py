@@ -1,0 +1,93 @@
+"""The chunked selective scan against the loop reference: outputs and every gradient."""
+
+import importlib
+
+import pytest
+import torch
+
+from oebevseg_core.ops import selective_scan, selective_scan_ref
+
+ss = importlib.import_module("oebevseg_core.ops.selective_scan")  # the module, not the function
+
+
+def _inputs(b=2, d=6, length=230, n=4, seed=0, big_steps=False):
+    g = torch.Generator().manual_seed(seed)
+    r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
+    delta = r(b, d, length) * 0.5 + (1.5 if big_steps else -1.0)
+    A = -(torch.rand(d, n, generator=g) * 15 + 1)  # A in [-16, -1] as Mamba's init
+    return dict(u=r(b, d, length), delta=delta, A=A, B=r(b, n, length), C=r(b, n, length),
+                D=r(d), z=r(b, d, length), delta_bias=r(d) * 0.1)
+
+
+def _run(fn, inputs, **kw):
+    leaves = {k: v.clone().requires_grad_() for k, v in inputs.items()}
+    out = fn(**leaves, delta_softplus=True, **kw)
+    g = torch.linspace(-1, 1, out.numel()).reshape(out.shape)
+    (out * g).sum().backward()
+    return out.detach(), {k: v.grad for k, v in leaves.items()}
+
+
+@pytest.mark.parametrize("length,chunk", [(230, 50), (100, 100), (7, 100), (64, 1), (301, 64)])
+def test_matches_loop_reference_outputs_and_gradients(length, chunk):
+    inputs = _inputs(length=length)
+    ref, gref = _run(selective_scan_ref, inputs)
+    out, gout = _run(selective_scan, inputs, chunk=chunk)
+    # float32 sums in another order: differences of a few 1e-4 on values up to ~50.
+    torch.testing.assert_close(out, ref, rtol=1e-3, atol=1e-3)
+    for k in inputs:
+        torch.testing.assert_close(gout[k], gref[k], rtol=1e-3, atol=1e-3, msg=k)
+
+
+def test_backward_in_groups_of_chunks_matches(monkeypatch):
+    """Backward recomputes states a few chunks at a time when they would not fit."""
+    inputs = _inputs(length=400)
+    ref, gref = _run(selective_scan, inputs, chunk=40)
+    monkeypatch.setattr(ss, "_BACKWARD_STATE_BUDGET", 2 * 6 * 40 * 4 * 3)  # 3 chunks a group
+    out, gout = _run(selective_scan, inputs, chunk=40)
+    torch.testing.assert_close(out, ref)
+    for k in inputs:
+        torch.testing.assert_close(gout[k], gref[k], rtol=1e-5, atol=1e-5, msg=k)
+
+
+def test_optional_arguments_are_optional():
+    inputs = _inputs(length=90)
+    for drop in ("D", "z", "delta_bias"):
+        kw = {k: v for k, v in inputs.items() if k != drop}
+        torch.testing.assert_close(selective_scan(**kw, chunk=32, delta_softplus=True),
+                                   selective_scan_ref(**kw, delta_softplus=True),
+                                   rtol=1e-3, atol=1e-3)
+
+
+def test_large_steps_over_long_sequences_stay_finite():
+    """delta * A summed over a chunk reaches -1e3: cumulative-log formulations overflow."""
+    inputs = _inputs(b=1, d=4, length=3000, big_steps=True)
+    out, grads = _run(selective_scan, inputs)
+    assert torch.isfinite(out).all()
+    assert all(torch.isfinite(g).all() for g in grads.values())
+    ref = selective_scan_ref(**inputs, delta_softplus=True)
+    torch.testing.assert_close(out, ref, rtol=1e-3, atol=1e-3)
+
+
+def test_float32_state_under_autocast():
+    inputs = {k: v.to(torch.bfloat16) for k, v in _inputs(length=500).items()}
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = selective_scan(**inputs, delta_softplus=True)
+    assert out.dtype == torch.bfloat16
+    ref = selective_scan_ref(**{k: v.float() for k, v in inputs.items()}, delta_softplus=True)
+    torch.testing.assert_close(out.float(), ref, rtol=2e-2, atol=2e-2)
+
+
+def test_bad_shapes_raise_value_error():
+    inputs = _inputs(length=10)
+    with pytest.raises(ValueError, match="u must have 3 dims"):
+        selective_scan(**{**inputs, "u": inputs["u"][0]})
+    with pytest.raises(ValueError, match="complex"):
+        selective_scan(**{**inputs, "A": inputs["A"].to(torch.complex64)})
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_cuda_path_matches_reference():
+    inputs = {k: v.cuda() for k, v in _inputs(length=300).items()}
+    out = selective_scan(**inputs, delta_softplus=True)
+    ref = selective_scan_ref(**inputs, delta_softplus=True)
+    torch.testing.assert_close(out, ref, rtol=1e-3, atol=1e-3)
