@@ -57,12 +57,11 @@ class PVEnhance(nn.Module):
     """Center queries attend to the six cameras' features (BEVFormer-style, no custom op)."""
 
     def __init__(self, grid: BevGrid, img_channels: int, bev_channels: int, *, dim: int = 256,
-                 heads: int = 8, anchors: int = 4, points: int = 2,
-                 query_chunk: int = 10000) -> None:
+                 heads: int = 8, anchors: int = 4, points: int = 2) -> None:
         super().__init__()
         if dim % heads:
             raise ValueError(f"pv_dim {dim} must be divisible by pv_heads {heads}")
-        self.heads, self.anchors, self.points, self.query_chunk = heads, anchors, points, query_chunk
+        self.heads, self.anchors, self.points = heads, anchors, points
         ny, nx = grid.shape
         self.pos = nn.Parameter(torch.randn(ny * nx, dim) * 0.02)
         self.q_proj = nn.Linear(dim + 1, dim)
@@ -90,7 +89,11 @@ class PVEnhance(nn.Module):
 
     def forward(self, heat: torch.Tensor, img_feats: torch.Tensor, pix_T_cams: torch.Tensor,
                 ego_T_cams: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
-        """heat (B, 1, Y, X) center confidence, img_feats (B, S, C, Hf, Wf) -> (B, C_bev, Y, X)."""
+        """heat (B, 1, Y, X) center confidence, img_feats (B, S, C, Hf, Wf) -> (B, C_bev, Y, X).
+
+        Each camera samples only the queries it sees (BEVFormer's rebatching): a query is
+        seen by one or two of the six cameras, so this does a fraction of the dense work.
+        """
         b, _, ny, nx = heat.shape
         s, hf, wf = img_feats.shape[1], img_feats.shape[3], img_feats.shape[4]
         q_count, a, p, h = ny * nx, self.anchors, self.points, self.heads
@@ -100,37 +103,42 @@ class PVEnhance(nn.Module):
                                             (hf, wf), image_hw)
         coords = coords.view(b, s, q_count, a, 2)
         valid = valid.view(b, s, q_count, a)
+        seen = valid.any(-1)  # (B, S, Q)
+        off = self.offsets(query).view(b, q_count, h, a, p, 2)
+        off = off / torch.tensor([wf, hf], dtype=off.dtype, device=off.device) * 2  # -> normalised
+        weights = self.weights(query).view(b, q_count, h, a * p).softmax(-1)
         value = self.value(img_feats.flatten(3).transpose(2, 3))  # (B, S, Hf*Wf, dim)
-        value = value.transpose(2, 3).reshape(b * s * h, -1, hf, wf)  # (B*S*h, dim/h, Hf, Wf)
-        outs = []
-        for q0 in range(0, q_count, self.query_chunk):
-            sl = slice(q0, min(q0 + self.query_chunk, q_count))
-            args = (query[:, sl], coords[:, :, sl], valid[:, :, sl], value, (hf, wf))
-            if torch.is_grad_enabled():
-                outs.append(checkpoint(self._attend, *args, use_reentrant=False))
-            else:
-                outs.append(self._attend(*args))
+        value = value.transpose(2, 3).reshape(b, s, h, -1, hf, wf)  # (B, S, h, dim/h, Hf, Wf)
+        attended = []
+        for bi in range(b):
+            idx_all, res_all = [], []
+            for si in range(s):
+                idx = torch.nonzero(seen[bi, si]).squeeze(1)
+                if idx.numel() == 0:
+                    continue
+                args = (value[bi, si], coords[bi, si, idx], valid[bi, si, idx], off[bi, idx],
+                        weights[bi, idx])
+                res = (checkpoint(self._attend, *args, use_reentrant=False)
+                       if torch.is_grad_enabled() else self._attend(*args))
+                idx_all.append(idx)
+                res_all.append(res)
+            total = query.new_zeros(q_count, query.shape[-1])
+            if idx_all:
+                total = total.index_add(0, torch.cat(idx_all), torch.cat(res_all))
+            attended.append(total / seen[bi].sum(0).clamp(min=1)[:, None].to(total.dtype))
         # BEVFormer's residual: the query (position + center confidence) joins the result.
-        out = self.out(torch.cat(outs, dim=1) + query)  # (B, Q, C_bev)
+        out = self.out(torch.stack(attended) + query)  # (B, Q, C_bev)
         return out.transpose(1, 2).reshape(b, -1, ny, nx)
 
-    def _attend(self, query, coords, valid, value, feat_hw):
-        b, qc, _ = query.shape
-        s = coords.shape[1]
+    def _attend(self, value, coords, valid, off, weights):
+        """One camera, the n queries it sees: value (h, ch, Hf, Wf), coords (n, A, 2), valid
+        (n, A), off (n, h, A, P, 2), weights (n, h, A*P) -> (n, h * ch)."""
+        n = coords.shape[0]
         h, a, p = self.heads, self.anchors, self.points
-        hf, wf = feat_hw
-        off = self.offsets(query).view(b, qc, h, a, p, 2)
-        off = off / torch.tensor([wf, hf], dtype=off.dtype, device=off.device) * 2  # pixels -> norm
-        w = self.weights(query).view(b, qc, h, a * p).softmax(-1).view(b, 1, qc, h, a, p)
-        w = w * valid.view(b, s, qc, 1, a, 1).to(w.dtype)  # anchors a camera cannot see
-        loc = coords.view(b, s, qc, 1, a, 1, 2) + off.view(b, 1, qc, h, a, p, 2)
-        loc = loc.permute(0, 1, 3, 2, 4, 5, 6).reshape(b * s * h, qc, a * p, 2)
+        loc = coords[:, None, :, None, :] + off  # (n, h, A, P, 2)
+        loc = loc.permute(1, 0, 2, 3, 4).reshape(h, n, a * p, 2)
+        w = weights.view(n, h, a, p) * valid[:, None, :, None].to(weights.dtype)  # unseen anchors
         sampled = F.grid_sample(value, loc.to(value.dtype), mode="bilinear",
-                                padding_mode="zeros", align_corners=False)  # (BSh, ch, qc, ap)
-        sampled = sampled.view(b, s, h, -1, qc, a * p)
-        wt = w.permute(0, 1, 3, 2, 4, 5).reshape(b, s, h, 1, qc, a * p)
-        per_cam = (sampled * wt.to(sampled.dtype)).sum(-1)  # (B, S, h, ch, qc)
-        seen = valid.any(-1).to(per_cam.dtype)  # (B, S, qc)
-        total = (per_cam * seen[:, :, None, None]).sum(1)  # (B, h, ch, qc)
-        total = total / seen.sum(1).clamp(min=1.0)[:, None, None]
-        return total.reshape(b, -1, qc).transpose(1, 2)  # (B, qc, dim)
+                                padding_mode="zeros", align_corners=False)  # (h, ch, n, A*P)
+        res = torch.einsum("hcnk,nhk->nhc", sampled, w.reshape(n, h, a * p).to(sampled.dtype))
+        return res.reshape(n, -1)

@@ -44,7 +44,6 @@ class ModelConfig:
     pv_heads: int = 8
     pv_anchors: int = 4  # heights of the pillar each BEV query projects into the cameras
     pv_points: int = 2  # sampling points per anchor, per head
-    pv_query_chunk: int = 10000  # queries sampled at once (bounds memory)
 
     def __post_init__(self) -> None:
         if self.modality not in MODALITIES:

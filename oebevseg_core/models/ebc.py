@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from oebevseg_core.ops import selective_scan
+from oebevseg_core.ops.selective_scan import selective_scan_batched
 
 SCAN_BRANCHES = ("forward", "forward_surround", "backward_surround")
 
@@ -49,7 +49,11 @@ def scan_orders(h: int, w: int) -> dict[str, torch.LongTensor]:
 
 
 class ScanBranch(nn.Module):
-    """One Mamba scan direction: conv1d + SiLU, x -> (dt, B, C), selective scan, own D."""
+    """One Mamba scan direction's parameters: conv1d, x -> (dt, B, C), dt bias, A, D.
+
+    EBC runs all its branches together (weights stacked along a branch axis), so this module
+    only holds and initialises the parameters.
+    """
 
     def __init__(self, d_inner: int, d_state: int, d_conv: int, dt_rank: int,
                  dt_min: float = 1e-3, dt_max: float = 0.1, dt_floor: float = 1e-4) -> None:
@@ -67,19 +71,6 @@ class ScanBranch(nn.Module):
         A = torch.arange(1, d_state + 1, dtype=torch.float32).repeat(d_inner, 1)
         self.A_log = nn.Parameter(torch.log(A))
         self.D = nn.Parameter(torch.ones(d_inner))
-
-    def forward(self, x: torch.Tensor, chunk: int) -> torch.Tensor:
-        """x: (B, L, d_inner) in this branch's order -> y: (B, d_inner, L), same order."""
-        length = x.shape[1]
-        xc = F.silu(self.conv1d(x.transpose(1, 2))[..., :length])  # causal: drop the tail
-        dbc = self.x_proj(xc.transpose(1, 2))  # (B, L, dt_rank + 2n)
-        dt, Bm, Cm = torch.split(dbc, [self.dt_rank, self.d_state, self.d_state], dim=-1)
-        delta = F.linear(dt, self.dt_proj.weight).transpose(1, 2)  # bias goes in the scan
-        return selective_scan(xc, delta, -torch.exp(self.A_log.float()),
-                              Bm.transpose(1, 2), Cm.transpose(1, 2), D=self.D.float(),
-                              delta_bias=self.dt_proj.bias.float(), delta_softplus=True,
-                              chunk=chunk)
-
 
 class EBC(nn.Module):
     """(B, D, H, W) -> (B, D, H, W): Algorithm 1 on 2x2-patch tokens, with a residual."""
@@ -107,15 +98,41 @@ class EBC(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, d, hh, ww = x.shape
-        p = F.avg_pool2d(x, self.patch)  # (B, D, h, w): 2x2 patches, no parameters
+        P = self.patch
+        p = F.avg_pool2d(x, P)  # (B, D, h, w): 2x2 patches, no parameters
         h, w = p.shape[-2:]
         tokens = p.flatten(2).transpose(1, 2)  # (B, L, D), raster order
         xs, z = self.in_proj(self.norm(tokens)).chunk(2, dim=-1)  # (B, L, d_inner) each
-        gate = F.silu(z)
-        y = 0
-        for name, branch in zip(self.branch_names, self.branches):
-            order, inverse = getattr(self, f"order_{name}"), getattr(self, f"inverse_{name}")
-            ys = branch(xs[:, order], self.scan_chunk)[:, :, inverse]  # back to raster
-            y = y + ys.transpose(1, 2).to(gate.dtype) * gate
-        out = self.out_proj(y).transpose(1, 2).reshape(b, d, h, w)
-        return x + F.interpolate(out, size=(hh, ww), mode="nearest")
+        y = self._scan_branches(xs)  # (B, L, d_inner), summed over branches, raster order
+        out = self.out_proj(y * F.silu(z))  # gating is linear, so sum first, then gate once
+        out = out.transpose(1, 2).reshape(b, d, h, 1, w, 1)
+        # Undo the patching without parameters: every cell of a patch gets its token.
+        return (x.view(b, d, h, P, w, P) + out).view(b, d, hh, ww)
+
+    def _scan_branches(self, xs: torch.Tensor) -> torch.Tensor:
+        """Every branch at once: branch g scans xs in order g; results come back to raster."""
+        b, length, di = xs.shape
+        g = len(self.branches)
+        br = self.branches
+        order = torch.cat([getattr(self, f"order_{n}") for n in self.branch_names])
+        xg = xs[:, order].view(b, g, length, di).permute(0, 1, 3, 2).reshape(b, g * di, length)
+        conv_w = torch.cat([m.conv1d.weight for m in br])  # (G*d, 1, k): depthwise, per branch
+        conv_b = torch.cat([m.conv1d.bias for m in br])
+        xc = F.silu(F.conv1d(xg, conv_w, conv_b, padding=conv_w.shape[-1] - 1,
+                             groups=g * di)[..., :length]).view(b, g, di, length)
+        wx = torch.stack([m.x_proj.weight for m in br])  # (G, R + 2n, d)
+        dbc = torch.einsum("bgdl,god->bgol", xc, wx)  # (B, G, R + 2n, L)
+        r, n = br[0].dt_rank, br[0].d_state
+        wdt = torch.stack([m.dt_proj.weight for m in br])  # (G, d, R)
+        delta = torch.einsum("bgrl,gdr->bgdl", dbc[:, :, :r], wdt)
+        A = -torch.exp(torch.stack([m.A_log for m in br]).float())  # (G, d, n)
+        D = torch.stack([m.D for m in br]).float()
+        bias = torch.stack([m.dt_proj.bias for m in br]).float()
+        flat = lambda t: t.reshape(b * g, *t.shape[2:])  # noqa: E731
+        ys = selective_scan_batched(
+            flat(xc), flat(delta), flat(A.expand(b, -1, -1, -1)), flat(dbc[:, :, r:r + n]),
+            flat(dbc[:, :, r + n:]), flat(D.expand(b, -1, -1)), flat(bias.expand(b, -1, -1)),
+            chunk=self.scan_chunk).view(b, g, di, length)
+        inverse = torch.stack([getattr(self, f"inverse_{n_}") for n_ in self.branch_names])
+        back = torch.gather(ys, 3, inverse.view(1, g, 1, length).expand(b, g, di, length))
+        return back.sum(1).transpose(1, 2).to(xs.dtype)

@@ -43,8 +43,7 @@ class OEBevSeg(nn.Module):
         self.bev_enhance = BEVEnhance(c) if cfg.cioe_bev else None
         self.pv_enhance = PVEnhance(
             cfg.grid, cfg.feat_channels, c, dim=cfg.pv_dim, heads=cfg.pv_heads,
-            anchors=cfg.pv_anchors, points=cfg.pv_points,
-            query_chunk=cfg.pv_query_chunk) if cfg.cioe_pv else None
+            anchors=cfg.pv_anchors, points=cfg.pv_points) if cfg.cioe_pv else None
 
     def forward(self, images: torch.Tensor, pix_T_cams: torch.Tensor, ego_T_cams: torch.Tensor,
                 points_bev: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

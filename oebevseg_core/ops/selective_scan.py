@@ -29,8 +29,9 @@ except Exception:  # noqa: BLE001 - any import failure means "not available"
     _mamba_scan_fn = None
 
 DEFAULT_CHUNK = 100
-# Elements of recomputed state (b * d * chunks * chunk * n) held at once in backward.
-_BACKWARD_STATE_BUDGET = 12_000_000
+# Elements of recomputed state (b * d * chunks * chunk * n) held at once in backward; 8x that
+# on CUDA.
+_BACKWARD_STATE_BUDGET = 48_000_000
 
 
 def _prepare_delta(delta, delta_bias, delta_softplus):
@@ -117,11 +118,11 @@ class _ChunkedScan(torch.autograd.Function):
     @staticmethod
     def forward(ctx, u, delta, A, B, C, T: int):
         b, d, length = u.shape
-        n = A.shape[1]
+        n = A.shape[-1]
         nc = length // T
         dT, duT = _steps(delta, nc, T), _steps(delta * u, nc, T)  # (T, b, d, nc)
         BT, CT = _steps_state(B, nc, T), _steps_state(C, nc, T)  # (T, b, 1, nc, n)
-        An = A[None, :, None, :]  # (1, d, 1, n)
+        An = _decay_rates(A)  # (1 or b, d, 1, n)
         st = _Stepper(An, (b, d, nc, n), u.device)
         # Pass 1: every chunk from a zero state, all chunks at once.
         h = u.new_zeros(b, d, nc, n)
@@ -146,12 +147,12 @@ class _ChunkedScan(torch.autograd.Function):
         u, delta, A, B, C, starts = ctx.saved_tensors
         T = ctx.T
         b, d, length = u.shape
-        n = A.shape[1]
+        n = A.shape[-1]
         nc = length // T
         uT, dT, duT = _steps(u, nc, T), _steps(delta, nc, T), _steps(delta * u, nc, T)
         BT, CT = _steps_state(B, nc, T), _steps_state(C, nc, T)
         gT = _steps(gy.float().contiguous(), nc, T)
-        An = A[None, :, None, :]
+        An = _decay_rates(A)
         st = _Stepper(An, (b, d, nc, n), u.device)
 
         # Adjoint lam_t = C_t g_t + a_{t+1} lam_{t+1}. A local reverse pass from a zero carry
@@ -171,35 +172,48 @@ class _ChunkedScan(torch.autograd.Function):
         dB = torch.empty(T, b, 1, nc, n, device=u.device)
         dC = torch.empty_like(dB)
         dA = torch.zeros_like(A)
-        group = max(1, min(nc, _BACKWARD_STATE_BUDGET // max(1, b * d * T * n)))
+        budget = _BACKWARD_STATE_BUDGET * (8 if u.is_cuda else 1)
+        group = max(1, min(nc, budget // max(1, 2 * b * d * T * n)))
         for c0 in range(0, nc, group):
             sl = slice(c0, min(c0 + group, nc))
             g = sl.stop - sl.start
-            sg = _Stepper(An, (b, d, g, n), u.device)
-            # Recompute this group's states h_t.
+            # Recompute this group's decays a_t and states h_t, in place in the stores.
             hs = torch.empty(T, b, d, g, n, device=u.device)
-            h = starts[:, :, sl].clone()
+            decays = torch.empty_like(hs)
             for t in range(T):
-                hs[t] = sg.step(h, dT[t][:, :, sl], duT[t][:, :, sl], BT[t][:, :, sl])
+                a = torch.mul(dT[t][:, :, sl, None], An, out=decays[t]).exp_()
+                torch.mul(hs[t - 1] if t else starts[:, :, sl], a, out=hs[t])
+                hs[t].addcmul_(duT[t][:, :, sl, None], BT[t][:, :, sl])
             lam = carries[:, :, sl].clone()
             q = torch.empty(b, d, g, n, device=u.device)
+            bu = torch.empty_like(q)
+            qd = torch.zeros_like(q)  # sum over t of q_t delta_t, for dA
             for t in range(T - 1, -1, -1):
                 Bt, Ct = BT[t][:, :, sl], CT[t][:, :, sl]  # (b, 1, g, n)
                 gt, dt, dut = gT[t][:, :, sl], dT[t][:, :, sl], duT[t][:, :, sl]
-                lam.add_(gt[..., None] * Ct)  # lam_t
+                lam.addcmul_(gt[..., None], Ct)  # lam_t
                 ht = hs[t]
-                torch.sum(ht * gt[..., None], dim=1, keepdim=True, out=dC[t][:, :, sl])
-                lb = (lam * Bt).sum(-1)  # (b, d, g)
-                du[t][:, :, sl] = lb * dt
+                torch.sum(torch.mul(ht, gt[..., None], out=bu), dim=1, out=dC[t][:, 0, sl])
+                lb = torch.mul(lam, Bt, out=bu).sum(-1)
+                torch.mul(lb, dt, out=du[t][:, :, sl])
                 # a_t h_{t-1} = h_t - b_t, so the decay's gradient needs no h_{t-1}.
-                torch.mul(dut[..., None], Bt, out=sg.bu)
-                torch.sub(ht, sg.bu, out=q).mul_(lam)  # dL/d(delta_t A)
-                ddelta[t][:, :, sl] = lb * uT[t][:, :, sl] + (q * An).sum(-1)
-                dA += torch.einsum("bdgn,bdg->dn", q, dt)
-                torch.sum(lam * dut[..., None], dim=1, keepdim=True, out=dB[t][:, :, sl])
-                lam.mul_(sg.decay(dt))  # a_t lam_t, for step t - 1
+                torch.mul(dut[..., None], Bt, out=bu)
+                torch.sub(ht, bu, out=q).mul_(lam)  # dL/d(delta_t A)
+                dd = torch.mul(q, An, out=bu).sum(-1)
+                torch.addcmul(dd, lb, uT[t][:, :, sl], out=ddelta[t][:, :, sl])
+                qd.addcmul_(q, dt[..., None])
+                torch.sum(torch.mul(lam, dut[..., None], out=bu), dim=1, out=dB[t][:, 0, sl])
+                lam.mul_(decays[t])  # a_t lam_t, for step t - 1
+            qsum = qd.sum(2)  # (b, d, n)
+            dA += qsum if A.dim() == 3 else qsum.sum(0)
+            del hs, decays
 
         return _unsteps(du), _unsteps(ddelta), dA, _unsteps_state(dB), _unsteps_state(dC), None
+
+
+def _decay_rates(A: torch.Tensor) -> torch.Tensor:
+    """A (d, n) shared by the batch, or (b, d, n) per batch element -> (1|b, d, 1, n)."""
+    return A[None, :, None, :] if A.dim() == 2 else A[:, :, None, :]
 
 
 def _carry_forward(h_local: torch.Tensor, decay: torch.Tensor) -> torch.Tensor:
@@ -208,6 +222,34 @@ def _carry_forward(h_local: torch.Tensor, decay: torch.Tensor) -> torch.Tensor:
     for c in range(1, h_local.shape[2]):
         starts[:, :, c] = decay[:, :, c - 1] * starts[:, :, c - 1] + h_local[:, :, c - 1]
     return starts
+
+
+def selective_scan_batched(u, delta, A, B, C, D, delta_bias, chunk: int = DEFAULT_CHUNK):
+    """Several independent scans in one call, each batch element with its own parameters.
+
+    Like ``selective_scan`` with delta_softplus=True and no z, but A (b, d, n), D (b, d) and
+    delta_bias (b, d) are per batch element: EBC runs its three scan branches (each with its
+    own A, D and dt bias) as one call, which amortises the per-step cost of the chunked
+    algorithm. Pure PyTorch; the reference is one ``selective_scan`` per element.
+    """
+    dtype_in = u.dtype
+    with torch.autocast(device_type=u.device.type, enabled=False):
+        uf = u.float()
+        df = F.softplus(delta.float() + delta_bias.float()[..., None])
+        y = _scan_padded(uf, df, A.float(), B.float(), C.float(), chunk)
+        out = y + uf * D.float()[..., None]
+    return out.to(dtype_in)
+
+
+def _scan_padded(uf, df, Af, Bf, Cf, chunk: int) -> torch.Tensor:
+    length = uf.shape[-1]
+    T = max(1, min(chunk, length))
+    pad = (-length) % T
+    if pad:
+        # delta = 0 leaves the state untouched and u = B = C = 0 adds nothing.
+        uf, df, Bf, Cf = (F.pad(t, (0, pad)) for t in (uf, df, Bf, Cf))
+    return _ChunkedScan.apply(uf.contiguous(), df.contiguous(), Af.contiguous(),
+                              Bf.contiguous(), Cf.contiguous(), T)[..., :length]
 
 
 def selective_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False,
@@ -229,15 +271,7 @@ def selective_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_sof
         uf, df = u.float(), delta.float()
         df = _prepare_delta(df, delta_bias.float() if delta_bias is not None else None,
                             delta_softplus)
-        Af, Bf, Cf = A.float(), B.float(), C.float()
-        length = uf.shape[-1]
-        T = max(1, min(chunk, length))
-        pad = (-length) % T
-        if pad:
-            # delta = 0 leaves the state untouched and u = B = C = 0 adds nothing.
-            uf, df, Bf, Cf = (F.pad(t, (0, pad)) for t in (uf, df, Bf, Cf))
-        y = _ChunkedScan.apply(uf.contiguous(), df.contiguous(), Af.contiguous(),
-                               Bf.contiguous(), Cf.contiguous(), T)[..., :length]
+        y = _scan_padded(uf, df, A.float(), B.float(), C.float(), chunk)
         out = _finish(y, u.float(), D.float() if D is not None else None,
                       z.float() if z is not None else None)
     return out.to(dtype_in)

@@ -1,0 +1,127 @@
+"""Model benchmarks on this CPU: selective_scan vs the loop reference, and network latency of
+the tiny preset for every Table II row (with the EBC + CIOE cost against the baseline).
+
+    .venv/bin/python bench/bench_model.py [--skip-network] [--paper]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import peak_extra_mib, timed  # noqa: E402
+
+from oebevseg_core.models import OEBevSeg, preset  # noqa: E402
+from oebevseg_core.models.config import TABLE_II_ROWS  # noqa: E402
+from oebevseg_core.ops import selective_scan, selective_scan_ref  # noqa: E402
+from oebevseg_core.synth.rig import build_rig  # noqa: E402
+
+SCAN_SIZE = dict(b=1, d=256, l=10000, n=16)
+
+
+def scan_inputs(requires_grad: bool = True):
+    g = torch.Generator().manual_seed(0)
+    b, d, length, n = SCAN_SIZE.values()
+    t = dict(u=torch.randn(b, d, length, generator=g),
+             delta=torch.randn(b, d, length, generator=g) * 0.5 - 4.0,
+             A=-torch.arange(1, n + 1, dtype=torch.float32).repeat(d, 1),
+             B=torch.randn(b, n, length, generator=g), C=torch.randn(b, n, length, generator=g),
+             D=torch.ones(d), delta_bias=torch.full((d,), 0.5))
+    return {k: v.requires_grad_(requires_grad) for k, v in t.items()}
+
+
+def _fwd_bwd(fn, t):
+    fn(**t, delta_softplus=True).sum().backward()
+
+
+def _setup():
+    torch.set_num_threads(torch.get_num_threads())
+    return scan_inputs()
+
+
+def _run_chunked(t):
+    _fwd_bwd(selective_scan, t)
+
+
+def _run_loop(t):
+    _fwd_bwd(selective_scan_ref, t)
+
+
+def bench_scan() -> None:
+    print(f"selective_scan at b={SCAN_SIZE['b']} d={SCAN_SIZE['d']} l={SCAN_SIZE['l']} "
+          f"n={SCAN_SIZE['n']}, float32, {torch.get_num_threads()} threads")
+    rows = {}
+    for name, fn in (("chunked", selective_scan), ("loop", selective_scan_ref)):
+        t = scan_inputs()
+        with torch.no_grad():
+            fwd = timed(lambda: fn(**t, delta_softplus=True), repeat=3)
+        both = timed(lambda: _fwd_bwd(fn, t), repeat=2)
+        rows[name] = (fwd, both)
+    rows["chunked"] += (peak_extra_mib(_setup, _run_chunked),)
+    rows["loop"] += (peak_extra_mib(_setup, _run_loop),)
+    for name, (fwd, both, mem) in rows.items():
+        print(f"  {name:<8} forward {fwd * 1e3:8.1f} ms   forward+backward {both * 1e3:8.1f} ms"
+              f"   peak extra memory (fwd+bwd) {mem:7.1f} MiB")
+    f = rows["loop"][0] / rows["chunked"][0]
+    fb = rows["loop"][1] / rows["chunked"][1]
+    print(f"  speed-up over the loop: forward {f:.1f}x, forward+backward {fb:.1f}x")
+    t = {k: v.detach().to(torch.bfloat16) for k, v in scan_inputs().items()}
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        y = selective_scan(**t, delta_softplus=True)
+    print(f"  under bf16 autocast: output {y.dtype}, finite {bool(torch.isfinite(y).all())} "
+          "(state kept in float32)")
+
+
+def network_inputs(cfg, batch: int = 1):
+    h, w = cfg.image_hw
+    rig = build_rig(w, h)[:6]
+    K = torch.tensor(np.stack([m.intrinsic for m in rig])).float()[None].repeat(batch, 1, 1, 1)
+    E = torch.tensor(np.stack([m.ego_T_sensor for m in rig])).float()[None].repeat(batch, 1, 1,
+                                                                                  1)
+    g = torch.Generator().manual_seed(0)
+    pts = None
+    if cfg.point_channels:
+        pts = (torch.rand(batch, cfg.point_channels, *cfg.grid.shape, generator=g) > 0.99).float()
+    return torch.rand(batch, 6, 3, h, w, generator=g), K, E, pts
+
+
+def bench_network(name: str, repeat: int) -> None:
+    print(f"forward latency, preset {name}, 6 cameras, batch 1, eval, float32")
+    base = None
+    for row, ebc, bev, pv in TABLE_II_ROWS:
+        cfg = preset(name, ebc=ebc, cioe_bev=bev, cioe_pv=pv)
+        torch.manual_seed(0)
+        model = OEBevSeg(cfg).eval()
+        x = network_inputs(cfg)
+        with torch.no_grad():
+            sec = timed(lambda: model(*x), repeat=repeat)
+        base = sec if base is None else base
+        print(f"  {row:<17} {sec * 1e3:9.1f} ms   x{sec / base:4.2f} of the baseline")
+    for modality in ("cr", "cl"):
+        cfg = preset(name, modality=modality)
+        model = OEBevSeg(cfg).eval()
+        x = network_inputs(cfg)
+        with torch.no_grad():
+            sec = timed(lambda: model(*x), repeat=repeat)
+        print(f"  full model, modality {modality}: {sec * 1e3:9.1f} ms")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--skip-network", action="store_true")
+    p.add_argument("--paper", action="store_true", help="also time the paper preset (slow)")
+    args = p.parse_args()
+    bench_scan()
+    if not args.skip_network:
+        bench_network("tiny", repeat=5)
+        if args.paper:
+            bench_network("paper", repeat=1)
+
+
+if __name__ == "__main__":
+    main()

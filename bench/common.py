@@ -1,0 +1,49 @@
+"""Helpers for the benchmarks: timing and peak-memory measurement in a fresh process."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import statistics
+import time
+from typing import Callable
+
+
+def _rss_kib(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise RuntimeError(f"{field} not in /proc/self/status")
+
+
+def timed(fn: Callable[[], object], repeat: int = 3, warmup: int = 1) -> float:
+    """Median wall time of ``fn`` in seconds."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def _peak_child(setup, run, queue) -> None:
+    state = setup()
+    before = _rss_kib("VmRSS")
+    run(state)
+    queue.put((_rss_kib("VmHWM") - before) / 1024.0)
+
+
+def peak_extra_mib(setup: Callable[[], object], run: Callable[[object], None]) -> float:
+    """Peak resident memory (MiB) that ``run(setup())`` adds, measured in a fresh process.
+
+    ``setup`` and ``run`` must be module-level functions (they cross a process boundary).
+    """
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_peak_child, args=(setup, run, q))
+    p.start()
+    value = q.get(timeout=600)
+    p.join()
+    return value
