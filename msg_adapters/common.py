@@ -1,0 +1,57 @@
+"""Message construction and stamps, for rclpy and rosbags messages alike.
+
+Outgoing messages are built by a ``lookup`` callable that returns the message class for a
+ROS type name such as ``"sensor_msgs/msg/PointCloud2"``: ``rclpy_lookup`` in the node and a
+rosbags type store's ``types.__getitem__`` in the bag tools. Every field is given as a
+keyword (rosbags' classes have no defaults) and arrays as numpy arrays (which rclpy accepts
+and rosbags requires).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+
+from msg_adapters.errors import MessageError
+
+Lookup = Callable[[str], Any]
+
+
+def rclpy_lookup(type_name: str):
+    """Resolve ``pkg/msg/Name`` to the rclpy message class (imports the package lazily)."""
+    import importlib
+
+    pkg, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+def stamp_to_ns(stamp) -> int:
+    """builtin_interfaces/Time (sec, nanosec) -> int nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def make_time(lookup: Lookup, stamp_ns: int):
+    if stamp_ns < 0:
+        raise MessageError(f"stamp must be non-negative, got {stamp_ns} ns")
+    return lookup("builtin_interfaces/msg/Time")(sec=int(stamp_ns // 1_000_000_000),
+                                                 nanosec=int(stamp_ns % 1_000_000_000))
+
+
+def make_header(lookup: Lookup, stamp_ns: int, frame_id: str):
+    return lookup("std_msgs/msg/Header")(stamp=make_time(lookup, stamp_ns), frame_id=frame_id)
+
+
+def as_bytes(data) -> memoryview:
+    """A message's byte payload (bytes, array.array or numpy) as a flat memoryview, no copy."""
+    if isinstance(data, np.ndarray):
+        return memoryview(np.ascontiguousarray(data).view(np.uint8).reshape(-1))
+    try:
+        return memoryview(data).cast("B")
+    except TypeError:
+        return memoryview(bytes(data))
+
+
+def header_stamp_ns(msg) -> int | None:
+    header = getattr(msg, "header", None)
+    return None if header is None else stamp_to_ns(header.stamp)

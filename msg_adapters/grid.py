@@ -1,0 +1,91 @@
+"""BEV arrays <-> nav_msgs/OccupancyGrid and 32FC1 sensor_msgs/Image.
+
+The BEV tensor order ([Y, X], row r at y = ymin + (r + 0.5) res) is exactly OccupancyGrid's
+row-major order from the cell at the origin, so the grid message is the array flattened, with
+``info.origin.position = (xmin, ymin, 0)``, identity orientation, frame ``base_link``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from msg_adapters.common import Lookup, make_header, make_time
+from msg_adapters.errors import MessageError
+from msg_adapters.image import array_to_image, image_to_array
+
+UNKNOWN = -1
+
+
+@dataclass(frozen=True)
+class GridInfo:
+    """What an OccupancyGrid says about its grid (metres, cells)."""
+
+    xmin: float
+    ymin: float
+    resolution: float
+    width: int
+    height: int
+
+
+def probability_to_occupancy(prob: np.ndarray, unknown: np.ndarray | None = None) -> np.ndarray:
+    """[Y, X] probabilities in [0, 1] -> int8 0..100, -1 where unknown or not finite."""
+    p = np.asarray(prob, dtype=np.float32)
+    occ = np.round(np.clip(np.nan_to_num(p, nan=0.0), 0.0, 1.0) * 100).astype(np.int8)
+    bad = ~np.isfinite(p)
+    if unknown is not None:
+        bad |= np.asarray(unknown, dtype=bool)
+    occ[bad] = UNKNOWN
+    return occ
+
+
+def occupancy_grid(lookup: Lookup, values: np.ndarray, info: GridInfo, stamp_ns: int,
+                   frame_id: str = "base_link"):
+    """int8 [Y, X] cell values (0..100 or -1) -> nav_msgs/OccupancyGrid."""
+    v = np.asarray(values)
+    if v.shape != (info.height, info.width):
+        raise MessageError(f"grid values of shape {v.shape} do not match the grid "
+                           f"{info.height}x{info.width}")
+    if v.dtype != np.int8:
+        raise MessageError(f"grid values must be int8, got {v.dtype}")
+    pose = lookup("geometry_msgs/msg/Pose")(
+        position=lookup("geometry_msgs/msg/Point")(x=float(info.xmin), y=float(info.ymin),
+                                                   z=0.0),
+        orientation=lookup("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0))
+    meta = lookup("nav_msgs/msg/MapMetaData")(
+        map_load_time=make_time(lookup, stamp_ns), resolution=float(info.resolution),
+        width=int(info.width), height=int(info.height), origin=pose)
+    return lookup("nav_msgs/msg/OccupancyGrid")(
+        header=make_header(lookup, stamp_ns, frame_id), info=meta,
+        data=np.ascontiguousarray(v).reshape(-1))
+
+
+def occupancy_to_array(msg) -> tuple[np.ndarray, GridInfo]:
+    """OccupancyGrid -> (int8 [Y, X] values, GridInfo). Rotated grids are refused."""
+    info = msg.info
+    q = info.origin.orientation
+    if abs(q.x) > 1e-6 or abs(q.y) > 1e-6 or abs(q.z) > 1e-6 or abs(abs(q.w) - 1) > 1e-6:
+        raise MessageError("OccupancyGrid origin is rotated; only axis-aligned BEV grids are "
+                           "supported")
+    h, w = int(info.height), int(info.width)
+    data = np.asarray(msg.data, dtype=np.int8) if not isinstance(msg.data, np.ndarray) else \
+        msg.data.astype(np.int8, copy=False)
+    if data.size != h * w:
+        raise MessageError(f"OccupancyGrid has {data.size} cells for {w}x{h}")
+    if info.resolution <= 0:
+        raise MessageError(f"OccupancyGrid resolution must be positive, got {info.resolution}")
+    return data.reshape(h, w), GridInfo(float(info.origin.position.x),
+                                        float(info.origin.position.y), float(info.resolution),
+                                        w, h)
+
+
+def bev_to_image32(lookup: Lookup, bev: np.ndarray, stamp_ns: int, frame_id: str = "base_link"):
+    """[Y, X] float -> 32FC1 Image in the same grid order (row 0 is y = ymin)."""
+    return array_to_image(lookup, np.asarray(bev, dtype=np.float32), "32FC1", stamp_ns, frame_id)
+
+
+def image32_to_bev(msg) -> np.ndarray:
+    if str(msg.encoding) != "32FC1":
+        raise MessageError(f"expected a 32FC1 image, got {msg.encoding!r}")
+    return image_to_array(msg)

@@ -1,0 +1,210 @@
+"""Adapters with rclpy and rosbags messages: images, camera info, clouds, grids."""
+
+import cv2
+import numpy as np
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+
+from msg_adapters.camera_info import camera_info_to_intrinsics, make_camera_info
+from msg_adapters.common import make_header, rclpy_lookup
+from msg_adapters.errors import MessageError
+from msg_adapters.grid import (
+    GridInfo,
+    bev_to_image32,
+    image32_to_bev,
+    occupancy_grid,
+    occupancy_to_array,
+    probability_to_occupancy,
+)
+from msg_adapters.image import (
+    array_to_image,
+    compressed_to_rgb,
+    image_to_array,
+    make_compressed_image,
+)
+from msg_adapters.pointcloud2 import (
+    FLOAT32,
+    FLOAT64,
+    UINT16,
+    array_to_pointcloud2,
+    pointcloud2_to_array,
+    xyz,
+)
+from tests.msg_adapters.conftest import TYPESTORE
+
+RGB = np.random.default_rng(0).integers(0, 255, (24, 40, 3), dtype=np.uint8)
+# Smooth colours for JPEG (random noise is what JPEG loses most).
+SMOOTH = np.stack(np.meshgrid(np.linspace(0, 255, 40), np.linspace(0, 255, 24)) +
+                  [np.full((24, 40), 128.0)], axis=-1).astype(np.uint8)
+
+
+@pytest.mark.parametrize("fmt", ["jpeg", "png"])
+def test_compressed_image_round_trip(lookup, fmt):
+    src = RGB if fmt == "png" else SMOOTH
+    ok, buf = cv2.imencode("." + ("jpg" if fmt == "jpeg" else "png"),
+                           cv2.cvtColor(src, cv2.COLOR_RGB2BGR))
+    msg = make_compressed_image(lookup, buf.tobytes(), fmt, 5, "CAM_FRONT_optical")
+    out = compressed_to_rgb(msg)
+    assert out.shape == src.shape
+    if fmt == "png":
+        np.testing.assert_array_equal(out, src)
+    else:  # colour channels in RGB order, within JPEG loss
+        assert np.abs(out.astype(int) - src).mean() < 4
+
+
+def test_compressed_image_errors(lookup):
+    with pytest.raises(MessageError, match="not jpeg or png"):
+        compressed_to_rgb(make_compressed_image(lookup, b"\xff", "bmp", 0, "x"))
+    with pytest.raises(MessageError, match="does not decode"):
+        compressed_to_rgb(make_compressed_image(lookup, b"\xff\xd8garbage", "jpeg", 0, "x"))
+    with pytest.raises(MessageError, match="no data"):
+        compressed_to_rgb(make_compressed_image(lookup, b"", "jpeg", 0, "x"))
+
+
+@pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "mono8", "32FC1"])
+def test_raw_image_round_trip(lookup, encoding):
+    arr = RGB if encoding in ("rgb8", "bgr8") else (
+        RGB[..., 0] if encoding == "mono8" else RGB[..., 0].astype(np.float32) / 7)
+    msg = array_to_image(lookup, arr, encoding, 1, "f")
+    np.testing.assert_array_equal(image_to_array(msg), arr)
+
+
+def _raw(lookup, arr_bytes, h, w, enc, step, big=False):
+    return lookup("sensor_msgs/msg/Image")(header=make_header(lookup, 0, "f"), height=h, width=w,
+                                           encoding=enc, is_bigendian=big, step=step,
+                                           data=np.frombuffer(arr_bytes, np.uint8))
+
+
+def test_image_step_padding_and_big_endian(lookup):
+    rows = np.zeros((24, 40 * 3 + 8), np.uint8)  # 8 padding bytes per row
+    rows[:, :120] = RGB.reshape(24, 120)
+    np.testing.assert_array_equal(image_to_array(_raw(lookup, rows.tobytes(), 24, 40, "rgb8",
+                                                      128)), RGB)
+    f = np.arange(12, dtype=">f4").reshape(3, 4)
+    out = image_to_array(_raw(lookup, f.tobytes(), 3, 4, "32FC1", 16, big=True))
+    np.testing.assert_array_equal(out, f.astype(np.float32))
+    with pytest.raises(MessageError, match="step 100 is smaller"):
+        image_to_array(_raw(lookup, rows.tobytes(), 24, 40, "rgb8", 100))
+    with pytest.raises(MessageError, match="truncated"):
+        image_to_array(_raw(lookup, rows.tobytes()[:500], 24, 40, "rgb8", 128))
+    with pytest.raises(MessageError, match="encoding 'yuv422'"):
+        image_to_array(_raw(lookup, rows.tobytes(), 24, 40, "yuv422", 128))
+
+
+def test_camera_info(lookup):
+    K = np.array([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [0, 0, 1]])
+    msg = make_camera_info(lookup, K, 1600, 900, 3, "CAM_FRONT_optical")
+    K2, hw = camera_info_to_intrinsics(msg)
+    np.testing.assert_array_equal(K2, K)
+    assert hw == (900, 1600)
+    np.testing.assert_array_equal(np.asarray(msg.p).reshape(3, 4)[:, :3], K)
+    bad = make_camera_info(lookup, np.zeros((3, 3)), 1600, 900, 3, "c")
+    with pytest.raises(MessageError, match="pinhole"):
+        camera_info_to_intrinsics(bad)
+
+
+def _cloud(lookup, fields, data, width, height=1, point_step=None, row_step=None, big=False):
+    F = lookup("sensor_msgs/msg/PointField")
+    return lookup("sensor_msgs/msg/PointCloud2")(
+        header=make_header(lookup, 0, "LIDAR_TOP"), height=height, width=width,
+        fields=[F(name=n, offset=o, datatype=t, count=c) for n, o, t, c in fields],
+        is_bigendian=big, point_step=point_step, row_step=row_step,
+        data=np.frombuffer(data, np.uint8), is_dense=False)
+
+
+def test_pointcloud2_round_trip_nuscenes_lidar_layout(lookup):
+    pts = np.zeros(5, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"),
+                             ("ring", "<f4")])
+    pts["x"] = [1, 2, np.nan, np.inf, 5]
+    msg = array_to_pointcloud2(lookup, pts, 7, "LIDAR_TOP")
+    back = pointcloud2_to_array(msg)
+    assert back.dtype.names == pts.dtype.names and msg.point_step == 20
+    np.testing.assert_array_equal(back["x"], pts["x"])
+    assert len(xyz(back)) == 3  # NaN and inf points filtered on request
+    assert len(xyz(back, finite_only=False)) == 5
+
+
+def test_pointcloud2_padding_offsets_count_and_row_step(lookup):
+    # x, y, z float32 at 0/4/8, 4 bytes padding, intensity uint16 at 16, a 2-vector at 20.
+    dt = np.dtype({"names": ["x", "y", "z", "intensity", "v"],
+                   "formats": ["<f4", "<f4", "<f4", "<u2", ("<f8", (2,))],
+                   "offsets": [0, 4, 8, 16, 20], "itemsize": 40})
+    pts = np.zeros(6, dtype=dt)
+    pts["x"] = np.arange(6)
+    pts["intensity"] = 7
+    pts["v"] = np.arange(12).reshape(6, 2)
+    body = pts.tobytes()
+    rows = b"".join(body[r * 3 * 40:(r + 1) * 3 * 40] + b"\0" * 16 for r in range(2))
+    fields = [("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, FLOAT32, 1),
+              ("intensity", 16, UINT16, 1), ("v", 20, FLOAT64, 2)]
+    msg = _cloud(lookup, fields, rows, width=3, height=2, point_step=40, row_step=136)
+    out = pointcloud2_to_array(msg)
+    np.testing.assert_array_equal(out["x"], pts["x"])
+    np.testing.assert_array_equal(out["v"], pts["v"])
+    assert (out["intensity"] == 7).all()
+
+
+def test_pointcloud2_big_endian_and_zero_copy(lookup):
+    pts = np.arange(12, dtype=">f4").reshape(4, 3)
+    fields = [("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, FLOAT32, 1)]
+    msg = _cloud(lookup, fields, pts.tobytes(), width=4, point_step=12, row_step=48, big=True)
+    np.testing.assert_array_equal(xyz(pointcloud2_to_array(msg)), pts.astype(np.float32))
+    if isinstance(msg.data, np.ndarray):  # rosbags: the array is a view of the message buffer
+        assert np.shares_memory(pointcloud2_to_array(msg), msg.data)
+
+
+def test_pointcloud2_errors(lookup):
+    fields = [("x", 0, FLOAT32, 1), ("y", 4, FLOAT32, 1), ("z", 8, FLOAT32, 1)]
+    with pytest.raises(MessageError, match="truncated"):
+        pointcloud2_to_array(_cloud(lookup, fields, b"\0" * 20, 2, point_step=12, row_step=24))
+    with pytest.raises(MessageError, match="runs past point_step"):
+        pointcloud2_to_array(_cloud(lookup, fields, b"\0" * 20, 2, point_step=10, row_step=20))
+    with pytest.raises(MessageError, match="unknown datatype 9"):
+        pointcloud2_to_array(_cloud(lookup, [("x", 0, 9, 1)], b"\0" * 8, 2, point_step=4,
+                                    row_step=8))
+    with pytest.raises(MessageError, match="row_step"):
+        pointcloud2_to_array(_cloud(lookup, fields, b"\0" * 24, 2, point_step=12, row_step=12))
+    with pytest.raises(MessageError, match="no field 'z'"):
+        xyz(pointcloud2_to_array(_cloud(lookup, fields[:2], b"\0" * 16, 2, point_step=8,
+                                        row_step=16)))
+    empty = pointcloud2_to_array(_cloud(lookup, fields, b"", 0, point_step=12, row_step=0))
+    assert empty.shape == (0,) and xyz(empty).shape == (0, 3)
+
+
+def test_occupancy_grid_order_and_unknown(lookup):
+    prob = np.zeros((4, 6), np.float32)
+    prob[1, 4] = 0.73  # row 1 = y index 1, column 4 = x index 4
+    prob[0, 0] = np.nan
+    occ = probability_to_occupancy(prob)
+    info = GridInfo(xmin=-1.5, ymin=-1.0, resolution=0.5, width=6, height=4)
+    msg = occupancy_grid(lookup, occ, info, 11)
+    assert msg.info.origin.position.x == -1.5 and msg.info.origin.orientation.w == 1.0
+    data = np.asarray(msg.data)
+    assert data[1 * 6 + 4] == 73 and data[0] == -1  # row-major from the (xmin, ymin) cell
+    values, info2 = occupancy_to_array(msg)
+    np.testing.assert_array_equal(values, occ)
+    assert info2 == info
+    with pytest.raises(MessageError, match="do not match"):
+        occupancy_grid(lookup, occ[:2], info, 0)
+
+
+def test_bev_image32_round_trip(lookup):
+    bev = np.random.default_rng(1).random((5, 7)).astype(np.float32)
+    np.testing.assert_array_equal(image32_to_bev(bev_to_image32(lookup, bev, 1)), bev)
+
+
+def test_same_bytes_in_both_worlds():
+    """A rosbags-serialised message deserialised by rclpy reads back identically."""
+    from tests.msg_adapters.conftest import rosbags_lookup
+
+    pts = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    pts["y"] = [1, 2, 3]
+    rb = array_to_pointcloud2(rosbags_lookup, pts, 123_000_000_456, "LIDAR_TOP")
+    raw = TYPESTORE.serialize_cdr(rb, "sensor_msgs/msg/PointCloud2")
+    cls = rclpy_lookup("sensor_msgs/msg/PointCloud2")
+    rc = deserialize_message(bytes(raw), cls)
+    np.testing.assert_array_equal(pointcloud2_to_array(rc)["y"], pts["y"])
+    assert rc.header.stamp.sec == 123 and rc.header.stamp.nanosec == 456
+    # And back: rclpy's serialisation read by rosbags (padding bytes may differ, content not).
+    rb2 = TYPESTORE.deserialize_cdr(bytes(serialize_message(rc)), "sensor_msgs/msg/PointCloud2")
+    np.testing.assert_array_equal(pointcloud2_to_array(rb2)["y"], pts["y"])
