@@ -16,7 +16,7 @@ venv: $(STAMP)
 $(STAMP): requirements.txt constraints.txt setup.py setup.cfg
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install --quiet -r requirements.txt -c constraints.txt
-	$(VPY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	$(VPY) -m pip install --quiet --no-deps --no-build-isolation -e . --config-settings editable_mode=compat
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -55,6 +55,26 @@ def _cmd_summary(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from bags.convert import convert
+
+    reports = convert(Path(args.dataroot), args.version, Path(args.out), scenes=args.scenes,
+                      force=args.force, workers=args.workers, progress=not args.quiet)
+    for r in reports:
+        print(f"{r.bag}: {r.keyframes} keyframes, {r.messages} messages, "
+              f"{r.bytes / 2**20:.1f} MiB in {r.seconds:.1f} s")
+    return 0
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from bags.replay import replay
+
+    stats = replay(Path(args.bag), rate=args.rate, loop=args.loop, start_s=args.start,
+                   delay_s=args.delay)
+    print(stats.summary())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="oebevseg", description="OE-BevSeg for ROS 2: tools.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -98,6 +118,25 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--modality", default="c", choices=("c", "cr", "cl"))
     m.add_argument("--json", action="store_true", help="a JSON list instead of a table")
     m.set_defaults(func=_cmd_summary)
+
+    v = sub.add_parser("convert", help="nuScenes -> one rosbag2 MCAP bag per scene (+ rig YAML)")
+    v.add_argument("--dataroot", required=True)
+    v.add_argument("--version", default="v1.0-mini")
+    v.add_argument("--out", required=True, help="directory for the bags")
+    v.add_argument("--scenes", nargs="+", default=None, help="scene names (default: all)")
+    v.add_argument("--workers", type=int, default=0, help="processes (0: one per core)")
+    v.add_argument("--force", action="store_true", help="replace existing bags")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    v.set_defaults(func=_cmd_convert)
+
+    y = sub.add_parser("replay", help="publish a bag's topics at their recorded timing")
+    y.add_argument("bag")
+    y.add_argument("--rate", type=float, default=1.0, help="speed factor")
+    y.add_argument("--loop", action="store_true")
+    y.add_argument("--start", type=float, default=0.0, help="seconds into the bag")
+    y.add_argument("--delay", type=float, default=0.5,
+                   help="seconds to wait for subscribers before the first message")
+    y.set_defaults(func=_cmd_replay)
     return p
 
 

@@ -64,6 +64,7 @@ class CameraRig:
     cameras: tuple[CameraModel, ...]
     ego_T_lidar: np.ndarray | None = None
     ego_T_radars: dict[str, np.ndarray] = field(default_factory=dict)
+    grid: "object | None" = None  # the BevGrid the calibration was written for, if known
 
     def __post_init__(self) -> None:
         names = tuple(c.channel for c in self.cameras)

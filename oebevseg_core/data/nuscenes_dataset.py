@@ -112,7 +112,8 @@ def _pose(record: dict) -> np.ndarray:
 class NuScenesBevDataset:
     """Keyframes of one split as BevSample (SensorFrame + BevTarget in base_link)."""
 
-    def __init__(self, dataroot: str | Path, version: str, split: str, grid: BevGrid = BevGrid(),
+    def __init__(self, dataroot: str | Path, version: str, split: str | None,
+                 grid: BevGrid = BevGrid(),
                  use_lidar: bool = True, use_radar: bool = True, lidar_sweeps: int = 1,
                  radar_sweeps: int = 3, radar_filter: RadarFilter = RadarFilter(),
                  center_sigma_cells: float = 3.0, nusc=None) -> None:
@@ -122,7 +123,8 @@ class NuScenesBevDataset:
         self.lidar_sweeps, self.radar_sweeps = lidar_sweeps, radar_sweeps
         self.radar_filter = radar_filter
         self.center_sigma_cells = center_sigma_cells
-        names = set(split_scene_names(self.nusc, split))
+        # split=None: no sample list, for tools that address samples themselves.
+        names = set(split_scene_names(self.nusc, split)) if split is not None else set()
         self.samples: list[tuple[str, str]] = []
         for scene in self.nusc.scene:
             if scene["name"] not in names:

@@ -1,0 +1,202 @@
+"""`oebevseg convert`: nuScenes (real or synthetic) -> one rosbag2 MCAP bag per scene.
+
+Each bag holds every keyframe and sweep of its scene with header stamp = log time = the
+sample_data timestamp, /tf_static and /tf, and /gt/vehicle_grid per keyframe made by the same
+code as the training targets. Beside each bag, ``<scene>.rig.yaml`` (oebevseg_core.rig_yaml).
+Bags are written under a temporary name and renamed when complete.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from bags import scene_messages as sm
+from bags.typestore import TYPESTORE
+from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset, load_nuscenes
+from oebevseg_core.data.targets import make_target
+from oebevseg_core.geometry import make_transform
+from oebevseg_core.grid import BevGrid
+from oebevseg_core.rig_yaml import write_rig_yaml
+from oebevseg_core.types import CAMERA_ORDER, LIDAR_CHANNEL, CameraModel, CameraRig
+
+T_IMAGE = "sensor_msgs/msg/CompressedImage"
+T_INFO = "sensor_msgs/msg/CameraInfo"
+T_CLOUD = "sensor_msgs/msg/PointCloud2"
+T_TF = "tf2_msgs/msg/TFMessage"
+T_GRID = "nav_msgs/msg/OccupancyGrid"
+GT_TOPIC = "/gt/vehicle_grid"
+
+
+def image_topic(cam: str) -> str:
+    return f"/{cam}/image_rect_compressed"
+
+
+def info_topic(cam: str) -> str:
+    return f"/{cam}/camera_info"
+
+
+@dataclass
+class SceneReport:
+    scene: str
+    bag: Path
+    keyframes: int
+    messages: int
+    bytes: int
+    seconds: float
+
+
+class _BagOut:
+    """Connections created on first use; messages serialised with the Jazzy type store."""
+
+    def __init__(self, writer: Writer) -> None:
+        self.writer, self.conns, self.count, self.bytes = writer, {}, 0, 0
+
+    def write(self, topic: str, msgtype: str, stamp_ns: int, msg) -> None:
+        if topic not in self.conns:
+            self.conns[topic] = self.writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+        raw = TYPESTORE.serialize_cdr(msg, msgtype)
+        self.writer.write(self.conns[topic], stamp_ns, raw)
+        self.count += 1
+        self.bytes += len(raw)
+
+
+def scene_sample_data(nusc, scene: dict) -> list[dict]:
+    """Every sample_data (keyframes and sweeps) of a scene, in time order."""
+    tokens, tok = set(), scene["first_sample_token"]
+    while tok:
+        tokens.add(tok)
+        tok = nusc.get("sample", tok)["next"]
+    sds = [sd for sd in nusc.sample_data if sd["sample_token"] in tokens]
+    return sorted(sds, key=lambda sd: (sd["timestamp"], sd["channel"]))
+
+
+def scene_rig(nusc, scene: dict, grid: BevGrid) -> tuple[CameraRig, list]:
+    sample = nusc.get("sample", scene["first_sample_token"])
+    cams, radars, lidar, calib = [], {}, None, []
+    for ch, sd_tok in sorted(sample["data"].items()):
+        sd = nusc.get("sample_data", sd_tok)
+        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        T = make_transform(cs["translation"], cs["rotation"])
+        calib.append((ch, sd["sensor_modality"], cs))
+        if sd["sensor_modality"] == "radar":
+            radars[ch] = T
+        elif ch == LIDAR_CHANNEL:
+            lidar = T
+    for ch in CAMERA_ORDER:
+        sd = nusc.get("sample_data", sample["data"][ch])
+        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        cams.append(CameraModel(ch, sd["width"], sd["height"],
+                                np.asarray(cs["camera_intrinsic"], dtype=np.float64),
+                                make_transform(cs["translation"], cs["rotation"])))
+    return CameraRig(tuple(cams), ego_T_lidar=lidar, ego_T_radars=radars, grid=grid), calib
+
+
+def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str | Path,
+                  grid: BevGrid = BevGrid(), force: bool = False, nusc=None) -> SceneReport:
+    t0 = time.perf_counter()
+    dataroot, out = Path(dataroot), Path(out)
+    nusc = nusc if nusc is not None else load_nuscenes(dataroot, version)
+    scenes = {s["name"]: s for s in nusc.scene}
+    if scene_name not in scenes:
+        raise ValueError(f"scene {scene_name!r} not in {dataroot} {version} "
+                         f"(has {sorted(scenes)[:5]}...)")
+    scene = scenes[scene_name]
+    final = out / scene_name
+    if final.exists() and not force:
+        raise FileExistsError(f"bag {final} exists (pass --force to replace it)")
+    out.mkdir(parents=True, exist_ok=True)
+    # The bag directory is written as <out>/.partial-<scene>-<pid>/<scene> (so the .mcap inside
+    # gets its final name) and moved into place when complete.
+    staging = out / f".partial-{scene_name}-{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir()
+    tmp = staging / scene_name
+    ds = NuScenesBevDataset(dataroot, version, None, grid=grid, nusc=nusc)
+    rig, calib = scene_rig(nusc, scene, grid)
+    K_by_cam = {c.channel: c.pix_T_cam for c in rig.cameras}
+    keyframes = 0
+    try:
+        with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+            bag = _BagOut(writer)
+            sds = scene_sample_data(nusc, scene)
+            first = sm.us_to_ns(sds[0]["timestamp"])
+            bag.write("/tf_static", T_TF, first, sm.tf_static_message(calib, first))
+            seen_poses = set()
+            for sd in sds:
+                stamp, ch, mod = sm.us_to_ns(sd["timestamp"]), sd["channel"], sd[
+                    "sensor_modality"]
+                pose = nusc.get("ego_pose", sd["ego_pose_token"])
+                if pose["timestamp"] not in seen_poses:
+                    seen_poses.add(pose["timestamp"])
+                    bag.write("/tf", T_TF, sm.us_to_ns(pose["timestamp"]),
+                              sm.tf_pose_message(pose))
+                if mod == "camera":
+                    img, info = sm.camera_messages(dataroot, sd, K_by_cam[ch])
+                    bag.write(image_topic(ch), T_IMAGE, stamp, img)
+                    bag.write(info_topic(ch), T_INFO, stamp, info)
+                elif mod == "lidar":
+                    bag.write(f"/{ch}", T_CLOUD, stamp, sm.lidar_message(dataroot, sd))
+                    if sd["is_key_frame"]:
+                        sample = nusc.get("sample", sd["sample_token"])
+                        boxes = ds.vehicle_boxes(sample, ds.ego_T_global(sample))
+                        bag.write(GT_TOPIC, T_GRID, stamp,
+                                  sm.gt_grid_message(make_target(grid, boxes), grid, stamp))
+                        keyframes += 1
+                else:
+                    bag.write(f"/{ch}", T_CLOUD, stamp, sm.radar_message(dataroot, sd))
+        if final.exists():
+            shutil.rmtree(final)
+        tmp.rename(final)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    write_rig_yaml(out / f"{scene_name}.rig.yaml", rig, grid,
+                   source=f"nuScenes {version} {scene_name} ({dataroot})")
+    return SceneReport(scene_name, final, keyframes, bag.count, bag.bytes,
+                       time.perf_counter() - t0)
+
+
+def _job(args):
+    dataroot, version, scene, out, grid, force = args
+    return convert_scene(dataroot, version, scene, out, grid, force)
+
+
+def convert(dataroot: str | Path, version: str, out: str | Path,
+            scenes: list[str] | None = None, grid: BevGrid = BevGrid(), force: bool = False,
+            workers: int = 0, progress: bool = True) -> list[SceneReport]:
+    """Convert the chosen scenes (all by default), in parallel processes where cores allow."""
+    from tqdm import tqdm
+
+    nusc = load_nuscenes(dataroot, version)
+    names = scenes or [s["name"] for s in nusc.scene]
+    known = {s["name"] for s in nusc.scene}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ValueError(f"scenes {unknown} not in {dataroot} {version}")
+    out = Path(out)
+    if not force:
+        exist = [n for n in names if (out / n).exists()]
+        if exist:
+            raise FileExistsError(f"bags {exist} exist under {out} (pass --force to replace)")
+    workers = workers or min(os.cpu_count() or 1, len(names))
+    reports = []
+    bar = tqdm(total=len(names), desc="convert scenes", unit="bag", disable=not progress)
+    if workers > 1:
+        jobs = [(str(dataroot), version, n, str(out), grid, force) for n in names]
+        with ProcessPoolExecutor(workers) as pool:
+            for rep in pool.map(_job, jobs):
+                reports.append(rep)
+                bar.update()
+    else:
+        for n in names:
+            reports.append(convert_scene(dataroot, version, n, out, grid, force, nusc=nusc))
+            bar.update()
+    bar.close()
+    return reports

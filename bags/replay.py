@@ -1,0 +1,119 @@
+"""`oebevseg replay`: publish a bag's topics with rclpy at their recorded timing (our
+``ros2 bag play``).
+
+Messages go out as the bag's serialised bytes (no decode / re-encode). Sensor topics
+(images, camera info, point clouds) use the sensor-data QoS profile (best effort), /tf_static
+reliable + transient local, everything else reliable. Topics whose Python message types are
+not installed (tf2_msgs with the PyPI ROS wheels) are skipped with one warning.
+
+Large best-effort samples (a 700 KB LiDAR sweep) do not fit Fast DDS's default 512 KiB
+shared-memory segment and fall back to fragmented UDP, where they get lost; unless transports
+are configured already, replay uses ``config/fastdds_large_data.xml`` (bags/dds.py).
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rosbags.highlevel import AnyReader
+
+from msg_adapters.common import rclpy_lookup
+
+SENSOR_TYPES = {"sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image",
+                "sensor_msgs/msg/CameraInfo", "sensor_msgs/msg/PointCloud2"}
+
+
+@dataclass
+class ReplayStats:
+    published: int = 0
+    skipped_topics: list[str] = field(default_factory=list)
+    lateness_ms: list[float] = field(default_factory=list)
+
+    def summary(self) -> str:
+        if not self.lateness_ms:
+            return f"published {self.published} messages"
+        lat = sorted(self.lateness_ms)
+        return (f"published {self.published} messages; lateness against the recorded schedule:"
+                f" median {statistics.median(lat):.2f} ms, worst {lat[-1]:.2f} ms")
+
+
+def _qos(topic: str, msgtype: str):
+    from rclpy.qos import (
+        DurabilityPolicy,
+        HistoryPolicy,
+        QoSProfile,
+        ReliabilityPolicy,
+        qos_profile_sensor_data,
+    )
+
+    if msgtype in SENSOR_TYPES:
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                          reliability=qos_profile_sensor_data.reliability,
+                          durability=qos_profile_sensor_data.durability)
+    if topic == "/tf_static":
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                          reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                      reliability=ReliabilityPolicy.RELIABLE)
+
+
+def replay(bag: str | Path, rate: float = 1.0, loop: bool = False, start_s: float = 0.0,
+           delay_s: float = 0.5, topics: list[str] | None = None, log=print) -> ReplayStats:
+    """Publish ``bag`` until it ends (or forever with ``loop``); Ctrl-C stops cleanly."""
+    import rclpy
+
+    if rate <= 0:
+        raise ValueError(f"rate must be positive, got {rate}")
+    bag = Path(bag)
+    if not (bag / "metadata.yaml").is_file():
+        raise FileNotFoundError(f"{bag} is not a rosbag2 directory (no metadata.yaml)")
+    stats = ReplayStats()
+    from bags.dds import use_large_data_transport
+
+    use_large_data_transport()  # a 64 MiB SHM segment, so best-effort sweeps are not lost
+    rclpy.init(args=None)
+    node = rclpy.create_node("oebevseg_replay")
+    try:
+        with AnyReader([bag]) as reader:
+            pubs, wanted = {}, []
+            for c in reader.connections:
+                if topics and c.topic not in topics:
+                    continue
+                try:
+                    cls = rclpy_lookup(c.msgtype)
+                except (ImportError, AttributeError):
+                    stats.skipped_topics.append(c.topic)
+                    continue
+                pubs[c.id] = node.create_publisher(cls, c.topic, _qos(c.topic, c.msgtype))
+                wanted.append(c)
+            if stats.skipped_topics:
+                log(f"replay: skipping {sorted(set(stats.skipped_topics))}: their message "
+                    "types are not installed in this Python environment", file=sys.stderr)
+            start_ns = reader.start_time + int(start_s * 1e9)
+            time.sleep(delay_s)  # let DDS discovery match subscribers first
+            while rclpy.ok():
+                t_wall0 = time.perf_counter()
+                for conn, t_ns, raw in reader.messages(connections=wanted, start=start_ns):
+                    target = t_wall0 + (t_ns - start_ns) * 1e-9 / rate
+                    now = time.perf_counter()
+                    if target > now:
+                        time.sleep(target - now)
+                    pubs[conn.id].publish(bytes(raw))
+                    stats.lateness_ms.append((time.perf_counter() - target) * 1e3)
+                    stats.published += 1
+                    if not rclpy.ok():
+                        break
+                if not loop:
+                    break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return stats

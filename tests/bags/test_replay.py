@@ -1,0 +1,109 @@
+"""`oebevseg replay` in one process, a plain rclpy subscriber here, real DDS on loopback."""
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+from rosbags.highlevel import AnyReader
+
+from bags.replay import SENSOR_TYPES
+from bags.typestore import TYPESTORE
+from msg_adapters.common import rclpy_lookup, stamp_to_ns
+
+ROOT = Path(__file__).resolve().parents[2]
+LARGE_DATA_PROFILE = ROOT / "config" / "fastdds_large_data.xml"
+RATE = 2.0
+# Tolerance on the replayed timing: gaps between ground-truth messages (0.5 s in the bag,
+# 0.25 s at rate 2) are within 60 ms of the schedule, as received by another process.
+GAP_TOLERANCE_S = 0.06
+
+
+@pytest.fixture(params=["profile-everywhere", "replay-default"])
+def ros_env(request, monkeypatch):
+    """An isolated DDS domain on loopback. Either both processes use the large-data profile,
+    or only replay does (its default) and this subscriber keeps Fast DDS's defaults."""
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(40 + os.getpid() % 150))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.delenv("FASTDDS_BUILTIN_TRANSPORTS", raising=False)
+    if request.param == "profile-everywhere":
+        monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(LARGE_DATA_PROFILE))
+    else:
+        monkeypatch.delenv("FASTRTPS_DEFAULT_PROFILES_FILE", raising=False)
+    return dict(os.environ)
+
+
+def recorded(bag: Path):
+    out = defaultdict(list)
+    with AnyReader([bag], default_typestore=TYPESTORE) as r:
+        types = {c.topic: c.msgtype for c in r.connections}
+        for c, t, raw in r.messages():
+            if not c.msgtype.startswith("tf2_msgs/"):
+                out[c.topic].append(t)
+    return out, types
+
+
+def test_replay_reaches_a_subscriber_in_another_process(bags_dir, ros_env):
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+    bag = bags_dir / "scene-0001"
+    stamps, types = recorded(bag)
+    rclpy.init()
+    node = rclpy.create_node("replay_test_listener")
+    got = defaultdict(list)
+    arrival = defaultdict(list)
+
+    def cb_for(topic):
+        def cb(msg):
+            got[topic].append(stamp_to_ns(msg.header.stamp))
+            arrival[topic].append(time.monotonic())
+        return cb
+
+    for topic, msgtype in types.items():
+        if msgtype.startswith("tf2_msgs/"):
+            continue
+        rel = ReliabilityPolicy.BEST_EFFORT if msgtype in SENSOR_TYPES else \
+            ReliabilityPolicy.RELIABLE
+        node.create_subscription(rclpy_lookup(msgtype), topic, cb_for(topic),
+                                 QoSProfile(depth=50, reliability=rel))
+    exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
+    proc = subprocess.Popen([exe, "replay", str(bag), "--rate", str(RATE), "--delay", "2.0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=ros_env)
+    try:
+        deadline = time.monotonic() + 25
+        while time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+            if proc.poll() is not None and all(len(got[t]) >= len(s)
+                                               for t, s in stamps.items()):
+                break
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        node.destroy_node()
+        rclpy.shutdown()
+    assert proc.returncode == 0, err
+    assert "skipping ['/tf', '/tf_static']" in err  # one clear warning, not one per message
+    assert "published" in out and "lateness" in out
+    for topic, want in stamps.items():
+        assert got[topic] == want, f"{topic}: {len(got[topic])} of {len(want)} in order"
+    gt = arrival["/gt/vehicle_grid"]
+    gaps = [b - a for a, b in zip(gt, gt[1:])]
+    for g in gaps:
+        assert abs(g - 0.5 / RATE) < GAP_TOLERANCE_S, gaps
+
+
+def test_replay_refuses_a_non_bag(tmp_path, ros_env):
+    exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
+    out = subprocess.run([exe, "replay", str(tmp_path)], capture_output=True, text=True,
+                         env=ros_env, timeout=60)
+    assert out.returncode == 2 and "not a rosbag2 directory" in out.stderr
