@@ -63,7 +63,8 @@ def _qos(topic: str, msgtype: str):
 
 
 def replay(bag: str | Path, rate: float = 1.0, loop: bool = False, start_s: float = 0.0,
-           delay_s: float = 0.5, topics: list[str] | None = None, log=print) -> ReplayStats:
+           delay_s: float = 0.5, topics: list[str] | None = None, log=print,
+           linger_s: float = 0.5) -> ReplayStats:
     """Publish ``bag`` until it ends (or forever with ``loop``); Ctrl-C stops cleanly."""
     import rclpy
 
@@ -110,6 +111,8 @@ def replay(bag: str | Path, rate: float = 1.0, loop: bool = False, start_s: floa
                         break
                 if not loop:
                     break
+            if rclpy.ok():
+                time.sleep(linger_s)  # let the last best-effort samples leave before teardown
     except KeyboardInterrupt:
         pass
     finally:

@@ -107,3 +107,36 @@ def test_replay_refuses_a_non_bag(tmp_path, ros_env):
     out = subprocess.run([exe, "replay", str(tmp_path)], capture_output=True, text=True,
                          env=ros_env, timeout=60)
     assert out.returncode == 2 and "not a rosbag2 directory" in out.stderr
+
+
+def test_sigint_stops_a_looping_replay_cleanly(bags_dir, ros_env):
+    import signal
+
+    exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
+    proc = subprocess.Popen([exe, "replay", str(bags_dir / "scene-0002"), "--loop",
+                             "--delay", "0.1"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=ros_env)
+    per_pass = sum(len(v) for v in recorded(bags_dir / "scene-0002")[0].values())
+    time.sleep(6.0)  # start-up, then several passes of the 1 s bag
+    assert proc.poll() is None
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
+    n = int(out.split("published ")[1].split()[0])
+    assert n > per_pass  # it looped
+
+
+def test_convert_command_line(synth_root, tmp_path):
+    exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
+    out = subprocess.run([exe, "convert", "--dataroot", str(synth_root), "--out",
+                          str(tmp_path), "--scenes", "scene-0002", "--quiet"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "scene-0002: 3 keyframes" in out.stdout
+    assert (tmp_path / "scene-0002" / "metadata.yaml").is_file()
+    assert (tmp_path / "scene-0002.rig.yaml").is_file()
+    again = subprocess.run([exe, "convert", "--dataroot", str(synth_root), "--out",
+                            str(tmp_path), "--scenes", "scene-0002"], capture_output=True,
+                           text=True, timeout=120)
+    assert again.returncode == 2 and "--force" in again.stderr
