@@ -5,7 +5,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 
 def _rss_kib(field: str) -> int:

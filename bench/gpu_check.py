@@ -78,7 +78,8 @@ def train_step(cfg, device, batch):
 
 def scan_check(device, d, length):
     g = torch.Generator().manual_seed(0)
-    t = dict(u=torch.randn(1, d, length, generator=g), delta=torch.randn(1, d, length, generator=g),
+    t = dict(u=torch.randn(1, d, length, generator=g),
+             delta=torch.randn(1, d, length, generator=g),
              A=-torch.arange(1, 17, dtype=torch.float32).repeat(d, 1),
              B=torch.randn(1, 16, length, generator=g), C=torch.randn(1, 16, length, generator=g),
              D=torch.ones(d), delta_bias=torch.zeros(d))

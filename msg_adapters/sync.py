@@ -15,7 +15,8 @@ window. The anchor is given up when a topic it still needs has a message newer t
 anchor + slop + ``max_delay_ns`` (so ``max_delay_ns`` is how far out of order a topic's
 messages may arrive), or when its queue overflows; for the same reason a complete set waits
 until a message newer than anchor + slop + ``max_delay_ns`` has been seen (with the default 0,
-topics whose messages arrive in order, a set goes out as soon as it is complete). ``flush`` emits what can still be
+topics whose messages arrive in order, a set goes out as soon as it is complete).
+``flush`` emits what can still be
 emitted and drops the rest (end of a bag).
 """
 

@@ -11,7 +11,8 @@ def _image_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"image size must look like 1600x900, got {text!r}")
+        raise argparse.ArgumentTypeError(
+            f"image size must look like 1600x900, got {text!r}") from None
     return w, h
 
 

@@ -5,7 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset, load_nuscenes, split_scene_names
+from oebevseg_core.data.nuscenes_dataset import (
+    NuScenesBevDataset,
+    load_nuscenes,
+    split_scene_names,
+)
 
 # table -> [(field, target table)] for every token reference in the nuScenes schema.
 REFERENCES = {

@@ -14,7 +14,6 @@ from oebevseg_core.grid import BevGrid
 from oebevseg_core.types import BevTarget
 
 
-
 @dataclass(frozen=True)
 class EgoBox:
     """A vehicle box in base_link: centre (x, y, z), nuScenes size (w, l, h), yaw, visibility."""

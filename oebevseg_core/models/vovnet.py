@@ -7,7 +7,9 @@ average pool, 1x1 conv, hard sigmoid) re-weights the channels, and every block a
 adds its input (V2's identity mapping). With ``ese_every_block`` every block has eSE, as in
 VoVNet-detectron2 and PETR's V2-99 (the paper's parameter count); without it only each stage's
 last block does, as in timm's ``ese_vovnet99b``. Module names follow timm's closely enough that
-``backbone_weights.py`` maps its state dict onto this encoder. The neck upsamples stage 4 (stride 16) to stage 3 (stride 8), concatenates
+``backbone_weights.py`` maps its state dict onto this encoder.
+
+The neck upsamples stage 4 (stride 16) to stage 3 (stride 8), concatenates
 (512 + 768 = 1280 channels in the paper preset), and reduces to the lifted feature width.
 """
 

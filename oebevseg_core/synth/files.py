@@ -65,7 +65,8 @@ def read_radar_pcd(path: Path) -> np.ndarray:
     header = raw[:end].decode("ascii", errors="replace").splitlines()
     meta = {line.split(" ", 1)[0]: line.split(" ", 1)[1] for line in header if " " in line}
     if meta.get("FIELDS", "").split() != list(RADAR_FIELDS):
-        raise ValueError(f"{path}: fields {meta.get('FIELDS')!r} are not the nuScenes radar fields")
+        raise ValueError(f"{path}: fields {meta.get('FIELDS')!r} are not the nuScenes radar "
+                         "fields")
     n = int(meta["WIDTH"])
     body = raw[end + len(b"DATA binary\n"):]
     if len(body) < n * RADAR_DTYPE.itemsize:

@@ -18,7 +18,6 @@ from oebevseg_core.synth.scene_writer import generate_scene
 from oebevseg_core.synth.tables import static_tables
 
 
-
 def split_scenes(names: list[str], val_fraction: float) -> dict[str, list[str]]:
     """Scene-based split: the last ``val_fraction`` of scenes (at least one if any) are val."""
     n_val = int(round(len(names) * val_fraction))

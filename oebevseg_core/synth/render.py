@@ -12,7 +12,6 @@ from oebevseg_core.synth.world import (
     KIND_BUILDING,
     KIND_VEHICLE,
     LANE_WIDTH,
-    PARKING_Y,
     ROAD_HALF_WIDTH,
     SIDEWALK,
     Look,

@@ -69,10 +69,11 @@ def build_rig(width: int, height: int) -> list[SensorMount]:
         xyz, yaw_deg, fov = _CAMERAS[ch]
         q = matrix_to_quat(optical_rotation(np.radians(yaw_deg)))
         offset = ((-yaw_deg) % 360.0) / 360.0 * LIDAR_SPIN_S - LIDAR_SPIN_S / 2
-        mounts.append(SensorMount(ch, "camera", xyz, tuple(q), camera_intrinsic(width, height, fov),
-                                  trigger_offset_s=offset))
+        mounts.append(SensorMount(ch, "camera", xyz, tuple(q),
+                                  camera_intrinsic(width, height, fov), trigger_offset_s=offset))
     xyz, yaw_deg = _LIDAR
-    mounts.append(SensorMount(LIDAR_CHANNEL, "lidar", xyz, tuple(yaw_to_quat(np.radians(yaw_deg)))))
+    mounts.append(SensorMount(LIDAR_CHANNEL, "lidar", xyz,
+                              tuple(yaw_to_quat(np.radians(yaw_deg)))))
     for ch in RADAR_CHANNELS:
         xyz, yaw_deg = _RADARS[ch]
         mounts.append(SensorMount(ch, "radar", xyz, tuple(yaw_to_quat(np.radians(yaw_deg)))))

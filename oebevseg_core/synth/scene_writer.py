@@ -142,7 +142,8 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, static: dict) -> dic
     n_act = len(world.actors)
     visible = np.zeros((n, n_act), dtype=np.int64)
     unoccluded = np.zeros((n, n_act), dtype=np.int64)
-    key_points: dict[str, list] = {"lidar": [[] for _ in range(n)], "radar": [[] for _ in range(n)]}
+    key_points: dict[str, list] = {"lidar": [[] for _ in range(n)],
+                                   "radar": [[] for _ in range(n)]}
     debug = out / "synth_debug"
     if cfg.write_masks:
         debug.mkdir(exist_ok=True)

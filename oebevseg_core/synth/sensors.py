@@ -29,7 +29,8 @@ def cast_fan(world: SceneWorld, t_us: int, origin: np.ndarray, d: np.ndarray,
     step = 2 * np.pi / a
     for i in range(len(world.actors)):
         size = world.actors.size[i]
-        if np.linalg.norm(centers[i, :2] - origin[:2]) - np.hypot(size[0], size[1]) / 2 > max_range:
+        reach = np.hypot(size[0], size[1]) / 2
+        if np.linalg.norm(centers[i, :2] - origin[:2]) - reach > max_range:
             continue
         span = box_azimuth_span(origin, box_corners(centers[i], size, yaws[i]))
         if span is None:

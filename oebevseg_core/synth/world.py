@@ -210,7 +210,8 @@ def make_scene(index: int, seed: int, samples: int, vehicles_per_lane: int, park
             if name == "vehicle.bus.bendy" and li == 0:
                 name, s = "vehicle.car", np.array(VEHICLE_CATEGORIES[0][2])
             x0 = x - (v * duration / 2 if heading == 0 else -v * duration / 2)
-            add(KIND_VEHICLE, name, x0, y + rng.uniform(-0.3, 0.3), v, heading + rng.normal(0, 0.01),
+            add(KIND_VEHICLE, name, x0, y + rng.uniform(-0.3, 0.3), v,
+                heading + rng.normal(0, 0.01),
                 s, car_color(), rng.uniform(0.4, 0.8), True)
     # Parked cars at both kerbs.
     for side in (-1, 1):

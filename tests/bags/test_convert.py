@@ -151,7 +151,7 @@ def test_rclpy_deserialises_every_message_type_it_has(bags_dir):
     tf2_msgs is not among them here; /tf and /tf_static are checked by rosbags and mcap above.
     """
     types_checked = set()
-    for topic, msgtype, t, msg, raw in read_all(bags_dir / "scene-0001"):
+    for _, msgtype, t, msg, raw in read_all(bags_dir / "scene-0001"):
         if msgtype.startswith("tf2_msgs/"):
             continue
         out = deserialize_message(bytes(raw), rclpy_lookup(msgtype))

@@ -41,7 +41,7 @@ def recorded(bag: Path):
     out = defaultdict(list)
     with AnyReader([bag], default_typestore=TYPESTORE) as r:
         types = {c.topic: c.msgtype for c in r.connections}
-        for c, t, raw in r.messages():
+        for c, t, _ in r.messages():
             if not c.msgtype.startswith("tf2_msgs/"):
                 out[c.topic].append(t)
     return out, types

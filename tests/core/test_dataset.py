@@ -85,8 +85,7 @@ def test_radar_velocities_are_rotated_into_base_link(synth_root, nusc):
     ds = NuScenesBevDataset(synth_root, "v1.0-mini", "train", nusc=nusc, radar_sweeps=1)
     r = ds[0].frame.radar
     moving = r[np.hypot(r[:, 8], r[:, 9]) > 1.0]
-    if len(moving) == 0:
-        pytest.skip("no moving radar target in this sample")
+    assert len(moving) > 0  # the seed-3 world has moving traffic in front of the radars
     # Compensated velocity is radial: parallel to the position seen from the radar, and
     # traffic moves along the street, which runs along base_link x.
     assert np.median(np.abs(moving[:, 8]) / np.hypot(moving[:, 8], moving[:, 9])) > 0.8

@@ -57,7 +57,8 @@ def test_point_rasters_follow_the_grid():
     assert r[rcs_channel, row, col] == 6.0 and np.count_nonzero(r[rcs_channel]) == 1
     lid = rasterize_lidar(grid, np.array([[0.1, 0.1, -4.9, 1.0], [80, 0, 0, 1]], np.float32))
     assert lid.shape == (8, 200, 200) and lid.sum() == 1 and lid[0, 100, 100] == 1
-    assert rasterize_radar(grid, None).sum() == 0 and rasterize_lidar(grid, np.zeros((0, 4))).sum() == 0
+    assert rasterize_radar(grid, None).sum() == 0
+    assert rasterize_lidar(grid, np.zeros((0, 4))).sum() == 0
 
 
 def test_collate_stacks_a_batch():
