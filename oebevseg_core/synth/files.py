@@ -54,22 +54,3 @@ def write_radar_pcd(path: Path, points: np.ndarray) -> None:
         "DATA binary\n"
     )
     path.write_bytes(header.encode("ascii") + rec.tobytes() + b"\n")
-
-
-def read_radar_pcd(path: Path) -> np.ndarray:
-    """Structured array of a nuScenes radar PCD (all points, no state filtering)."""
-    raw = Path(path).read_bytes()
-    end = raw.find(b"DATA binary\n")
-    if end < 0:
-        raise ValueError(f"{path}: not a binary PCD file (no 'DATA binary' line)")
-    header = raw[:end].decode("ascii", errors="replace").splitlines()
-    meta = {line.split(" ", 1)[0]: line.split(" ", 1)[1] for line in header if " " in line}
-    if meta.get("FIELDS", "").split() != list(RADAR_FIELDS):
-        raise ValueError(f"{path}: fields {meta.get('FIELDS')!r} are not the nuScenes radar "
-                         "fields")
-    n = int(meta["WIDTH"])
-    body = raw[end + len(b"DATA binary\n"):]
-    if len(body) < n * RADAR_DTYPE.itemsize:
-        raise ValueError(f"{path}: truncated, {len(body)} bytes for {n} points")
-    rec = np.frombuffer(body, dtype=RADAR_DTYPE, count=n)
-    return rec[~np.isnan(rec["x"])]
