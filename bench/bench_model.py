@@ -7,6 +7,7 @@ the tiny preset for every Table II row (with the EBC + CIOE cost against the bas
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 from pathlib import Path
 
@@ -55,18 +56,25 @@ def _run_loop(t):
 def bench_scan() -> None:
     print(f"selective_scan at b={SCAN_SIZE['b']} d={SCAN_SIZE['d']} l={SCAN_SIZE['l']} "
           f"n={SCAN_SIZE['n']}, float32, {torch.get_num_threads()} threads")
-    rows = {}
-    for name, fn in (("chunked", selective_scan), ("loop", selective_scan_ref)):
-        t = scan_inputs()
-        with torch.no_grad():
-            fwd = timed(lambda: fn(**t, delta_softplus=True), repeat=3)
-        both = timed(lambda: _fwd_bwd(fn, t), repeat=2)
-        rows[name] = (fwd, both)
+    # Interleaved (chunked, loop, chunked, loop, ...) and medians: this machine is noisy, so
+    # both sides see the same conditions.
+    fns = {"chunked": selective_scan, "loop": selective_scan_ref}
+    fwd, both = {k: [] for k in fns}, {k: [] for k in fns}
+    t = scan_inputs()
+    for fn in fns.values():  # warm-up
+        _fwd_bwd(fn, t)
+    for _ in range(5):
+        for name, fn in fns.items():
+            with torch.no_grad():
+                fwd[name].append(timed(lambda: fn(**t, delta_softplus=True), repeat=1,
+                                       warmup=0))
+            both[name].append(timed(lambda: _fwd_bwd(fn, t), repeat=1, warmup=0))
+    rows = {k: (statistics.median(fwd[k]), statistics.median(both[k])) for k in fns}
     rows["chunked"] += (peak_extra_mib(_setup, _run_chunked),)
     rows["loop"] += (peak_extra_mib(_setup, _run_loop),)
     for name, (fwd, both, mem) in rows.items():
         print(f"  {name:<8} forward {fwd * 1e3:8.1f} ms   forward+backward {both * 1e3:8.1f} ms"
-              f"   peak extra memory (fwd+bwd) {mem:7.1f} MiB")
+              f"   peak extra memory (fwd+bwd) {mem:7.1f} MiB   (medians of 5, interleaved)")
     f = rows["loop"][0] / rows["chunked"][0]
     fb = rows["loop"][1] / rows["chunked"][1]
     print(f"  speed-up over the loop: forward {f:.1f}x, forward+backward {fb:.1f}x")

@@ -107,9 +107,11 @@ class _Stepper:
         torch.mul(dt[..., None], self.An, out=self.a)
         return torch.exp(self.a, out=self.a)
 
-    def step(self, h: torch.Tensor, dt, dut, Bt) -> torch.Tensor:
+    def step(self, h: torch.Tensor, dt, dut, Bt, decay: torch.Tensor | None = None
+             ) -> torch.Tensor:
+        """In place: h <- a h + delta_t u_t B_t, with a = exp(delta_t A) unless given."""
         torch.mul(dut[..., None], Bt, out=self.bu)
-        return h.mul_(self.decay(dt)).add_(self.bu)
+        return h.mul_(self.decay(dt) if decay is None else decay).add_(self.bu)
 
 
 class _ChunkedScan(torch.autograd.Function):
@@ -124,7 +126,9 @@ class _ChunkedScan(torch.autograd.Function):
         BT, CT = _steps_state(B, nc, T), _steps_state(C, nc, T)  # (T, b, 1, nc, n)
         An = _decay_rates(A)  # (1 or b, d, 1, n)
         st = _Stepper(An, (b, d, nc, n), u.device)
-        # Pass 1: every chunk from a zero state, all chunks at once.
+        # Pass 1: every chunk from a zero state, all chunks at once. (Keeping the decays for
+        # pass 3 was measured slower: a (T, b, d, chunks, n) store streams through memory,
+        # recomputing exp(delta_t A) stays in cache.)
         h = u.new_zeros(b, d, nc, n)
         for t in range(T):
             st.step(h, dT[t], duT[t], BT[t])
@@ -136,8 +140,7 @@ class _ChunkedScan(torch.autograd.Function):
         y = torch.empty(T, b, d, nc, device=u.device)
         for t in range(T):
             st.step(h, dT[t], duT[t], BT[t])
-            torch.mul(h, CT[t], out=st.bu)
-            torch.sum(st.bu, dim=-1, out=y[t])
+            torch.sum(torch.mul(h, CT[t], out=st.bu), dim=-1, out=y[t])
         ctx.save_for_backward(u, delta, A, B, C, starts)
         ctx.T = T
         return _unsteps(y)
