@@ -43,3 +43,12 @@ def test_colcon_build_lays_out_the_ros_install(tmp_path):
             "oebevseg_ros").is_file()
     assert (inst / "share" / "oebevseg_ros" / "package.xml").is_file()
     assert (inst / "lib" / "oebevseg_ros" / "oebevseg").is_file()
+
+
+@pytest.mark.skipif(shutil.which("make") is None or not (ROOT / ".venv" / ".installed").exists(),
+                    reason="needs make and a venv made by it")
+def test_a_second_make_run_installs_nothing():
+    """The venv stamp is newer than requirements, constraints and setup files."""
+    res = subprocess.run(["make", "-q", ".venv/.installed"], cwd=ROOT, capture_output=True,
+                         text=True)
+    assert res.returncode == 0, "make would reinstall the venv: " + res.stdout + res.stderr
