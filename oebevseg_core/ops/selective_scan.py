@@ -74,13 +74,13 @@ def selective_scan_ref(u, delta, A, B, C, D=None, z=None, delta_bias=None,
 def _steps(x: torch.Tensor, nc: int, T: int) -> torch.Tensor:
     """(b, k, l) -> (T, b, k, nc): step-major so each step's slice is contiguous."""
     b, k, _ = x.shape
-    return x.reshape(b, k, nc, T).permute(3, 0, 1, 2).contiguous()
+    return x.unflatten(-1, (nc, T)).permute(3, 0, 1, 2).contiguous()  # one copy, any strides
 
 
 def _steps_state(x: torch.Tensor, nc: int, T: int) -> torch.Tensor:
     """(b, n, l) -> (T, b, 1, nc, n): B or C laid out to broadcast against (b, d, nc, n)."""
     b, n, _ = x.shape
-    return x.reshape(b, n, nc, T).permute(3, 0, 2, 1).unsqueeze(2).contiguous()
+    return x.unflatten(-1, (nc, T)).permute(3, 0, 2, 1).unsqueeze(2).contiguous()
 
 
 def _unsteps(x: torch.Tensor) -> torch.Tensor:
@@ -132,7 +132,7 @@ class _ChunkedScan(torch.autograd.Function):
         h = u.new_zeros(b, d, nc, n)
         for t in range(T):
             st.step(h, dT[t], duT[t], BT[t])
-        decay = torch.exp(delta.reshape(b, d, nc, T).sum(-1)[..., None] * An)  # (b, d, nc, n)
+        decay = torch.exp(delta.unflatten(-1, (nc, T)).sum(-1)[..., None] * An)  # (b, d, nc, n)
         # Pass 2: carry the true start state of each chunk.
         starts = _carry_forward(h, decay)
         # Pass 3: outputs from the true start states.
@@ -154,7 +154,7 @@ class _ChunkedScan(torch.autograd.Function):
         nc = length // T
         uT, dT, duT = _steps(u, nc, T), _steps(delta, nc, T), _steps(delta * u, nc, T)
         BT, CT = _steps_state(B, nc, T), _steps_state(C, nc, T)
-        gT = _steps(gy.float().contiguous(), nc, T)
+        gT = _steps(gy.float(), nc, T)
         An = _decay_rates(A)
         st = _Stepper(An, (b, d, nc, n), u.device)
 
@@ -165,7 +165,7 @@ class _ChunkedScan(torch.autograd.Function):
         for t in range(T - 1, -1, -1):
             torch.mul(gT[t][..., None], CT[t], out=st.bu)
             lam.add_(st.bu).mul_(st.decay(dT[t]))
-        decay = torch.exp(delta.reshape(b, d, nc, T).sum(-1)[..., None] * An)
+        decay = torch.exp(delta.unflatten(-1, (nc, T)).sum(-1)[..., None] * An)
         carries = torch.zeros_like(lam)
         for c in range(nc - 2, -1, -1):
             carries[:, :, c] = lam[:, :, c + 1] + decay[:, :, c + 1] * carries[:, :, c + 1]
@@ -251,8 +251,8 @@ def _scan_padded(uf, df, Af, Bf, Cf, chunk: int) -> torch.Tensor:
     if pad:
         # delta = 0 leaves the state untouched and u = B = C = 0 adds nothing.
         uf, df, Bf, Cf = (F.pad(t, (0, pad)) for t in (uf, df, Bf, Cf))
-    return _ChunkedScan.apply(uf.contiguous(), df.contiguous(), Af.contiguous(),
-                              Bf.contiguous(), Cf.contiguous(), T)[..., :length]
+    # No .contiguous() here: _steps makes the one step-major copy each tensor needs.
+    return _ChunkedScan.apply(uf, df, Af.contiguous(), Bf, Cf, T)[..., :length]
 
 
 def selective_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False,
