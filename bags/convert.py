@@ -69,12 +69,24 @@ class _BagOut:
 
 
 def scene_sample_data(nusc, scene: dict) -> list[dict]:
-    """Every sample_data (keyframes and sweeps) of a scene, in time order."""
+    """Every sample_data (keyframes and sweeps) of a scene, in time order.
+
+    Walks each sensor's prev/next chain from the scene's first keyframe, so the cost is the
+    scene's size, not the dataset's (v1.0-trainval has millions of sample_data records).
+    """
     tokens, tok = set(), scene["first_sample_token"]
     while tok:
         tokens.add(tok)
         tok = nusc.get("sample", tok)["next"]
-    sds = [sd for sd in nusc.sample_data if sd["sample_token"] in tokens]
+    first = nusc.get("sample", scene["first_sample_token"])
+    sds = []
+    for sd_tok in first["data"].values():
+        sd = nusc.get("sample_data", sd_tok)
+        while sd["prev"] and nusc.get("sample_data", sd["prev"])["sample_token"] in tokens:
+            sd = nusc.get("sample_data", sd["prev"])
+        while sd is not None and sd["sample_token"] in tokens:
+            sds.append(sd)
+            sd = nusc.get("sample_data", sd["next"]) if sd["next"] else None
     return sorted(sds, key=lambda sd: (sd["timestamp"], sd["channel"]))
 
 

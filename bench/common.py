@@ -16,14 +16,17 @@ def _rss_kib(field: str) -> int:
     raise RuntimeError(f"{field} not in /proc/self/status")
 
 
-def timed(fn: Callable[[], object], repeat: int = 3, warmup: int = 1) -> float:
-    """Median wall time of ``fn`` in seconds."""
+def timed(fn: Callable[[], object], repeat: int = 3, warmup: int = 1,
+          sync: Callable[[], None] = lambda: None) -> float:
+    """Median wall time of ``fn`` in seconds; ``sync`` waits for queued device work."""
     for _ in range(warmup):
         fn()
+    sync()
     times = []
     for _ in range(repeat):
         t = time.perf_counter()
         fn()
+        sync()
         times.append(time.perf_counter() - t)
     return statistics.median(times)
 

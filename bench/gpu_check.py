@@ -11,32 +11,23 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_model import network_inputs  # noqa: E402
+from common import timed as common_timed  # noqa: E402
 
 from oebevseg_core.models import OEBevSeg, preset  # noqa: E402
 from oebevseg_core.models.losses import OEBevSegLoss  # noqa: E402
 from oebevseg_core.ops import selective_scan  # noqa: E402
 
 
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-
-
 def timed(fn, device, repeat=3):
-    fn()
-    sync(device)
-    t = time.perf_counter()
-    for _ in range(repeat):
-        fn()
-    sync(device)
-    return (time.perf_counter() - t) / repeat
+    """Median wall time, waiting for CUDA work to finish around each run."""
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    return common_timed(fn, repeat=repeat, sync=sync)
 
 
 def to(x, device):

@@ -53,8 +53,7 @@ def image_to_array(msg) -> np.ndarray:
     rows = np.lib.stride_tricks.as_strided(
         np.frombuffer(data, dtype=np.uint8, count=min(len(data), h * step)),
         shape=(h, row), strides=(step, 1)) if h else np.zeros((0, row), np.uint8)
-    arr = np.ascontiguousarray(rows).view(dt).reshape(h, w, ch) if ch > 1 else \
-        np.ascontiguousarray(rows).view(dt).reshape(h, w)
+    arr = np.ascontiguousarray(rows).view(dt).reshape((h, w, ch) if ch > 1 else (h, w))
     arr = arr.astype(dtype, copy=False)  # to native byte order when it was big-endian
     if enc == "bgr8":
         arr = arr[..., ::-1]

@@ -29,8 +29,8 @@ except Exception:  # noqa: BLE001 - any import failure means "not available"
     _mamba_scan_fn = None
 
 DEFAULT_CHUNK = 100
-# Elements of recomputed state (b * d * chunks * chunk * n) held at once in backward; 8x that
-# on CUDA.
+# Elements of recomputed per-step tensors held at once in backward (states and decays, each
+# b * d * chunks-in-group * chunk * n); 8x that on CUDA.
 _BACKWARD_STATE_BUDGET = 48_000_000
 
 
@@ -107,11 +107,10 @@ class _Stepper:
         torch.mul(dt[..., None], self.An, out=self.a)
         return torch.exp(self.a, out=self.a)
 
-    def step(self, h: torch.Tensor, dt, dut, Bt, decay: torch.Tensor | None = None
-             ) -> torch.Tensor:
-        """In place: h <- a h + delta_t u_t B_t, with a = exp(delta_t A) unless given."""
+    def step(self, h: torch.Tensor, dt, dut, Bt) -> torch.Tensor:
+        """In place: h <- exp(delta_t A) h + delta_t u_t B_t."""
         torch.mul(dut[..., None], Bt, out=self.bu)
-        return h.mul_(self.decay(dt) if decay is None else decay).add_(self.bu)
+        return h.mul_(self.decay(dt)).add_(self.bu)
 
 
 class _ChunkedScan(torch.autograd.Function):
@@ -141,13 +140,13 @@ class _ChunkedScan(torch.autograd.Function):
         for t in range(T):
             st.step(h, dT[t], duT[t], BT[t])
             torch.sum(torch.mul(h, CT[t], out=st.bu), dim=-1, out=y[t])
-        ctx.save_for_backward(u, delta, A, B, C, starts)
+        ctx.save_for_backward(u, delta, A, B, C, starts, decay)
         ctx.T = T
         return _unsteps(y)
 
     @staticmethod
     def backward(ctx, gy):
-        u, delta, A, B, C, starts = ctx.saved_tensors
+        u, delta, A, B, C, starts, decay = ctx.saved_tensors
         T = ctx.T
         b, d, length = u.shape
         n = A.shape[-1]
@@ -165,7 +164,6 @@ class _ChunkedScan(torch.autograd.Function):
         for t in range(T - 1, -1, -1):
             torch.mul(gT[t][..., None], CT[t], out=st.bu)
             lam.add_(st.bu).mul_(st.decay(dT[t]))
-        decay = torch.exp(delta.unflatten(-1, (nc, T)).sum(-1)[..., None] * An)
         carries = torch.zeros_like(lam)
         for c in range(nc - 2, -1, -1):
             carries[:, :, c] = lam[:, :, c + 1] + decay[:, :, c + 1] * carries[:, :, c + 1]
