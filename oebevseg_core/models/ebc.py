@@ -110,29 +110,45 @@ class EBC(nn.Module):
         return (x.view(b, d, h, P, w, P) + out).view(b, d, hh, ww)
 
     def _scan_branches(self, xs: torch.Tensor) -> torch.Tensor:
-        """Every branch at once: branch g scans xs in order g; results come back to raster."""
+        """Every branch at once, token-major: branch g scans xs (B, L, d) in order g; the
+        results come back to raster order and are summed."""
         b, length, di = xs.shape
         g = len(self.branches)
         br = self.branches
         order = torch.cat([getattr(self, f"order_{n}") for n in self.branch_names])
-        xg = xs[:, order].view(b, g, length, di).permute(0, 1, 3, 2).reshape(b, g * di, length)
-        conv_w = torch.cat([m.conv1d.weight for m in br])  # (G*d, 1, k): depthwise, per branch
-        conv_b = torch.cat([m.conv1d.bias for m in br])
-        xc = F.silu(F.conv1d(xg, conv_w, conv_b, padding=conv_w.shape[-1] - 1,
-                             groups=g * di)[..., :length]).view(b, g, di, length)
+        xg = xs[:, order].view(b, g, length, di)  # (B, G, L, d): each branch in its order
+        xc = F.silu(_causal_depthwise_conv(
+            xg, torch.stack([m.conv1d.weight[:, 0] for m in br]),  # (G, d, k)
+            torch.stack([m.conv1d.bias for m in br])))
         wx = torch.stack([m.x_proj.weight for m in br])  # (G, R + 2n, d)
-        dbc = torch.einsum("bgdl,god->bgol", xc, wx)  # (B, G, R + 2n, L)
+        dbc = torch.matmul(xc, wx.transpose(1, 2))  # (B, G, L, R + 2n)
         r, n = br[0].dt_rank, br[0].d_state
         wdt = torch.stack([m.dt_proj.weight for m in br])  # (G, d, R)
-        delta = torch.einsum("bgrl,gdr->bgdl", dbc[:, :, :r], wdt)
+        delta = torch.matmul(dbc[..., :r], wdt.transpose(1, 2))  # (B, G, L, d)
         A = -torch.exp(torch.stack([m.A_log for m in br]).float())  # (G, d, n)
         D = torch.stack([m.D for m in br]).float()
         bias = torch.stack([m.dt_proj.bias for m in br]).float()
         flat = lambda t: t.reshape(b * g, *t.shape[2:])  # noqa: E731
         ys = selective_scan_batched(
-            flat(xc), flat(delta), flat(A.expand(b, -1, -1, -1)), flat(dbc[:, :, r:r + n]),
-            flat(dbc[:, :, r + n:]), flat(D.expand(b, -1, -1)), flat(bias.expand(b, -1, -1)),
-            chunk=self.scan_chunk).view(b, g, di, length)
-        inverse = torch.stack([getattr(self, f"inverse_{n_}") for n_ in self.branch_names])
-        back = torch.gather(ys, 3, inverse.view(1, g, 1, length).expand(b, g, di, length))
-        return back.sum(1).transpose(1, 2).to(xs.dtype)
+            flat(xc), flat(delta), flat(A.expand(b, -1, -1, -1)), flat(dbc[..., r:r + n]),
+            flat(dbc[..., r + n:]), flat(D.expand(b, -1, -1)), flat(bias.expand(b, -1, -1)),
+            chunk=self.scan_chunk)  # (B * G, L, d)
+        # Back to raster order and summed over branches in one pass: token i of branch g
+        # belongs to raster cell order_g[i].
+        y = torch.zeros_like(xs, dtype=ys.dtype)
+        y.index_add_(1, order, ys.view(b, g * length, di))
+        return y.to(xs.dtype)
+
+
+def _causal_depthwise_conv(x: torch.Tensor, weight: torch.Tensor,
+                           bias: torch.Tensor) -> torch.Tensor:
+    """Causal depthwise conv1d along dim 2 of token-major x (B, G, L, d); weight (G, d, k)
+    and bias (G, d) per branch and channel: out_t = bias + sum_j weight_j x_(t - k + 1 + j),
+    zero before the start (nn.Conv1d with padding k - 1, cut to L)."""
+    k = weight.shape[-1]
+    w = weight[:, None]  # (G, 1, d, k), broadcasting over L
+    out = torch.addcmul(bias[:, None], x, w[..., k - 1])
+    for j in range(k - 1):
+        s = k - 1 - j  # this tap looks s steps back
+        out[:, :, s:].addcmul_(x[:, :, :-s], w[..., j])
+    return out

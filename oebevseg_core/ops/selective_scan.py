@@ -15,6 +15,14 @@ Three implementations behind one function:
   chunk group instead of keeping the (b, d, l, n) state from the forward pass. Decays are only
   ever multiplied (never exp of a difference of cumulative sums, which overflows at real step
   sizes), and the state is float32 even under autocast.
+
+  Internally everything is token-major with the channel axis innermost: inputs become
+  step-major (T, b, chunks, d) and states are (b, chunks, n, d). Every per-step broadcast then
+  runs along contiguous memory, and the two contractions over the state axis (C_t . h_t
+  forward, B_t . lam_t backward) and the two over channels (dB, dC) are small matmuls. This
+  layout measured 1.5-3x faster per step than states with n innermost, most at small n.
+  ``selective_scan_batched`` takes token-major tensors directly (EBC's layout);
+  ``selective_scan`` transposes its (b, d, l) inputs once.
 * mamba_ssm's CUDA kernel, when it is importable and the tensors are on CUDA.
 """
 
@@ -29,9 +37,9 @@ except Exception:  # noqa: BLE001 - any import failure means "not available"
     _mamba_scan_fn = None
 
 DEFAULT_CHUNK = 100
-# Elements of recomputed per-step tensors held at once in backward (states and decays, each
-# b * d * chunks-in-group * chunk * n); 8x that on CUDA.
-_BACKWARD_STATE_BUDGET = 48_000_000
+# Elements of recomputed states held at once in backward (b * chunks-in-group * chunk * n * d);
+# 8x that on CUDA.
+_BACKWARD_STATE_BUDGET = 24_000_000
 
 
 def _prepare_delta(delta, delta_bias, delta_softplus):
@@ -72,185 +80,187 @@ def selective_scan_ref(u, delta, A, B, C, D=None, z=None, delta_bias=None,
 
 
 def _steps(x: torch.Tensor, nc: int, T: int) -> torch.Tensor:
-    """(b, k, l) -> (T, b, k, nc): step-major so each step's slice is contiguous."""
-    b, k, _ = x.shape
-    return x.unflatten(-1, (nc, T)).permute(3, 0, 1, 2).contiguous()  # one copy, any strides
-
-
-def _steps_state(x: torch.Tensor, nc: int, T: int) -> torch.Tensor:
-    """(b, n, l) -> (T, b, 1, nc, n): B or C laid out to broadcast against (b, d, nc, n)."""
-    b, n, _ = x.shape
-    return x.unflatten(-1, (nc, T)).permute(3, 0, 2, 1).unsqueeze(2).contiguous()
+    """(b, l, k), any strides -> (T, b, nc, k): step-major, one copy, k innermost."""
+    return x.unflatten(1, (nc, T)).permute(2, 0, 1, 3).contiguous()
 
 
 def _unsteps(x: torch.Tensor) -> torch.Tensor:
-    """(T, b, k, nc) -> (b, k, nc * T)."""
-    T, b, k, nc = x.shape
-    return x.permute(1, 2, 3, 0).reshape(b, k, nc * T)
+    """(T, b, nc, k) -> (b, nc * T, k)."""
+    T, b, nc, k = x.shape
+    return x.permute(1, 2, 0, 3).reshape(b, nc * T, k)
 
 
-def _unsteps_state(x: torch.Tensor) -> torch.Tensor:
-    """(T, b, 1, nc, n) -> (b, n, nc * T)."""
-    T, b, _, nc, n = x.shape
-    return x[:, :, 0].permute(1, 3, 2, 0).reshape(b, n, nc * T)
+def _decay_rates(A: torch.Tensor) -> torch.Tensor:
+    """A (d, n) shared by the batch, or (b, d, n) per batch element -> (1|b, 1, n, d)."""
+    return (A.t()[None] if A.dim() == 2 else A.transpose(1, 2)).unsqueeze(1).contiguous()
 
 
 class _Stepper:
-    """One scan step h <- exp(delta_t A) h + delta_t u_t B_t, with reused buffers."""
+    """One scan step h <- exp(delta_t A) h + delta_t u_t B_t on states (b, chunks, n, d)."""
 
     def __init__(self, An: torch.Tensor, shape: tuple[int, ...], device) -> None:
         self.An = An
         self.a = torch.empty(shape, device=device)
-        self.bu = torch.empty(shape, device=device)
 
     def decay(self, dt: torch.Tensor) -> torch.Tensor:
-        torch.mul(dt[..., None], self.An, out=self.a)
-        return torch.exp(self.a, out=self.a)
+        """exp(delta_t A) for dt (b, chunks, d), into a reused buffer."""
+        return torch.mul(dt[:, :, None], self.An, out=self.a).exp_()
 
     def step(self, h: torch.Tensor, dt, dut, Bt) -> torch.Tensor:
-        """In place: h <- exp(delta_t A) h + delta_t u_t B_t."""
-        torch.mul(dut[..., None], Bt, out=self.bu)
-        return h.mul_(self.decay(dt)).add_(self.bu)
+        """In place. dt, dut (b, chunks, d); Bt (b, chunks, n)."""
+        return h.mul_(self.decay(dt)).addcmul_(dut[:, :, None], Bt[..., None])
 
 
 class _ChunkedScan(torch.autograd.Function):
-    """y = scan(u, delta, A, B, C) on float32 inputs already padded to nc * T steps."""
+    """y (b, l, d) = scan of token-major float32 u, delta (b, l, d), B, C (b, l, n), padded to
+    a multiple of T steps. States are (b, chunks, n, d): d innermost, so every per-step
+    broadcast runs along contiguous memory and the C.h and B.lam contractions are matmuls."""
 
     @staticmethod
     def forward(ctx, u, delta, A, B, C, T: int):
-        b, d, length = u.shape
+        b, length, d = u.shape
         n = A.shape[-1]
         nc = length // T
-        dT, duT = _steps(delta, nc, T), _steps(delta * u, nc, T)  # (T, b, d, nc)
-        BT, CT = _steps_state(B, nc, T), _steps_state(C, nc, T)  # (T, b, 1, nc, n)
-        An = _decay_rates(A)  # (1 or b, d, 1, n)
-        st = _Stepper(An, (b, d, nc, n), u.device)
+        dT, duT = _steps(delta, nc, T), _steps(delta * u, nc, T)  # (T, b, nc, d)
+        BT, CT = _steps(B, nc, T), _steps(C, nc, T)  # (T, b, nc, n)
+        An = _decay_rates(A)
+        st = _Stepper(An, (b, nc, n, d), u.device)
         # Pass 1: every chunk from a zero state, all chunks at once. (Keeping the decays for
-        # pass 3 was measured slower: a (T, b, d, chunks, n) store streams through memory,
+        # pass 3 was measured slower: a (T, b, chunks, n, d) store streams through memory,
         # recomputing exp(delta_t A) stays in cache.)
-        h = u.new_zeros(b, d, nc, n)
+        h = u.new_zeros(b, nc, n, d)
         for t in range(T):
             st.step(h, dT[t], duT[t], BT[t])
-        decay = torch.exp(delta.unflatten(-1, (nc, T)).sum(-1)[..., None] * An)  # (b, d, nc, n)
+        decay = torch.exp(dT.sum(0)[:, :, None] * An)  # (b, nc, n, d), a whole chunk's decay
         # Pass 2: carry the true start state of each chunk.
-        starts = _carry_forward(h, decay)
+        starts = _carry(h, decay, reverse=False)
         # Pass 3: outputs from the true start states.
         h = starts.clone()
-        y = torch.empty(T, b, d, nc, device=u.device)
+        y = torch.empty(T, b, nc, 1, d, device=u.device)
         for t in range(T):
             st.step(h, dT[t], duT[t], BT[t])
-            torch.sum(torch.mul(h, CT[t], out=st.bu), dim=-1, out=y[t])
+            torch.matmul(CT[t][:, :, None], h, out=y[t])  # C_t . h_t
         ctx.save_for_backward(u, delta, A, B, C, starts, decay)
         ctx.T = T
-        return _unsteps(y)
+        return _unsteps(y[:, :, :, 0])
 
     @staticmethod
     def backward(ctx, gy):
         u, delta, A, B, C, starts, decay = ctx.saved_tensors
         T = ctx.T
-        b, d, length = u.shape
+        b, length, d = u.shape
         n = A.shape[-1]
         nc = length // T
         uT, dT, duT = _steps(u, nc, T), _steps(delta, nc, T), _steps(delta * u, nc, T)
-        BT, CT = _steps_state(B, nc, T), _steps_state(C, nc, T)
+        BT, CT = _steps(B, nc, T), _steps(C, nc, T)
         gT = _steps(gy.float(), nc, T)
         An = _decay_rates(A)
-        st = _Stepper(An, (b, d, nc, n), u.device)
+        st = _Stepper(An, (b, nc, n, d), u.device)
 
         # Adjoint lam_t = C_t g_t + a_{t+1} lam_{t+1}. A local reverse pass from a zero carry
         # gives mu_c = a_t0 lam_t0 per chunk; carries K_c (a of the first step of chunk c+1
         # times lam there) then run right to left: K_{c-1} = mu_c + decay_c K_c.
-        lam = u.new_zeros(b, d, nc, n)
+        lam = u.new_zeros(b, nc, n, d)
         for t in range(T - 1, -1, -1):
-            torch.mul(gT[t][..., None], CT[t], out=st.bu)
-            lam.add_(st.bu).mul_(st.decay(dT[t]))
-        carries = torch.zeros_like(lam)
-        for c in range(nc - 2, -1, -1):
-            carries[:, :, c] = lam[:, :, c + 1] + decay[:, :, c + 1] * carries[:, :, c + 1]
+            lam.addcmul_(gT[t][:, :, None], CT[t][..., None]).mul_(st.decay(dT[t]))
+        carries = _carry(lam, decay, reverse=True)
 
-        du = torch.empty(T, b, d, nc, device=u.device)
+        du = torch.empty(T, b, nc, 1, d, device=u.device)
         ddelta = torch.empty_like(du)
-        dB = torch.empty(T, b, 1, nc, n, device=u.device)
+        dB = torch.empty(T, b, nc, 1, n, device=u.device)
         dC = torch.empty_like(dB)
-        dA = torch.zeros_like(A)
+        qsum = u.new_zeros(b, n, d)  # sum over t of q_t delta_t, for dA
+        ones = u.new_ones(1, 1, 1, n)
         budget = _BACKWARD_STATE_BUDGET * (8 if u.is_cuda else 1)
-        group = max(1, min(nc, budget // max(1, 2 * b * d * T * n)))
+        group = max(1, min(nc, budget // max(1, b * d * T * n)))
+        # One store for the recomputed states, reused by every group (fresh large buffers
+        # cost a page fault per 4 KiB on first write, which dominated when allocated per
+        # group). Decays are recomputed where needed, which stays in cache.
+        store = torch.empty(T * b * group * n * d, device=u.device)
+        q = torch.empty(b, group, n, d, device=u.device)
+        bu, qd = torch.empty_like(q), torch.empty_like(q)
+        lb = torch.empty(b, group, 1, d, device=u.device)
         for c0 in range(0, nc, group):
             sl = slice(c0, min(c0 + group, nc))
             g = sl.stop - sl.start
-            # Recompute this group's decays a_t and states h_t, in place in the stores.
-            hs = torch.empty(T, b, d, g, n, device=u.device)
-            decays = torch.empty_like(hs)
-            for t in range(T):
-                a = torch.mul(dT[t][:, :, sl, None], An, out=decays[t]).exp_()
-                torch.mul(hs[t - 1] if t else starts[:, :, sl], a, out=hs[t])
-                hs[t].addcmul_(duT[t][:, :, sl, None], BT[t][:, :, sl])
-            lam = carries[:, :, sl].clone()
-            q = torch.empty(b, d, g, n, device=u.device)
-            bu = torch.empty_like(q)
-            qd = torch.zeros_like(q)  # sum over t of q_t delta_t, for dA
+            if g < group:
+                q, bu, qd, lb = q[:, :g], bu[:, :g], qd[:, :g], lb[:, :g]
+            hs = store[:T * b * g * n * d].view(T, b, g, n, d)
+            a = bu  # decays share the scratch buffer bu: each is used before bu is rewritten
+            for t in range(T):  # recompute this group's states h_t
+                torch.mul(dT[t][:, sl, None], An, out=a).exp_()
+                torch.mul(hs[t - 1] if t else starts[:, sl], a, out=hs[t])
+                hs[t].addcmul_(duT[t][:, sl, None], BT[t][:, sl, :, None])
+            lam = carries[:, sl].clone()
+            qd.zero_()
             for t in range(T - 1, -1, -1):
-                Bt, Ct = BT[t][:, :, sl], CT[t][:, :, sl]  # (b, 1, g, n)
-                gt, dt, dut = gT[t][:, :, sl], dT[t][:, :, sl], duT[t][:, :, sl]
-                lam.addcmul_(gt[..., None], Ct)  # lam_t
+                Bt, Ct = BT[t][:, sl], CT[t][:, sl]  # (b, g, n)
+                gt, dt, dut = gT[t][:, sl, None], dT[t][:, sl, None], duT[t][:, sl, None]
+                lam.addcmul_(gt, Ct[..., None])  # lam_t
                 ht = hs[t]
-                torch.sum(torch.mul(ht, gt[..., None], out=bu), dim=1, out=dC[t][:, 0, sl])
-                lb = torch.mul(lam, Bt, out=bu).sum(-1)
-                torch.mul(lb, dt, out=du[t][:, :, sl])
+                torch.matmul(gt, ht.transpose(2, 3), out=dC[t][:, sl])  # sum over d of g_t h_t
+                torch.matmul(Bt[:, :, None], lam, out=lb)  # sum over n of lam_t B_t
+                torch.mul(lb, dt, out=du[t][:, sl])
+                torch.matmul(dut, lam.transpose(2, 3), out=dB[t][:, sl])  # sum over d
                 # a_t h_{t-1} = h_t - b_t, so the decay's gradient needs no h_{t-1}.
-                torch.mul(dut[..., None], Bt, out=bu)
+                torch.mul(dut, Bt[..., None], out=bu)
                 torch.sub(ht, bu, out=q).mul_(lam)  # dL/d(delta_t A)
-                dd = torch.mul(q, An, out=bu).sum(-1)
-                torch.addcmul(dd, lb, uT[t][:, :, sl], out=ddelta[t][:, :, sl])
-                qd.addcmul_(q, dt[..., None])
-                torch.sum(torch.mul(lam, dut[..., None], out=bu), dim=1, out=dB[t][:, 0, sl])
-                lam.mul_(decays[t])  # a_t lam_t, for step t - 1
-            qsum = qd.sum(2)  # (b, d, n)
-            dA += qsum if A.dim() == 3 else qsum.sum(0)
-            del hs, decays
-
-        return _unsteps(du), _unsteps(ddelta), dA, _unsteps_state(dB), _unsteps_state(dC), None
-
-
-def _decay_rates(A: torch.Tensor) -> torch.Tensor:
-    """A (d, n) shared by the batch, or (b, d, n) per batch element -> (1|b, d, 1, n)."""
-    return A[None, :, None, :] if A.dim() == 2 else A[:, :, None, :]
+                dd = torch.matmul(ones, torch.mul(q, An, out=bu))  # sum over n of q A
+                torch.addcmul(dd, lb, uT[t][:, sl, None], out=ddelta[t][:, sl])
+                qd.addcmul_(q, dt)
+                lam.mul_(torch.mul(dt, An, out=bu).exp_())  # a_t lam_t, for step t - 1
+            qsum += qd.sum(1)
+        qsum = qsum.transpose(1, 2)  # (b, d, n)
+        dA = qsum if A.dim() == 3 else qsum.sum(0)
+        return (_unsteps(du[:, :, :, 0]), _unsteps(ddelta[:, :, :, 0]), dA,
+                _unsteps(dB[:, :, :, 0]), _unsteps(dC[:, :, :, 0]), None)
 
 
-def _carry_forward(h_local: torch.Tensor, decay: torch.Tensor) -> torch.Tensor:
-    """Start state of every chunk: S_0 = 0, S_c = decay_{c-1} S_{c-1} + h_local_{c-1}."""
-    starts = torch.zeros_like(h_local)
-    for c in range(1, h_local.shape[2]):
-        starts[:, :, c] = decay[:, :, c - 1] * starts[:, :, c - 1] + h_local[:, :, c - 1]
-    return starts
+def _carry(local: torch.Tensor, decay: torch.Tensor, reverse: bool) -> torch.Tensor:
+    """Chain per-chunk results along the chunk axis (dim 1) through the chunk decays.
+
+    Forward: start states S_0 = 0, S_c = decay_{c-1} S_{c-1} + local_{c-1}.
+    Reverse (adjoint carries): K_last = 0, K_c = decay_{c+1} K_{c+1} + local_{c+1}.
+    """
+    out = torch.zeros_like(local)
+    nc = local.shape[1]
+    steps = range(nc - 2, -1, -1) if reverse else range(1, nc)
+    k = 1 if reverse else -1
+    for c in steps:
+        torch.addcmul(local[:, c + k], decay[:, c + k], out[:, c + k], out=out[:, c])
+    return out
 
 
 def selective_scan_batched(u, delta, A, B, C, D, delta_bias, chunk: int = DEFAULT_CHUNK):
-    """Several independent scans in one call, each batch element with its own parameters.
+    """Several independent scans in one call, token-major, each batch element with its own
+    parameters.
 
-    Like ``selective_scan`` with delta_softplus=True and no z, but A (b, d, n), D (b, d) and
-    delta_bias (b, d) are per batch element: EBC runs its three scan branches (each with its
-    own A, D and dt bias) as one call, which amortises the per-step cost of the chunked
-    algorithm. Pure PyTorch; the reference is one ``selective_scan`` per element.
+    u, delta (b, l, d); B, C (b, l, n); A (b, d, n); D, delta_bias (b, d); returns (b, l, d)
+    in u's dtype. Otherwise ``selective_scan`` with delta_softplus=True and no z. EBC runs its
+    three branches (each with its own A, D and dt bias) as one call, which amortises the
+    per-step cost of the chunked algorithm, and its tensors are token-major already (the
+    layout of its linear layers), so no transposes. Pure PyTorch; the reference is one
+    ``selective_scan`` per element.
     """
     dtype_in = u.dtype
     with torch.autocast(device_type=u.device.type, enabled=False):
         uf = u.float()
-        df = F.softplus(delta.float() + delta_bias.float()[..., None])
+        df = F.softplus(delta.float() + delta_bias.float()[:, None])
         y = _scan_padded(uf, df, A.float(), B.float(), C.float(), chunk)
-        out = y + uf * D.float()[..., None]
+        out = torch.addcmul(y, uf, D.float()[:, None])
     return out.to(dtype_in)
 
 
 def _scan_padded(uf, df, Af, Bf, Cf, chunk: int) -> torch.Tensor:
-    length = uf.shape[-1]
+    """Token-major float32 (b, l, d) / (b, l, n) in, (b, l, d) out."""
+    length = uf.shape[1]
     T = max(1, min(chunk, length))
     pad = (-length) % T
     if pad:
         # delta = 0 leaves the state untouched and u = B = C = 0 adds nothing.
-        uf, df, Bf, Cf = (F.pad(t, (0, pad)) for t in (uf, df, Bf, Cf))
+        uf, df, Bf, Cf = (F.pad(t, (0, 0, 0, pad)) for t in (uf, df, Bf, Cf))
     # No .contiguous() here: _steps makes the one step-major copy each tensor needs.
-    return _ChunkedScan.apply(uf, df, Af.contiguous(), Bf, Cf, T)[..., :length]
+    return _ChunkedScan.apply(uf, df, Af.contiguous(), Bf, Cf, T)[:, :length]
 
 
 def selective_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False,
@@ -272,7 +282,10 @@ def selective_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_sof
         uf, df = u.float(), delta.float()
         df = _prepare_delta(df, delta_bias.float() if delta_bias is not None else None,
                             delta_softplus)
-        y = _scan_padded(uf, df, A.float(), B.float(), C.float(), chunk)
-        out = _finish(y, u.float(), D.float() if D is not None else None,
+        # Token-major views (b, l, k) of the (b, k, l) inputs; _steps copies them once.
+        y = _scan_padded(uf.transpose(1, 2), df.transpose(1, 2), A.float(),
+                         B.float().transpose(1, 2), C.float().transpose(1, 2),
+                         chunk).transpose(1, 2)
+        out = _finish(y, uf, D.float() if D is not None else None,
                       z.float() if z is not None else None)
     return out.to(dtype_in)

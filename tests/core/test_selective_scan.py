@@ -42,7 +42,7 @@ def test_backward_in_groups_of_chunks_matches(monkeypatch):
     """Backward recomputes states a few chunks at a time when they would not fit."""
     inputs = _inputs(length=400)
     ref, gref = _run(selective_scan, inputs, chunk=40)
-    monkeypatch.setattr(ss, "_BACKWARD_STATE_BUDGET", 2 * 6 * 40 * 4 * 3)  # 3 chunks a group
+    monkeypatch.setattr(ss, "_BACKWARD_STATE_BUDGET", 2 * 6 * 40 * 4 * 3)  # b d T n x 3 chunks
     out, gout = _run(selective_scan, inputs, chunk=40)
     torch.testing.assert_close(out, ref)
     for k in inputs:
