@@ -7,7 +7,6 @@ the tiny preset for every Table II row (with the EBC + CIOE cost against the bas
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
 from pathlib import Path
 
@@ -15,7 +14,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import peak_extra_mib, timed  # noqa: E402
+from common import interleaved_medians, peak_extra_mib  # noqa: E402
 
 from oebevseg_core.models import OEBevSeg, preset  # noqa: E402
 from oebevseg_core.models.config import TABLE_II_ROWS  # noqa: E402
@@ -59,17 +58,18 @@ def bench_scan() -> None:
     # Interleaved (chunked, loop, chunked, loop, ...) and medians: this machine is noisy, so
     # both sides see the same conditions.
     fns = {"chunked": selective_scan, "loop": selective_scan_ref}
-    fwd, both = {k: [] for k in fns}, {k: [] for k in fns}
     t = scan_inputs()
-    for fn in fns.values():  # warm-up
-        _fwd_bwd(fn, t)
-    for _ in range(5):
-        for name, fn in fns.items():
-            with torch.no_grad():
-                fwd[name].append(timed(lambda: fn(**t, delta_softplus=True), repeat=1,
-                                       warmup=0))
-            both[name].append(timed(lambda: _fwd_bwd(fn, t), repeat=1, warmup=0))
-    rows = {k: (statistics.median(fwd[k]), statistics.median(both[k])) for k in fns}
+
+    def forward(fn):
+        with torch.no_grad():
+            fn(**t, delta_softplus=True)
+
+    jobs = {}
+    for name, fn in fns.items():
+        jobs[("fwd", name)] = lambda fn=fn: forward(fn)
+        jobs[("both", name)] = lambda fn=fn: _fwd_bwd(fn, t)
+    med = interleaved_medians(jobs, rounds=5)
+    rows = {k: (med[("fwd", k)], med[("both", k)]) for k in fns}
     rows["chunked"] += (peak_extra_mib(_setup, _run_chunked),)
     rows["loop"] += (peak_extra_mib(_setup, _run_loop),)
     for name, (fwd, both, mem) in rows.items():
@@ -98,25 +98,27 @@ def network_inputs(cfg, batch: int = 1):
     return torch.rand(batch, 6, 3, h, w, generator=g), K, E, pts
 
 
-def bench_network(name: str, repeat: int) -> None:
-    print(f"forward latency, preset {name}, 6 cameras, batch 1, eval, float32")
-    base = None
-    for row, ebc, bev, pv in TABLE_II_ROWS:
-        cfg = preset(name, ebc=ebc, cioe_bev=bev, cioe_pv=pv)
+def bench_network(name: str, rounds: int) -> None:
+    print(f"forward latency, preset {name}, 6 cameras, batch 1, eval, float32 "
+          f"(medians of {rounds}, rows interleaved)")
+    rows = [(row, dict(ebc=ebc, cioe_bev=bev, cioe_pv=pv)) for row, ebc, bev, pv in TABLE_II_ROWS]
+    rows += [(f"full model, modality {m}", dict(modality=m)) for m in ("cr", "cl")]
+    jobs = {}
+    for row, overrides in rows:
+        cfg = preset(name, **overrides)
         torch.manual_seed(0)
         model = OEBevSeg(cfg).eval()
         x = network_inputs(cfg)
-        with torch.no_grad():
-            sec = timed(lambda: model(*x), repeat=repeat)
-        base = sec if base is None else base
-        print(f"  {row:<17} {sec * 1e3:9.1f} ms   x{sec / base:4.2f} of the baseline")
-    for modality in ("cr", "cl"):
-        cfg = preset(name, modality=modality)
-        model = OEBevSeg(cfg).eval()
-        x = network_inputs(cfg)
-        with torch.no_grad():
-            sec = timed(lambda: model(*x), repeat=repeat)
-        print(f"  full model, modality {modality}: {sec * 1e3:9.1f} ms")
+
+        def run(model=model, x=x):
+            with torch.no_grad():
+                model(*x)
+
+        jobs[row] = run
+    med = interleaved_medians(jobs, rounds=rounds)
+    base = med[rows[0][0]]
+    for row, _ in rows:
+        print(f"  {row:<26} {med[row] * 1e3:9.1f} ms   x{med[row] / base:4.2f} of the baseline")
 
 
 def main() -> None:
@@ -126,9 +128,9 @@ def main() -> None:
     args = p.parse_args()
     bench_scan()
     if not args.skip_network:
-        bench_network("tiny", repeat=5)
+        bench_network("tiny", rounds=7)
         if args.paper:
-            bench_network("paper", repeat=1)
+            bench_network("paper", rounds=1)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,25 @@ def timed(fn: Callable[[], object], repeat: int = 3, warmup: int = 1,
     return statistics.median(times)
 
 
+def interleaved_medians(fns: dict[str, Callable[[], object]], rounds: int = 5,
+                        warmup: int = 1) -> dict[str, float]:
+    """Median wall time (s) of each function, timed round-robin (a, b, c, a, b, c, ...).
+
+    On a noisy machine this is how ratios between the functions stay meaningful: each one
+    sees the same spread of machine states.
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            t = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
 def _peak_child(setup, run, queue) -> None:
     state = setup()
     before = _rss_kib("VmRSS")

@@ -93,38 +93,41 @@ class PVEnhance(nn.Module):
 
         Each camera samples only the queries it sees (BEVFormer's rebatching): a query is
         seen by one or two of the six cameras, so this does a fraction of the dense work.
+        Offsets and weights are computed head-major, and samples are laid out (head, ch,
+        point, query) so that the weighted sum over a query's points runs along contiguous
+        queries (reducing over a short innermost axis measured several times slower).
         """
         b, _, ny, nx = heat.shape
         s, hf, wf = img_feats.shape[1], img_feats.shape[3], img_feats.shape[4]
         q_count, a, p, h = ny * nx, self.anchors, self.points, self.heads
-        query = self.q_proj(torch.cat([self.pos.expand(b, -1, -1),
-                                       heat.flatten(2).transpose(1, 2)], dim=-1))  # (B, Q, dim)
+        # q_proj([pos, heat]) without materialising the concatenation.
+        w_q = self.q_proj.weight
+        query = torch.addmm(self.q_proj.bias, self.pos, w_q[:, :-1].t())  # (Q, dim)
+        query = torch.addcmul(query, heat.flatten(2).transpose(1, 2), w_q[:, -1])  # (B, Q, dim)
         coords, valid = project_to_features(self.pillars, pix_T_cams.float(), ego_T_cams.float(),
                                             (hf, wf), image_hw)
         coords = coords.view(b, s, q_count, a, 2)
         valid = valid.view(b, s, q_count, a)
         seen = valid.any(-1)  # (B, S, Q)
-        off = self.offsets(query).view(b, q_count, h, a, p, 2)
-        off = off / torch.tensor([wf, hf], dtype=off.dtype, device=off.device) * 2  # -> normalised
-        weights = self.weights(query).view(b, q_count, h, a * p).softmax(-1)
+        off = _head_major(self.offsets, query, h)  # (B, h, Q, A*P*2)
+        scale = torch.tensor([2 / wf, 2 / hf], dtype=off.dtype, device=off.device)
+        off = off.view(b, h, q_count, a, p, 2) * scale  # -> normalised coordinates
+        # (B, h, A*P, Q): softmax over the points, along contiguous queries.
+        weights = _head_major(self.weights, query, h).transpose(2, 3).softmax(2)
         value = self.value(img_feats.flatten(3).transpose(2, 3))  # (B, S, Hf*Wf, dim)
         value = value.transpose(2, 3).reshape(b, s, h, -1, hf, wf)  # (B, S, h, dim/h, Hf, Wf)
         attended = []
         for bi in range(b):
-            idx_all, res_all = [], []
+            total = query.new_zeros(q_count, query.shape[-1])
             for si in range(s):
                 idx = torch.nonzero(seen[bi, si]).squeeze(1)
                 if idx.numel() == 0:
                     continue
-                args = (value[bi, si], coords[bi, si, idx], valid[bi, si, idx], off[bi, idx],
-                        weights[bi, idx])
+                args = (value[bi, si], coords[bi, si, idx], valid[bi, si, idx], off[bi][:, idx],
+                        weights[bi][..., idx])
                 res = (checkpoint(self._attend, *args, use_reentrant=False)
                        if torch.is_grad_enabled() else self._attend(*args))
-                idx_all.append(idx)
-                res_all.append(res)
-            total = query.new_zeros(q_count, query.shape[-1])
-            if idx_all:
-                total = total.index_add(0, torch.cat(idx_all), torch.cat(res_all))
+                total = total.index_add_(0, idx, res)
             attended.append(total / seen[bi].sum(0).clamp(min=1)[:, None].to(total.dtype))
         # BEVFormer's residual: the query (position + center confidence) joins the result.
         out = self.out(torch.stack(attended) + query)  # (B, Q, C_bev)
@@ -132,13 +135,19 @@ class PVEnhance(nn.Module):
 
     def _attend(self, value, coords, valid, off, weights):
         """One camera, the n queries it sees: value (h, ch, Hf, Wf), coords (n, A, 2), valid
-        (n, A), off (n, h, A, P, 2), weights (n, h, A*P) -> (n, h * ch)."""
-        n = coords.shape[0]
-        h, a, p = self.heads, self.anchors, self.points
-        loc = coords[:, None, :, None, :] + off  # (n, h, A, P, 2)
-        loc = loc.permute(1, 0, 2, 3, 4).reshape(h, n, a * p, 2)
-        w = weights.view(n, h, a, p) * valid[:, None, :, None].to(weights.dtype)  # unseen anchors
+        (n, A), off (h, n, A, P, 2), weights (h, A*P, n) -> (n, h * ch)."""
+        h, n, a, p = off.shape[:4]
+        loc = (coords[None, :, :, None, :] + off).permute(0, 2, 3, 1, 4).reshape(h, a * p, n, 2)
+        # Anchors outside this camera get weight zero.
+        w = weights.view(h, a, p, n) * valid.t()[None, :, None, :].to(weights.dtype)
         sampled = F.grid_sample(value, loc.to(value.dtype), mode="bilinear",
-                                padding_mode="zeros", align_corners=False)  # (h, ch, n, A*P)
-        res = torch.einsum("hcnk,nhk->nhc", sampled, w.reshape(n, h, a * p).to(sampled.dtype))
-        return res.reshape(n, -1)
+                                padding_mode="zeros", align_corners=False)  # (h, ch, A*P, n)
+        res = (sampled * w.view(h, 1, a * p, n).to(sampled.dtype)).sum(2)  # (h, ch, n)
+        return res.permute(2, 0, 1).reshape(n, -1)
+
+
+def _head_major(linear: nn.Linear, query: torch.Tensor, heads: int) -> torch.Tensor:
+    """linear(query) for query (B, Q, dim), laid out (B, heads, Q, out / heads): the output
+    features are head-major, so one broadcast matmul gives each head its rows directly."""
+    w = linear.weight.view(heads, -1, linear.weight.shape[-1])  # (h, k, dim)
+    return torch.matmul(query[:, None], w.transpose(1, 2)) + linear.bias.view(heads, 1, -1)

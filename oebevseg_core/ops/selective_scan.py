@@ -40,6 +40,8 @@ DEFAULT_CHUNK = 100
 # Elements of recomputed states held at once in backward (b * chunks-in-group * chunk * n * d);
 # 8x that on CUDA.
 _BACKWARD_STATE_BUDGET = 24_000_000
+# Target elements of one per-step state slice (b * chunks * n * channels); see _channel_block.
+_SLICE_ELEMENTS = 400_000
 
 
 def _prepare_delta(delta, delta_bias, delta_softplus):
@@ -80,7 +82,9 @@ def selective_scan_ref(u, delta, A, B, C, D=None, z=None, delta_bias=None,
 
 
 def _steps(x: torch.Tensor, nc: int, T: int) -> torch.Tensor:
-    """(b, l, k), any strides -> (T, b, nc, k): step-major, one copy, k innermost."""
+    """(b, l, k), any strides -> (T, b, nc, k): step-major, one copy, k innermost. (Strided
+    step views without the copy measured no faster at the tiny EBC and 12 % slower at the
+    paper's.)"""
     return x.unflatten(1, (nc, T)).permute(2, 0, 1, 3).contiguous()
 
 
@@ -260,7 +264,19 @@ def _scan_padded(uf, df, Af, Bf, Cf, chunk: int) -> torch.Tensor:
         # delta = 0 leaves the state untouched and u = B = C = 0 adds nothing.
         uf, df, Bf, Cf = (F.pad(t, (0, 0, 0, pad)) for t in (uf, df, Bf, Cf))
     # No .contiguous() here: _steps makes the one step-major copy each tensor needs.
-    return _ChunkedScan.apply(uf, df, Af.contiguous(), Bf, Cf, T)[:, :length]
+    blk = _channel_block(uf.shape[0], uf.shape[1] // T, Af.shape[-1], uf.shape[2])
+    ys = [_ChunkedScan.apply(uf[..., c:c + blk], df[..., c:c + blk],
+                             Af[..., c:c + blk, :].contiguous(), Bf, Cf, T)
+          for c in range(0, uf.shape[2], blk)]
+    return (ys[0] if len(ys) == 1 else torch.cat(ys, dim=-1))[:, :length]
+
+
+def _channel_block(b: int, nc: int, n: int, d: int) -> int:
+    """Channels per scan call. Channels scan independently, and per-step slices of about
+    _SLICE_ELEMENTS elements stay in cache: at the paper's EBC size (3 x 2048 channels,
+    n = 16) blocks of 64 channels measured 1.6x faster than one call over all of them."""
+    blk = max(16, _SLICE_ELEMENTS // max(1, b * nc * n) // 16 * 16)
+    return d if blk * 2 > d else blk
 
 
 def selective_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_softplus=False,
