@@ -102,7 +102,11 @@ def bench_network(name: str, rounds: int) -> None:
     print(f"forward latency, preset {name}, 6 cameras, batch 1, eval, float32 "
           f"(medians of {rounds}, rows interleaved)")
     rows = [(row, dict(ebc=ebc, cioe_bev=bev, cioe_pv=pv)) for row, ebc, bev, pv in TABLE_II_ROWS]
-    rows += [(f"full model, modality {m}", dict(modality=m)) for m in ("cr", "cl")]
+    base_row = TABLE_II_ROWS[0]
+    for m in ("cr", "cl"):  # each fusion modality against its own baseline
+        rows += [(f"baseline, modality {m}", dict(ebc=base_row[1], cioe_bev=base_row[2],
+                                                  cioe_pv=base_row[3], modality=m)),
+                 (f"full model, modality {m}", dict(modality=m))]
     jobs = {}
     for row, overrides in rows:
         cfg = preset(name, **overrides)
@@ -116,9 +120,10 @@ def bench_network(name: str, rounds: int) -> None:
 
         jobs[row] = run
     med = interleaved_medians(jobs, rounds=rounds)
-    base = med[rows[0][0]]
+    base = None
     for row, _ in rows:
-        print(f"  {row:<26} {med[row] * 1e3:9.1f} ms   x{med[row] / base:4.2f} of the baseline")
+        base = med[row] if row.startswith("baseline") else base
+        print(f"  {row:<26} {med[row] * 1e3:9.1f} ms   x{med[row] / base:4.2f} of its baseline")
 
 
 def main() -> None:

@@ -127,7 +127,7 @@ class PVEnhance(nn.Module):
                         weights[bi][..., idx])
                 res = (checkpoint(self._attend, *args, use_reentrant=False)
                        if torch.is_grad_enabled() else self._attend(*args))
-                total = total.index_add_(0, idx, res)
+                total = total.index_add_(0, idx, res.to(total.dtype))
             attended.append(total / seen[bi].sum(0).clamp(min=1)[:, None].to(total.dtype))
         # BEVFormer's residual: the query (position + center confidence) joins the result.
         out = self.out(torch.stack(attended) + query)  # (B, Q, C_bev)

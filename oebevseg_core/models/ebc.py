@@ -97,17 +97,20 @@ class EBC(nn.Module):
                 self.register_buffer(f"inverse_{name}", torch.argsort(order), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Any memory layout in; channels-last out (no copy when x is channels-last)."""
         b, d, hh, ww = x.shape
         P = self.patch
-        p = F.avg_pool2d(x, P)  # (B, D, h, w): 2x2 patches, no parameters
-        h, w = p.shape[-2:]
-        tokens = p.flatten(2).transpose(1, 2)  # (B, L, D), raster order
+        h, w = hh // P, ww // P
+        xt = x.permute(0, 2, 3, 1).contiguous()  # (B, H, W, D): a view for channels-last x
+        # 2x2 patches without parameters (average pool), straight into raster tokens (B, L, D).
+        rows = xt.view(b, h, P, ww, d).sum(2)
+        tokens = rows.view(b, h, w, P, d).sum(3).div_(P * P).view(b, h * w, d)
         xs, z = self.in_proj(self.norm(tokens)).chunk(2, dim=-1)  # (B, L, d_inner) each
         y = self._scan_branches(xs)  # (B, L, d_inner), summed over branches, raster order
         out = self.out_proj(y * F.silu(z))  # gating is linear, so sum first, then gate once
-        out = out.transpose(1, 2).reshape(b, d, h, 1, w, 1)
         # Undo the patching without parameters: every cell of a patch gets its token.
-        return (x.view(b, d, h, P, w, P) + out).view(b, d, hh, ww)
+        res = xt.view(b, h, P, w, P, d) + out.view(b, h, 1, w, 1, d)
+        return res.view(b, hh, ww, d).permute(0, 3, 1, 2)
 
     def _scan_branches(self, xs: torch.Tensor) -> torch.Tensor:
         """Every branch at once, token-major: branch g scans xs (B, L, d) in order g; the
@@ -136,7 +139,7 @@ class EBC(nn.Module):
         # Back to raster order and summed over branches in one pass: token i of branch g
         # belongs to raster cell order_g[i].
         y = torch.zeros_like(xs, dtype=ys.dtype)
-        y.index_add_(1, order, ys.view(b, g * length, di))
+        y.index_add_(1, order, ys.reshape(b, g * length, di))
         return y.to(xs.dtype)
 
 

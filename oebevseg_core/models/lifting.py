@@ -43,7 +43,8 @@ def project_to_features(xyz_ego: torch.Tensor, pix_T_cams: torch.Tensor,
 
 
 class BilinearLifting(nn.Module):
-    """(B, S, C, Hf, Wf) camera features -> (B, C * Z, Y, X) height-folded BEV features.
+    """(B, S, C, Hf, Wf) camera features -> (B, C * Z, Y, X) height-folded BEV features, in
+    channels-last memory.
 
     Every voxel centre of the grid is projected into every camera; features are sampled
     bilinearly, zeroed outside the image or behind the camera, and averaged over the cameras
@@ -59,18 +60,30 @@ class BilinearLifting(nn.Module):
 
     def forward(self, feats: torch.Tensor, pix_T_cams: torch.Tensor, ego_T_cams: torch.Tensor,
                 image_hw: tuple[int, int]) -> torch.Tensor:
+        """Each camera samples only the voxels it sees (a voxel is seen by one or two of six
+        cameras, so this is a fraction of the dense work; the rest would be zeroed anyway)."""
         b, s, c, hf, wf = feats.shape
         coords, valid = project_to_features(self.voxels, pix_T_cams.float(), ego_T_cams.float(),
                                             (hf, wf), image_hw)
         n = self.voxels.shape[0]
-        total = feats.new_zeros(b, c, n)
-        count = feats.new_zeros(b, 1, n)
-        for i in range(s):
-            sampled = F.grid_sample(feats[:, i], coords[:, i, :, None, :].to(feats.dtype),
-                                    mode="bilinear", padding_mode="zeros", align_corners=False)
-            m = valid[:, i, None, :].to(feats.dtype)
-            total = total + sampled[..., 0] * m
-            count = count + m
-        bev = total / count.clamp(min=1.0)
+        out = []
+        for bi in range(b):
+            # Voxel-major, so each camera adds whole rows; at least float32 (grid_sample runs
+            # in float32 under autocast).
+            total = feats.new_zeros(n, c, dtype=torch.promote_types(feats.dtype, torch.float32))
+            for i in range(s):
+                idx = torch.nonzero(valid[bi, i]).squeeze(1)
+                if idx.numel() == 0:
+                    continue
+                grid = coords[bi, i, idx].to(feats.dtype).view(1, -1, 1, 2)
+                sampled = F.grid_sample(feats[bi, i, None], grid, mode="bilinear",
+                                        padding_mode="zeros", align_corners=False)  # (1, C, m, 1)
+                total = total.index_add_(0, idx, sampled[0, :, :, 0].t())
+            count = valid[bi].sum(0).clamp(min=1).to(feats.dtype)  # cameras that see each voxel
+            out.append(total / count[:, None])
+        # (B, Z*Y*X, C) -> channels-last (B, C*Z, Y, X): the one copy folds the height bins
+        # into channels (c * Z + z) and leaves channels innermost, the layout EBC's tokens
+        # and the compressor's conv want.
         z, ny, nx = self.grid.z_bins, *self.grid.shape
-        return bev.reshape(b, c * z, ny, nx)
+        bev = torch.stack(out).view(b, z, ny, nx, c).permute(0, 2, 3, 4, 1).contiguous()
+        return bev.view(b, ny, nx, c * z).permute(0, 3, 1, 2)

@@ -61,6 +61,7 @@ class OEBevSeg(nn.Module):
                 raise ValueError(f"modality {cfg.modality!r} needs points_bev with "
                                  f"{cfg.point_channels} channels, got {got}")
             bev = torch.cat([bev, points_bev.to(bev.dtype)], dim=1)
+        bev = bev.contiguous(memory_format=torch.channels_last)  # EBC and compressor prefer it
         if self.ebc is not None:
             bev = self.ebc(bev)
         x = self.decoder(self.compressor(bev))

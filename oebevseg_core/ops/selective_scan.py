@@ -94,6 +94,31 @@ def _unsteps(x: torch.Tensor) -> torch.Tensor:
     return x.permute(1, 2, 0, 3).reshape(b, nc * T, k)
 
 
+def _step_view(x: torch.Tensor, nc: int, T: int) -> torch.Tensor:
+    """(b, l, k) -> (T, b, nc, k) step-major view, no copy."""
+    return x.unflatten(1, (nc, T)).permute(2, 0, 1, 3)
+
+
+def _per_channel(p: torch.Tensor) -> torch.Tensor:
+    """A per-channel parameter (d,) or per-batch-element (b, d) -> (1|b, 1, d)."""
+    return p[None, None] if p.dim() == 1 else p[:, None]
+
+
+def _to_shape(g: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """A (b, d) gradient reduced to parameter p's shape, (d,) or (b, d)."""
+    return g.sum(0) if p.dim() == 1 else g
+
+
+def _unsteps_plus(yT: torch.Tensor, u: torch.Tensor, D, out: torch.Tensor) -> None:
+    """out (b, l, d) <- yT (T, b, nc, d) back in token order, plus D u: one pass."""
+    T, b, nc, d = yT.shape
+    y4, o4 = yT.permute(1, 2, 0, 3), out.view(b, nc, T, d)
+    if D is None:
+        o4.copy_(y4)
+    else:
+        torch.addcmul(y4, u.unflatten(1, (nc, T)), _per_channel(D)[:, None], out=o4)
+
+
 def _decay_rates(A: torch.Tensor) -> torch.Tensor:
     """A (d, n) shared by the batch, or (b, d, n) per batch element -> (1|b, 1, n, d)."""
     return (A.t()[None] if A.dim() == 2 else A.transpose(1, 2)).unsqueeze(1).contiguous()
@@ -116,16 +141,29 @@ class _Stepper:
 
 
 class _ChunkedScan(torch.autograd.Function):
-    """y (b, l, d) = scan of token-major float32 u, delta (b, l, d), B, C (b, l, n), padded to
-    a multiple of T steps. States are (b, chunks, n, d): d innermost, so every per-step
-    broadcast runs along contiguous memory and the C.h and B.lam contractions are matmuls."""
+    """out (b, l, d) = scan(u, delta') + D u with delta' = softplus(delta + delta_bias) (each
+    part optional), on token-major float32 u, delta (b, l, d), B, C (b, l, n) padded to a
+    multiple of T steps; D and delta_bias are (d,) or (b, d).
+
+    States are (b, chunks, n, d): d innermost, so every per-step broadcast runs along
+    contiguous memory and the C.h and B.lam contractions are matmuls. The delta prologue and
+    the D epilogue are fused into the layout changes the scan needs anyway (bias added while
+    copying delta step-major, D u added while copying the output back), which saves three
+    full passes over (b, l, d) each way.
+    """
 
     @staticmethod
-    def forward(ctx, u, delta, A, B, C, T: int):
+    def forward(ctx, u, delta, A, B, C, D, delta_bias, softplus: bool, T: int):
         b, length, d = u.shape
         n = A.shape[-1]
         nc = length // T
-        dT, duT = _steps(delta, nc, T), _steps(delta * u, nc, T)  # (T, b, nc, d)
+        pre = torch.empty(T, b, nc, d, device=u.device)  # delta + bias, step-major
+        if delta_bias is None:
+            pre.copy_(_step_view(delta, nc, T))
+        else:
+            torch.add(_step_view(delta, nc, T), _per_channel(delta_bias)[None], out=pre)
+        dT = F.softplus(pre) if softplus else pre  # (T, b, nc, d)
+        duT = torch.mul(dT, _step_view(u, nc, T), out=torch.empty_like(dT))
         BT, CT = _steps(B, nc, T), _steps(C, nc, T)  # (T, b, nc, n)
         An = _decay_rates(A)
         st = _Stepper(An, (b, nc, n, d), u.device)
@@ -144,20 +182,24 @@ class _ChunkedScan(torch.autograd.Function):
         for t in range(T):
             st.step(h, dT[t], duT[t], BT[t])
             torch.matmul(CT[t][:, :, None], h, out=y[t])  # C_t . h_t
-        ctx.save_for_backward(u, delta, A, B, C, starts, decay)
-        ctx.T = T
-        return _unsteps(y[:, :, :, 0])
+        ctx.save_for_backward(u, pre, A, BT, CT, starts, decay, D, delta_bias)
+        ctx.T, ctx.softplus = T, softplus
+        out = torch.empty(b, length, d, device=u.device)
+        _unsteps_plus(y[:, :, :, 0], u, D, out)
+        return out
 
     @staticmethod
     def backward(ctx, gy):
-        u, delta, A, B, C, starts, decay = ctx.saved_tensors
+        u, pre, A, BT, CT, starts, decay, D, delta_bias = ctx.saved_tensors
         T = ctx.T
         b, length, d = u.shape
         n = A.shape[-1]
         nc = length // T
-        uT, dT, duT = _steps(u, nc, T), _steps(delta, nc, T), _steps(delta * u, nc, T)
-        BT, CT = _steps(B, nc, T), _steps(C, nc, T)
-        gT = _steps(gy.float(), nc, T)
+        gy = gy.float()
+        dT = F.softplus(pre) if ctx.softplus else pre
+        uT = _steps(u, nc, T)
+        duT = dT * uT
+        gT = _steps(gy, nc, T)
         An = _decay_rates(A)
         st = _Stepper(An, (b, nc, n, d), u.device)
 
@@ -216,8 +258,18 @@ class _ChunkedScan(torch.autograd.Function):
             qsum += qd.sum(1)
         qsum = qsum.transpose(1, 2)  # (b, d, n)
         dA = qsum if A.dim() == 3 else qsum.sum(0)
-        return (_unsteps(du[:, :, :, 0]), _unsteps(ddelta[:, :, :, 0]), dA,
-                _unsteps(dB[:, :, :, 0]), _unsteps(dC[:, :, :, 0]), None)
+        gu = torch.empty(b, length, d, device=u.device)
+        _unsteps_plus(du[:, :, :, 0], gy, D, gu)  # the scan's gradient plus D g
+        gpre = ddelta[:, :, :, 0]
+        if ctx.softplus:
+            gpre = gpre.mul_(torch.sigmoid(pre))
+        gD = gbias = None
+        if D is not None and ctx.needs_input_grad[5]:
+            gD = _to_shape((gy * u).sum(1), D)
+        if delta_bias is not None and ctx.needs_input_grad[6]:
+            gbias = _to_shape(gpre.sum((0, 2)), delta_bias)
+        return (gu, _unsteps(gpre), dA, _unsteps(dB[:, :, :, 0]), _unsteps(dC[:, :, :, 0]),
+                gD, gbias, None, None)
 
 
 def _carry(local: torch.Tensor, decay: torch.Tensor, reverse: bool) -> torch.Tensor:
@@ -248,25 +300,25 @@ def selective_scan_batched(u, delta, A, B, C, D, delta_bias, chunk: int = DEFAUL
     """
     dtype_in = u.dtype
     with torch.autocast(device_type=u.device.type, enabled=False):
-        uf = u.float()
-        df = F.softplus(delta.float() + delta_bias.float()[:, None])
-        y = _scan_padded(uf, df, A.float(), B.float(), C.float(), chunk)
-        out = torch.addcmul(y, uf, D.float()[:, None])
+        out = _scan_padded(u.float(), delta.float(), A.float(), B.float(), C.float(), D.float(),
+                           delta_bias.float(), True, chunk)
     return out.to(dtype_in)
 
 
-def _scan_padded(uf, df, Af, Bf, Cf, chunk: int) -> torch.Tensor:
+def _scan_padded(uf, df, Af, Bf, Cf, Df, biasf, softplus: bool, chunk: int) -> torch.Tensor:
     """Token-major float32 (b, l, d) / (b, l, n) in, (b, l, d) out."""
     length = uf.shape[1]
     T = max(1, min(chunk, length))
     pad = (-length) % T
     if pad:
-        # delta = 0 leaves the state untouched and u = B = C = 0 adds nothing.
+        # Padding trails every real step, so nothing it does reaches a real output, and with
+        # u = 0 and zero output gradients it contributes nothing to any gradient either.
         uf, df, Bf, Cf = (F.pad(t, (0, 0, 0, pad)) for t in (uf, df, Bf, Cf))
-    # No .contiguous() here: _steps makes the one step-major copy each tensor needs.
     blk = _channel_block(uf.shape[0], uf.shape[1] // T, Af.shape[-1], uf.shape[2])
+    cut = lambda p, c: None if p is None else p[..., c:c + blk]  # noqa: E731
     ys = [_ChunkedScan.apply(uf[..., c:c + blk], df[..., c:c + blk],
-                             Af[..., c:c + blk, :].contiguous(), Bf, Cf, T)
+                             Af[..., c:c + blk, :].contiguous(), Bf, Cf, cut(Df, c),
+                             cut(biasf, c), softplus, T)
           for c in range(0, uf.shape[2], blk)]
     return (ys[0] if len(ys) == 1 else torch.cat(ys, dim=-1))[:, :length]
 
@@ -294,14 +346,12 @@ def selective_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_sof
     if _mamba_scan_fn is not None and u.is_cuda:
         return _mamba_scan_fn(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
     dtype_in = u.dtype
+    f = lambda t: None if t is None else t.float()  # noqa: E731
     with torch.autocast(device_type=u.device.type, enabled=False):
-        uf, df = u.float(), delta.float()
-        df = _prepare_delta(df, delta_bias.float() if delta_bias is not None else None,
-                            delta_softplus)
-        # Token-major views (b, l, k) of the (b, k, l) inputs; _steps copies them once.
-        y = _scan_padded(uf.transpose(1, 2), df.transpose(1, 2), A.float(),
-                         B.float().transpose(1, 2), C.float().transpose(1, 2),
-                         chunk).transpose(1, 2)
-        out = _finish(y, uf, D.float() if D is not None else None,
-                      z.float() if z is not None else None)
+        # Token-major views (b, l, k) of the (b, k, l) inputs; the scan copies each once.
+        tm = lambda t: t.float().transpose(1, 2)  # noqa: E731
+        out = _scan_padded(tm(u), tm(delta), A.float(), tm(B), tm(C), f(D), f(delta_bias),
+                           delta_softplus, chunk).transpose(1, 2)
+        if z is not None:
+            out = out * F.silu(z.float())
     return out.to(dtype_in)

@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from oebevseg_core.geometry import invert_rigid, project_points, scale_intrinsics, transform_points
 from oebevseg_core.grid import BevGrid
-from oebevseg_core.models.lifting import BilinearLifting
+from oebevseg_core.models.lifting import BilinearLifting, project_to_features
 from oebevseg_core.synth.rig import build_rig
 from oebevseg_core.types import CAMERA_ORDER
 
@@ -64,3 +65,29 @@ def test_voxels_seen_by_no_camera_are_zero_and_averages_are_over_seeing_cameras(
     x, y = grid.cell_centers()
     near = torch.from_numpy((np.abs(x) < 20) & (np.abs(y) < 20) & (np.hypot(x, y) > 6))
     assert (bev[0, grid.z_to_bin(0.5)][near] > 0.5).all()
+
+
+def dense_lifting(lift: BilinearLifting, feats, K, E, image_hw):
+    """SimpleBEV's formulation: every camera samples every voxel, masked and averaged."""
+    b, s, c, hf, wf = feats.shape
+    coords, valid = project_to_features(lift.voxels, K, E, (hf, wf), image_hw)
+    total, count = 0, 0
+    for i in range(s):
+        smp = F.grid_sample(feats[:, i], coords[:, i, :, None], align_corners=False)[..., 0]
+        total = total + smp * valid[:, i, None]
+        count = count + valid[:, i, None].float()
+    return (total / count.clamp(min=1)).reshape(b, c * lift.grid.z_bins, *lift.grid.shape)
+
+
+def test_rebatched_lifting_equals_dense_sampling_with_gradients():
+    grid = BevGrid(-20.0, 20.0, -20.0, 20.0, resolution=1.0)
+    rig = build_rig(IMG_HW[1], IMG_HW[0])[:6]
+    K = torch.tensor(np.stack([m.intrinsic for m in rig])).float()[None].repeat(2, 1, 1, 1)
+    E = torch.tensor(np.stack([m.ego_T_sensor for m in rig])).float()[None].repeat(2, 1, 1, 1)
+    feats = torch.randn(2, 6, 3, *FEAT_HW, requires_grad=True)
+    lift = BilinearLifting(grid)
+    ours, ref = lift(feats, K, E, IMG_HW), dense_lifting(lift, feats, K, E, IMG_HW)
+    torch.testing.assert_close(ours, ref)
+    g = torch.randn_like(ours)
+    torch.testing.assert_close(torch.autograd.grad((ours * g).sum(), feats)[0],
+                               torch.autograd.grad((ref * g).sum(), feats)[0])

@@ -19,9 +19,9 @@ def _inputs(b=2, d=6, length=230, n=4, seed=0, big_steps=False):
                 D=r(d), z=r(b, d, length), delta_bias=r(d) * 0.1)
 
 
-def _run(fn, inputs, **kw):
+def _run(fn, inputs, softplus=True, **kw):
     leaves = {k: v.clone().requires_grad_() for k, v in inputs.items()}
-    out = fn(**leaves, delta_softplus=True, **kw)
+    out = fn(**leaves, delta_softplus=softplus, **kw)
     g = torch.linspace(-1, 1, out.numel()).reshape(out.shape)
     (out * g).sum().backward()
     return out.detach(), {k: v.grad for k, v in leaves.items()}
@@ -32,6 +32,18 @@ def test_matches_loop_reference_outputs_and_gradients(length, chunk):
     inputs = _inputs(length=length)
     ref, gref = _run(selective_scan_ref, inputs)
     out, gout = _run(selective_scan, inputs, chunk=chunk)
+    # float32 sums in another order: differences of a few 1e-4 on values up to ~50.
+    torch.testing.assert_close(out, ref, rtol=1e-3, atol=1e-3)
+    for k in inputs:
+        torch.testing.assert_close(gout[k], gref[k], rtol=1e-3, atol=1e-3, msg=k)
+
+
+def test_without_softplus_matches_loop_reference():
+    """delta used as given (plus the bias): positive steps, no softplus."""
+    inputs = _inputs(length=230)
+    inputs["delta"] = inputs["delta"].abs() * 0.1
+    ref, gref = _run(selective_scan_ref, inputs, softplus=False)
+    out, gout = _run(selective_scan, inputs, softplus=False, chunk=50)
     # float32 sums in another order: differences of a few 1e-4 on values up to ~50.
     torch.testing.assert_close(out, ref, rtol=1e-3, atol=1e-3)
     for k in inputs:
@@ -91,3 +103,15 @@ def test_cuda_path_matches_reference():
     out = selective_scan(**inputs, delta_softplus=True)
     ref = selective_scan_ref(**inputs, delta_softplus=True)
     torch.testing.assert_close(out, ref, rtol=1e-3, atol=1e-3)
+
+
+def test_channel_blocks_match_one_call(monkeypatch):
+    """Wide inputs scan in blocks of channels (cache-sized slices); blocks change nothing."""
+    inputs = _inputs(b=1, d=40, length=120)
+    ref, gref = _run(selective_scan, inputs, chunk=30)
+    monkeypatch.setattr(ss, "_SLICE_ELEMENTS", 16 * 4 * 4)  # blocks of 16, 16 and 8 channels
+    assert ss._channel_block(1, 4, 4, 40) == 16
+    out, gout = _run(selective_scan, inputs, chunk=30)
+    torch.testing.assert_close(out, ref)
+    for k in inputs:
+        torch.testing.assert_close(gout[k], gref[k], msg=k)
