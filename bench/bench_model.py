@@ -1,12 +1,15 @@
 """Model benchmarks on this CPU: selective_scan vs the loop reference, and network latency of
 the tiny preset for every Table II row (with the EBC + CIOE cost against the baseline).
 
-    .venv/bin/python bench/bench_model.py [--skip-network] [--paper]
+    .venv/bin/python bench/bench_model.py [--skip-network] [--paper] [--small]
+
+--small runs every part at small sizes (a smoke run for the test suite, not figures).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
@@ -21,12 +24,13 @@ from oebevseg_core.models.config import TABLE_II_ROWS  # noqa: E402
 from oebevseg_core.ops import selective_scan, selective_scan_ref  # noqa: E402
 from oebevseg_core.synth.rig import build_rig  # noqa: E402
 
-SCAN_SIZE = dict(b=1, d=256, l=10000, n=16)
+SCAN_SIZE = dict(b=1, d=256, l=10000, n=16)  # the EBC-sized scan of the model issue
+SMALL_SCAN_SIZE = dict(b=1, d=32, l=1000, n=16)
 
 
-def scan_inputs(requires_grad: bool = True):
+def scan_inputs(size: dict, requires_grad: bool = True):
     g = torch.Generator().manual_seed(0)
-    b, d, length, n = SCAN_SIZE.values()
+    b, d, length, n = (size[k] for k in ("b", "d", "l", "n"))
     t = dict(u=torch.randn(b, d, length, generator=g),
              delta=torch.randn(b, d, length, generator=g) * 0.5 - 4.0,
              A=-torch.arange(1, n + 1, dtype=torch.float32).repeat(d, 1),
@@ -39,9 +43,8 @@ def _fwd_bwd(fn, t):
     fn(**t, delta_softplus=True).sum().backward()
 
 
-def _setup():
-    torch.set_num_threads(torch.get_num_threads())
-    return scan_inputs()
+def _setup(size):
+    return scan_inputs(size)
 
 
 def _run_chunked(t):
@@ -52,13 +55,13 @@ def _run_loop(t):
     _fwd_bwd(selective_scan_ref, t)
 
 
-def bench_scan() -> None:
-    print(f"selective_scan at b={SCAN_SIZE['b']} d={SCAN_SIZE['d']} l={SCAN_SIZE['l']} "
-          f"n={SCAN_SIZE['n']}, float32, {torch.get_num_threads()} threads")
+def bench_scan(size: dict, rounds: int) -> None:
+    print(f"selective_scan at b={size['b']} d={size['d']} l={size['l']} "
+          f"n={size['n']}, float32, {torch.get_num_threads()} threads")
     # Interleaved (chunked, loop, chunked, loop, ...) and medians: this machine is noisy, so
     # both sides see the same conditions.
     fns = {"chunked": selective_scan, "loop": selective_scan_ref}
-    t = scan_inputs()
+    t = scan_inputs(size)
 
     def forward(fn):
         with torch.no_grad():
@@ -68,17 +71,19 @@ def bench_scan() -> None:
     for name, fn in fns.items():
         jobs[("fwd", name)] = lambda fn=fn: forward(fn)
         jobs[("both", name)] = lambda fn=fn: _fwd_bwd(fn, t)
-    med = interleaved_medians(jobs, rounds=5)
+    med = interleaved_medians(jobs, rounds=rounds)
     rows = {k: (med[("fwd", k)], med[("both", k)]) for k in fns}
-    rows["chunked"] += (peak_extra_mib(_setup, _run_chunked),)
-    rows["loop"] += (peak_extra_mib(_setup, _run_loop),)
+    setup = functools.partial(_setup, size)
+    rows["chunked"] += (peak_extra_mib(setup, _run_chunked),)
+    rows["loop"] += (peak_extra_mib(setup, _run_loop),)
     for name, (fwd, both, mem) in rows.items():
         print(f"  {name:<8} forward {fwd * 1e3:8.1f} ms   forward+backward {both * 1e3:8.1f} ms"
-              f"   peak extra memory (fwd+bwd) {mem:7.1f} MiB   (medians of 5, interleaved)")
+              f"   peak extra memory (fwd+bwd) {mem:7.1f} MiB"
+              f"   (medians of {rounds}, interleaved)")
     f = rows["loop"][0] / rows["chunked"][0]
     fb = rows["loop"][1] / rows["chunked"][1]
     print(f"  speed-up over the loop: forward {f:.1f}x, forward+backward {fb:.1f}x")
-    t = {k: v.detach().to(torch.bfloat16) for k, v in scan_inputs().items()}
+    t = {k: v.detach().to(torch.bfloat16) for k, v in scan_inputs(size).items()}
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         y = selective_scan(**t, delta_softplus=True)
     print(f"  under bf16 autocast: output {y.dtype}, finite {bool(torch.isfinite(y).all())} "
@@ -130,10 +135,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--skip-network", action="store_true")
     p.add_argument("--paper", action="store_true", help="also time the paper preset (slow)")
+    p.add_argument("--small", action="store_true", help="small sizes, one round (smoke run)")
     args = p.parse_args()
-    bench_scan()
+    bench_scan(SMALL_SCAN_SIZE if args.small else SCAN_SIZE, rounds=1 if args.small else 5)
     if not args.skip_network:
-        bench_network("tiny", rounds=7)
+        bench_network("tiny", rounds=1 if args.small else 7)
         if args.paper:
             bench_network("paper", rounds=1)
 
