@@ -153,7 +153,7 @@ class _ChunkedScan(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, u, delta, A, B, C, D, delta_bias, softplus: bool, T: int):
+    def forward(ctx, u, delta, A, B, C, D, delta_bias, softplus: bool, T: int, pad: int):
         b, length, d = u.shape
         n = A.shape[-1]
         nc = length // T
@@ -162,7 +162,7 @@ class _ChunkedScan(torch.autograd.Function):
             pre.copy_(_step_view(delta, nc, T))
         else:
             torch.add(_step_view(delta, nc, T), _per_channel(delta_bias)[None], out=pre)
-        dT = F.softplus(pre) if softplus else pre  # (T, b, nc, d)
+        dT = _step_sizes(pre, softplus, pad)  # (T, b, nc, d)
         duT = torch.mul(dT, _step_view(u, nc, T), out=torch.empty_like(dT))
         BT, CT = _steps(B, nc, T), _steps(C, nc, T)  # (T, b, nc, n)
         An = _decay_rates(A)
@@ -183,7 +183,7 @@ class _ChunkedScan(torch.autograd.Function):
             st.step(h, dT[t], duT[t], BT[t])
             torch.matmul(CT[t][:, :, None], h, out=y[t])  # C_t . h_t
         ctx.save_for_backward(u, pre, A, BT, CT, starts, decay, D, delta_bias)
-        ctx.T, ctx.softplus = T, softplus
+        ctx.T, ctx.softplus, ctx.pad = T, softplus, pad
         out = torch.empty(b, length, d, device=u.device)
         _unsteps_plus(y[:, :, :, 0], u, D, out)
         return out
@@ -196,7 +196,7 @@ class _ChunkedScan(torch.autograd.Function):
         n = A.shape[-1]
         nc = length // T
         gy = gy.float()
-        dT = F.softplus(pre) if ctx.softplus else pre
+        dT = _step_sizes(pre, ctx.softplus, ctx.pad)
         uT = _steps(u, nc, T)
         duT = dT * uT
         gT = _steps(gy, nc, T)
@@ -269,7 +269,16 @@ class _ChunkedScan(torch.autograd.Function):
         if delta_bias is not None and ctx.needs_input_grad[6]:
             gbias = _to_shape(gpre.sum((0, 2)), delta_bias)
         return (gu, _unsteps(gpre), dA, _unsteps(dB[:, :, :, 0]), _unsteps(dC[:, :, :, 0]),
-                gD, gbias, None, None)
+                gD, gbias, None, None, None)
+
+
+def _step_sizes(pre: torch.Tensor, softplus: bool, pad: int) -> torch.Tensor:
+    """delta' (T, b, nc, d) from delta + bias; the last ``pad`` steps (padding to whole
+    chunks) get step 0, so they leave the state as it is whatever the bias and A are."""
+    dT = F.softplus(pre) if softplus else pre.clone() if pad else pre
+    if pad:
+        dT[-pad:, :, -1] = 0
+    return dT
 
 
 def _carry(local: torch.Tensor, decay: torch.Tensor, reverse: bool) -> torch.Tensor:
@@ -311,14 +320,13 @@ def _scan_padded(uf, df, Af, Bf, Cf, Df, biasf, softplus: bool, chunk: int) -> t
     T = max(1, min(chunk, length))
     pad = (-length) % T
     if pad:
-        # Padding trails every real step, so nothing it does reaches a real output, and with
-        # u = 0 and zero output gradients it contributes nothing to any gradient either.
+        # u = B = C = 0 there, and the scan gives the padded steps delta' = 0 (_step_sizes).
         uf, df, Bf, Cf = (F.pad(t, (0, 0, 0, pad)) for t in (uf, df, Bf, Cf))
     blk = _channel_block(uf.shape[0], uf.shape[1] // T, Af.shape[-1], uf.shape[2])
     cut = lambda p, c: None if p is None else p[..., c:c + blk]  # noqa: E731
     ys = [_ChunkedScan.apply(uf[..., c:c + blk], df[..., c:c + blk],
                              Af[..., c:c + blk, :].contiguous(), Bf, Cf, cut(Df, c),
-                             cut(biasf, c), softplus, T)
+                             cut(biasf, c), softplus, T, pad)
           for c in range(0, uf.shape[2], blk)]
     return (ys[0] if len(ys) == 1 else torch.cat(ys, dim=-1))[:, :length]
 

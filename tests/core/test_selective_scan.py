@@ -115,3 +115,18 @@ def test_channel_blocks_match_one_call(monkeypatch):
     torch.testing.assert_close(out, ref)
     for k in inputs:
         torch.testing.assert_close(gout[k], gref[k], msg=k)
+
+
+def test_padding_steps_leave_no_trace_even_with_growing_states():
+    """The tail that pads the sequence to whole chunks must not step the state: with A > 0 and
+    softplus(bias) > 0 a stepping tail would overflow and poison the gradients with NaN."""
+    inputs = _inputs(b=1, d=4, length=230)
+    inputs["delta"] = torch.full_like(inputs["delta"], -10.0)  # real steps ~ 4.5e-5
+    inputs["A"] = torch.full_like(inputs["A"], 10.0)  # growing modes (allowed by the API)
+    inputs["delta_bias"] = torch.zeros_like(inputs["delta_bias"])
+    ref, gref = _run(selective_scan_ref, inputs)
+    out, gout = _run(selective_scan, inputs, chunk=100)  # 70 padded steps
+    torch.testing.assert_close(out, ref, rtol=1e-3, atol=1e-3)
+    for k in inputs:
+        assert torch.isfinite(gout[k]).all(), k
+        torch.testing.assert_close(gout[k], gref[k], rtol=1e-3, atol=1e-3, msg=k)
