@@ -118,13 +118,13 @@ class EBC(nn.Module):
         b, length, di = xs.shape
         g = len(self.branches)
         br = self.branches
-        order = torch.cat([getattr(self, f"order_{n}") for n in self.branch_names])
-        xg = xs[:, order].view(b, g, length, di)  # (B, G, L, d): each branch in its order
+        orders = [getattr(self, f"order_{n}") for n in self.branch_names]
+        xg = xs[:, torch.stack(orders, 1)]  # (B, L, G, d): token i of every branch, in order
         xc = F.silu(_causal_depthwise_conv(
             xg, torch.stack([m.conv1d.weight[:, 0] for m in br]),  # (G, d, k)
             torch.stack([m.conv1d.bias for m in br])))
         wx = torch.stack([m.x_proj.weight for m in br])  # (G, R + 2n, d)
-        dbc = torch.matmul(xc, wx.transpose(1, 2))  # (B, G, L, R + 2n)
+        dbc = torch.einsum("blgd,god->bglo", xc, wx)  # (B, G, L, R + 2n)
         r, n = br[0].dt_rank, br[0].d_state
         wdt = torch.stack([m.dt_proj.weight for m in br])  # (G, d, R)
         delta = torch.matmul(dbc[..., :r], wdt.transpose(1, 2))  # (B, G, L, d)
@@ -133,25 +133,28 @@ class EBC(nn.Module):
         bias = torch.stack([m.dt_proj.bias for m in br]).float()
         flat = lambda t: t.reshape(b * g, *t.shape[2:])  # noqa: E731
         ys = selective_scan_batched(
-            flat(xc), flat(delta), flat(A.expand(b, -1, -1, -1)), flat(dbc[..., r:r + n]),
-            flat(dbc[..., r + n:]), flat(D.expand(b, -1, -1)), flat(bias.expand(b, -1, -1)),
-            chunk=self.scan_chunk)  # (B * G, L, d)
+            flat(xc.transpose(1, 2)), flat(delta), flat(A.expand(b, -1, -1, -1)),
+            flat(dbc[..., r:r + n]), flat(dbc[..., r + n:]), flat(D.expand(b, -1, -1)),
+            flat(bias.expand(b, -1, -1)), chunk=self.scan_chunk)  # (B * G, L, d)
         # Back to raster order and summed over branches in one pass: token i of branch g
         # belongs to raster cell order_g[i].
         y = torch.zeros_like(xs, dtype=ys.dtype)
-        y.index_add_(1, order, ys.reshape(b, g * length, di))
+        y.index_add_(1, torch.cat(orders), ys.reshape(b, g * length, di))
         return y.to(xs.dtype)
 
 
 def _causal_depthwise_conv(x: torch.Tensor, weight: torch.Tensor,
                            bias: torch.Tensor) -> torch.Tensor:
-    """Causal depthwise conv1d along dim 2 of token-major x (B, G, L, d); weight (G, d, k)
-    and bias (G, d) per branch and channel: out_t = bias + sum_j weight_j x_(t - k + 1 + j),
-    zero before the start (nn.Conv1d with padding k - 1, cut to L)."""
+    """Causal depthwise conv1d along the tokens of x (B, L, G, d); weight (G, d, k) and bias
+    (G, d) per branch and channel. nn.Conv1d with padding k - 1, cut to L.
+
+    Token-major x is already a channels-last (B, G*d, 1, L) image, so this is one depthwise
+    conv2d with no layout change (measured 1.4-1.6x faster than k shifted multiply-adds, and
+    much faster than transposing for conv1d).
+    """
+    b, length, g, d = x.shape
     k = weight.shape[-1]
-    w = weight[:, None]  # (G, 1, d, k), broadcasting over L
-    out = torch.addcmul(bias[:, None], x, w[..., k - 1])
-    for j in range(k - 1):
-        s = k - 1 - j  # this tap looks s steps back
-        out[:, :, s:].addcmul_(x[:, :, :-s], w[..., j])
-    return out
+    img = x.reshape(b, length, g * d).transpose(1, 2).unsqueeze(2)  # (B, G*d, 1, L)
+    out = F.conv2d(img, weight.reshape(g * d, 1, 1, k), bias.reshape(-1), padding=(0, k - 1),
+                   groups=g * d)[..., :length]
+    return out.squeeze(2).transpose(1, 2).reshape(b, length, g, d)
