@@ -131,6 +131,53 @@ def bench_network(name: str, rounds: int) -> None:
         print(f"  {row:<26} {med[row] * 1e3:9.1f} ms   x{med[row] / base:4.2f} of its baseline")
 
 
+def bench_breakdown(name: str, rounds: int) -> None:
+    """Each stage of the full model on the inputs it sees in a real forward, timed
+    round-robin: where the baseline's time goes and what EBC and CIOE add to it."""
+    cfg = preset(name)
+    torch.manual_seed(0)
+    m = OEBevSeg(cfg).eval()
+    images, K, E, _ = network_inputs(cfg)
+    with torch.no_grad():
+        feats = m.encoder(images.flatten(0, 1))
+        feats6 = feats.view(1, 6, *feats.shape[1:])
+        bev = m.lifting(feats6, K, E, cfg.image_hw)
+        compressed = m.compressor(m.ebc(bev))
+        x = m.decoder(compressed)
+        center_feat = m.center_head.feature(x)
+        heat = torch.sigmoid(m.center_head.out(center_feat))
+    stages = {  # (label, part of the baseline?, call)
+        "encoder": (True, lambda: m.encoder(images.flatten(0, 1))),
+        "lifting": (True, lambda: m.lifting(feats6, K, E, cfg.image_hw)),
+        "compressor": (True, lambda: m.compressor(bev)),
+        "decoder": (True, lambda: m.decoder(compressed)),
+        "heads (seg, center, offset)": (True, lambda: (m.seg_head(x), m.center_head(x),
+                                                       m.offset_head(x))),
+        "EBC": (False, lambda: m.ebc(bev)),
+        "CIOE BEV enhance": (False, lambda: m.bev_enhance(x, center_feat)),
+        "CIOE PV enhance": (False, lambda: m.pv_enhance(heat, feats6, K, E, cfg.image_hw)),
+        "CIOE center head again": (False, lambda: m.center_head(x)),
+    }
+
+    def no_grad(fn):
+        def run():
+            with torch.no_grad():
+                fn()
+        return run
+
+    med = interleaved_medians({k: no_grad(f) for k, (_, f) in stages.items()}, rounds=rounds)
+    print(f"stage breakdown, preset {name}, full model, 6 cameras, batch 1, eval, float32 "
+          f"(medians of {rounds}, stages interleaved)")
+    for part, in_base in ((True, True), (False, False)):
+        total = 0.0
+        for k, (base, _) in stages.items():
+            if base == in_base:
+                total += med[k]
+                print(f"  {k:<30} {med[k] * 1e3:8.1f} ms")
+        label = "baseline stages" if part else "EBC + CIOE"
+        print(f"  {'= ' + label:<30} {total * 1e3:8.1f} ms")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--skip-network", action="store_true")
@@ -140,6 +187,7 @@ def main() -> None:
     bench_scan(SMALL_SCAN_SIZE if args.small else SCAN_SIZE, rounds=1 if args.small else 5)
     if not args.skip_network:
         bench_network("tiny", rounds=1 if args.small else 7)
+        bench_breakdown("tiny", rounds=1 if args.small else 9)
         if args.paper:
             bench_network("paper", rounds=1)
 
