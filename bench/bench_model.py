@@ -103,8 +103,10 @@ def network_inputs(cfg, batch: int = 1):
     return torch.rand(batch, 6, 3, h, w, generator=g), K, E, pts
 
 
-def bench_network(name: str, rounds: int) -> None:
-    print(f"forward latency, preset {name}, 6 cameras, batch 1, eval, float32 "
+def bench_network(name: str, rounds: int, **overrides) -> None:
+    """Every Table II row and modality of preset ``name`` (with config ``overrides``)."""
+    extra = f" with {overrides}" if overrides else ""
+    print(f"forward latency, preset {name}{extra}, 6 cameras, batch 1, eval, float32 "
           f"(medians of {rounds}, rows interleaved)")
     rows = [(row, dict(ebc=ebc, cioe_bev=bev, cioe_pv=pv)) for row, ebc, bev, pv in TABLE_II_ROWS]
     base_row = TABLE_II_ROWS[0]
@@ -113,8 +115,8 @@ def bench_network(name: str, rounds: int) -> None:
                                                   cioe_pv=base_row[3], modality=m)),
                  (f"full model, modality {m}", dict(modality=m))]
     jobs = {}
-    for row, overrides in rows:
-        cfg = preset(name, **overrides)
+    for row, row_overrides in rows:
+        cfg = preset(name, **overrides, **row_overrides)
         torch.manual_seed(0)
         model = OEBevSeg(cfg).eval()
         x = network_inputs(cfg)

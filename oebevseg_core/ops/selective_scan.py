@@ -304,14 +304,27 @@ def selective_scan_batched(u, delta, A, B, C, D, delta_bias, chunk: int = DEFAUL
     in u's dtype. Otherwise ``selective_scan`` with delta_softplus=True and no z. EBC runs its
     three branches (each with its own A, D and dt bias) as one call, which amortises the
     per-step cost of the chunked algorithm, and its tensors are token-major already (the
-    layout of its linear layers), so no transposes. Pure PyTorch; the reference is one
-    ``selective_scan`` per element.
+    layout of its linear layers), so no transposes. Pure PyTorch on CPU; on CUDA with
+    mamba_ssm, its kernel once per element. The reference is one ``selective_scan`` per
+    element.
     """
+    if _use_kernel(u):
+        # mamba_ssm's kernel takes one A for its whole batch: one call per element.
+        t = lambda x, e: x[e:e + 1].transpose(1, 2)  # noqa: E731 - (1, k, l) view
+        return torch.cat([
+            _mamba_scan_fn(t(u, e), t(delta, e), A[e].float(), t(B, e), t(C, e), D[e].float(),
+                           None, delta_bias[e].float(), True)
+            for e in range(u.shape[0])]).transpose(1, 2)
     dtype_in = u.dtype
     with torch.autocast(device_type=u.device.type, enabled=False):
         out = _scan_padded(u.float(), delta.float(), A.float(), B.float(), C.float(), D.float(),
                            delta_bias.float(), True, chunk)
     return out.to(dtype_in)
+
+
+def _use_kernel(u: torch.Tensor) -> bool:
+    """mamba_ssm's CUDA kernel when it imported and the tensors are on CUDA."""
+    return _mamba_scan_fn is not None and u.is_cuda
 
 
 def _scan_padded(uf, df, Af, Bf, Cf, Df, biasf, softplus: bool, chunk: int) -> torch.Tensor:
@@ -351,7 +364,7 @@ def selective_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_sof
             raise ValueError(f"selective_scan: {name} must have {dims} dims, got {tuple(t.shape)}")
     if A.is_complex():
         raise ValueError("selective_scan: complex A is not supported")
-    if _mamba_scan_fn is not None and u.is_cuda:
+    if _use_kernel(u):
         return _mamba_scan_fn(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
     dtype_in = u.dtype
     f = lambda t: None if t is None else t.float()  # noqa: E731

@@ -130,3 +130,26 @@ def test_padding_steps_leave_no_trace_even_with_growing_states():
     for k in inputs:
         assert torch.isfinite(gout[k]).all(), k
         torch.testing.assert_close(gout[k], gref[k], rtol=1e-3, atol=1e-3, msg=k)
+
+
+def test_batched_scan_per_element_and_through_the_kernel_path(monkeypatch):
+    """selective_scan_batched equals one selective_scan per element (own A, D, bias), and its
+    mamba_ssm path (one kernel call per element, (b, d, l) layout) is wired the same way:
+    here the loop reference stands in for the CUDA kernel."""
+    g = torch.Generator().manual_seed(1)
+    r = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
+    e, d, length, n = 3, 5, 130, 4
+    u, delta, B, C = r(e, length, d), r(e, length, d) - 1, r(e, length, n), r(e, length, n)
+    A, D, bias = -(torch.rand(e, d, n, generator=g) * 8 + 1), r(e, d), r(e, d) * 0.1
+    ours = ss.selective_scan_batched(u, delta, A, B, C, D, bias, chunk=50)
+    per_element = torch.cat([
+        selective_scan(u[i:i + 1].transpose(1, 2), delta[i:i + 1].transpose(1, 2), A[i],
+                       B[i:i + 1].transpose(1, 2), C[i:i + 1].transpose(1, 2), D=D[i],
+                       delta_bias=bias[i], delta_softplus=True).transpose(1, 2)
+        for i in range(e)])
+    torch.testing.assert_close(ours, per_element)
+    monkeypatch.setattr(ss, "_use_kernel", lambda t: True)
+    monkeypatch.setattr(ss, "_mamba_scan_fn", lambda *a: selective_scan_ref(
+        *a[:5], D=a[5], z=a[6], delta_bias=a[7], delta_softplus=a[8]))
+    torch.testing.assert_close(ss.selective_scan_batched(u, delta, A, B, C, D, bias), ours,
+                               rtol=1e-4, atol=1e-4)
