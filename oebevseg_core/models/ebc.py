@@ -94,7 +94,6 @@ class EBC(nn.Module):
         for name, order in scan_orders(h, w).items():
             if name in self.branch_names:
                 self.register_buffer(f"order_{name}", order, persistent=False)
-                self.register_buffer(f"inverse_{name}", torch.argsort(order), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Any memory layout in; channels-last out (no copy when x is channels-last)."""
@@ -149,8 +148,8 @@ def _causal_depthwise_conv(x: torch.Tensor, weight: torch.Tensor,
     (G, d) per branch and channel. nn.Conv1d with padding k - 1, cut to L.
 
     Token-major x is already a channels-last (B, G*d, 1, L) image, so this is one depthwise
-    conv2d with no layout change (measured 1.4-1.6x faster than k shifted multiply-adds, and
-    much faster than transposing for conv1d).
+    conv2d with no layout change (it measured faster than k shifted multiply-adds, and than
+    transposing for conv1d).
     """
     b, length, g, d = x.shape
     k = weight.shape[-1]

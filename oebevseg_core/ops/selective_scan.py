@@ -20,7 +20,7 @@ Three implementations behind one function:
   step-major (T, b, chunks, d) and states are (b, chunks, n, d). Every per-step broadcast then
   runs along contiguous memory, and the two contractions over the state axis (C_t . h_t
   forward, B_t . lam_t backward) and the two over channels (dB, dC) are small matmuls. This
-  layout measured 1.5-3x faster per step than states with n innermost, most at small n.
+  layout measured faster per step than states with n innermost, most of all at small n.
   ``selective_scan_batched`` takes token-major tensors directly (EBC's layout);
   ``selective_scan`` transposes its (b, d, l) inputs once.
 * mamba_ssm's CUDA kernel, when it is importable and the tensors are on CUDA.
@@ -83,7 +83,7 @@ def selective_scan_ref(u, delta, A, B, C, D=None, z=None, delta_bias=None,
 
 def _steps(x: torch.Tensor, nc: int, T: int) -> torch.Tensor:
     """(b, l, k), any strides -> (T, b, nc, k): step-major, one copy, k innermost. (Strided
-    step views without the copy measured no faster at the tiny EBC and 12 % slower at the
+    step views without the copy measured no faster at the tiny EBC and slower at the
     paper's.)"""
     return x.unflatten(1, (nc, T)).permute(2, 0, 1, 3).contiguous()
 
@@ -347,7 +347,7 @@ def _scan_padded(uf, df, Af, Bf, Cf, Df, biasf, softplus: bool, chunk: int) -> t
 def _channel_block(b: int, nc: int, n: int, d: int) -> int:
     """Channels per scan call. Channels scan independently, and per-step slices of about
     _SLICE_ELEMENTS elements stay in cache: at the paper's EBC size (3 x 2048 channels,
-    n = 16) blocks of 64 channels measured 1.6x faster than one call over all of them."""
+    n = 16) blocks of 64-128 channels measured faster than one call over all of them."""
     blk = max(16, _SLICE_ELEMENTS // max(1, b * nc * n) // 16 * 16)
     return d if blk * 2 > d else blk
 

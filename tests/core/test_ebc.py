@@ -16,7 +16,8 @@ def algorithm_1(ebc: EBC, x: torch.Tensor) -> torch.Tensor:
     xs, z = ebc.in_proj(ebc.norm(tokens)).chunk(2, dim=-1)
     total = 0
     for name, br in zip(ebc.branch_names, ebc.branches):
-        order, inverse = getattr(ebc, f"order_{name}"), getattr(ebc, f"inverse_{name}")
+        order = getattr(ebc, f"order_{name}")
+        inverse = torch.argsort(order)
         xo = xs[:, order].transpose(1, 2)
         xc = F.silu(br.conv1d(xo)[..., :xo.shape[-1]])
         dt, Bm, Cm = torch.split(br.x_proj(xc.transpose(1, 2)),
