@@ -335,7 +335,9 @@ def _scan_padded(uf, df, Af, Bf, Cf, Df, biasf, softplus: bool, chunk: int) -> t
     if pad:
         # u = B = C = 0 there, and the scan gives the padded steps delta' = 0 (_step_sizes).
         uf, df, Bf, Cf = (F.pad(t, (0, 0, 0, pad)) for t in (uf, df, Bf, Cf))
-    blk = _channel_block(uf.shape[0], uf.shape[1] // T, Af.shape[-1], uf.shape[2])
+    # CPU caches want channel blocks; on a GPU every block would only add kernel launches.
+    blk = (uf.shape[2] if uf.is_cuda else
+           _channel_block(uf.shape[0], uf.shape[1] // T, Af.shape[-1], uf.shape[2]))
     cut = lambda p, c: None if p is None else p[..., c:c + blk]  # noqa: E731
     ys = [_ChunkedScan.apply(uf[..., c:c + blk], df[..., c:c + blk],
                              Af[..., c:c + blk, :].contiguous(), Bf, Cf, cut(Df, c),
