@@ -110,13 +110,24 @@ def _to_shape(g: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
 
 
 def _unsteps_plus(yT: torch.Tensor, u: torch.Tensor, D, out: torch.Tensor) -> None:
-    """out (b, l, d) <- yT (T, b, nc, d) back in token order, plus D u: one pass."""
+    """out (b, l, d) <- yT (T, b, nc, d) back in token order, plus D u.
+
+    One pass when out is token-major. When out is a transposed view of a (b, d, l) tensor
+    (the mamba-layout API), writing it in place strides badly; a token-major pass and then
+    one 2-D transpose per batch element measured faster.
+    """
     T, b, nc, d = yT.shape
+    target = out
+    if out.stride(1) == 1 and d > 1:
+        out = torch.empty(out.shape, device=out.device)
     y4, o4 = yT.permute(1, 2, 0, 3), out.view(b, nc, T, d)
     if D is None:
         o4.copy_(y4)
     else:
         torch.addcmul(y4, u.unflatten(1, (nc, T)), _per_channel(D)[:, None], out=o4)
+    if target is not out:
+        for i in range(b):
+            target[i].t().copy_(out[i].t())
 
 
 def _decay_rates(A: torch.Tensor) -> torch.Tensor:
@@ -184,7 +195,7 @@ class _ChunkedScan(torch.autograd.Function):
             torch.matmul(CT[t][:, :, None], h, out=y[t])  # C_t . h_t
         ctx.save_for_backward(u, pre, A, BT, CT, starts, decay, D, delta_bias)
         ctx.T, ctx.softplus, ctx.pad = T, softplus, pad
-        out = torch.empty(b, length, d, device=u.device)
+        out = torch.empty_like(u)  # u's layout: (b, d, l) underneath for the mamba-layout API
         _unsteps_plus(y[:, :, :, 0], u, D, out)
         return out
 
@@ -258,7 +269,7 @@ class _ChunkedScan(torch.autograd.Function):
             qsum += qd.sum(1)
         qsum = qsum.transpose(1, 2)  # (b, d, n)
         dA = qsum if A.dim() == 3 else qsum.sum(0)
-        gu = torch.empty(b, length, d, device=u.device)
+        gu = torch.empty_like(u)
         _unsteps_plus(du[:, :, :, 0], gy, D, gu)  # the scan's gradient plus D g
         gpre = ddelta[:, :, :, 0]
         if ctx.softplus:
@@ -377,4 +388,4 @@ def selective_scan(u, delta, A, B, C, D=None, z=None, delta_bias=None, delta_sof
                            delta_softplus, chunk).transpose(1, 2)
         if z is not None:
             out = out * F.silu(z.float())
-    return out.to(dtype_in)
+    return out.contiguous().to(dtype_in)  # contiguous (b, d, l), as mamba_ssm returns

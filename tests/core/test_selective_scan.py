@@ -153,3 +153,9 @@ def test_batched_scan_per_element_and_through_the_kernel_path(monkeypatch):
         *a[:5], D=a[5], z=a[6], delta_bias=a[7], delta_softplus=a[8]))
     torch.testing.assert_close(ss.selective_scan_batched(u, delta, A, B, C, D, bias), ours,
                                rtol=1e-4, atol=1e-4)
+
+
+def test_output_is_contiguous_b_d_l_like_mamba_ssm():
+    for length, chunk in ((300, 100), (230, 100)):  # whole chunks, and a padded tail
+        out = selective_scan(**_inputs(length=length), delta_softplus=True, chunk=chunk)
+        assert out.shape == (2, 6, length) and out.is_contiguous()
