@@ -109,6 +109,19 @@ def _to_shape(g: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
     return g.sum(0) if p.dim() == 1 else g
 
 
+def _channels_first(x: torch.Tensor) -> bool:
+    """(b, l, d) x is a transposed view of a (b, d, l) tensor (the mamba-layout API)."""
+    return x.stride(1) == 1 and x.shape[2] > 1
+
+
+def _empty_as(u: torch.Tensor) -> torch.Tensor:
+    """A float32 (b, l, d) buffer, token-major, or (b, d, l) underneath when u is."""
+    b, length, d = u.shape
+    if _channels_first(u):
+        return torch.empty(b, d, length, device=u.device).transpose(1, 2)
+    return torch.empty(b, length, d, device=u.device)
+
+
 def _unsteps_plus(yT: torch.Tensor, u: torch.Tensor, D, out: torch.Tensor) -> None:
     """out (b, l, d) <- yT (T, b, nc, d) back in token order, plus D u.
 
@@ -118,7 +131,7 @@ def _unsteps_plus(yT: torch.Tensor, u: torch.Tensor, D, out: torch.Tensor) -> No
     """
     T, b, nc, d = yT.shape
     target = out
-    if out.stride(1) == 1 and d > 1:
+    if _channels_first(out):
         out = torch.empty(out.shape, device=out.device)
     y4, o4 = yT.permute(1, 2, 0, 3), out.view(b, nc, T, d)
     if D is None:
@@ -195,7 +208,7 @@ class _ChunkedScan(torch.autograd.Function):
             torch.matmul(CT[t][:, :, None], h, out=y[t])  # C_t . h_t
         ctx.save_for_backward(u, pre, A, BT, CT, starts, decay, D, delta_bias)
         ctx.T, ctx.softplus, ctx.pad = T, softplus, pad
-        out = torch.empty_like(u)  # u's layout: (b, d, l) underneath for the mamba-layout API
+        out = _empty_as(u)
         _unsteps_plus(y[:, :, :, 0], u, D, out)
         return out
 
@@ -269,7 +282,7 @@ class _ChunkedScan(torch.autograd.Function):
             qsum += qd.sum(1)
         qsum = qsum.transpose(1, 2)  # (b, d, n)
         dA = qsum if A.dim() == 3 else qsum.sum(0)
-        gu = torch.empty_like(u)
+        gu = _empty_as(u)
         _unsteps_plus(du[:, :, :, 0], gy, D, gu)  # the scan's gradient plus D g
         gpre = ddelta[:, :, :, 0]
         if ctx.softplus:
