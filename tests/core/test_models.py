@@ -73,6 +73,19 @@ def test_paper_every_ablation_builds(modality):
             assert m.ebc.norm.normalized_shape == (m.cfg.fused_channels,)
 
 
+@pytest.mark.parametrize("modality", ["c", "cr"])
+def test_bf16_autocast_forward_and_backward(modality):
+    """Mixed dtypes meet in lifting, the scan and PV enhance: none may trip on them."""
+    cfg = preset("tiny", modality=modality)
+    torch.manual_seed(0)
+    model = OEBevSeg(cfg)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(*inputs(cfg))
+    assert all(v.dtype == torch.bfloat16 and torch.isfinite(v).all() for v in out.values())
+    sum(v.float().mean() for v in out.values()).backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
 def test_eval_mode_is_deterministic():
     cfg = preset("tiny", modality="cr")
     torch.manual_seed(1)
