@@ -34,7 +34,7 @@ from torch.utils.checkpoint import checkpoint
 
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.models.layers import ConvNormAct, NormFn, instance_norm
-from oebevseg_core.models.lifting import project_to_features
+from oebevseg_core.models.lifting import mean_over_cameras, project_to_features
 
 
 class BEVEnhance(nn.Module):
@@ -91,8 +91,8 @@ class PVEnhance(nn.Module):
                 ego_T_cams: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
         """heat (B, 1, Y, X) center confidence, img_feats (B, S, C, Hf, Wf) -> (B, C_bev, Y, X).
 
-        Each camera samples only the queries it sees (BEVFormer's rebatching): a query is
-        seen by one or two of the six cameras, so this does a fraction of the dense work.
+        Each camera samples only the queries it sees (``mean_over_cameras``, BEVFormer's
+        rebatching).
         Offsets and weights are computed head-major, and samples are laid out (head, ch,
         point, query) so that the weighted sum over a query's points runs along contiguous
         queries (reducing over a short innermost axis measured several times slower).
@@ -118,17 +118,12 @@ class PVEnhance(nn.Module):
         value = value.transpose(2, 3).reshape(b, s, h, -1, hf, wf)  # (B, S, h, dim/h, Hf, Wf)
         attended = []
         for bi in range(b):
-            total = query.new_zeros(q_count, query.shape[-1])
-            for si in range(s):
-                idx = torch.nonzero(seen[bi, si]).squeeze(1)
-                if idx.numel() == 0:
-                    continue
+            def attend(si, idx, bi=bi):
                 args = (value[bi, si], coords[bi, si, idx], valid[bi, si, idx], off[bi][:, idx],
                         weights[bi][..., idx])
-                res = (checkpoint(self._attend, *args, use_reentrant=False)
-                       if torch.is_grad_enabled() else self._attend(*args))
-                total = total.index_add_(0, idx, res.to(total.dtype))
-            attended.append(total / seen[bi].sum(0).clamp(min=1)[:, None].to(total.dtype))
+                return (checkpoint(self._attend, *args, use_reentrant=False)
+                        if torch.is_grad_enabled() else self._attend(*args))
+            attended.append(mean_over_cameras(seen[bi], query.shape[-1], query.dtype, attend))
         # BEVFormer's residual: the query (position + center confidence) joins the result.
         out = self.out(torch.stack(attended) + query)  # (B, Q, C_bev)
         return out.transpose(1, 2).reshape(b, -1, ny, nx)

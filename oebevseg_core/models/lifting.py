@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -42,6 +44,23 @@ def project_to_features(xyz_ego: torch.Tensor, pix_T_cams: torch.Tensor,
     return torch.stack([gx, gy], dim=-1), valid
 
 
+def mean_over_cameras(seen: torch.Tensor, width: int, dtype: torch.dtype,
+                      per_camera: Callable[[int, torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """Average per-camera results over the cameras that see each point, computing each
+    camera's only where it sees (BEVFormer-style rebatching): a point is seen by one or two of
+    six cameras, so this is a fraction of the dense work, which would zero the rest anyway.
+
+    seen (S, N) bool; ``per_camera(s, idx)`` gives (len(idx), width) for the points idx that
+    camera s sees. Returns (N, width), zero where no camera sees the point.
+    """
+    total = torch.zeros(seen.shape[1], width, dtype=dtype, device=seen.device)
+    for s in range(seen.shape[0]):
+        idx = torch.nonzero(seen[s]).squeeze(1)
+        if idx.numel():
+            total.index_add_(0, idx, per_camera(s, idx).to(dtype))
+    return total / seen.sum(0).clamp(min=1)[:, None].to(dtype)
+
+
 class BilinearLifting(nn.Module):
     """(B, S, C, Hf, Wf) camera features -> (B, C * Z, Y, X) height-folded BEV features, in
     channels-last memory.
@@ -60,27 +79,19 @@ class BilinearLifting(nn.Module):
 
     def forward(self, feats: torch.Tensor, pix_T_cams: torch.Tensor, ego_T_cams: torch.Tensor,
                 image_hw: tuple[int, int]) -> torch.Tensor:
-        """Each camera samples only the voxels it sees (a voxel is seen by one or two of six
-        cameras, so this is a fraction of the dense work; the rest would be zeroed anyway)."""
+        """Each camera samples only the voxels it sees (``mean_over_cameras``)."""
         b, s, c, hf, wf = feats.shape
         coords, valid = project_to_features(self.voxels, pix_T_cams.float(), ego_T_cams.float(),
                                             (hf, wf), image_hw)
-        n = self.voxels.shape[0]
+        # At least float32: grid_sample runs in float32 under autocast.
+        acc = torch.promote_types(feats.dtype, torch.float32)
         out = []
         for bi in range(b):
-            # Voxel-major, so each camera adds whole rows; at least float32 (grid_sample runs
-            # in float32 under autocast).
-            total = feats.new_zeros(n, c, dtype=torch.promote_types(feats.dtype, torch.float32))
-            for i in range(s):
-                idx = torch.nonzero(valid[bi, i]).squeeze(1)
-                if idx.numel() == 0:
-                    continue
+            def sample(i, idx, bi=bi):
                 grid = coords[bi, i, idx].to(feats.dtype).view(1, -1, 1, 2)
-                sampled = F.grid_sample(feats[bi, i, None], grid, mode="bilinear",
-                                        padding_mode="zeros", align_corners=False)  # (1, C, m, 1)
-                total = total.index_add_(0, idx, sampled[0, :, :, 0].t())
-            count = valid[bi].sum(0).clamp(min=1).to(feats.dtype)  # cameras that see each voxel
-            out.append(total / count[:, None])
+                return F.grid_sample(feats[bi, i, None], grid, mode="bilinear",
+                                     padding_mode="zeros", align_corners=False)[0, :, :, 0].t()
+            out.append(mean_over_cameras(valid[bi], c, acc, sample))  # (Z*Y*X, C)
         # (B, Z*Y*X, C) -> channels-last (B, C*Z, Y, X): the one copy folds the height bins
         # into channels (c * Z + z) and leaves channels innermost, the layout EBC's tokens
         # and the compressor's conv want.

@@ -81,22 +81,22 @@ def selective_scan_ref(u, delta, A, B, C, D=None, z=None, delta_bias=None,
     return out.to(dtype_in)
 
 
+def _step_view(x: torch.Tensor, nc: int, T: int) -> torch.Tensor:
+    """(b, l, k) -> (T, b, nc, k) step-major view, no copy."""
+    return x.unflatten(1, (nc, T)).permute(2, 0, 1, 3)
+
+
 def _steps(x: torch.Tensor, nc: int, T: int) -> torch.Tensor:
     """(b, l, k), any strides -> (T, b, nc, k): step-major, one copy, k innermost. (Strided
     step views without the copy measured no faster at the tiny EBC and slower at the
     paper's.)"""
-    return x.unflatten(1, (nc, T)).permute(2, 0, 1, 3).contiguous()
+    return _step_view(x, nc, T).contiguous()
 
 
 def _unsteps(x: torch.Tensor) -> torch.Tensor:
     """(T, b, nc, k) -> (b, nc * T, k)."""
     T, b, nc, k = x.shape
     return x.permute(1, 2, 0, 3).reshape(b, nc * T, k)
-
-
-def _step_view(x: torch.Tensor, nc: int, T: int) -> torch.Tensor:
-    """(b, l, k) -> (T, b, nc, k) step-major view, no copy."""
-    return x.unflatten(1, (nc, T)).permute(2, 0, 1, 3)
 
 
 def _per_channel(p: torch.Tensor) -> torch.Tensor:
