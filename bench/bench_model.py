@@ -133,10 +133,11 @@ def bench_network(name: str, rounds: int, **overrides) -> None:
         print(f"  {row:<26} {med[row] * 1e3:9.1f} ms   x{med[row] / base:4.2f} of its baseline")
 
 
-def bench_breakdown(name: str, rounds: int) -> None:
-    """Each stage of the full model on the inputs it sees in a real forward, timed
-    round-robin: where the baseline's time goes and what EBC and CIOE add to it."""
-    cfg = preset(name)
+def bench_breakdown(name: str, rounds: int, **overrides) -> None:
+    """Each stage of the full model (preset ``name`` with config ``overrides``) on the inputs
+    it sees in a real forward, timed round-robin: where the baseline's time goes and what EBC
+    and CIOE add to it."""
+    cfg = preset(name, **overrides)
     torch.manual_seed(0)
     m = OEBevSeg(cfg).eval()
     images, K, E, _ = network_inputs(cfg)
@@ -168,7 +169,8 @@ def bench_breakdown(name: str, rounds: int) -> None:
         return run
 
     med = interleaved_medians({k: no_grad(f) for k, (_, f) in stages.items()}, rounds=rounds)
-    print(f"stage breakdown, preset {name}, full model, 6 cameras, batch 1, eval, float32 "
+    extra = f" with {overrides}" if overrides else ""
+    print(f"stage breakdown, preset {name}{extra}, full model, 6 cameras, batch 1, eval, float32 "
           f"(medians of {rounds}, stages interleaved)")
     for part, in_base in ((True, True), (False, False)):
         total = 0.0

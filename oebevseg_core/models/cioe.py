@@ -125,12 +125,12 @@ class PVEnhance(nn.Module):
                         if torch.is_grad_enabled() else self._attend(*args))
             attended.append(mean_over_cameras(seen[bi], query.shape[-1], query.dtype, attend))
         # BEVFormer's residual: the query (position + center confidence) joins the result.
-        out = self.out(torch.stack(attended) + query)  # (B, Q, C_bev)
+        out = self.out(torch.stack(attended).transpose(1, 2) + query)  # (B, Q, C_bev)
         return out.transpose(1, 2).reshape(b, -1, ny, nx)
 
     def _attend(self, value, coords, valid, off, weights):
         """One camera, the n queries it sees: value (h, ch, Hf, Wf), coords (n, A, 2), valid
-        (n, A), off (h, n, A, P, 2), weights (h, A*P, n) -> (n, h * ch)."""
+        (n, A), off (h, n, A, P, 2), weights (h, A*P, n) -> (h * ch, n)."""
         h, n, a, p = off.shape[:4]
         loc = (coords[None, :, :, None, :] + off).permute(0, 2, 3, 1, 4).reshape(h, a * p, n, 2)
         # Anchors outside this camera get weight zero.
@@ -138,7 +138,7 @@ class PVEnhance(nn.Module):
         sampled = F.grid_sample(value, loc.to(value.dtype), mode="bilinear",
                                 padding_mode="zeros", align_corners=False)  # (h, ch, A*P, n)
         res = (sampled * w.view(h, 1, a * p, n).to(sampled.dtype)).sum(2)  # (h, ch, n)
-        return res.permute(2, 0, 1).reshape(n, -1)
+        return res.view(-1, n)
 
 
 def _head_major(linear: nn.Linear, query: torch.Tensor, heads: int) -> torch.Tensor:

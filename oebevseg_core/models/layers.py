@@ -11,7 +11,12 @@ NormFn = Callable[[int], nn.Module]
 
 
 def instance_norm(c: int) -> nn.Module:
-    return nn.InstanceNorm2d(c, affine=True)
+    """Instance norm with a per-channel affine, as GroupNorm with one group per channel: the
+    same function (statistics per sample and channel, no running statistics) and the same
+    parameters as nn.InstanceNorm2d(c, affine=True), but on channels-last input it is several
+    times faster and keeps channels-last output (InstanceNorm2d returned channels-first, so
+    every conv after it ran in the slower layout)."""
+    return nn.GroupNorm(c, c)
 
 
 class ConvNormAct(nn.Sequential):

@@ -28,20 +28,23 @@ def project_to_features(xyz_ego: torch.Tensor, pix_T_cams: torch.Tensor,
 
     Returns ``grid`` (B, S, N, 2) in grid_sample's normalised coordinates (align_corners
     False) and ``valid`` (B, S, N): in front of the camera and inside the image.
+
+    The feature-map intrinsics, the camera pose and the pixel -> normalised map are folded
+    into one 3x4 matrix per camera, so the points go through a single matmul that writes
+    (x, y, depth) rows in the layout grid_sample reads.
     """
     hf, wf = feat_hw
     K = scale_intrinsics_t(pix_T_cams, wf / image_hw[1], hf / image_hw[0])  # (B, S, 3, 3)
-    cam_T_ego = torch.linalg.inv(ego_T_cams)
-    pts = torch.einsum("bsij,nj->bsni", cam_T_ego[..., :3, :3], xyz_ego) + cam_T_ego[
-        ..., None, :3, 3]
-    z = pts[..., 2]
-    uvw = torch.einsum("bsij,bsnj->bsni", K, pts)
-    zs = z.clamp(min=min_depth)
-    u, v = uvw[..., 0] / zs, uvw[..., 1] / zs
-    gx = (u + 0.5) / wf * 2 - 1
-    gy = (v + 0.5) / hf * 2 - 1
-    valid = (z > min_depth) & (gx > -1) & (gx < 1) & (gy > -1) & (gy < 1)
-    return torch.stack([gx, gy], dim=-1), valid
+    # Pixel u -> normalised (u + 0.5) / wf * 2 - 1 (and v alike), as a matrix on (u, v, 1).
+    to_grid = torch.tensor([[2 / wf, 0, 1 / wf - 1], [0, 2 / hf, 1 / hf - 1], [0, 0, 1]],
+                           dtype=K.dtype, device=K.device)
+    P = to_grid @ K @ torch.linalg.inv(ego_T_cams)[..., :3, :]  # (B, S, 3, 4)
+    # K's last row is (0, 0, 1), so the third coordinate is the depth along the optical axis.
+    gxz = torch.matmul(xyz_ego, P[..., :3].transpose(-1, -2)) + P[..., None, :, 3]  # (B,S,N,3)
+    z = gxz[..., 2]
+    grid = gxz[..., :2] / z.clamp(min=min_depth)[..., None]
+    valid = (z > min_depth) & (grid.abs() < 1).all(-1)
+    return grid, valid
 
 
 def mean_over_cameras(seen: torch.Tensor, width: int, dtype: torch.dtype,
@@ -50,15 +53,17 @@ def mean_over_cameras(seen: torch.Tensor, width: int, dtype: torch.dtype,
     camera's only where it sees (BEVFormer-style rebatching): a point is seen by one or two of
     six cameras, so this is a fraction of the dense work, which would zero the rest anyway.
 
-    seen (S, N) bool; ``per_camera(s, idx)`` gives (len(idx), width) for the points idx that
-    camera s sees. Returns (N, width), zero where no camera sees the point.
+    seen (S, N) bool; ``per_camera(s, idx)`` gives (width, len(idx)) for the points idx that
+    camera s sees. Returns (width, N), zero where no camera sees the point. Channels first:
+    grid_sample writes that layout, and accumulating along contiguous rows measured several
+    times faster than scattering rows of a transposed (N, width) view.
     """
-    total = torch.zeros(seen.shape[1], width, dtype=dtype, device=seen.device)
+    total = torch.zeros(width, seen.shape[1], dtype=dtype, device=seen.device)
     for s in range(seen.shape[0]):
         idx = torch.nonzero(seen[s]).squeeze(1)
         if idx.numel():
-            total.index_add_(0, idx, per_camera(s, idx).to(dtype))
-    return total / seen.sum(0).clamp(min=1)[:, None].to(dtype)
+            total.index_add_(1, idx, per_camera(s, idx).to(dtype))
+    return total / seen.sum(0).clamp(min=1).to(dtype)
 
 
 class BilinearLifting(nn.Module):
@@ -90,11 +95,10 @@ class BilinearLifting(nn.Module):
             def sample(i, idx, bi=bi):
                 grid = coords[bi, i, idx].to(feats.dtype).view(1, -1, 1, 2)
                 return F.grid_sample(feats[bi, i, None], grid, mode="bilinear",
-                                     padding_mode="zeros", align_corners=False)[0, :, :, 0].t()
-            out.append(mean_over_cameras(valid[bi], c, acc, sample))  # (Z*Y*X, C)
-        # (B, Z*Y*X, C) -> channels-last (B, C*Z, Y, X): the one copy folds the height bins
-        # into channels (c * Z + z) and leaves channels innermost, the layout EBC's tokens
-        # and the compressor's conv want.
-        z, ny, nx = self.grid.z_bins, *self.grid.shape
-        bev = torch.stack(out).view(b, z, ny, nx, c).permute(0, 2, 3, 4, 1).contiguous()
-        return bev.view(b, ny, nx, c * z).permute(0, 3, 1, 2)
+                                     padding_mode="zeros", align_corners=False)[0, :, :, 0]
+            out.append(mean_over_cameras(valid[bi], c, acc, sample))  # (C, Z*Y*X)
+        # (B, C, Z*Y*X) is (B, C*Z, Y, X) with channel c * Z + z, a view; the one copy makes
+        # it channels-last, the layout EBC's tokens and the compressor's conv want.
+        ny, nx = self.grid.shape
+        bev = torch.stack(out).view(b, -1, ny, nx)
+        return bev.contiguous(memory_format=torch.channels_last)

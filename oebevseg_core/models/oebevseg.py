@@ -10,7 +10,7 @@ from oebevseg_core.models.cioe import BEVEnhance, PVEnhance
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.decoder import BevDecoder
 from oebevseg_core.models.ebc import EBC
-from oebevseg_core.models.layers import Head
+from oebevseg_core.models.layers import Head, instance_norm
 from oebevseg_core.models.lifting import BilinearLifting
 from oebevseg_core.models.vovnet import VoVNetEncoder
 
@@ -35,7 +35,7 @@ class OEBevSeg(nn.Module):
             d_model, cfg.grid.shape, mode=cfg.ebc, patch=cfg.ebc_patch, expand=cfg.ebc_expand,
             d_state=cfg.ebc_d_state, d_conv=cfg.ebc_d_conv, scan_chunk=cfg.ebc_scan_chunk)
         self.compressor = nn.Sequential(nn.Conv2d(d_model, c, 3, padding=1, bias=False),
-                                        nn.InstanceNorm2d(c, affine=True), nn.GELU())
+                                        instance_norm(c), nn.GELU())
         self.decoder = BevDecoder(c, cfg.decoder_channels)
         self.seg_head = Head(c, 1)
         self.center_head = Head(c, 1)  # its conv block's output is the center feature C_F

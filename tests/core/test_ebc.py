@@ -3,7 +3,7 @@
 import torch
 import torch.nn.functional as F
 
-from oebevseg_core.models.ebc import EBC
+from oebevseg_core.models.ebc import EBC, scan_orders
 from oebevseg_core.ops import selective_scan_ref
 
 
@@ -16,7 +16,7 @@ def algorithm_1(ebc: EBC, x: torch.Tensor) -> torch.Tensor:
     xs, z = ebc.in_proj(ebc.norm(tokens)).chunk(2, dim=-1)
     total = 0
     for name, br in zip(ebc.branch_names, ebc.branches):
-        order = getattr(ebc, f"order_{name}")
+        order = scan_orders(h, w)[name]
         inverse = torch.argsort(order)
         xo = xs[:, order].transpose(1, 2)
         xc = F.silu(br.conv1d(xo)[..., :xo.shape[-1]])
