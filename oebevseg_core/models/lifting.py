@@ -21,6 +21,34 @@ def scale_intrinsics_t(pix_T_cam: torch.Tensor, sx: float, sy: float) -> torch.T
     return K
 
 
+def feature_projections(pix_T_cams: torch.Tensor, ego_T_cams: torch.Tensor,
+                        feat_hw: tuple[int, int], image_hw: tuple[int, int]) -> torch.Tensor:
+    """(B, S, 3, 4) matrices taking homogeneous base_link points to (gx z, gy z, z): z the
+    depth along the optical axis, (gx, gy) grid_sample's normalised feature-map coordinates
+    (align_corners False). Feature-map intrinsics, camera pose and the pixel -> normalised map
+    folded into one matrix per camera, so points need one matmul."""
+    hf, wf = feat_hw
+    K = scale_intrinsics_t(pix_T_cams, wf / image_hw[1], hf / image_hw[0])  # (B, S, 3, 3)
+    # Pixel u -> (u + 0.5) / wf * 2 - 1 (and v alike), as a matrix on (u, v, 1). K's last row
+    # is (0, 0, 1), so the third output stays the depth.
+    to_grid = torch.tensor([[2 / wf, 0, 1 / wf - 1], [0, 2 / hf, 1 / hf - 1], [0, 0, 1]],
+                           dtype=K.dtype, device=K.device)
+    with torch.autocast(K.device.type, enabled=False):  # geometry in float32
+        return to_grid @ K @ torch.linalg.inv(ego_T_cams)[..., :3, :]
+
+
+def _inside(gz: torch.Tensor, min_depth: float) -> torch.Tensor:
+    """In front of the camera and inside the image, from (..., 3) rows (gx z, gy z, z): for
+    z > 0, |gx| < 1 is |gx z| < z, so no division is needed to decide."""
+    z = gz[..., 2]
+    return (z > min_depth) & (gz[..., 0].abs() < z) & (gz[..., 1].abs() < z)
+
+
+def _to_grid(gz: torch.Tensor, min_depth: float) -> torch.Tensor:
+    """(..., 3) rows (gx z, gy z, z) -> (..., 2) normalised coordinates (gx, gy)."""
+    return gz[..., :2] / gz[..., 2:].clamp(min=min_depth)
+
+
 def project_to_features(xyz_ego: torch.Tensor, pix_T_cams: torch.Tensor,
                         ego_T_cams: torch.Tensor, feat_hw: tuple[int, int],
                         image_hw: tuple[int, int], min_depth: float = 0.1):
@@ -28,23 +56,11 @@ def project_to_features(xyz_ego: torch.Tensor, pix_T_cams: torch.Tensor,
 
     Returns ``grid`` (B, S, N, 2) in grid_sample's normalised coordinates (align_corners
     False) and ``valid`` (B, S, N): in front of the camera and inside the image.
-
-    The feature-map intrinsics, the camera pose and the pixel -> normalised map are folded
-    into one 3x4 matrix per camera, so the points go through a single matmul that writes
-    (x, y, depth) rows in the layout grid_sample reads.
     """
-    hf, wf = feat_hw
-    K = scale_intrinsics_t(pix_T_cams, wf / image_hw[1], hf / image_hw[0])  # (B, S, 3, 3)
-    # Pixel u -> normalised (u + 0.5) / wf * 2 - 1 (and v alike), as a matrix on (u, v, 1).
-    to_grid = torch.tensor([[2 / wf, 0, 1 / wf - 1], [0, 2 / hf, 1 / hf - 1], [0, 0, 1]],
-                           dtype=K.dtype, device=K.device)
-    P = to_grid @ K @ torch.linalg.inv(ego_T_cams)[..., :3, :]  # (B, S, 3, 4)
-    # K's last row is (0, 0, 1), so the third coordinate is the depth along the optical axis.
-    gxz = torch.matmul(xyz_ego, P[..., :3].transpose(-1, -2)) + P[..., None, :, 3]  # (B,S,N,3)
-    z = gxz[..., 2]
-    grid = gxz[..., :2] / z.clamp(min=min_depth)[..., None]
-    valid = (z > min_depth) & (grid.abs() < 1).all(-1)
-    return grid, valid
+    P = feature_projections(pix_T_cams, ego_T_cams, feat_hw, image_hw)  # (B, S, 3, 4)
+    with torch.autocast(xyz_ego.device.type, enabled=False):  # geometry in float32
+        gz = torch.matmul(xyz_ego, P[..., :3].transpose(-1, -2)) + P[..., None, :, 3]
+    return _to_grid(gz, min_depth), _inside(gz, min_depth)
 
 
 def mean_over_cameras(seen: torch.Tensor, width: int, dtype: torch.dtype,
@@ -76,9 +92,9 @@ class BilinearLifting(nn.Module):
     c * Z + z).
     """
 
-    def __init__(self, grid: BevGrid) -> None:
+    def __init__(self, grid: BevGrid, min_depth: float = 0.1) -> None:
         super().__init__()
-        self.grid = grid
+        self.grid, self.min_depth = grid, min_depth
         centres = torch.from_numpy(grid.voxel_centers()).reshape(-1, 3)  # (Z * Y * X, 3)
         self.register_buffer("voxels", centres, persistent=False)
 
@@ -86,17 +102,23 @@ class BilinearLifting(nn.Module):
                 image_hw: tuple[int, int]) -> torch.Tensor:
         """Each camera samples only the voxels it sees (``mean_over_cameras``)."""
         b, s, c, hf, wf = feats.shape
-        coords, valid = project_to_features(self.voxels, pix_T_cams.float(), ego_T_cams.float(),
-                                            (hf, wf), image_hw)
+        P = feature_projections(pix_T_cams.float(), ego_T_cams.float(), (hf, wf), image_hw)
         # At least float32: grid_sample runs in float32 under autocast.
         acc = torch.promote_types(feats.dtype, torch.float32)
         out = []
         for bi in range(b):
-            def sample(i, idx, bi=bi):
-                grid = coords[bi, i, idx].to(feats.dtype).view(1, -1, 1, 2)
+            # Every voxel into every camera in one float32 matmul (geometry stays out of
+            # autocast): (N, S * 3) rows (gx z, gy z, z).
+            with torch.autocast(feats.device.type, enabled=False):
+                gz = torch.addmm(P[bi, :, :, 3].reshape(-1), self.voxels,
+                                 P[bi, :, :, :3].reshape(-1, 3).t()).view(-1, s, 3)
+            seen = _inside(gz, self.min_depth).t()  # (S, N)
+
+            def sample(i, idx, bi=bi, gz=gz):
+                grid = _to_grid(gz[idx, i], self.min_depth).to(feats.dtype).view(1, -1, 1, 2)
                 return F.grid_sample(feats[bi, i, None], grid, mode="bilinear",
                                      padding_mode="zeros", align_corners=False)[0, :, :, 0]
-            out.append(mean_over_cameras(valid[bi], c, acc, sample))  # (C, Z*Y*X)
+            out.append(mean_over_cameras(seen, c, acc, sample))  # (C, Z*Y*X)
         # (B, C, Z*Y*X) is (B, C*Z, Y, X) with channel c * Z + z, a view; the one copy makes
         # it channels-last, the layout EBC's tokens and the compressor's conv want.
         ny, nx = self.grid.shape

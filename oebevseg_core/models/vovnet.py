@@ -99,9 +99,12 @@ class VoVNetEncoder(nn.Module):
                              persistent=False)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        x = self.stem((images - self.mean) / self.std)
+        # Channels-last: the convs measured 10-25% faster in it on CPU (paper and tiny sizes).
+        x = self.stem(((images - self.mean) / self.std).contiguous(
+            memory_format=torch.channels_last))
         x2 = self.stages[0](x)
         x3 = self.stages[1](x2)
         x4 = self.stages[2](x3)
         y = self.neck(torch.cat([x3, upsample_like(x4, x3)], dim=1))
-        return self.out(y)
+        # Channels-first out: lifting's and PV's grid_sample read it faster.
+        return self.out(y).contiguous()
