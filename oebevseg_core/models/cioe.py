@@ -135,7 +135,9 @@ class PVEnhance(nn.Module):
         loc = (coords[None, :, :, None, :] + off).permute(0, 2, 3, 1, 4).reshape(h, a * p, n, 2)
         # Anchors outside this camera get weight zero.
         w = weights.view(h, a, p, n) * valid.t()[None, :, None, :].to(weights.dtype)
-        sampled = F.grid_sample(value, loc.to(value.dtype), mode="bilinear",
+        # At least float32, coordinates included (bfloat16 would move samples by up to 1/256).
+        acc = torch.promote_types(value.dtype, torch.float32)
+        sampled = F.grid_sample(value.to(acc), loc.to(acc), mode="bilinear",
                                 padding_mode="zeros", align_corners=False)  # (h, ch, A*P, n)
         res = (sampled * w.view(h, 1, a * p, n).to(sampled.dtype)).sum(2)  # (h, ch, n)
         return res.view(-1, n)

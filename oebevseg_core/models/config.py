@@ -98,12 +98,15 @@ def paper() -> ModelConfig:
 
 
 def tiny() -> ModelConfig:
-    """Same structure and grid, small widths: a 6-camera forward well under a second on CPU."""
+    """The paper's network with small widths: the same 448x800 input, V2-99 depth (1, 3, 9 OSA
+    blocks of 5 layers), grid and stride-8 features (56x100), so the same preprocessing feeds
+    both presets and every shape the paper's model sees is exercised. Only channel widths,
+    EBC's expansion and state size and PV enhance's heads and points are smaller. A 6-camera
+    forward takes about half a second on a 2-core CPU (docs/benchmarks.md)."""
     return ModelConfig(
-        image_hw=(224, 400), stem_channels=(16, 16, 24), stage_conv=(16, 24, 32),
-        stage_out=(32, 48, 64), stage_blocks=(1, 1, 2), layers_per_block=3, neck_channels=64,
-        feat_channels=16, bev_channels=32, decoder_channels=(16, 32, 64), ebc_expand=1,
-        ebc_d_state=4, pv_dim=32, pv_heads=2, pv_anchors=2, pv_points=2)
+        stem_channels=(16, 16, 24), stage_conv=(16, 24, 32), stage_out=(32, 48, 64),
+        neck_channels=64, feat_channels=16, bev_channels=32, decoder_channels=(16, 32, 64),
+        ebc_expand=1, ebc_d_state=4, pv_dim=32, pv_heads=2, pv_anchors=2, pv_points=2)
 
 
 PRESETS = {"paper": paper, "tiny": tiny}

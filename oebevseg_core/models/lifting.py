@@ -103,7 +103,7 @@ class BilinearLifting(nn.Module):
         """Each camera samples only the voxels it sees (``mean_over_cameras``)."""
         b, s, c, hf, wf = feats.shape
         P = feature_projections(pix_T_cams.float(), ego_T_cams.float(), (hf, wf), image_hw)
-        # At least float32: grid_sample runs in float32 under autocast.
+        # Sampling and accumulation in at least float32, as grid_sample runs under autocast.
         acc = torch.promote_types(feats.dtype, torch.float32)
         out = []
         for bi in range(b):
@@ -115,8 +115,9 @@ class BilinearLifting(nn.Module):
             seen = _inside(gz, self.min_depth).t()  # (S, N)
 
             def sample(i, idx, bi=bi, gz=gz):
-                grid = _to_grid(gz[idx, i], self.min_depth).to(feats.dtype).view(1, -1, 1, 2)
-                return F.grid_sample(feats[bi, i, None], grid, mode="bilinear",
+                # Coordinates stay float32 (bfloat16 would move samples by up to 1/256).
+                grid = _to_grid(gz[idx, i], self.min_depth).view(1, -1, 1, 2)
+                return F.grid_sample(feats[bi, i, None].to(acc), grid, mode="bilinear",
                                      padding_mode="zeros", align_corners=False)[0, :, :, 0]
             out.append(mean_over_cameras(seen, c, acc, sample))  # (C, Z*Y*X)
         # (B, C, Z*Y*X) is (B, C*Z, Y, X) with channel c * Z + z, a view; the one copy makes

@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 from oebevseg_core.geometry import invert_rigid, project_points, scale_intrinsics, transform_points
 from oebevseg_core.grid import BevGrid
-from oebevseg_core.models.lifting import BilinearLifting, project_to_features
+from oebevseg_core.models.lifting import BilinearLifting, feature_projections, project_to_features
 from oebevseg_core.synth.rig import build_rig
 from oebevseg_core.types import CAMERA_ORDER
 
@@ -91,3 +91,20 @@ def test_rebatched_lifting_equals_dense_sampling_with_gradients():
     g = torch.randn_like(ours)
     torch.testing.assert_close(torch.autograd.grad((ours * g).sum(), feats)[0],
                                torch.autograd.grad((ref * g).sum(), feats)[0])
+
+
+def test_geometry_stays_float32_under_bf16_autocast():
+    grid = BevGrid()
+    rig = build_rig(IMG_HW[1], IMG_HW[0])[:6]
+    K = torch.tensor(np.stack([m.intrinsic for m in rig])).float()[None]
+    E = torch.tensor(np.stack([m.ego_T_sensor for m in rig])).float()[None]
+    feats = torch.ones(1, 6, 2, *FEAT_HW)  # exact in bfloat16, so only geometry could differ
+    lift = BilinearLifting(grid)
+    ref = lift(feats, K, E, IMG_HW)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        P = feature_projections(K, E, FEAT_HW, IMG_HW)
+        coords, valid = project_to_features(lift.voxels, K, E, FEAT_HW, IMG_HW)
+        bev = lift(feats.bfloat16(), K, E, IMG_HW)
+    assert P.dtype == coords.dtype == torch.float32
+    assert torch.equal(bev != 0, ref != 0)  # the same voxels are seen
+    torch.testing.assert_close(bev.float(), ref, rtol=0, atol=1e-2)

@@ -32,16 +32,16 @@ def test_plan_matches_simplebev_style_resize_then_top_crop():
 def test_intrinsics_follow_the_pixels():
     p = np.array([12.0, 1.0, 0.8])
     frame = frame_with_dot(p)
-    cfg = preset("tiny")  # 224 x 400
+    cfg = preset("tiny")
     out = prepare_frame(frame, cfg)
-    assert out["images"].shape == (6, 3, 224, 400) and out["images"].dtype == np.float32
+    assert out["images"].shape == (6, 3, *cfg.image_hw) and out["images"].dtype == np.float32
     i = 1  # CAM_FRONT
     uv, _ = project_points(out["pix_T_cams"][i].astype(float),
                            transform_points(invert_rigid(out["ego_T_cams"][i].astype(float)),
                                             p[None]))
     img = out["images"][i, 0]
-    r, c = np.unravel_index(np.argmax(img), img.shape)
-    assert abs(c - uv[0, 0]) <= 1.0 and abs(r - uv[0, 1]) <= 1.0
+    rows, cols = np.nonzero(img > 0.5)  # the dot, a few pixels wide at this scale
+    assert rows.size and abs(cols.mean() - uv[0, 0]) <= 1.0 and abs(rows.mean() - uv[0, 1]) <= 1.0
 
 
 def test_point_rasters_follow_the_grid():
@@ -66,5 +66,5 @@ def test_collate_stacks_a_batch():
     f = frame_with_dot(np.array([12.0, 1.0, 0.8]))
     f.lidar = np.zeros((0, 4), np.float32)
     batch = collate([prepare_frame(f, cfg)] * 2)
-    assert batch["images"].shape == (2, 6, 3, 224, 400)
+    assert batch["images"].shape == (2, 6, 3, *cfg.image_hw)
     assert batch["points_bev"].shape == (2, 8, 200, 200)
