@@ -34,7 +34,13 @@ from torch.utils.checkpoint import checkpoint
 
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.models.layers import ConvNormAct, NormFn, instance_norm
-from oebevseg_core.models.lifting import mean_over_cameras, project_to_features
+from oebevseg_core.models.lifting import (
+    feature_projections,
+    mean_over_cameras,
+    normalised,
+    project_all,
+    visible,
+)
 
 
 class BEVEnhance(nn.Module):
@@ -104,29 +110,30 @@ class PVEnhance(nn.Module):
         w_q = self.q_proj.weight
         query = torch.addmm(self.q_proj.bias, self.pos, w_q[:, :-1].t())  # (Q, dim)
         query = torch.addcmul(query, heat.flatten(2).transpose(1, 2), w_q[:, -1])  # (B, Q, dim)
-        coords, valid = project_to_features(self.pillars, pix_T_cams.float(), ego_T_cams.float(),
-                                            (hf, wf), image_hw)
-        coords = coords.view(b, s, q_count, a, 2)
-        valid = valid.view(b, s, q_count, a)
-        seen = valid.any(-1)  # (B, S, Q)
-        off = _head_major(self.offsets, query, h)  # (B, h, Q, A*P*2)
-        scale = torch.tensor([2 / wf, 2 / hf], dtype=off.dtype, device=off.device)
-        off = off.view(b, h, q_count, a, p, 2) * scale  # -> normalised coordinates
+        P = feature_projections(pix_T_cams.float(), ego_T_cams.float(), (hf, wf), image_hw)
+        # Offsets in feature pixels, scaled to normalised coordinates inside the linear layer.
+        scale = torch.tensor([2 / wf, 2 / hf], dtype=query.dtype, device=query.device)
+        off = _head_major(self.offsets, query, h, scale.repeat(a * p))  # (B, h, Q, A*P*2)
         # (B, h, A*P, Q): softmax over the points, along contiguous queries.
         weights = _head_major(self.weights, query, h).transpose(2, 3).softmax(2)
         value = self.value(img_feats.flatten(3).transpose(2, 3))  # (B, S, Hf*Wf, dim)
         value = value.transpose(2, 3).reshape(b, s, h, -1, hf, wf)  # (B, S, h, dim/h, Hf, Wf)
-        attended = []
+        out = []
         for bi in range(b):
-            def attend(si, idx, bi=bi):
-                args = (value[bi, si], coords[bi, si, idx], valid[bi, si, idx], off[bi][:, idx],
-                        weights[bi][..., idx])
+            gz = project_all(P[bi], self.pillars).view(q_count, a, s, 3)
+            valid = visible(gz)  # (Q, A, S)
+            off_b = off[bi].view(h, q_count, a, p, 2)
+
+            def attend(si, idx, bi=bi, gz=gz, valid=valid, off_b=off_b):
+                args = (value[bi, si], normalised(gz[idx, :, si]), valid[idx, :, si],
+                        off_b[:, idx], weights[bi][..., idx])
                 return (checkpoint(self._attend, *args, use_reentrant=False)
                         if torch.is_grad_enabled() else self._attend(*args))
-            attended.append(mean_over_cameras(seen[bi], query.shape[-1], query.dtype, attend))
-        # BEVFormer's residual: the query (position + center confidence) joins the result.
-        out = self.out(torch.stack(attended).transpose(1, 2) + query)  # (B, Q, C_bev)
-        return out.transpose(1, 2).reshape(b, -1, ny, nx)
+            attended = mean_over_cameras(valid.any(1).t(), query.shape[-1], query.dtype, attend)
+            # BEVFormer's residual: the query (position + center confidence) joins the
+            # result; out(attended + query) as out(query) + attended^T W, without the add.
+            out.append(torch.addmm(self.out(query[bi]), attended.t(), self.out.weight.t()))
+        return torch.stack(out).transpose(1, 2).reshape(b, -1, ny, nx)  # (B, C_bev, Y, X)
 
     def _attend(self, value, coords, valid, off, weights):
         """One camera, the n queries it sees: value (h, ch, Hf, Wf), coords (n, A, 2), valid
@@ -143,8 +150,14 @@ class PVEnhance(nn.Module):
         return res.view(-1, n)
 
 
-def _head_major(linear: nn.Linear, query: torch.Tensor, heads: int) -> torch.Tensor:
-    """linear(query) for query (B, Q, dim), laid out (B, heads, Q, out / heads): the output
-    features are head-major, so one broadcast matmul gives each head its rows directly."""
-    w = linear.weight.view(heads, -1, linear.weight.shape[-1])  # (h, k, dim)
-    return torch.matmul(query[:, None], w.transpose(1, 2)) + linear.bias.view(heads, 1, -1)
+def _head_major(linear: nn.Linear, query: torch.Tensor, heads: int,
+                scale: torch.Tensor | None = None) -> torch.Tensor:
+    """linear(query) * scale for query (B, Q, dim), laid out (B, heads, Q, out / heads): the
+    output features are head-major, so one broadcast matmul gives each head its rows
+    directly. ``scale`` (out / heads,), the same for every head, is folded into the weights."""
+    w, bias = linear.weight, linear.bias
+    if scale is not None:
+        scale = scale.repeat(heads)
+        w, bias = w * scale[:, None], bias * scale
+    w = w.view(heads, -1, w.shape[-1])  # (h, k, dim)
+    return torch.matmul(query[:, None], w.transpose(1, 2)) + bias.view(heads, 1, -1)

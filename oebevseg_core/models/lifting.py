@@ -37,14 +37,23 @@ def feature_projections(pix_T_cams: torch.Tensor, ego_T_cams: torch.Tensor,
         return to_grid @ K @ torch.linalg.inv(ego_T_cams)[..., :3, :]
 
 
-def _inside(gz: torch.Tensor, min_depth: float) -> torch.Tensor:
+def project_all(P: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+    """Every point into every camera of one batch element in one float32 matmul (geometry
+    stays out of autocast): P (S, 3, 4) from ``feature_projections``, xyz (N, 3) -> (N, S, 3)
+    rows (gx z, gy z, z)."""
+    with torch.autocast(xyz.device.type, enabled=False):
+        return torch.addmm(P[:, :, 3].reshape(-1), xyz,
+                           P[:, :, :3].reshape(-1, 3).t()).view(-1, P.shape[0], 3)
+
+
+def visible(gz: torch.Tensor, min_depth: float = 0.1) -> torch.Tensor:
     """In front of the camera and inside the image, from (..., 3) rows (gx z, gy z, z): for
     z > 0, |gx| < 1 is |gx z| < z, so no division is needed to decide."""
     z = gz[..., 2]
     return (z > min_depth) & (gz[..., 0].abs() < z) & (gz[..., 1].abs() < z)
 
 
-def _to_grid(gz: torch.Tensor, min_depth: float) -> torch.Tensor:
+def normalised(gz: torch.Tensor, min_depth: float = 0.1) -> torch.Tensor:
     """(..., 3) rows (gx z, gy z, z) -> (..., 2) normalised coordinates (gx, gy)."""
     return gz[..., :2] / gz[..., 2:].clamp(min=min_depth)
 
@@ -60,7 +69,7 @@ def project_to_features(xyz_ego: torch.Tensor, pix_T_cams: torch.Tensor,
     P = feature_projections(pix_T_cams, ego_T_cams, feat_hw, image_hw)  # (B, S, 3, 4)
     with torch.autocast(xyz_ego.device.type, enabled=False):  # geometry in float32
         gz = torch.matmul(xyz_ego, P[..., :3].transpose(-1, -2)) + P[..., None, :, 3]
-    return _to_grid(gz, min_depth), _inside(gz, min_depth)
+    return normalised(gz, min_depth), visible(gz, min_depth)
 
 
 def mean_over_cameras(seen: torch.Tensor, width: int, dtype: torch.dtype,
@@ -107,16 +116,12 @@ class BilinearLifting(nn.Module):
         acc = torch.promote_types(feats.dtype, torch.float32)
         out = []
         for bi in range(b):
-            # Every voxel into every camera in one float32 matmul (geometry stays out of
-            # autocast): (N, S * 3) rows (gx z, gy z, z).
-            with torch.autocast(feats.device.type, enabled=False):
-                gz = torch.addmm(P[bi, :, :, 3].reshape(-1), self.voxels,
-                                 P[bi, :, :, :3].reshape(-1, 3).t()).view(-1, s, 3)
-            seen = _inside(gz, self.min_depth).t()  # (S, N)
+            gz = project_all(P[bi], self.voxels)  # (N, S, 3)
+            seen = visible(gz, self.min_depth).t()  # (S, N)
 
             def sample(i, idx, bi=bi, gz=gz):
                 # Coordinates stay float32 (bfloat16 would move samples by up to 1/256).
-                grid = _to_grid(gz[idx, i], self.min_depth).view(1, -1, 1, 2)
+                grid = normalised(gz[idx, i], self.min_depth).view(1, -1, 1, 2)
                 return F.grid_sample(feats[bi, i, None].to(acc), grid, mode="bilinear",
                                      padding_mode="zeros", align_corners=False)[0, :, :, 0]
             out.append(mean_over_cameras(seen, c, acc, sample))  # (C, Z*Y*X)
