@@ -190,7 +190,7 @@ def main() -> None:
     args = p.parse_args()
     bench_scan(SMALL_SCAN_SIZE if args.small else SCAN_SIZE, rounds=1 if args.small else 5)
     if not args.skip_network:
-        bench_network("tiny", rounds=1 if args.small else 7)
+        bench_network("tiny", rounds=1 if args.small else 11)
         bench_breakdown("tiny", rounds=1 if args.small else 9)
         if args.paper:
             bench_network("paper", rounds=1)

@@ -102,7 +102,8 @@ def tiny() -> ModelConfig:
     blocks of 5 layers), grid and stride-8 features (56x100), so the same preprocessing feeds
     both presets and every shape the paper's model sees is exercised. Only channel widths,
     EBC's expansion and state size and PV enhance's heads and points are smaller. A 6-camera
-    forward takes about half a second on a 2-core CPU (docs/benchmarks.md)."""
+    forward takes 0.33-0.48 s camera-only, up to 0.63 s with radar, on a 2-core CPU
+    (docs/benchmarks.md)."""
     return ModelConfig(
         stem_channels=(16, 16, 24), stage_conv=(16, 24, 32), stage_out=(32, 48, 64),
         neck_channels=64, feat_channels=16, bev_channels=32, decoder_channels=(16, 32, 64),
