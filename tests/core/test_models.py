@@ -9,6 +9,7 @@ import torch
 from oebevseg_core.models import OEBevSeg, preset
 from oebevseg_core.models.config import MODALITIES, TABLE_II_ROWS, ModelConfig
 from oebevseg_core.models.losses import OEBevSegLoss, balanced_mse
+from oebevseg_core.models.vovnet import VoVNetEncoder
 from oebevseg_core.synth.rig import build_rig
 
 ROWS = [r[1:] for r in TABLE_II_ROWS]
@@ -45,6 +46,19 @@ def check_forward_backward(cfg: ModelConfig):
     no_grad = [n for n, p in model.named_parameters()
                if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0]
     assert no_grad == [], f"parameters without a gradient: {no_grad[:10]}"
+
+
+def test_tiny_is_the_paper_structure_with_small_widths():
+    """Tiny differs from the paper preset only in widths, so its shapes are the paper's."""
+    tiny, paper = preset("tiny"), preset("paper")
+    widths = {"stem_channels", "stage_conv", "stage_out", "neck_channels", "feat_channels",
+              "bev_channels", "decoder_channels", "ebc_expand", "ebc_d_state", "pv_dim",
+              "pv_heads", "pv_anchors", "pv_points"}
+    for name in set(ModelConfig.__dataclass_fields__) - widths:
+        assert getattr(tiny, name) == getattr(paper, name), name
+    with torch.no_grad():
+        feats = VoVNetEncoder(tiny).eval()(torch.rand(1, 3, *tiny.image_hw))
+    assert feats.shape == (1, tiny.feat_channels, 56, 100)  # the paper's stride-8 map
 
 
 @pytest.mark.parametrize("row,modality", list(itertools.product(ROWS, MODALITIES)))
