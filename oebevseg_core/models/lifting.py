@@ -42,7 +42,7 @@ def project_all(P: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
     stays out of autocast): P (S, 3, 4) from ``feature_projections``, xyz (N, 3) -> (N, S, 3)
     rows (gx z, gy z, z)."""
     with torch.autocast(xyz.device.type, enabled=False):
-        return torch.addmm(P[:, :, 3].reshape(-1), xyz,
+        return torch.addmm(P[:, :, 3].reshape(-1), xyz.to(P.dtype),
                            P[:, :, :3].reshape(-1, 3).t()).view(-1, P.shape[0], 3)
 
 
@@ -68,7 +68,7 @@ def project_to_features(xyz_ego: torch.Tensor, pix_T_cams: torch.Tensor,
     """
     P = feature_projections(pix_T_cams, ego_T_cams, feat_hw, image_hw)  # (B, S, 3, 4)
     with torch.autocast(xyz_ego.device.type, enabled=False):  # geometry in float32
-        gz = torch.matmul(xyz_ego, P[..., :3].transpose(-1, -2)) + P[..., None, :, 3]
+        gz = torch.matmul(xyz_ego.to(P.dtype), P[..., :3].transpose(-1, -2)) + P[..., None, :, 3]
     return normalised(gz, min_depth), visible(gz, min_depth)
 
 
@@ -121,7 +121,7 @@ class BilinearLifting(nn.Module):
 
             def sample(i, idx, bi=bi, gz=gz):
                 # Coordinates stay float32 (bfloat16 would move samples by up to 1/256).
-                grid = normalised(gz[idx, i], self.min_depth).view(1, -1, 1, 2)
+                grid = normalised(gz[idx, i], self.min_depth).to(acc).view(1, -1, 1, 2)
                 return F.grid_sample(feats[bi, i, None].to(acc), grid, mode="bilinear",
                                      padding_mode="zeros", align_corners=False)[0, :, :, 0]
             out.append(mean_over_cameras(seen, c, acc, sample))  # (C, Z*Y*X)

@@ -38,17 +38,19 @@ def dense_pv(pv: PVEnhance, heat, img_feats, pix_T_cams, ego_T_cams, image_hw):
 
 
 def test_rebatched_pv_enhance_equals_dense_reference():
+    """In float64, so that summing over cameras and points in another order cannot hide a
+    difference (geometry stays float32 in both)."""
     cfg = preset("tiny", grid=BevGrid(-20.0, 20.0, -20.0, 20.0, resolution=1.0))
     torch.manual_seed(0)
-    pv = PVEnhance(cfg.grid, 8, 12, dim=16, heads=2, anchors=3, points=2)
+    pv = PVEnhance(cfg.grid, 8, 12, dim=16, heads=2, anchors=3, points=2).double()
     with torch.no_grad():  # non-trivial offsets and weights (they start at zero)
         pv.offsets.weight.normal_(0, 0.5)
         pv.weights.weight.normal_(0, 0.5)
     hh, ww = cfg.image_hw
     K, E = rig_tensors(cfg)
     K, E = K.repeat(2, 1, 1, 1), E.repeat(2, 1, 1, 1)
-    heat = torch.rand(2, 1, *cfg.grid.shape)
-    feats = torch.randn(2, 6, 8, hh // 8, ww // 8, requires_grad=True)
+    heat = torch.rand(2, 1, *cfg.grid.shape, dtype=torch.float64)
+    feats = torch.randn(2, 6, 8, hh // 8, ww // 8, dtype=torch.float64, requires_grad=True)
     ours = pv(heat, feats, K, E, (hh, ww))
     ref = dense_pv(pv, heat, feats, K, E, (hh, ww))
     torch.testing.assert_close(ours, ref, rtol=1e-4, atol=1e-5)
@@ -56,5 +58,5 @@ def test_rebatched_pv_enhance_equals_dense_reference():
     params = [feats] + list(pv.parameters())
     grads = torch.autograd.grad((ours * g).sum(), params)
     grads_ref = torch.autograd.grad((ref * g).sum(), params)
-    for x, y in zip(grads, grads_ref):  # sums over cameras and points in another order
-        torch.testing.assert_close(x, y, rtol=1e-3, atol=1e-4)
+    for x, y in zip(grads, grads_ref):
+        torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)

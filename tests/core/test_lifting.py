@@ -73,24 +73,29 @@ def dense_lifting(lift: BilinearLifting, feats, K, E, image_hw):
     coords, valid = project_to_features(lift.voxels, K, E, (hf, wf), image_hw)
     total, count = 0, 0
     for i in range(s):
-        smp = F.grid_sample(feats[:, i], coords[:, i, :, None], align_corners=False)[..., 0]
+        smp = F.grid_sample(feats[:, i], coords[:, i, :, None].to(feats.dtype),
+                            align_corners=False)[..., 0]
         total = total + smp * valid[:, i, None]
         count = count + valid[:, i, None].float()
     return (total / count.clamp(min=1)).reshape(b, c * lift.grid.z_bins, *lift.grid.shape)
 
 
-def test_rebatched_lifting_equals_dense_sampling_with_gradients():
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rebatched_lifting_equals_dense_sampling_with_gradients(dtype):
     grid = BevGrid(-20.0, 20.0, -20.0, 20.0, resolution=1.0)
     rig = build_rig(IMG_HW[1], IMG_HW[0])[:6]
     K = torch.tensor(np.stack([m.intrinsic for m in rig])).float()[None].repeat(2, 1, 1, 1)
     E = torch.tensor(np.stack([m.ego_T_sensor for m in rig])).float()[None].repeat(2, 1, 1, 1)
-    feats = torch.randn(2, 6, 3, *FEAT_HW, requires_grad=True)
-    lift = BilinearLifting(grid)
+    feats = torch.randn(2, 6, 3, *FEAT_HW, dtype=dtype, requires_grad=True)
+    lift = BilinearLifting(grid).to(dtype)  # geometry stays float32 either way
     ours, ref = lift(feats, K, E, IMG_HW), dense_lifting(lift, feats, K, E, IMG_HW)
-    torch.testing.assert_close(ours, ref)
+    assert ours.dtype == dtype
+    # float64: both sides sample at the same float32 coordinates, up to rounding.
+    tol = {} if dtype == torch.float32 else dict(rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(ours, ref, **tol)
     g = torch.randn_like(ours)
     torch.testing.assert_close(torch.autograd.grad((ours * g).sum(), feats)[0],
-                               torch.autograd.grad((ref * g).sum(), feats)[0])
+                               torch.autograd.grad((ref * g).sum(), feats)[0], **tol)
 
 
 def test_geometry_stays_float32_under_bf16_autocast():
