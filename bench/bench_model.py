@@ -1,7 +1,7 @@
 """Model benchmarks on this CPU: selective_scan vs the loop reference, and network latency of
 the tiny preset for every Table II row (with the EBC + CIOE cost against the baseline).
 
-    .venv/bin/python bench/bench_model.py [--skip-network] [--paper] [--small]
+    .venv/bin/python bench/bench_model.py [--skip-network] [--paper] [--bf16] [--small]
 
 --small runs every part at small sizes (a smoke run for the test suite, not figures).
 """
@@ -133,6 +133,29 @@ def bench_network(name: str, rounds: int, **overrides) -> None:
         print(f"  {row:<26} {med[row] * 1e3:9.1f} ms   x{med[row] / base:4.2f} of its baseline")
 
 
+def bench_autocast(name: str, rounds: int) -> None:
+    """The full model of preset ``name`` in float32 and under bfloat16 autocast (this CPU has
+    AMX), interleaved, with the largest difference in the segmentation logits."""
+    cfg = preset(name)
+    torch.manual_seed(0)
+    model = OEBevSeg(cfg).eval()
+    x = network_inputs(cfg)
+
+    def run(bf16: bool):
+        def forward():
+            with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                return model(*x)
+        return forward
+
+    diff = (run(False)()["seg"] - run(True)()["seg"].float()).abs().max().item()
+    med = interleaved_medians({"float32": run(False), "bf16 autocast": run(True)},
+                              rounds=rounds)
+    print(f"full model, preset {name}, 6 cameras, batch 1, eval (medians of {rounds}, "
+          f"interleaved): float32 {med['float32'] * 1e3:.1f} ms, bf16 autocast "
+          f"{med['bf16 autocast'] * 1e3:.1f} ms ({med['float32'] / med['bf16 autocast']:.2f}x);"
+          f" largest |seg logit difference| {diff:.3f}")
+
+
 def bench_breakdown(name: str, rounds: int, **overrides) -> None:
     """Each stage of the full model (preset ``name`` with config ``overrides``) on the inputs
     it sees in a real forward, timed round-robin: where the baseline's time goes and what EBC
@@ -187,13 +210,19 @@ def main() -> None:
     p.add_argument("--skip-network", action="store_true")
     p.add_argument("--paper", action="store_true", help="also time the paper preset (slow)")
     p.add_argument("--small", action="store_true", help="small sizes, one round (smoke run)")
+    p.add_argument("--bf16", action="store_true",
+                   help="also time the full model under bf16 autocast (with --paper: paper too)")
     args = p.parse_args()
     bench_scan(SMALL_SCAN_SIZE if args.small else SCAN_SIZE, rounds=1 if args.small else 5)
     if not args.skip_network:
         bench_network("tiny", rounds=1 if args.small else 11)
         bench_breakdown("tiny", rounds=1 if args.small else 9)
+        if args.bf16 or args.small:
+            bench_autocast("tiny", rounds=1 if args.small else 5)
         if args.paper:
             bench_network("paper", rounds=1)
+            if args.bf16:
+                bench_autocast("paper", rounds=1)
 
 
 if __name__ == "__main__":

@@ -21,5 +21,6 @@ def test_model_benchmark_runs_at_small_sizes():
                          capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     for needle in ("speed-up over the loop", "state kept in float32", "surround+bev+pv",
-                   "full model, modality cr", "of its baseline", "= EBC + CIOE"):
+                   "full model, modality cr", "of its baseline", "= EBC + CIOE",
+                   "bf16 autocast"):
         assert needle in out.stdout, out.stdout
