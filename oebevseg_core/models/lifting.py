@@ -10,6 +10,8 @@ from torch import nn
 
 from oebevseg_core.grid import BevGrid
 
+MIN_DEPTH = 0.1  # metres in front of a camera for a point to count as seen
+
 
 def scale_intrinsics_t(pix_T_cam: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
     """Torch twin of geometry.scale_intrinsics (OpenCV pixel centres)."""
@@ -46,29 +48,29 @@ def project_all(P: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
                            P[:, :, :3].reshape(-1, 3).t()).view(-1, P.shape[0], 3)
 
 
-def visible(gz: torch.Tensor, min_depth: float = 0.1) -> torch.Tensor:
+def visible(gz: torch.Tensor, min_depth: float = MIN_DEPTH) -> torch.Tensor:
     """In front of the camera and inside the image, from (..., 3) rows (gx z, gy z, z): for
     z > 0, |gx| < 1 is |gx z| < z, so no division is needed to decide."""
     z = gz[..., 2]
     return (z > min_depth) & (gz[..., 0].abs() < z) & (gz[..., 1].abs() < z)
 
 
-def normalised(gz: torch.Tensor, min_depth: float = 0.1) -> torch.Tensor:
+def normalised(gz: torch.Tensor, min_depth: float = MIN_DEPTH) -> torch.Tensor:
     """(..., 3) rows (gx z, gy z, z) -> (..., 2) normalised coordinates (gx, gy)."""
     return gz[..., :2] / gz[..., 2:].clamp(min=min_depth)
 
 
 def project_to_features(xyz_ego: torch.Tensor, pix_T_cams: torch.Tensor,
                         ego_T_cams: torch.Tensor, feat_hw: tuple[int, int],
-                        image_hw: tuple[int, int], min_depth: float = 0.1):
-    """Project base_link points (N, 3) into each camera's feature map.
+                        image_hw: tuple[int, int], min_depth: float = MIN_DEPTH):
+    """Project base_link points (N, 3) into each camera's feature map, in the dense layout
+    (what the reference tests use; the model calls ``project_all`` per batch element).
 
     Returns ``grid`` (B, S, N, 2) in grid_sample's normalised coordinates (align_corners
     False) and ``valid`` (B, S, N): in front of the camera and inside the image.
     """
     P = feature_projections(pix_T_cams, ego_T_cams, feat_hw, image_hw)  # (B, S, 3, 4)
-    with torch.autocast(xyz_ego.device.type, enabled=False):  # geometry in float32
-        gz = torch.matmul(xyz_ego.to(P.dtype), P[..., :3].transpose(-1, -2)) + P[..., None, :, 3]
+    gz = torch.stack([project_all(p, xyz_ego) for p in P]).transpose(1, 2)  # (B, S, N, 3)
     return normalised(gz, min_depth), visible(gz, min_depth)
 
 
@@ -101,7 +103,7 @@ class BilinearLifting(nn.Module):
     c * Z + z).
     """
 
-    def __init__(self, grid: BevGrid, min_depth: float = 0.1) -> None:
+    def __init__(self, grid: BevGrid, min_depth: float = MIN_DEPTH) -> None:
         super().__init__()
         self.grid, self.min_depth = grid, min_depth
         centres = torch.from_numpy(grid.voxel_centers()).reshape(-1, 3)  # (Z * Y * X, 3)
