@@ -28,10 +28,11 @@ def balanced_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return torch.stack(terms).mean() if terms else err.sum() * 0.0
 
 
-def offset_loss(pred: torch.Tensor, target: torch.Tensor, vehicle: torch.Tensor) -> torch.Tensor:
-    """L1 over the two offset channels on vehicle cells. pred/target (B, 2, Y, X)."""
-    mask = vehicle.expand_as(pred)
-    return ((pred - target).abs() * mask).sum() / mask.sum().clamp(min=1.0)
+def offset_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The paper's L_off: the L1 norm of the 2-vector error per cell (|dx| + |dy|), averaged
+    over the cells of ``mask`` (vehicle x valid). pred/target (B, 2, Y, X), mask (B, 1, Y, X)."""
+    per_cell = (pred - target).abs().sum(1, keepdim=True)
+    return (per_cell * mask).sum() / mask.sum().clamp(min=1.0)
 
 
 class OEBevSegLoss(nn.Module):
@@ -48,7 +49,8 @@ class OEBevSegLoss(nn.Module):
         (B, 2, Y, X). Returns the total and its parts (detached)."""
         ce = seg_loss(out["seg"].float(), target["vehicle"], target["valid"], self.pos_weight)
         cen = balanced_mse(out["center"].float(), target["center"])
-        off = offset_loss(out["offset"].float(), target["offset"], target["vehicle"])
+        off = offset_loss(out["offset"].float(), target["offset"],
+                          target["vehicle"] * target["valid"])
         a, b, c = self.log_vars
         total = (10 * torch.exp(-a) * ce + 0.5 * torch.exp(-b) * cen + 0.5 * torch.exp(-c) * off
                  + 0.5 * (a + b + c))

@@ -10,7 +10,7 @@ from oebevseg_core.models.cioe import BEVEnhance, PVEnhance
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.decoder import BevDecoder
 from oebevseg_core.models.ebc import EBC
-from oebevseg_core.models.layers import Head, instance_norm
+from oebevseg_core.models.layers import ConvNormAct, Head, instance_norm
 from oebevseg_core.models.lifting import BilinearLifting
 from oebevseg_core.models.vovnet import VoVNetEncoder
 
@@ -38,7 +38,11 @@ class OEBevSeg(nn.Module):
                                         instance_norm(c), nn.GELU())
         self.decoder = BevDecoder(c, cfg.decoder_channels)
         self.seg_head = Head(c, 1)
-        self.center_head = Head(c, 1)  # its conv block's output is the center feature C_F
+        # The paper's "ConvBlock after the Decoder and before the center head": its output is
+        # the center feature C_F, which the center head reads and BEV enhance attends over.
+        self.center_block = nn.Sequential(ConvNormAct(c, c, norm=instance_norm),
+                                          nn.Conv2d(c, c, 1))
+        self.center_head = Head(c, 1)
         self.offset_head = Head(c, 2)
         self.bev_enhance = BEVEnhance(c) if cfg.cioe_bev else None
         self.pv_enhance = PVEnhance(
@@ -66,13 +70,13 @@ class OEBevSeg(nn.Module):
             bev = self.ebc(bev)
         x = self.decoder(self.compressor(bev))
 
-        center_feat = self.center_head.feature(x)
-        center_logit = self.center_head.out(center_feat)
+        center_feat = self.center_block(x)
+        center_logit = self.center_head(center_feat)
         if self.pv_enhance is not None:
             x = x + self.pv_enhance(torch.sigmoid(center_logit), feats, pix_T_cams, ego_T_cams,
                                     (h, w))
-            center_feat = self.center_head.feature(x)
-            center_logit = self.center_head.out(center_feat)
+            center_feat = self.center_block(x)
+            center_logit = self.center_head(center_feat)
         seg_in = self.bev_enhance(x, center_feat) if self.bev_enhance is not None else x
         return {"seg": self.seg_head(seg_in), "center": torch.sigmoid(center_logit),
                 "offset": self.offset_head(x)}

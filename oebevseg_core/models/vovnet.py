@@ -10,7 +10,8 @@ last block does, as in timm's ``ese_vovnet99b``. Module names follow timm's clos
 ``backbone_weights.py`` maps its state dict onto this encoder.
 
 The neck upsamples stage 4 (stride 16) to stage 3 (stride 8), concatenates
-(512 + 768 = 1280 channels in the paper preset), and reduces to the lifted feature width.
+(512 + 768 = 1280 channels in the paper preset), and reduces to the lifted feature width with
+two conv3x3 + instance norm (per-image statistics, as in SimpleBEV and the paper's code).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import torch
 from torch import nn
 
 from oebevseg_core.models.config import ModelConfig
-from oebevseg_core.models.layers import ConvNormAct, upsample_like
+from oebevseg_core.models.layers import ConvNormAct, instance_norm, upsample_like
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -90,8 +91,10 @@ class VoVNetEncoder(nn.Module):
             c_in = c_out
         self.stages = nn.ModuleList(stages)
         c3, c4 = cfg.stage_out[1], cfg.stage_out[2]
-        self.neck = nn.Sequential(ConvNormAct(c3 + c4, cfg.neck_channels),
-                                  ConvNormAct(cfg.neck_channels, cfg.neck_channels))
+        # Instance norm in the neck, as the paper's public code and SimpleBEV have it.
+        self.neck = nn.Sequential(
+            ConvNormAct(c3 + c4, cfg.neck_channels, norm=instance_norm),
+            ConvNormAct(cfg.neck_channels, cfg.neck_channels, norm=instance_norm))
         self.out = nn.Conv2d(cfg.neck_channels, cfg.feat_channels, 1)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1),
                              persistent=False)

@@ -9,7 +9,7 @@ from oebevseg_core.checkpoint import CheckpointError, load_checkpoint, save_chec
 from oebevseg_core.models import OEBevSeg, preset
 from oebevseg_core.models.backbone_weights import load_timm_vovnet, map_timm_key
 from oebevseg_core.models.config import ModelConfig
-from oebevseg_core.models.summary import table_ii
+from oebevseg_core.models.summary import PAPER_PARAMS_M, table_ii
 from oebevseg_core.models.vovnet import VoVNetEncoder
 
 
@@ -108,9 +108,12 @@ def test_bad_checkpoints_are_named(tmp_path):
 
 
 def test_paper_table_ii_parameter_counts():
-    rows = {r["row"]: r["params"] / 1e6 for r in table_ii("paper")}
-    targets = {"baseline": 62.27, "normal": 68.94, "normal+bev": 69.23, "surround": 69.69,
-               "surround+bev": 69.98}
-    for row, ref in targets.items():
-        assert abs(rows[row] - ref) / ref < 0.05, (row, rows[row])
-    assert abs(rows["surround+bev+pv"] - 80.37) / 80.37 < 0.15
+    """Table II to 0.01 M for the rows without PV enhance, and every row-to-row difference (what
+    one module adds) to 0.05 M, so that a missing or extra module fails."""
+    rows = {r["row"]: r["comparable"] / 1e6 for r in table_ii("paper")}
+    for row in ("baseline", "normal", "surround"):
+        assert abs(rows[row] - PAPER_PARAMS_M[row]) < 0.01, (row, rows[row])
+    names = list(PAPER_PARAMS_M)
+    for a, b in zip(names, names[1:]):
+        ours, paper = rows[b] - rows[a], PAPER_PARAMS_M[b] - PAPER_PARAMS_M[a]
+        assert abs(ours - paper) < 0.05, f"{a} -> {b}: ours +{ours:.3f}M, paper +{paper:.3f}M"

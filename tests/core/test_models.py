@@ -140,8 +140,25 @@ def test_loss_weights_start_at_the_paper_combination():
     ce = (2.13 * np.log(2) * 1 + np.log(2) * 15) / 16
     assert parts["ce"].item() == pytest.approx(ce, rel=1e-5)
     assert parts["center"].item() == pytest.approx(0.25)  # both halves (0.5 - 1)^2, (0.5 - 0)^2
-    assert parts["offset"].item() == pytest.approx(1.0)
-    assert total.item() == pytest.approx(10 * ce + 0.5 * 0.25 + 0.5 * 1.0, rel=1e-5)
+    # The paper's L_off: |dx| + |dy| = 2 on the one vehicle cell (not their mean, 1).
+    assert parts["offset"].item() == pytest.approx(2.0)
+    assert total.item() == pytest.approx(10 * ce + 0.5 * 0.25 + 0.5 * 2.0, rel=1e-5)
     total.backward()
     assert loss.log_vars.grad is not None and torch.isfinite(loss.log_vars.grad).all()
     assert balanced_mse(torch.zeros(3), torch.zeros(3)).item() == 0.0
+
+
+def test_offset_loss_ignores_invalid_vehicle_cells():
+    """With the filtered protocol (valid = 0 on visibility-1 vehicles) their offsets drop out."""
+    veh = torch.zeros(1, 1, 4, 4)
+    veh[..., 1, 1] = veh[..., 2, 2] = 1
+    valid = torch.ones_like(veh)
+    valid[..., 2, 2] = 0
+    err = torch.zeros(1, 2, 4, 4)
+    err[:, :, 1, 1] = torch.tensor([0.5, -1.0])
+    err[:, :, 2, 2] = 100.0  # the ignored vehicle's error must not count
+    out = {"seg": torch.zeros(1, 1, 4, 4), "center": veh.clone(), "offset": err}
+    tgt = {"vehicle": veh, "valid": valid, "center": veh.clone(),
+           "offset": torch.zeros(1, 2, 4, 4)}
+    _, parts = OEBevSegLoss()(out, tgt)
+    assert parts["offset"].item() == pytest.approx(1.5)
