@@ -3,12 +3,11 @@ written (temporary file, fsync, atomic rename)."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import torch
 
+from oebevseg_core.files import atomic_output
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.oebevseg import OEBevSeg
 
@@ -21,21 +20,11 @@ class CheckpointError(ValueError):
 
 def save_checkpoint(path: str | Path, model: OEBevSeg, **extra) -> Path:
     """Write ``model`` (config + weights) and plain-data ``extra`` atomically to ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": FORMAT, "model_config": model.cfg.to_dict(),
                "state_dict": model.state_dict(), **extra}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    with atomic_output(path) as f:
+        torch.save(payload, f)
+    return Path(path)
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -14,6 +15,36 @@ def _image_size(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(
             f"image size must look like 1600x900, got {text!r}") from None
     return w, h
+
+
+def _int_at_least(lo: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
+        return v
+    return parse
+
+
+_positive_int, _non_negative_int = _int_at_least(1), _int_at_least(0)
+
+
+def _float_in(lo: float, hi: float = math.inf, lo_open: bool = False):
+    """A finite float in [lo, hi] ((lo, hi] with ``lo_open``), checked at parse time."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v) or v < lo or (lo_open and v == lo) or v > hi:
+            side = "(" if lo_open else "["
+            raise argparse.ArgumentTypeError(f"must be a finite number in {side}{lo}, {hi}], "
+                                             f"got {text!r}")
+        return v
+    return parse
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
@@ -76,24 +107,75 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from oebevseg_core.engine.cli_args import model_config_from, train_config_from
+    from oebevseg_core.engine.trainer import InterruptedTraining, Trainer
+
+    cfg = train_config_from(args)
+    model_cfg = model_config_from(args)
+    trainer = Trainer(model_cfg, cfg, Path(args.out), device=args.device, resume=args.resume,
+                      progress=not args.quiet)
+    try:
+        st = trainer.fit()
+    except InterruptedTraining as e:
+        print(f"oebevseg train: {e}", file=sys.stderr)
+        return 128 + e.signum
+    if trainer.ctx.main:
+        print(f"trained {st.step} steps; best {cfg.val_protocol} IoU {st.best:.4f} at step "
+              f"{st.best_step}; checkpoints in {args.out}")
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from oebevseg_core.engine.evaluate import (
+        evaluate_checkpoints,
+        format_iou_table,
+        results_json,
+    )
+
+    results = evaluate_checkpoints(args.checkpoint, args.dataroot, args.version, args.split,
+                                   rasterization=args.rasterization, device=args.device,
+                                   batch_size=args.batch_size, workers=args.workers,
+                                   bf16=args.bf16, progress=not args.quiet)
+    print(f"split {args.split} of {args.dataroot} ({args.version})")
+    print(format_iou_table(results, args.rasterization))
+    if args.json:
+        from oebevseg_core.files import write_text_atomic
+
+        write_text_atomic(Path(args.json), results_json(results, args.split, args.rasterization))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_visualize(args: argparse.Namespace) -> int:
+    from oebevseg_core.engine.pictures import visualize
+
+    paths = visualize(Path(args.checkpoint), args.dataroot, args.version, args.split,
+                      Path(args.out), samples=args.samples, device=args.device)
+    print(f"wrote {len(paths)} pictures to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="oebevseg", description="OE-BevSeg for ROS 2: tools.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     s = sub.add_parser("synth", help="write a synthetic world in the nuScenes format")
     s.add_argument("--out", required=True, help="dataroot to create")
-    s.add_argument("--scenes", type=int, default=4)
-    s.add_argument("--samples-per-scene", type=int, default=10, help="keyframes per scene")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--scenes", type=_positive_int, default=4)
+    s.add_argument("--samples-per-scene", type=_int_at_least(2), default=10,
+                   help="keyframes per scene")
+    s.add_argument("--seed", type=_non_negative_int, default=0)
     s.add_argument("--image-size", type=_image_size, default=(1600, 900), metavar="WxH")
     s.add_argument("--version", default="v1.0-mini")
-    s.add_argument("--val-fraction", type=float, default=0.25)
-    s.add_argument("--vehicles-per-lane", type=int, default=6)
-    s.add_argument("--parked-per-side", type=int, default=5)
-    s.add_argument("--pedestrians", type=int, default=10)
+    s.add_argument("--val-fraction", type=_float_in(0.0, 0.99), default=0.25)
+    s.add_argument("--vehicles-per-lane", type=_non_negative_int, default=6)
+    s.add_argument("--parked-per-side", type=_non_negative_int, default=5)
+    s.add_argument("--pedestrians", type=_non_negative_int, default=10)
     s.add_argument("--masks", action="store_true",
                    help="also write instance-id PNGs under synth_debug/")
-    s.add_argument("--workers", type=int, default=0, help="processes (0: one per core)")
+    s.add_argument("--workers", type=_non_negative_int, default=0,
+                   help="processes (0: one per core)")
     s.add_argument("--force", action="store_true", help="replace an existing output")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_synth)
@@ -102,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
                                              "verify every table link and sensor file")
     c.add_argument("--dataroot", required=True)
     c.add_argument("--version", default="v1.0-mini")
-    c.add_argument("--samples", type=int, default=2,
+    c.add_argument("--samples", type=_non_negative_int, default=2,
                    help="samples to push through the training loader")
     c.set_defaults(func=_cmd_check)
 
@@ -110,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--dataroot", required=True)
     r.add_argument("--version", default="v1.0-mini")
     r.add_argument("--split", default="train")
-    r.add_argument("--index", type=int, default=0)
+    r.add_argument("--index", type=_non_negative_int, default=0)
     r.add_argument("--out", required=True, help="PNG path")
     r.set_defaults(func=_cmd_render)
 
@@ -125,19 +207,59 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--version", default="v1.0-mini")
     v.add_argument("--out", required=True, help="directory for the bags")
     v.add_argument("--scenes", nargs="+", default=None, help="scene names (default: all)")
-    v.add_argument("--workers", type=int, default=0, help="processes (0: one per core)")
+    v.add_argument("--workers", type=_non_negative_int, default=0,
+                   help="processes (0: one per core)")
     v.add_argument("--force", action="store_true", help="replace existing bags")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_cmd_convert)
 
     y = sub.add_parser("replay", help="publish a bag's topics at their recorded timing")
     y.add_argument("bag")
-    y.add_argument("--rate", type=float, default=1.0, help="speed factor")
+    y.add_argument("--rate", type=_float_in(0.0, lo_open=True), default=1.0,
+                   help="speed factor")
     y.add_argument("--loop", action="store_true")
-    y.add_argument("--start", type=float, default=0.0, help="seconds into the bag")
-    y.add_argument("--delay", type=float, default=0.5,
+    y.add_argument("--start", type=_float_in(0.0), default=0.0, help="seconds into the bag")
+    y.add_argument("--delay", type=_float_in(0.0), default=0.5,
                    help="seconds to wait for subscribers before the first message")
     y.set_defaults(func=_cmd_replay)
+
+    from oebevseg_core.engine.cli_args import add_model_args, add_train_config
+
+    t = sub.add_parser("train", help="train a model (the paper's recipe by default; torchrun "
+                                     "for several GPUs or nodes)")
+    add_model_args(t)
+    add_train_config(t)
+    t.add_argument("--out", required=True, help="run directory (last.pt, best.pt, logs)")
+    t.add_argument("--resume", default=None, help="continue from this last.pt")
+    t.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=_cmd_train)
+
+    e = sub.add_parser("eval", help="IoU over a split (both protocols, distance zones)")
+    e.add_argument("--checkpoint", nargs="+", required=True, help="one or more checkpoints")
+    e.add_argument("--dataroot", required=True)
+    e.add_argument("--version", default="v1.0-trainval")
+    e.add_argument("--split", default="val")
+    e.add_argument("--rasterization", default="center", choices=("center", "simplebev"),
+                   help="ground truth by cell centre (ours) or fillPoly (SimpleBEV, the paper)")
+    e.add_argument("--device", default="auto")
+    e.add_argument("--batch-size", type=_positive_int, default=1)
+    e.add_argument("--workers", type=_non_negative_int, default=0)
+    e.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    e.add_argument("--json", default=None, help="also write the table as JSON here")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=_cmd_eval)
+
+    z = sub.add_parser("visualize", help="PNG per sample: cameras, BEV prediction vs truth, "
+                                         "center heatmap, errors")
+    z.add_argument("--checkpoint", required=True)
+    z.add_argument("--dataroot", required=True)
+    z.add_argument("--version", default="v1.0-trainval")
+    z.add_argument("--split", default="val")
+    z.add_argument("--samples", type=_positive_int, default=4)
+    z.add_argument("--out", required=True, help="directory for the PNGs")
+    z.add_argument("--device", default="auto")
+    z.set_defaults(func=_cmd_visualize)
     return p
 
 
@@ -145,9 +267,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileExistsError, FileNotFoundError) as e:
+    except (ValueError, OSError) as e:  # bad input, a full disk, a path we may not write
         print(f"oebevseg {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"oebevseg {args.command}: interrupted", file=sys.stderr)
+        return 130
     except BrokenPipeError:  # e.g. piped into `head`
         sys.stderr.close()
         return 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 import torch
@@ -12,23 +14,41 @@ from oebevseg_core.models.rasterize import rasterize_lidar, rasterize_radar
 from oebevseg_core.types import SensorFrame
 
 
-def resize_crop_plan(in_hw: tuple[int, int], out_hw: tuple[int, int]):
-    """Scale so the output is covered, then crop: centred horizontally, the top (sky) rows
-    vertically. Returns (scale, resized (h, w), crop (x0, y0))."""
+@dataclass(frozen=True)
+class ResizeCrop:
+    """Where the resize/crop lands: ``zoom`` >= 1 scales beyond the smallest cover; the crop
+    window sits at ``x_frac`` of the horizontal and ``y_frac`` of the vertical slack. The
+    default (1, 0.5, 1) is evaluation's: centred horizontally, the top (sky) rows cut.
+    Training's jitter draws these per sample (``oebevseg_core.engine.data``)."""
+
+    zoom: float = 1.0
+    x_frac: float = 0.5
+    y_frac: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (self.zoom >= 1.0 and 0.0 <= self.x_frac <= 1.0 and 0.0 <= self.y_frac <= 1.0):
+            raise ValueError(f"ResizeCrop needs zoom >= 1 and fractions in [0, 1], got {self}")
+
+
+def resize_crop_plan(in_hw: tuple[int, int], out_hw: tuple[int, int],
+                     aug: ResizeCrop = ResizeCrop()):
+    """Scale so the output is covered (times ``aug.zoom``), then crop where ``aug`` says.
+    Returns (scale, resized (h, w), crop (x0, y0))."""
     (h, w), (oh, ow) = in_hw, out_hw
-    s = max(ow / w, oh / h)
-    rh, rw = int(round(h * s)), int(round(w * s))
-    return s, (rh, rw), ((rw - ow) // 2, rh - oh)
+    s = max(ow / w, oh / h) * aug.zoom
+    rh, rw = max(int(round(h * s)), oh), max(int(round(w * s)), ow)
+    return s, (rh, rw), (int(aug.x_frac * (rw - ow)), int(aug.y_frac * (rh - oh)))
 
 
-def prepare_frame(frame: SensorFrame, cfg: ModelConfig) -> dict[str, np.ndarray]:
+def prepare_frame(frame: SensorFrame, cfg: ModelConfig, aug: ResizeCrop = ResizeCrop()
+                  ) -> dict[str, np.ndarray]:
     """Resize/crop the six images to ``cfg.image_hw`` (intrinsics follow), rasterise points.
 
     Returns float32 arrays: images (6, 3, H, W) in [0, 1], pix_T_cams (6, 3, 3), ego_T_cams
     (6, 4, 4) and, for radar/LiDAR modalities, points_bev (P, Y, X).
     """
     oh, ow = cfg.image_hw
-    s, (rh, rw), (x0, y0) = resize_crop_plan(frame.image_hw, (oh, ow))
+    s, (rh, rw), (x0, y0) = resize_crop_plan(frame.image_hw, (oh, ow), aug)
     sx, sy = rw / frame.image_hw[1], rh / frame.image_hw[0]
     images = np.empty((len(frame.images), 3, oh, ow), dtype=np.float32)
     for i, im in enumerate(frame.images):

@@ -23,7 +23,39 @@ def target_picture(target: BevTarget, grid: BevGrid, scale: int = 3) -> np.ndarr
     img = _VIS_COLORS[target.visibility].astype(np.float32)
     glow = target.center[..., None] * np.array([90, 140, 255], dtype=np.float32)
     img = np.clip(img * (1 - 0.6 * target.center[..., None]) + 0.6 * glow, 0, 255)
-    pic = bev_to_picture(img.astype(np.uint8))
+    return bev_picture(img.astype(np.uint8), grid, scale)
+
+
+# Per-cell outcome colours (RGB): background, true positive, false positive, false negative.
+OUTCOME_COLORS = np.array([[30, 30, 30], [240, 240, 240], [230, 70, 60], [60, 130, 240]],
+                          dtype=np.uint8)
+
+
+def outcome_picture(pred: np.ndarray, vehicle: np.ndarray, grid: BevGrid, scale: int = 3
+                    ) -> np.ndarray:
+    """Per-cell errors: white = hit, red = false positive, blue = false negative."""
+    pred, veh = pred.astype(bool), vehicle.astype(bool)
+    code = np.where(pred & veh, 1, np.where(pred, 2, np.where(veh, 3, 0)))
+    return bev_picture(OUTCOME_COLORS[code], grid, scale)
+
+
+def heatmap_picture(values: np.ndarray, grid: BevGrid, scale: int = 3) -> np.ndarray:
+    """A [Y, X] array in [0, 1] (probability, centerness) as a colour map."""
+    u8 = (np.clip(np.nan_to_num(values), 0, 1) * 255).astype(np.uint8)
+    rgb = cv2.cvtColor(cv2.applyColorMap(u8, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
+    return bev_picture(rgb, grid, scale)
+
+
+def label(pic: np.ndarray, text: str) -> np.ndarray:
+    pic = pic.copy()
+    cv2.putText(pic, text, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                cv2.LINE_AA)
+    return pic
+
+
+def bev_picture(rgb: np.ndarray, grid: BevGrid, scale: int = 3) -> np.ndarray:
+    """A [Y, X, 3] grid-order RGB array -> forward-up picture with zone rings and the ego."""
+    pic = bev_to_picture(rgb)
     pic = cv2.resize(pic, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     h, w = pic.shape[:2]
     cx = (0 - grid.ymin) / (grid.ymax - grid.ymin)  # ego column (y = 0) from the right

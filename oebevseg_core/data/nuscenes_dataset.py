@@ -11,12 +11,12 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from oebevseg_core.data.targets import EgoBox, make_target
 from oebevseg_core.geometry import invert_rigid, make_transform, quat_to_yaw, transform_points
 from oebevseg_core.grid import BevGrid
+from oebevseg_core.images import decode_rgb
 from oebevseg_core.types import (
     CAMERA_ORDER,
     LIDAR_CHANNEL,
@@ -116,13 +116,15 @@ class NuScenesBevDataset:
                  grid: BevGrid = BevGrid(),
                  use_lidar: bool = True, use_radar: bool = True, lidar_sweeps: int = 1,
                  radar_sweeps: int = 3, radar_filter: RadarFilter = RadarFilter(),
-                 center_sigma_cells: float = 3.0, nusc=None) -> None:
+                 center_sigma_cells: float = 3.0, rasterization: str = "center",
+                 nusc=None) -> None:
         self.nusc = nusc if nusc is not None else load_nuscenes(dataroot, version)
         self.grid = grid
         self.use_lidar, self.use_radar = use_lidar, use_radar
         self.lidar_sweeps, self.radar_sweeps = lidar_sweeps, radar_sweeps
         self.radar_filter = radar_filter
         self.center_sigma_cells = center_sigma_cells
+        self.rasterization = rasterization
         # split=None: no sample list, for tools that address samples themselves.
         names = set(split_scene_names(self.nusc, split)) if split is not None else set()
         self.samples: list[tuple[str, str]] = []
@@ -140,8 +142,8 @@ class NuScenesBevDataset:
     def __getitem__(self, i: int) -> BevSample:
         token, scene = self.samples[i]
         frame, boxes = self.frame_and_boxes(token)
-        return BevSample(frame=frame, target=make_target(self.grid, boxes,
-                                                         self.center_sigma_cells),
+        target = make_target(self.grid, boxes, self.center_sigma_cells, self.rasterization)
+        return BevSample(frame=frame, target=target,
                          sample_token=token, scene_name=scene, boxes=boxes)
 
     # -- pieces, public so the bag converter builds the very same frames and targets --------
@@ -172,10 +174,10 @@ class NuScenesBevDataset:
                 raise DatasetError(f"sample {sample_token} has no {cam} keyframe")
             sd = nusc.get("sample_data", sample["data"][cam])
             path = self._path(sd)
-            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise DatasetError(f"cannot decode image {path}")
-            images.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+            try:
+                images.append(decode_rgb(path.read_bytes()))
+            except ValueError as e:
+                raise DatasetError(f"image {path}: {e}") from None
             cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
             intrinsics.append(np.asarray(cs["camera_intrinsic"], dtype=np.float64))
             ego_T_cams.append(self.ref_T_sensor(sd, ego_T_global))
@@ -202,6 +204,8 @@ class NuScenesBevDataset:
         for sd in self._sweeps(sample, LIDAR_CHANNEL, self.lidar_sweeps):
             path = self._path(sd)
             raw = np.fromfile(path, dtype="<f4")
+            if raw.size == 0:
+                raise DatasetError(f"{path}: empty LiDAR file (0 points)")
             if raw.size % 5:
                 raise DatasetError(f"{path}: size {raw.size * 4} bytes is not a whole number of "
                                    "5-float points")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from oebevseg_core.grid import BevGrid
@@ -31,8 +32,29 @@ class EgoBox:
         return local @ np.array([[c, s], [-s, c]]) + np.asarray(self.center[:2])
 
 
-def footprint_mask(grid: BevGrid, box: EgoBox) -> np.ndarray:
-    """Bool [Y, X]: cells whose centre lies inside the box footprint."""
+# Ground-truth rasterisations: ours (a cell is a vehicle cell when its centre lies inside the
+# footprint) and SimpleBEV's (cv2.fillPoly on the footprint corners truncated to integer cell
+# coordinates, which marks every touched cell; the paper's numbers are measured against it).
+RASTERIZATIONS = ("center", "simplebev")
+
+
+def _fillpoly_mask(grid: BevGrid, box: EgoBox) -> np.ndarray:
+    ny, nx = grid.shape
+    fp = box.footprint()
+    cols = (fp[:, 0] - grid.xmin) / grid.resolution
+    rows = (fp[:, 1] - grid.ymin) / grid.resolution
+    corners = np.stack([cols, rows], axis=1).astype(np.int32)  # truncated, as SimpleBEV does
+    img = np.zeros((ny, nx), dtype=np.uint8)
+    cv2.fillPoly(img, [corners], 1)
+    return img.astype(bool)
+
+
+def footprint_mask(grid: BevGrid, box: EgoBox, rasterization: str = "center") -> np.ndarray:
+    """Bool [Y, X]: the box's cells; ``rasterization`` is one of RASTERIZATIONS."""
+    if rasterization == "simplebev":
+        return _fillpoly_mask(grid, box)
+    if rasterization != "center":
+        raise ValueError(f"rasterization must be one of {RASTERIZATIONS}, got {rasterization!r}")
     ny, nx = grid.shape
     mask = np.zeros((ny, nx), dtype=bool)
     fp = box.footprint()
@@ -52,10 +74,12 @@ def footprint_mask(grid: BevGrid, box: EgoBox) -> np.ndarray:
     return mask
 
 
-def make_target(grid: BevGrid, boxes: list[EgoBox], center_sigma_cells: float = 3.0) -> BevTarget:
+def make_target(grid: BevGrid, boxes: list[EgoBox], center_sigma_cells: float = 3.0,
+                rasterization: str = "center") -> BevTarget:
     """Rasterise vehicle boxes onto the grid (ARCHITECTURE.md order: [Y, X], origin xmin, ymin).
 
-    A cell belongs to a box when its centre lies in the box footprint (boundary included).
+    A cell belongs to a box when its centre lies in the box footprint (boundary included), or
+    with ``rasterization="simplebev"`` when fillPoly touches it.
     Overlaps keep the later box; boxes are drawn in increasing
     visibility so a cell shared by a hidden and a visible vehicle counts as visible.
     """
@@ -70,7 +94,7 @@ def make_target(grid: BevGrid, boxes: list[EgoBox], center_sigma_cells: float = 
     radius = int(np.ceil(4 * center_sigma_cells))
     for inst_id, i in enumerate(order, start=1):
         box = boxes[i]
-        m = footprint_mask(grid, box)
+        m = footprint_mask(grid, box, rasterization)
         rc, cc = grid.xy_to_cell_float(box.center[0], box.center[1])
         vehicle[m] = 1.0
         visibility[m] = box.visibility

@@ -17,13 +17,16 @@ def run(*args):
 def test_help_lists_only_working_subcommands():
     out = run("--help")
     assert out.returncode == 0
-    for cmd in ("synth", "check-dataset", "render-sample", "model-summary"):
+    for cmd in ("synth", "check-dataset", "render-sample", "model-summary", "convert",
+                "replay", "train", "eval", "visualize"):
         assert cmd in out.stdout
 
 
 def test_bad_arguments_get_a_clear_error(tmp_path):
     out = run("synth", "--out", str(tmp_path / "x"), "--scenes", "0")
-    assert out.returncode == 2 and "scenes=0" in out.stderr
+    assert out.returncode == 2 and "argument --scenes: must be >= 1" in out.stderr
+    out = run("synth", "--out", str(tmp_path / "x"), "--seed", "-1")
+    assert out.returncode == 2 and "argument --seed" in out.stderr
     out = run("synth", "--out", str(tmp_path / "x"), "--image-size", "big")
     assert out.returncode == 2 and "1600x900" in out.stderr
     out = run("check-dataset", "--dataroot", str(tmp_path / "nowhere"))
@@ -49,5 +52,6 @@ def test_model_summary_json_lists_every_table_ii_row():
     rows = json.loads(out.stdout)
     assert [r["row"] for r in rows] == ["baseline", "normal", "normal+bev", "surround",
                                         "surround+bev", "surround+bev+pv"]
-    assert set(rows[0]) == {"row", "ebc", "cioe_bev", "cioe_pv", "params"}
+    assert set(rows[0]) == {"row", "ebc", "cioe_bev", "cioe_pv", "params", "norm_affine",
+                            "comparable"}
     assert rows[0]["params"] < rows[1]["params"] < rows[3]["params"] < rows[5]["params"]

@@ -1,0 +1,143 @@
+"""The synthetic training benchmark (issue: training and evaluation): train each row for a
+fixed wall-time budget on this machine, evaluate it on held-out scenes, print the IoU tables
+and draw the learning curves into one PNG.
+
+Each row is a real `oebevseg train` run (the trainer's own data pipeline, schedule and
+checkpoints) followed by `oebevseg eval` of its last checkpoint. The step count of each row
+is set from a short calibration run so that the one-cycle schedule ends near the budget;
+``--max-minutes`` stops a row that runs slower than calibrated.
+
+    python bench/bench_train.py --dataroot out/bench_world/nuscenes --minutes 30 \
+        --rows c cr cl baseline --repeat-seed 1 --out out/bench_train
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "oebevseg_core.cli"]
+
+# Row name -> model flags (the full model unless the row says otherwise).
+ROWS = {
+    "c": ["--modality", "c"],
+    "cr": ["--modality", "cr"],
+    "cl": ["--modality", "cl"],
+    "baseline": ["--modality", "c", "--ebc", "none", "--cioe-bev", "false",
+                 "--cioe-pv", "false"],
+}
+
+
+def train_args(args, row: str, seed: int, steps: int, out: Path) -> list[str]:
+    return CLI + ["train", "--preset", args.preset, "--image-size", args.image_size,
+                  *ROWS[row], "--dataroot", args.dataroot, "--version", args.version,
+                  "--steps", str(steps), "--batch-size", str(args.batch_size),
+                  "--accumulate", "1", "--lr", str(args.lr), "--workers", "0",
+                  "--cache-frames", "true", "--seed", str(seed), "--val-every",
+                  str(max(steps // 6, 1)), "--log-every", "5", "--checkpoint-every", "50",
+                  "--quiet", "--out", str(out)] + (["--bf16", "true"] if args.bf16 else [])
+
+
+def seconds_per_step(args, row: str, out: Path) -> float:
+    """Wall time per step of ``row`` from a 12-step run (after its first 2 steps)."""
+    subprocess.run(train_args(args, row, 0, 12, out) + ["--val-every", "0", "--log-every",
+                                                         "1"], check=True, cwd=ROOT)
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    wall = {r["step"]: r["wall_s"] for r in rows if r["kind"] == "train"}
+    return (wall[12] - wall[2]) / 10
+
+
+def run_row(args, row: str, seed: int, out: Path) -> dict:
+    cal = seconds_per_step(args, row, out / "calibration")
+    steps = max(int(args.minutes * 60 / cal * 0.97), 10)
+    t0 = time.monotonic()
+    subprocess.run(train_args(args, row, seed, steps, out) + [
+        "--max-minutes", str(args.minutes * 1.15)], check=True, cwd=ROOT)
+    wall = time.monotonic() - t0
+    iou_json = out / "iou.json"
+    subprocess.run(CLI + ["eval", "--checkpoint", str(out / "last.pt"), "--dataroot",
+                          args.dataroot, "--version", args.version, "--split", "val",
+                          "--json", str(iou_json), "--quiet"], check=True, cwd=ROOT)
+    result = json.loads(iou_json.read_text())["checkpoints"][str(out / "last.pt")]
+    return {"row": row, "seed": seed, "steps": steps, "s_per_step": cal, "wall_s": wall,
+            "iou": result["iou"], "frames": result["frames"]}
+
+
+def plot_curves(runs: list[dict], out_png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
+    for r in runs:
+        log = [json.loads(x) for x in (Path(r["dir"]) / "log.jsonl").read_text().splitlines()]
+        tr = [x for x in log if x["kind"] == "train"]
+        va = [x for x in log if x["kind"] == "val"]
+        name = f"{r['row']} seed {r['seed']}"
+        a.plot([x["wall_s"] / 60 for x in tr], [x["ce"] for x in tr], label=name, lw=1)
+        wall = {x["step"]: x["wall_s"] for x in tr}
+        b.plot([wall.get(x["step"], 0) / 60 for x in va], [x["iou_unfiltered"] for x in va],
+               marker="o", label=name)
+    a.set(xlabel="minutes", ylabel="segmentation loss (weighted BCE)", title="training loss")
+    b.set(xlabel="minutes", ylabel="IoU (unfiltered, all zones)", title="held-out IoU")
+    for ax in (a, b):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+
+
+def table(runs: list[dict]) -> str:
+    zones = ("0-20", "20-35", "35-50", "all")
+    lines = ["| row | seed | steps | wall | " + " | ".join(f"filt. {z}" for z in zones) + " | "
+             + " | ".join(f"unfilt. {z}" for z in zones) + " |",
+             "|" + " --- |" * 12]
+    for r in runs:
+        cells = [f"{100 * r['iou'][p][z]:.1f}" for p in ("filtered", "unfiltered")
+                 for z in zones]
+        lines.append(f"| {r['row']} | {r['seed']} | {r['steps']} | {r['wall_s'] / 60:.1f} min | "
+                     + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dataroot", required=True)
+    p.add_argument("--version", default="v1.0-mini")
+    p.add_argument("--rows", nargs="+", default=["c", "cr", "cl", "baseline"],
+                   choices=sorted(ROWS))
+    p.add_argument("--minutes", type=float, default=30.0, help="training budget per row")
+    p.add_argument("--repeat-seed", type=int, default=None,
+                   help="train the first row again with this seed (seed noise)")
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--image-size", default="224x480")
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--bf16", action="store_true")
+    p.add_argument("--out", default="out/bench_train")
+    args = p.parse_args()
+    out = Path(args.out)
+    plan = [(row, 0) for row in args.rows]
+    if args.repeat_seed is not None:
+        plan.append((args.rows[0], args.repeat_seed))
+    runs = []
+    for row, seed in plan:
+        d = out / f"{row}_seed{seed}"
+        r = run_row(args, row, seed, d) | {"dir": str(d)}
+        runs.append(r)
+        (out / "results.json").write_text(json.dumps(runs, indent=1))
+        print(table(runs), flush=True)
+    plot_curves(runs, out / "learning_curves.png")
+    print(f"wrote {out / 'results.json'} and {out / 'learning_curves.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""The one inference path: ``run_batch`` under training, evaluation, bag evaluation and the
+node, and ``predict`` on top of it for SensorFrames."""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from oebevseg_core.engine.metric import IoUCounts, predicted_cells
+from oebevseg_core.models.losses import OEBevSegLoss
+from oebevseg_core.models.oebevseg import OEBevSeg
+from oebevseg_core.preprocess import collate, prepare_frame
+from oebevseg_core.types import BevPrediction, BevTarget, SensorFrame
+
+INPUT_KEYS = ("images", "pix_T_cams", "ego_T_cams", "points_bev")
+TARGET_KEYS = ("vehicle", "valid", "center", "offset", "visibility")
+
+
+def prepare_target(target: BevTarget, visibility_filter: bool) -> dict[str, np.ndarray]:
+    """BevTarget -> the loss's arrays: vehicle, valid, center (1, Y, X), offset (2, Y, X) and
+    visibility (Y, X) for the metric. ``visibility_filter`` sets valid = 0 on the cells of
+    visibility-1 vehicles (the filtered protocol, paper Table II)."""
+    return {"vehicle": target.vehicle[None].astype(np.float32),
+            "valid": target.valid_mask(visibility_filter)[None],
+            "center": target.center[None].astype(np.float32),
+            "offset": target.offset.astype(np.float32),
+            "visibility": target.visibility.astype(np.int64)}
+
+
+@dataclass
+class BatchResult:
+    outputs: dict[str, torch.Tensor]  # seg logits, center, offset (B, C, Y, X)
+    loss: torch.Tensor | None  # the total, with its graph (None without targets)
+    losses: dict[str, float]  # each part and the total, detached
+    metrics: IoUCounts | None  # this batch's IoU counts (None without targets)
+
+
+def autocast_context(device: torch.device, bf16: bool):
+    """bf16 autocast on CUDA or CPU when asked, nothing otherwise."""
+    if not bf16:
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+
+
+def run_batch(model: nn.Module, batch: dict[str, torch.Tensor],
+              loss_fn: OEBevSegLoss | None = None, bf16: bool = False) -> BatchResult:
+    """Forward ``batch`` (tensors already on the model's device), and, when it holds targets,
+    the losses and this batch's IoU counts. ``model`` may be DDP-wrapped."""
+    inner = model.module if hasattr(model, "module") else model
+    device = batch["images"].device
+    with autocast_context(device, bf16):
+        out = model(batch["images"], batch["pix_T_cams"], batch["ego_T_cams"],
+                    batch.get("points_bev"))
+    out = {k: v.float() for k, v in out.items()}
+    if "vehicle" not in batch:
+        return BatchResult(out, None, {}, None)
+    loss, losses, metrics = None, {}, IoUCounts(inner.cfg.grid)
+    if loss_fn is not None:
+        loss, parts = loss_fn(out, batch)
+        losses = {k: float(v) for k, v in parts.items()} | {"total": float(loss.detach())}
+    with torch.no_grad():
+        metrics.update(predicted_cells(torch.sigmoid(out["seg"][:, 0])), batch["vehicle"][:, 0],
+                       batch["visibility"])
+    return BatchResult(out, loss, losses, metrics)
+
+
+def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    nb = device.type == "cuda"
+    return {k: v.to(device, non_blocking=nb) for k, v in batch.items()}
+
+
+@torch.no_grad()
+def predict(model: OEBevSeg, frames: list[SensorFrame], bf16: bool = False
+            ) -> list[BevPrediction]:
+    """SensorFrames -> BevPredictions through the one preprocessing path and ``run_batch``.
+    The model must be in eval mode; it runs on the device its parameters are on."""
+    if model.training:
+        raise ValueError("predict() needs model.eval() (training-mode norms would use the "
+                         "batch's statistics)")
+    device = next(model.parameters()).device
+    batch = collate([prepare_frame(f, model.cfg) for f in frames], device)
+    out = run_batch(model, batch, bf16=bf16).outputs
+    prob = torch.sigmoid(out["seg"][:, 0]).cpu().numpy()
+    center, offset = out["center"][:, 0].cpu().numpy(), out["offset"].cpu().numpy()
+    return [BevPrediction(vehicle_prob=prob[i], center=center[i], offset=offset[i],
+                          stamp_ns=int(f.stamp_ns)) for i, f in enumerate(frames)]

@@ -1,0 +1,98 @@
+"""The training run's typed config, stored in every checkpoint beside the model config."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+from oebevseg_core.data.targets import RASTERIZATIONS
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Defaults are the paper's recipe (Sec. IV-B): AdamW at 5e-4, one-cycle schedule, 20k
+    iterations of batch 8 accumulated over 5 (= 40), gradients clipped at 5."""
+
+    dataroot: str = "data/nuscenes"
+    version: str = "v1.0-trainval"
+    train_split: str = "train"
+    val_split: str = "val"
+    steps: int = 20_000  # optimizer steps ("iterations")
+    batch_size: int = 8  # samples per forward, per process
+    accumulate: int = 5  # forwards per optimizer step
+    lr: float = 5e-4
+    weight_decay: float = 1e-7
+    pct_start: float = 0.05  # one-cycle warm-up share of the steps
+    grad_clip: float = 5.0
+    seed: int = 0
+    workers: int = 4  # DataLoader processes per training process
+    bf16: bool = False  # bf16 autocast (CUDA, or CPUs with AMX)
+    visibility_filter: bool = False  # the filtered protocol in the training target
+    rasterization: str = "center"
+    aug_zoom: float = 0.2  # resize jitter: zoom drawn from [1, 1 + aug_zoom]
+    aug_crop: bool = True  # crop window placed at random instead of evaluation's place
+    cache_frames: bool = False  # decode each keyframe once and keep it in memory
+    lidar_sweeps: int = 1
+    radar_sweeps: int = 3
+    val_every: int = 500  # steps between validations (0: only at the end)
+    val_samples: int = 0  # keyframes validated (0: the whole split)
+    log_every: int = 10
+    checkpoint_every: int = 500
+    max_minutes: float = 0.0  # stop (with a checkpoint) after this wall time; 0: no limit
+
+    def __post_init__(self) -> None:
+        positive = ("steps", "batch_size", "accumulate", "log_every", "checkpoint_every",
+                    "lidar_sweeps", "radar_sweeps")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("workers", "val_every", "val_samples"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("lr", "weight_decay", "grad_clip", "aug_zoom", "max_minutes"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"TrainConfig.{name} must be finite and >= 0, got {v}")
+        if self.lr == 0:
+            raise ValueError("TrainConfig.lr must be > 0")
+        if not 0 < self.pct_start < 1:
+            raise ValueError(f"TrainConfig.pct_start must be in (0, 1), got {self.pct_start}")
+        if self.rasterization not in RASTERIZATIONS:
+            raise ValueError(f"TrainConfig.rasterization must be one of {RASTERIZATIONS}, "
+                             f"got {self.rasterization!r}")
+
+    @property
+    def val_protocol(self) -> str:
+        """The protocol that picks the best checkpoint: the one the target trains for."""
+        return "filtered" if self.visibility_filter else "unfiltered"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"TrainConfig: unknown keys {sorted(unknown)}")
+        return cls(**d)
+
+
+# Fields that may differ between a run and the checkpoint it resumes: where it runs and for
+# how long, not what it learns.
+RESUMABLE_FIELDS = frozenset({"dataroot", "workers", "val_every", "val_samples", "log_every",
+                              "checkpoint_every", "max_minutes", "cache_frames"})
+
+
+def config_mismatch(a: dict, b: dict, ignore: frozenset = frozenset()) -> list[str]:
+    """'key: a != b' for every field where two config dicts differ (nested dicts flattened)."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        if k in ignore:
+            continue
+        va, vb = a.get(k, "<missing>"), b.get(k, "<missing>")
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += [f"{k}.{m}" for m in config_mismatch(va, vb)]
+        elif (list(va) if isinstance(va, (list, tuple)) else va) != \
+                (list(vb) if isinstance(vb, (list, tuple)) else vb):
+            out.append(f"{k}: {va!r} != {vb!r}")
+    return out

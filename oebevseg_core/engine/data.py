@@ -1,0 +1,127 @@
+"""Training and evaluation data: NuScenesBevDataset -> the one ``prepare_frame`` (+ targets)
+-> a DataLoader, with augmentation in the pipeline (never in the model).
+
+Augmentation draws from a generator seeded by (run seed, epoch, sample index), so a sample's
+jitter does not depend on which worker loads it or on where a resumed run restarted. The
+sampler hands the dataset ``epoch * len + index`` to make that possible.
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from oebevseg_core.data.nuscenes_dataset import BevSample, NuScenesBevDataset
+from oebevseg_core.engine.batch import prepare_target
+from oebevseg_core.engine.config import TrainConfig
+from oebevseg_core.geometry import scale_intrinsics
+from oebevseg_core.models.config import ModelConfig
+from oebevseg_core.preprocess import ResizeCrop, prepare_frame, resize_crop_plan
+from oebevseg_core.types import SensorFrame
+
+
+def open_split(cfg: TrainConfig, model_cfg: ModelConfig, split: str, nusc=None
+               ) -> NuScenesBevDataset:
+    """The devkit dataset of ``split`` with the sensors the modality needs."""
+    return NuScenesBevDataset(
+        cfg.dataroot, cfg.version, split, grid=model_cfg.grid,
+        use_lidar=model_cfg.modality == "cl", use_radar=model_cfg.modality == "cr",
+        lidar_sweeps=cfg.lidar_sweeps, radar_sweeps=cfg.radar_sweeps,
+        rasterization=cfg.rasterization, nusc=nusc)
+
+
+def draw_augmentation(rng: np.random.Generator, cfg: TrainConfig) -> ResizeCrop:
+    zoom = 1.0 + cfg.aug_zoom * rng.random()
+    if not cfg.aug_crop:
+        return ResizeCrop(zoom=zoom)
+    return ResizeCrop(zoom=zoom, x_frac=float(rng.random()), y_frac=float(rng.random()))
+
+
+def shrink_frame(frame: SensorFrame, out_hw: tuple[int, int], zoom_max: float) -> SensorFrame:
+    """The frame with its images downscaled to what ``out_hw`` at ``zoom_max`` still needs
+    (intrinsics follow); the cache keeps this, not the full-size images."""
+    s, (rh, rw), _ = resize_crop_plan(frame.image_hw, out_hw, ResizeCrop(zoom=zoom_max))
+    if s >= 1.0:
+        return frame
+    h, w = frame.image_hw
+    images = np.stack([cv2.resize(im, (rw, rh), interpolation=cv2.INTER_AREA)
+                       for im in frame.images])
+    K = scale_intrinsics(frame.intrinsics, rw / w, rh / h)
+    return replace(frame, images=images, intrinsics=K)
+
+
+class BevTrainingData(Dataset):
+    """Index ``epoch * len(self) + i`` -> prepared inputs + targets of keyframe i (numpy)."""
+
+    def __init__(self, dataset: NuScenesBevDataset, model_cfg: ModelConfig, cfg: TrainConfig,
+                 augment: bool) -> None:
+        self.dataset, self.model_cfg, self.cfg, self.augment = dataset, model_cfg, cfg, augment
+        self._cache: list[BevSample] | None = None
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def fill_cache(self, progress: bool = False) -> None:
+        """Decode every keyframe once (images shrunk to what training needs) and keep it."""
+        from tqdm import tqdm
+
+        zoom = 1.0 + (self.cfg.aug_zoom if self.augment else 0.0)
+        cache = []
+        for i in tqdm(range(len(self.dataset)), desc="caching keyframes", disable=not progress,
+                      leave=False):
+            s = self.dataset[i]
+            cache.append(replace(s, frame=shrink_frame(s.frame, self.model_cfg.image_hw, zoom)))
+        self._cache = cache
+
+    def sample(self, i: int) -> BevSample:
+        return self._cache[i] if self._cache is not None else self.dataset[i]
+
+    def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+        epoch, i = divmod(int(index), len(self))
+        s = self.sample(i)
+        aug = ResizeCrop()
+        if self.augment:
+            aug = draw_augmentation(np.random.default_rng([self.cfg.seed, epoch, i]), self.cfg)
+        return prepare_frame(s.frame, self.model_cfg, aug) | prepare_target(
+            s.target, self.cfg.visibility_filter)
+
+
+class EpochSampler(DistributedSampler):
+    """DistributedSampler (also for one process) that yields ``epoch * n + index`` and can
+    start part-way into an epoch, so a resumed run sees the uninterrupted run's order."""
+
+    def __init__(self, data: Dataset, world: int, rank: int, shuffle: bool, seed: int) -> None:
+        super().__init__(data, num_replicas=world, rank=rank, shuffle=shuffle, seed=seed,
+                         drop_last=False)
+        self.skip = 0
+
+    def __iter__(self):
+        n = len(self.dataset)
+        for k, i in enumerate(super().__iter__()):
+            if k >= self.skip:
+                yield self.epoch * n + i
+
+
+def seed_worker(worker_id: int) -> None:
+    """Each worker's torch / numpy / python RNGs from the loader's per-worker seed."""
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def collate_numpy(items: list[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.stack([it[k] for it in items])) for k in items[0]}
+
+
+def make_loader(data: Dataset, sampler: EpochSampler, batch_size: int, workers: int,
+                seed: int, pin_memory: bool) -> DataLoader:
+    g = torch.Generator().manual_seed(seed)
+    return DataLoader(data, batch_size=batch_size, sampler=sampler, num_workers=workers,
+                      collate_fn=collate_numpy, pin_memory=pin_memory, drop_last=False,
+                      worker_init_fn=seed_worker, generator=g,
+                      persistent_workers=False, prefetch_factor=2 if workers else None)

@@ -1,0 +1,67 @@
+"""`oebevseg visualize`: per keyframe, the six cameras, the BEV prediction beside the ground
+truth (forward up, ego marked, zone rings), the center heatmap and per-cell errors, in the
+spirit of the paper's Figs. 6-8."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from oebevseg_core.grid import BevGrid
+from oebevseg_core.types import BevPrediction, BevTarget, SensorFrame
+from oebevseg_core.viz import (
+    cameras_picture,
+    heatmap_picture,
+    label,
+    outcome_picture,
+    target_picture,
+)
+
+
+def prediction_sheet(frame: SensorFrame, pred: BevPrediction, target: BevTarget | None,
+                     grid: BevGrid, title: str = "") -> np.ndarray:
+    """One RGB sheet: cameras on top; prediction, truth, errors and center heatmap below."""
+    cams = cameras_picture(frame.images, width=400)
+    tiles = [label(heatmap_picture(pred.vehicle_prob, grid, 2), "vehicle probability")]
+    if target is not None:
+        tiles.append(label(target_picture(target, grid, 2), "ground truth (by visibility)"))
+        tiles.append(label(outcome_picture(pred.vehicle_prob > 0.5, target.vehicle, grid, 2),
+                           "hit / false pos. (red) / false neg. (blue)"))
+    tiles.append(label(heatmap_picture(pred.center, grid, 2), "center heatmap"))
+    row = np.concatenate(tiles, axis=1)
+    w = cams.shape[1]
+    row = cv2.resize(row, (w, int(round(row.shape[0] * w / row.shape[1]))),
+                     interpolation=cv2.INTER_AREA)
+    sheet = np.concatenate([cams, row], axis=0)
+    if title:
+        sheet = label(np.pad(sheet, ((24, 0), (0, 0), (0, 0))), title)
+    return sheet
+
+
+def visualize(checkpoint: Path, dataroot: str, version: str, split: str, out_dir: Path,
+              samples: int = 4, device: str = "auto") -> list[Path]:
+    from oebevseg_core.checkpoint import load_checkpoint
+    from oebevseg_core.engine.batch import predict
+    from oebevseg_core.engine.config import TrainConfig
+    from oebevseg_core.engine.data import open_split
+    from oebevseg_core.engine.distributed import resolve_device
+    from oebevseg_core.files import write_png
+
+    model, _ = load_checkpoint(checkpoint, map_location=resolve_device(device))
+    model.eval()
+    ds = open_split(TrainConfig(dataroot=dataroot, version=version), model.cfg, split)
+    if len(ds) == 0:
+        raise ValueError(f"split {split!r} of {dataroot} has no keyframes")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out {out_dir} exists and is not a directory")
+    paths = []
+    for i in np.linspace(0, len(ds) - 1, min(samples, len(ds))).round().astype(int):
+        s = ds[int(i)]
+        pred = predict(model, [s.frame])[0]
+        sheet = prediction_sheet(s.frame, pred, s.target, model.cfg.grid,
+                                 f"{s.scene_name} {s.sample_token}")
+        paths.append(write_png(out_dir / f"{i:04d}_{s.sample_token}.png", sheet))
+    return paths

@@ -1,0 +1,53 @@
+"""Files that are never half written under their real name: a temporary sibling, fsync,
+atomic rename (checkpoints, JSON results, pictures)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | Path):
+    """Yield a binary file object; on success it replaces ``path`` whole, on any error (or
+    Ctrl-C) the temporary file is removed and ``path`` is untouched."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a directory, not a file name")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
+    with atomic_output(path) as f:
+        f.write(data)
+    return Path(path)
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    return write_bytes_atomic(path, text.encode())
+
+
+def write_png(path: str | Path, rgb: np.ndarray) -> Path:
+    """An RGB uint8 picture as PNG (the name must end in .png)."""
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"picture name {path} must end in .png")
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError(f"could not encode {path} as PNG")
+    return write_bytes_atomic(path, buf.tobytes())

@@ -1,0 +1,200 @@
+"""`oebevseg train`: a step changes every parameter, a short run learns, a killed run resumes
+to the same losses, DDP ranks agree with one process, bad checkpoints are named."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from oebevseg_core.checkpoint import CheckpointError, load_checkpoint
+from oebevseg_core.engine.batch import predict, run_batch, to_device
+from oebevseg_core.engine.runlog import read_log
+from oebevseg_core.engine.trainer import Trainer, one_cycle
+from tests.engine.conftest import MODEL_ARGS, SMALL_MODEL
+
+CLI = [sys.executable, "-m", "oebevseg_core.cli"]
+
+
+def losses(run_dir, key="total"):
+    return {r["step"]: r[key] for r in read_log(run_dir / "log.jsonl", "train")}
+
+
+def test_one_step_changes_the_loss_and_every_parameter(train_cfg, tmp_path):
+    from oebevseg_core.engine.data import BevTrainingData, collate_numpy, open_split
+
+    cfg = replace(train_cfg, steps=1)
+    t = Trainer(SMALL_MODEL, cfg, tmp_path, device="cpu", progress=False, tensorboard=False)
+    data = BevTrainingData(open_split(cfg, SMALL_MODEL, "train"), SMALL_MODEL, cfg,
+                           augment=False)
+    batch = to_device(collate_numpy([data[0]]), torch.device("cpu"))
+
+    def loss_now() -> float:
+        with torch.no_grad():
+            return run_batch(t.trainable.net.eval(), batch, t.trainable.loss).losses["total"]
+
+    before_loss = loss_now()
+    before = {n: p.detach().clone() for n, p in t.trainable.named_parameters()}
+    t.fit()
+    unchanged = [n for n, p in t.trainable.named_parameters() if torch.equal(p, before[n])]
+    assert unchanged == [], f"parameters a step left unchanged: {unchanged[:8]}"
+    assert loss_now() != before_loss
+    _, extra = load_checkpoint(tmp_path / "last.pt")
+    assert extra["step"] == 1 and extra["train_config"]["steps"] == 1
+    assert set(extra) >= {"optimizer", "scheduler", "rng", "loss_state", "progress"}
+
+
+def test_a_short_run_lowers_the_loss(train_cfg, tmp_path):
+    cfg = replace(train_cfg, steps=24, lr=3e-3, batch_size=2, log_every=1)
+    Trainer(SMALL_MODEL, cfg, tmp_path, device="cpu", progress=False, tensorboard=False).fit()
+    ce = losses(tmp_path, "ce")
+    first, last = np.mean([ce[s] for s in range(1, 5)]), np.mean([ce[s] for s in range(21, 25)])
+    assert last < 0.8 * first, (first, last)
+    val = read_log(tmp_path / "log.jsonl", "val")
+    assert val and val[-1]["frames"] == 4 and 0 <= val[-1]["iou_unfiltered"] <= 1
+    assert (tmp_path / "best.pt").is_file()
+    best, extra = load_checkpoint(tmp_path / "best.pt")
+    assert "optimizer" not in extra and extra["val"]["iou_unfiltered"] == val[-1]["iou_unfiltered"]
+
+
+def test_one_cycle_schedule_warms_up_then_anneals_and_never_goes_negative():
+    f = one_cycle(4, 0.05)  # torch's OneCycleLR gives a negative rate here
+    values = [f(s) for s in range(5)]
+    assert values[0] == pytest.approx(1 / 25) and values[1] == 1.0
+    assert all(v > 0 for v in values) and values[4] == pytest.approx(1 / 25e4)
+    g = one_cycle(1000, 0.05)
+    assert g(25) == pytest.approx(1 / 25 + (1 - 1 / 25) / 2) and g(50) == 1.0
+    assert g(525) == pytest.approx(1 + (1 / 25e4 - 1) / 2)
+
+
+def _train_cli(train_cfg, out, steps, extra=()):
+    return CLI + ["train", *MODEL_ARGS, "--dataroot", train_cfg.dataroot, "--version",
+                  train_cfg.version, "--steps", str(steps), "--batch-size", "1",
+                  "--accumulate", "1", "--workers", "0", "--val-every", "0", "--log-every", "1",
+                  "--lr", "1e-3", "--quiet", "--out", str(out), *extra]
+
+
+def _wait_for_step(run_dir, step, proc, timeout=120):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if (run_dir / "log.jsonl").is_file() and max(losses(run_dir), default=0) >= step:
+            return
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.05)
+    raise AssertionError(f"no step {step} within {timeout} s")
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
+def test_killed_run_resumes_to_the_uninterrupted_losses(train_cfg, tmp_path, how):
+    steps = 6
+    ref = tmp_path / "ref"
+    subprocess.run(_train_cli(train_cfg, ref, steps), check=True, capture_output=True)
+    want = losses(ref)
+    run = tmp_path / "run"
+    proc = subprocess.Popen(_train_cli(train_cfg, run, steps, ["--checkpoint-every", "2"]),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for_step(run, 3, proc)
+    proc.send_signal(getattr(signal, how))
+    _, err = proc.communicate(timeout=120)
+    if how == "SIGTERM":  # stops after the current step with a checkpoint and one line
+        assert proc.returncode == 128 + signal.SIGTERM, err
+        assert "stopped by SIGTERM" in err and "Traceback" not in err
+    else:
+        assert proc.returncode == -signal.SIGKILL
+    assert not list(run.glob("*.partial")) or how == "SIGKILL"
+    _, extra = load_checkpoint(run / "last.pt")  # whole, whatever the kill interrupted
+    done = extra["step"]
+    assert 2 <= done < steps
+    res = subprocess.run(_train_cli(train_cfg, run, steps, ["--resume", str(run / "last.pt")]),
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    got = losses(run)  # later lines for a step win: the resumed run's
+    for s in range(done + 1, steps + 1):
+        assert got[s] == pytest.approx(want[s], rel=1e-5, abs=1e-6), (s, got[s], want[s])
+
+
+def test_ddp_two_ranks_equal_one_process_with_the_same_global_batch(train_cfg, tmp_path):
+    # One thread in both: the backward's float sums depend on the thread count (at this
+    # initialisation a few per cent on some gradients), and torchrun gives each rank one.
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    single = tmp_path / "single"
+    subprocess.run(_train_cli(train_cfg, single, 3, ["--accumulate", "2"]), check=True,
+                   capture_output=True, env=env)
+    ddp = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
+           "--master_port", str(29500 + os.getpid() % 1000), "-m", "oebevseg_core.cli",
+           *_train_cli(train_cfg, ddp, 3)[3:]]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    sync = read_log(ddp / "log.jsonl", "ddp")
+    assert sync and sync[-1]["world"] == 2
+    a, b = sync[-1]["param_checksums"]
+    assert a == b  # identical parameters on both ranks
+    m1, _ = load_checkpoint(single / "last.pt")
+    m2, _ = load_checkpoint(ddp / "last.pt")
+    for (name, p1), (_, p2) in zip(m1.named_parameters(), m2.named_parameters()):
+        torch.testing.assert_close(p1, p2, rtol=1e-4, atol=1e-5, msg=name)
+    s, d = losses(single), losses(ddp)
+    for k in (1, 2, 3):
+        assert d[k] == pytest.approx(s[k], rel=1e-4)
+
+
+def test_bad_checkpoints_give_one_clear_line(train_cfg, tmp_path):
+    run = tmp_path / "run"
+    subprocess.run(_train_cli(train_cfg, run, 2), check=True, capture_output=True)
+    last = run / "last.pt"
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"model": {"w": torch.zeros(1)}}, foreign)
+    cases = [
+        (["--resume", str(truncated)], "truncated.pt cannot be read"),
+        (["--resume", str(foreign)], "foreign.pt has no model_config"),
+        (["--resume", str(tmp_path / "missing.pt")], "missing.pt does not exist"),
+        (["--resume", str(last), "--lr", "2e-3"], "train lr: 0.001 != 0.002"),
+        (["--resume", str(run / "best.pt")], "holds no training state"),
+    ]
+    for extra, message in cases:
+        res = subprocess.run(_train_cli(train_cfg, tmp_path / "again", 4, extra),
+                             capture_output=True, text=True)
+        assert res.returncode == 2, (extra, res.stderr)
+        assert message in res.stderr and "Traceback" not in res.stderr, res.stderr
+    other = subprocess.run(_train_cli(train_cfg, tmp_path / "again", 4,
+                                      ["--resume", str(last), "--modality", "c"]),
+                           capture_output=True, text=True)
+    assert other.returncode == 2 and "model modality: 'cl' != 'c'" in other.stderr
+    # Evaluation names the foreign file too.
+    res = subprocess.run(CLI + ["eval", "--checkpoint", str(foreign), "--dataroot",
+                                train_cfg.dataroot, "--version", train_cfg.version],
+                         capture_output=True, text=True)
+    assert res.returncode == 2 and "foreign.pt has no model_config" in res.stderr
+
+
+def test_predict_is_run_batch_on_prepared_frames(train_cfg, tmp_path):
+    from oebevseg_core.engine.data import BevTrainingData, collate_numpy, open_split
+
+    torch.manual_seed(0)
+    t = Trainer(SMALL_MODEL, train_cfg, tmp_path, device="cpu", progress=False,
+                tensorboard=False)
+    net = t.trainable.net.eval()
+    data = BevTrainingData(open_split(train_cfg, SMALL_MODEL, "val"), SMALL_MODEL, train_cfg,
+                           augment=False)
+    frames = [data.sample(i).frame for i in range(2)]
+    preds = predict(net, frames)
+    with torch.no_grad():
+        out = run_batch(net, to_device(collate_numpy([data[0], data[1]]), torch.device("cpu")))
+    for i, p in enumerate(preds):
+        np.testing.assert_allclose(p.vehicle_prob, torch.sigmoid(out.outputs["seg"][i, 0]),
+                                   rtol=1e-5, atol=1e-6)
+        assert p.stamp_ns == frames[i].stamp_ns and p.offset.shape == (2, 48, 48)
+    with pytest.raises(ValueError, match="eval"):
+        predict(net.train(), frames)
+    with pytest.raises(CheckpointError):
+        load_checkpoint(tmp_path / "none.pt")
