@@ -25,6 +25,7 @@ from oebevseg_core.data.targets import make_target
 from oebevseg_core.geometry import make_transform
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.rig_yaml import write_rig_yaml
+from oebevseg_core.safety import RefusedPath
 from oebevseg_core.types import CAMERA_ORDER, LIDAR_CHANNEL, CameraModel, CameraRig
 
 T_IMAGE = "sensor_msgs/msg/CompressedImage"
@@ -66,6 +67,45 @@ class _BagOut:
         self.writer.write(self.conns[topic], stamp_ns, raw)
         self.count += 1
         self.bytes += len(raw)
+
+
+def is_bag(path: Path) -> bool:
+    """A rosbag2 directory as convert writes it: metadata.yaml and .mcap files, nothing else."""
+    path = Path(path)
+    if not (path / "metadata.yaml").is_file():
+        return False
+    return all(c.name == "metadata.yaml" or (c.suffix == ".mcap" and c.is_file())
+               for c in path.iterdir())
+
+
+def check_bag_target(final: Path, force: bool) -> None:
+    """Refuse to overwrite ``final`` unless ``force`` and it is a bag."""
+    if not final.exists():
+        return
+    if not force:
+        raise FileExistsError(f"bag {final} exists (pass --force to replace it)")
+    if not final.is_dir() or not is_bag(final):
+        raise RefusedPath(f"{final} exists and is not a bag written by oebevseg convert; "
+                          "--force only replaces bags, so remove it yourself if you mean it")
+
+
+def remove_stale_partials(out: Path) -> list[Path]:
+    """Remove ``.partial-<scene>-<pid>`` directories of runs whose process is gone."""
+    removed = []
+    for p in Path(out).glob(".partial-*-*"):
+        pid = p.name.rsplit("-", 1)[-1]
+        if not pid.isdigit() or not p.is_dir():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # that run is still going
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    return removed
 
 
 def scene_sample_data(nusc, scene: dict) -> list[dict]:
@@ -122,8 +162,7 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
                          f"(has {sorted(scenes)[:5]}...)")
     scene = scenes[scene_name]
     final = out / scene_name
-    if final.exists() and not force:
-        raise FileExistsError(f"bag {final} exists (pass --force to replace it)")
+    check_bag_target(final, force)
     out.mkdir(parents=True, exist_ok=True)
     # The bag directory is written as <out>/.partial-<scene>-<pid>/<scene> (so the .mcap inside
     # gets its final name) and moved into place when complete.
@@ -192,11 +231,19 @@ def convert(dataroot: str | Path, version: str, out: str | Path,
     unknown = [n for n in names if n not in known]
     if unknown:
         raise ValueError(f"scenes {unknown} not in {dataroot} {version}")
+    if str(out).strip() == "":
+        raise RefusedPath("--out is empty; name a directory for the bags")
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RefusedPath(f"--out {out} exists and is not a directory")
     if not force:
         exist = [n for n in names if (out / n).exists()]
         if exist:
             raise FileExistsError(f"bags {exist} exist under {out} (pass --force to replace)")
+    for n in names:
+        check_bag_target(out / n, force)
+    if out.is_dir():
+        remove_stale_partials(out)
     workers = workers or min(os.cpu_count() or 1, len(names))
     reports = []
     bar = tqdm(total=len(names), desc="convert scenes", unit="bag", disable=not progress)

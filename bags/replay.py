@@ -13,14 +13,16 @@ are configured already, replay uses ``config/fastdds_large_data.xml`` (bags/dds.
 
 from __future__ import annotations
 
+import math
+import signal
 import statistics
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rosbags.highlevel import AnyReader
-
+from bags.reading import checked_messages
 from msg_adapters.common import rclpy_lookup
 
 SENSOR_TYPES = {"sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image",
@@ -31,7 +33,8 @@ SENSOR_TYPES = {"sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image",
 class ReplayStats:
     published: int = 0
     skipped_topics: list[str] = field(default_factory=list)
-    lateness_ms: list[float] = field(default_factory=list)
+    # The most recent lateness samples only, so a --loop soak does not grow without bound.
+    lateness_ms: deque = field(default_factory=lambda: deque(maxlen=100_000))
 
     def summary(self) -> str:
         if not self.lateness_ms:
@@ -65,22 +68,35 @@ def _qos(topic: str, msgtype: str):
 def replay(bag: str | Path, rate: float = 1.0, loop: bool = False, start_s: float = 0.0,
            delay_s: float = 0.5, topics: list[str] | None = None, log=print,
            linger_s: float = 0.5) -> ReplayStats:
-    """Publish ``bag`` until it ends (or forever with ``loop``); Ctrl-C stops cleanly."""
+    """Publish ``bag`` until it ends (or forever with ``loop``); Ctrl-C and SIGTERM stop
+    cleanly with the summary."""
     import rclpy
+    from rclpy.signals import SignalHandlerOptions
 
-    if rate <= 0:
-        raise ValueError(f"rate must be positive, got {rate}")
+    for name, v, ok in (("rate", rate, rate > 0), ("start", start_s, start_s >= 0),
+                        ("delay", delay_s, delay_s >= 0)):
+        if not (math.isfinite(v) and ok):
+            raise ValueError(f"--{name} {v} is out of range")
     bag = Path(bag)
     if not (bag / "metadata.yaml").is_file():
         raise FileNotFoundError(f"{bag} is not a rosbag2 directory (no metadata.yaml)")
     stats = ReplayStats()
     from bags.dds import use_large_data_transport
+    from bags.reading import open_bag  # noqa: I001
 
+    reader = open_bag(bag)  # a damaged bag fails here, before anything is published
+    start_ns = reader.start_time + int(start_s * 1e9)
+    if start_ns >= reader.end_time and reader.message_count:
+        duration = (reader.end_time - reader.start_time) * 1e-9
+        reader.close()
+        raise ValueError(f"--start {start_s} s is past the end of {bag} ({duration:.2f} s long)")
     use_large_data_transport()  # a 64 MiB SHM segment, so best-effort sweeps are not lost
-    rclpy.init(args=None)
+    # Our own handlers: rclpy's would invalidate the context mid-publish on SIGTERM.
+    rclpy.init(args=None, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("oebevseg_replay")
+    old = {s: signal.signal(s, _raise_interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with AnyReader([bag]) as reader:
+        with reader:
             pubs, wanted = {}, []
             for c in reader.connections:
                 if topics and c.topic not in topics:
@@ -95,11 +111,11 @@ def replay(bag: str | Path, rate: float = 1.0, loop: bool = False, start_s: floa
             if stats.skipped_topics:
                 log(f"replay: skipping {sorted(set(stats.skipped_topics))}: their message "
                     "types are not installed in this Python environment", file=sys.stderr)
-            start_ns = reader.start_time + int(start_s * 1e9)
             time.sleep(delay_s)  # let DDS discovery match subscribers first
             while rclpy.ok():
                 t_wall0 = time.perf_counter()
-                for conn, t_ns, raw in reader.messages(connections=wanted, start=start_ns):
+                for conn, t_ns, raw in checked_messages(reader, bag, connections=wanted,
+                                                        start=start_ns):
                     target = t_wall0 + (t_ns - start_ns) * 1e-9 / rate
                     now = time.perf_counter()
                     if target > now:
@@ -116,7 +132,13 @@ def replay(bag: str | Path, rate: float = 1.0, loop: bool = False, start_s: floa
     except KeyboardInterrupt:
         pass
     finally:
+        for s, h in old.items():
+            signal.signal(s, h)
         node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
     return stats
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt

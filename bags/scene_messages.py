@@ -19,6 +19,7 @@ from msg_adapters.grid import GridInfo, occupancy_grid
 from msg_adapters.image import make_compressed_image
 from msg_adapters.pointcloud2 import array_to_pointcloud2
 from oebevseg_core.grid import BevGrid
+from oebevseg_core.images import image_bytes_problem
 from oebevseg_core.types import BevTarget
 
 LIDAR_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"),
@@ -40,7 +41,11 @@ def us_to_ns(t_us: int) -> int:
 def camera_messages(dataroot: Path, sd: dict, K: np.ndarray):
     """(CompressedImage with the JPEG bytes as-is, CameraInfo) for one camera sample_data."""
     stamp, fid = us_to_ns(sd["timestamp"]), frame_id(sd["channel"], "camera")
-    data = (dataroot / sd["filename"]).read_bytes()
+    path = dataroot / sd["filename"]
+    data = path.read_bytes()
+    problem = image_bytes_problem(data)
+    if problem is not None:
+        raise ValueError(f"image {path}: {problem}")
     return (make_compressed_image(lookup, data, "jpeg", stamp, fid),
             make_camera_info(lookup, K, sd["width"], sd["height"], stamp, fid))
 

@@ -7,6 +7,7 @@ import numpy as np
 
 from msg_adapters.common import Lookup, as_bytes, make_header
 from msg_adapters.errors import MessageError
+from oebevseg_core.images import image_bytes_problem
 
 # encoding -> (numpy dtype, channels)
 _ENCODINGS = {"rgb8": (np.uint8, 3), "bgr8": (np.uint8, 3), "mono8": (np.uint8, 1),
@@ -18,9 +19,11 @@ def compressed_to_rgb(msg) -> np.ndarray:
     fmt = str(msg.format).lower()
     if not any(k in fmt for k in ("jpeg", "jpg", "png")):
         raise MessageError(f"CompressedImage format {msg.format!r} is not jpeg or png")
-    buf = np.frombuffer(as_bytes(msg.data), dtype=np.uint8)
-    if buf.size == 0:
-        raise MessageError("CompressedImage has no data")
+    data = as_bytes(msg.data)
+    problem = image_bytes_problem(data)
+    if problem is not None:
+        raise MessageError(f"CompressedImage ({msg.format!r}): {problem}")
+    buf = np.frombuffer(data, dtype=np.uint8)
     img = cv2.imdecode(buf, cv2.IMREAD_COLOR)  # BGR, mono expanded
     if img is None:
         raise MessageError(f"CompressedImage data ({buf.size} bytes) does not decode as "

@@ -29,6 +29,7 @@ class SynthConfig:
 
     def __post_init__(self) -> None:
         checks = {
+            "seed": 0 <= self.seed < 2**32,
             "scenes": self.scenes >= 1,
             "samples_per_scene": self.samples_per_scene >= 2,
             "image_width": 32 <= self.image_width <= 4096,

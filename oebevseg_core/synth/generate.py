@@ -12,10 +12,18 @@ from pathlib import Path
 from tqdm import tqdm
 
 from oebevseg_core.data.nuscenes_dataset import SPLITS_FILE, TABLES
+from oebevseg_core.safety import check_replaceable
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.rig import build_rig
 from oebevseg_core.synth.scene_writer import generate_scene
 from oebevseg_core.synth.tables import static_tables
+
+MARKER = "synth_config.json"  # written last into every synthetic dataroot
+
+
+def is_synthetic_world(path: Path) -> bool:
+    """Whether ``path`` is a dataroot `oebevseg synth` wrote (its marker file is there)."""
+    return (Path(path) / MARKER).is_file()
 
 
 def split_scenes(names: list[str], val_fraction: float) -> dict[str, list[str]]:
@@ -38,10 +46,7 @@ def generate(cfg: SynthConfig, out: Path, force: bool = False, progress: bool = 
     Everything is written to a sibling temporary directory that replaces ``out`` only when
     complete, so an interrupted run never leaves a dataset that looks whole.
     """
-    out = Path(out)
-    if out.exists() and any(out.iterdir()) and not force:
-        raise FileExistsError(f"output directory {out} exists and is not empty "
-                              "(pass --force to replace it)")
+    out = check_replaceable(out, is_synthetic_world, "a synthetic world", force)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
@@ -72,7 +77,7 @@ def generate(cfg: SynthConfig, out: Path, force: bool = False, progress: bool = 
         names = [s["name"] for s in tables["scene"]]
         (table_dir / SPLITS_FILE).write_text(json.dumps(split_scenes(names, cfg.val_fraction),
                                                         indent=1))
-        (tmp / "synth_config.json").write_text(json.dumps(cfg.__dict__, indent=1))
+        (tmp / MARKER).write_text(json.dumps(cfg.__dict__, indent=1))
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)

@@ -109,7 +109,8 @@ def test_replay_refuses_a_non_bag(tmp_path, ros_env):
     assert out.returncode == 2 and "not a rosbag2 directory" in out.stderr
 
 
-def test_sigint_stops_a_looping_replay_cleanly(bags_dir, ros_env):
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_signal_stops_a_looping_replay_cleanly(bags_dir, ros_env, signame):
     import signal
 
     exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
@@ -119,12 +120,47 @@ def test_sigint_stops_a_looping_replay_cleanly(bags_dir, ros_env):
     per_pass = sum(len(v) for v in recorded(bags_dir / "scene-0002")[0].values())
     time.sleep(6.0)  # start-up, then several passes of the 1 s bag
     assert proc.poll() is None
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, signame))
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
     assert "Traceback" not in err
     n = int(out.split("published ")[1].split()[0])
     assert n > per_pass  # it looped
+
+
+def _damaged_copies(src: Path, tmp: Path) -> dict[str, tuple[Path, str]]:
+    out = {}
+    cut = tmp / "truncated"
+    shutil.copytree(src, cut)
+    mcap = next(cut.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    out["truncated"] = (cut, "cannot read bag")
+    gone = tmp / "missing"
+    shutil.copytree(src, gone)
+    next(gone.glob("*.mcap")).unlink()
+    out["missing"] = (gone, "cannot read bag")
+    meta = tmp / "metadata"
+    shutil.copytree(src, meta)
+    (meta / "metadata.yaml").write_text("rosbag2_bagfile_information: [unclosed\n  : :")
+    out["metadata"] = (meta, "cannot read bag")
+    return out
+
+
+def test_replay_gives_one_line_on_a_damaged_bag(bags_dir, tmp_path, ros_env):
+    exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
+    for name, (bag, message) in _damaged_copies(bags_dir / "scene-0002", tmp_path).items():
+        out = subprocess.run([exe, "replay", str(bag), "--delay", "0"], capture_output=True,
+                             text=True, env=ros_env, timeout=60)
+        assert out.returncode == 2, (name, out.stderr)
+        assert message in out.stderr and str(bag) in out.stderr, (name, out.stderr)
+        assert "Traceback" not in out.stderr, (name, out.stderr)
+    past = subprocess.run([exe, "replay", str(bags_dir / "scene-0002"), "--start", "1000"],
+                          capture_output=True, text=True, env=ros_env, timeout=60)
+    assert past.returncode == 2 and "past the end" in past.stderr, past.stderr
+    for bad in (["--rate", "nan"], ["--rate", "0"], ["--delay", "-1"], ["--start", "inf"]):
+        res = subprocess.run([exe, "replay", str(bags_dir / "scene-0002"), *bad],
+                             capture_output=True, text=True, env=ros_env, timeout=60)
+        assert res.returncode == 2 and f"argument {bad[0]}" in res.stderr, (bad, res.stderr)
 
 
 def test_convert_command_line(synth_root, tmp_path):

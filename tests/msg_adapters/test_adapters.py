@@ -55,10 +55,16 @@ def test_compressed_image_round_trip(lookup, fmt):
 def test_compressed_image_errors(lookup):
     with pytest.raises(MessageError, match="not jpeg or png"):
         compressed_to_rgb(make_compressed_image(lookup, b"\xff", "bmp", 0, "x"))
-    with pytest.raises(MessageError, match="does not decode"):
+    with pytest.raises(MessageError, match="truncated JPEG"):
         compressed_to_rgb(make_compressed_image(lookup, b"\xff\xd8garbage", "jpeg", 0, "x"))
-    with pytest.raises(MessageError, match="no data"):
+    with pytest.raises(MessageError, match="does not decode"):
+        compressed_to_rgb(make_compressed_image(lookup, b"\xff\xd8garbage\xff\xd9", "jpeg", 0,
+                                                "x"))
+    with pytest.raises(MessageError, match="empty image"):
         compressed_to_rgb(make_compressed_image(lookup, b"", "jpeg", 0, "x"))
+    ok, buf = cv2.imencode(".jpg", np.full((16, 16, 3), 200, np.uint8))
+    with pytest.raises(MessageError, match="truncated JPEG"):  # cv2 alone returns grey pixels
+        compressed_to_rgb(make_compressed_image(lookup, buf.tobytes()[:-40], "jpeg", 0, "x"))
 
 
 @pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "mono8", "32FC1"])

@@ -1,0 +1,43 @@
+"""Compressed images decoded whole, or not at all.
+
+cv2 decodes a truncated JPEG into a partly grey image and only warns on stderr, so a cut file
+would reach the model as data. A JPEG must start with its SOI marker and end with its EOI
+marker (zero padding after it is tolerated); a PNG must end with its IEND chunk.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def image_bytes_problem(data: bytes | memoryview) -> str | None:
+    """Why ``data`` is not a whole JPEG or PNG, or None when it is (reads only its ends)."""
+    n = len(data)
+    if n == 0:
+        return "empty image (0 bytes)"
+    if bytes(data[:2]) == b"\xff\xd8":
+        end = n
+        while end > 2 and data[end - 1] == 0:
+            end -= 1
+        if bytes(data[end - 2:end]) != b"\xff\xd9":
+            return f"truncated JPEG ({n} bytes, no end-of-image marker)"
+        return None
+    if bytes(data[:8]) == _PNG_SIGNATURE:
+        if b"IEND" not in bytes(data[-12:]):
+            return f"truncated PNG ({n} bytes, no IEND chunk)"
+        return None
+    return f"not a JPEG or PNG (starts with {bytes(data[:4]).hex()})"
+
+
+def decode_rgb(data: bytes) -> np.ndarray:
+    """Whole JPEG/PNG bytes -> uint8 (H, W, 3) RGB; ValueError saying what is wrong."""
+    problem = image_bytes_problem(data)
+    if problem is not None:
+        raise ValueError(problem)
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"image data ({len(data)} bytes) does not decode")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
