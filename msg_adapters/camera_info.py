@@ -14,7 +14,8 @@ def camera_info_to_intrinsics(msg) -> tuple[np.ndarray, tuple[int, int]]:
     if k.size != 9:
         raise MessageError(f"CameraInfo.k must have 9 values, got {k.size}")
     K = k.reshape(3, 3)
-    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1:
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or K[2, 2] != 1 or \
+            K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0:
         raise MessageError(f"CameraInfo.k is not a valid pinhole matrix: {K.tolist()}")
     h, w = int(msg.height), int(msg.width)
     if h <= 0 or w <= 0:

@@ -32,9 +32,16 @@ def stamp_to_ns(stamp) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
+MAX_STAMP_NS = 2**31 * 1_000_000_000 - 1  # builtin_interfaces/Time.sec is an int32
+
+
 def make_time(lookup: Lookup, stamp_ns: int):
-    if stamp_ns < 0:
-        raise MessageError(f"stamp must be non-negative, got {stamp_ns} ns")
+    """int nanoseconds -> builtin_interfaces/Time; refuses what int32 seconds cannot hold."""
+    if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, (int, np.integer)):
+        raise MessageError(f"stamp must be integer nanoseconds, got {stamp_ns!r}")
+    if not 0 <= stamp_ns <= MAX_STAMP_NS:
+        raise MessageError(f"stamp {stamp_ns} ns is outside builtin_interfaces/Time's range "
+                           f"[0, {MAX_STAMP_NS}] (int32 seconds)")
     return lookup("builtin_interfaces/msg/Time")(sec=int(stamp_ns // 1_000_000_000),
                                                  nanosec=int(stamp_ns % 1_000_000_000))
 

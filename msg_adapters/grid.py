@@ -49,6 +49,7 @@ def occupancy_grid(lookup: Lookup, values: np.ndarray, info: GridInfo, stamp_ns:
                            f"{info.height}x{info.width}")
     if v.dtype != np.int8:
         raise MessageError(f"grid values must be int8, got {v.dtype}")
+    _check_info(info)
     pose = lookup("geometry_msgs/msg/Pose")(
         position=lookup("geometry_msgs/msg/Point")(x=float(info.xmin), y=float(info.ymin),
                                                    z=0.0),
@@ -61,23 +62,36 @@ def occupancy_grid(lookup: Lookup, values: np.ndarray, info: GridInfo, stamp_ns:
         data=np.ascontiguousarray(v).reshape(-1))
 
 
+def _check_info(info: GridInfo) -> None:
+    if not (np.isfinite(info.resolution) and info.resolution > 0):
+        raise MessageError(f"grid resolution must be finite and positive, got "
+                           f"{info.resolution}")
+    if not (np.isfinite(info.xmin) and np.isfinite(info.ymin)):
+        raise MessageError(f"grid origin must be finite, got ({info.xmin}, {info.ymin})")
+
+
 def occupancy_to_array(msg) -> tuple[np.ndarray, GridInfo]:
     """OccupancyGrid -> (int8 [Y, X] values, GridInfo). Rotated grids are refused."""
     info = msg.info
     q = info.origin.orientation
-    if abs(q.x) > 1e-6 or abs(q.y) > 1e-6 or abs(q.z) > 1e-6 or abs(abs(q.w) - 1) > 1e-6:
+    quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+    if not np.isfinite(quat).all() or np.abs(quat[:3]).max() > 1e-6 or \
+            abs(abs(quat[3]) - 1) > 1e-6:
         raise MessageError("OccupancyGrid origin is rotated; only axis-aligned BEV grids are "
                            "supported")
     h, w = int(info.height), int(info.width)
-    data = np.asarray(msg.data, dtype=np.int8) if not isinstance(msg.data, np.ndarray) else \
-        msg.data.astype(np.int8, copy=False)
-    if data.size != h * w:
-        raise MessageError(f"OccupancyGrid has {data.size} cells for {w}x{h}")
-    if info.resolution <= 0:
-        raise MessageError(f"OccupancyGrid resolution must be positive, got {info.resolution}")
-    return data.reshape(h, w), GridInfo(float(info.origin.position.x),
-                                        float(info.origin.position.y), float(info.resolution),
-                                        w, h)
+    raw = np.asarray(msg.data)
+    if raw.dtype != np.int8:  # duck-typed data (a list): values must fit int8, never wrap
+        if raw.size and (raw.min() < -128 or raw.max() > 127):
+            raise MessageError(f"OccupancyGrid data holds values outside int8 "
+                               f"[{raw.min()}, {raw.max()}]")
+        raw = raw.astype(np.int8)
+    if raw.size != h * w:
+        raise MessageError(f"OccupancyGrid has {raw.size} cells for {w}x{h}")
+    out = GridInfo(float(info.origin.position.x), float(info.origin.position.y),
+                   float(info.resolution), w, h)
+    _check_info(out)
+    return raw.reshape(h, w), out
 
 
 def bev_to_image32(lookup: Lookup, bev: np.ndarray, stamp_ns: int, frame_id: str = "base_link"):

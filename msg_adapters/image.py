@@ -75,6 +75,10 @@ def array_to_image(lookup: Lookup, arr: np.ndarray, encoding: str, stamp_ns: int
         raise MessageError(f"array of shape {a.shape} does not fit encoding {encoding}")
     if encoding == "bgr8":
         a = a[..., ::-1]
+    if np.dtype(dtype) == np.uint8 and a.dtype != np.uint8:
+        if not np.isfinite(a).all():
+            raise MessageError(f"{encoding} image values must be finite")
+        a = np.clip(np.rint(a), 0, 255)  # out-of-range values saturate, never wrap
     a = np.ascontiguousarray(a, dtype=np.dtype(dtype).newbyteorder("<"))
     h, w = a.shape[:2]
     return lookup("sensor_msgs/msg/Image")(

@@ -39,6 +39,11 @@ def fields_dtype(fields, point_step: int, bigendian: bool) -> np.dtype:
         names.append(f.name)
         formats.append(fmt)
         offsets.append(int(f.offset))
+    spans = sorted((o, o + fmt.itemsize, n) for o, fmt, n in zip(offsets, formats, names))
+    for (_, end, a), (start, _, b) in zip(spans, spans[1:]):
+        if start < end:
+            raise MessageError(f"PointFields {a!r} and {b!r} overlap (bytes up to {end} and "
+                               f"from {start})")
     try:
         return np.dtype({"names": names, "formats": formats, "offsets": offsets,
                          "itemsize": int(point_step)})
@@ -76,6 +81,10 @@ def xyz(points: np.ndarray, finite_only: bool = True) -> np.ndarray:
     for f in ("x", "y", "z"):
         if f not in (points.dtype.names or ()):
             raise MessageError(f"PointCloud2 has no field {f!r} (fields: {points.dtype.names})")
+        if points.dtype.fields[f][0].shape != ():
+            raise MessageError(f"PointCloud2 field {f!r} has count "
+                               f"{int(np.prod(points.dtype.fields[f][0].shape))}; x, y, z must "
+                               "be single values")
     out = np.stack([points["x"], points["y"], points["z"]], axis=1).astype(np.float32)
     return out[np.isfinite(out).all(1)] if finite_only else out
 
@@ -104,10 +113,17 @@ def array_to_pointcloud2(lookup: Lookup, points: np.ndarray, stamp_ns: int, fram
     """
     if points.dtype.names is None:
         raise MessageError("points must be a structured array with named fields")
-    if any(points.dtype.fields[n][0].byteorder == ">" for n in points.dtype.names):
-        points = points.astype(points.dtype.newbyteorder("<"))
     payload = np.frombuffer(data, dtype=np.uint8) if isinstance(data, (bytes, bytearray,
                                                                       memoryview)) else data
+    if any(points.dtype.fields[n][0].byteorder == ">" for n in points.dtype.names):
+        # The message is little-endian: a big-endian payload is swapped with the points.
+        if payload is not None:
+            if payload.size != len(points) * points.dtype.itemsize:
+                raise MessageError(f"payload of {payload.size} bytes does not hold "
+                                   f"{len(points)} points of {points.dtype.itemsize}")
+            points = np.frombuffer(payload.tobytes(), dtype=points.dtype)
+            payload = None
+        points = points.astype(points.dtype.newbyteorder("<"))
     if payload is None:
         payload = np.ascontiguousarray(points).view(np.uint8).reshape(-1)
     n, step = len(points), points.dtype.itemsize

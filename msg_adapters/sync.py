@@ -9,32 +9,43 @@ time is their stamp.
 Extended for nuScenes, whose six cameras fire over ~50 ms as the LiDAR sweeps past them:
 ``offsets_ns`` shifts a topic's stamps before matching (expected trigger delay), sets are
 emitted once each and in time order, and everything that leaves without being emitted is
-recorded in ``dropped`` with the reason. A set is built around the oldest queued message
-(the *anchor*): for each other topic the message closest to the anchor inside the slop
-window. The anchor is given up when a topic it still needs has a message newer than
-anchor + slop + ``max_delay_ns`` (so ``max_delay_ns`` is how far out of order a topic's
-messages may arrive), or when its queue overflows; for the same reason a complete set waits
-until a message newer than anchor + slop + ``max_delay_ns`` has been seen (with the default 0,
-topics whose messages arrive in order, a set goes out as soon as it is complete).
-``flush`` emits what can still be
-emitted and drops the rest (end of a bag).
+counted per topic and reason (``drop_counts``), the most recent ``recent_drops`` of them kept
+in ``dropped``. A set is built around the oldest queued message (the *anchor*): for each other
+topic the message closest to the anchor inside the slop window. The anchor is given up when a
+topic it still needs has a message newer than anchor + slop + ``max_delay_ns`` (so
+``max_delay_ns`` is how far out of order a topic's messages may arrive), or when its queue
+overflows; for the same reason a complete set waits until a message newer than
+anchor + slop + ``max_delay_ns`` has been seen (with the default 0, topics whose messages
+arrive in order, a set goes out as soon as it is complete). A stamp at or before the last
+emitted set's is late (so a set goes out at most once per stamp), unless it is more than
+``jump_back_ns`` (beyond the slop and ``max_delay_ns``) behind the newest stamp seen: that is
+a time jump (a bag loop, a simulator
+reset), after which the queues are cleared and matching starts afresh (counted in ``jumps``).
+``flush`` emits what can still be emitted and drops the rest (end of a bag).
+
+Messages arriving in time order cost O(1) amortised per ``add`` whatever the queue size.
 """
 
 from __future__ import annotations
 
 import bisect
+import numbers
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from typing import Any
 
 from msg_adapters.common import header_stamp_ns
 from msg_adapters.errors import MessageError
 
+DROP_REASONS = ("queue overflow", "duplicate stamp", "no partner", "headerless", "late",
+                "time jump")
+
 
 @dataclass(frozen=True)
 class Dropped:
     topic: str
     stamp_ns: int
-    reason: str  # "queue overflow" | "duplicate stamp" | "no partner" | "headerless" | "late"
+    reason: str  # one of DROP_REASONS
 
 
 @dataclass
@@ -48,11 +59,54 @@ class SyncedSet:
         return max(self.stamps_ns.values()) - min(self.stamps_ns.values())
 
 
-@dataclass
-class _Item:
-    key: int  # offset-corrected stamp
-    stamp: int
-    msg: Any
+class _Queue:
+    """Messages of one topic sorted by key; the front leaves by moving a head index, so
+    in-order traffic appends and pops in O(1) amortised."""
+
+    def __init__(self) -> None:
+        self.keys: list[int] = []
+        self.items: list[tuple[int, Any]] = []  # (own stamp, message)
+        self.head = 0
+
+    def __len__(self) -> int:
+        return len(self.keys) - self.head
+
+    def key(self, i: int) -> int:
+        return self.keys[self.head + i]
+
+    def item(self, i: int) -> tuple[int, Any]:
+        return self.items[self.head + i]
+
+    def insert(self, key: int, stamp: int, msg: Any) -> tuple[int, Any] | None:
+        """Insert in key order; a message with the same key replaces (and returns) the old."""
+        if len(self) == 0 or key > self.keys[-1]:
+            self.keys.append(key)
+            self.items.append((stamp, msg))
+            return None
+        i = bisect.bisect_left(self.keys, key, lo=self.head)
+        if i < len(self.keys) and self.keys[i] == key:
+            old, self.items[i] = self.items[i], (stamp, msg)
+            return old
+        self.keys.insert(i, key)
+        self.items.insert(i, (stamp, msg))
+        return None
+
+    def pop_front(self, n: int = 1) -> list[tuple[int, Any]]:
+        out = self.items[self.head:self.head + n]
+        self.head += n
+        if self.head > 64 and self.head * 2 > len(self.keys):  # compact now and then
+            del self.keys[:self.head], self.items[:self.head]
+            self.head = 0
+        return out
+
+    def clear(self) -> list[tuple[int, Any]]:
+        return self.pop_front(len(self))
+
+
+def _check_int(name: str, value, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"ApproximateTimeSync.{name} must be an integer >= {minimum}, "
+                         f"got {value!r}")
 
 
 @dataclass
@@ -63,21 +117,43 @@ class ApproximateTimeSync:
     offsets_ns: dict[str, int] = field(default_factory=dict)
     allow_headerless: bool = False
     max_delay_ns: int = 0
-    dropped: list[Dropped] = field(default_factory=list)
+    jump_back_ns: int = 1_000_000_000
+    recent_drops: int = 1000
 
     def __post_init__(self) -> None:
+        if isinstance(self.topics, (str, bytes)) or not all(
+                isinstance(t, str) and t for t in self.topics):
+            raise ValueError(f"ApproximateTimeSync.topics must be a list of topic names, got "
+                             f"{self.topics!r}")
+        self.topics = list(self.topics)
         if not self.topics:
             raise ValueError("ApproximateTimeSync needs at least one topic")
         if len(set(self.topics)) != len(self.topics):
             raise ValueError(f"topics repeat: {self.topics}")
-        if self.queue_size < 1 or self.slop_ns < 0 or self.max_delay_ns < 0:
-            raise ValueError("queue_size must be >= 1, slop_ns and max_delay_ns >= 0")
+        _check_int("queue_size", self.queue_size, 1)
+        for name in ("slop_ns", "max_delay_ns", "jump_back_ns", "recent_drops"):
+            _check_int(name, getattr(self, name), 0)
         unknown = set(self.offsets_ns) - set(self.topics)
         if unknown:
             raise ValueError(f"offsets for unknown topics {sorted(unknown)}")
-        self._queues: dict[str, list[_Item]] = {t: [] for t in self.topics}
+        for t, v in self.offsets_ns.items():
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise ValueError(f"offset of {t!r} must be integer nanoseconds, got {v!r}")
+        self._queues: dict[str, _Queue] = {t: _Queue() for t in self.topics}
         self._last_emitted: int | None = None
         self._newest: int | None = None  # newest offset-corrected stamp seen on any topic
+        self._recent: deque[Dropped] = deque(maxlen=self.recent_drops)
+        self.drop_counts: Counter[tuple[str, str]] = Counter()  # (topic, reason) -> count
+        self.jumps = 0
+
+    @property
+    def dropped(self) -> list[Dropped]:
+        """The most recent drops (at most ``recent_drops``), oldest first."""
+        return list(self._recent)
+
+    def _drop(self, topic: str, stamp_ns: int, reason: str) -> None:
+        self.drop_counts[(topic, reason)] += 1
+        self._recent.append(Dropped(topic, stamp_ns, reason))
 
     def add(self, topic: str, msg: Any, stamp_ns: int | None = None,
             arrival_ns: int | None = None) -> list[SyncedSet]:
@@ -88,57 +164,72 @@ class ApproximateTimeSync:
             stamp_ns = header_stamp_ns(msg)
         if stamp_ns is None:
             if not self.allow_headerless or arrival_ns is None:
-                self.dropped.append(Dropped(topic, -1 if arrival_ns is None else arrival_ns,
-                                            "headerless"))
+                self._drop(topic, -1 if arrival_ns is None else int(arrival_ns), "headerless")
                 return []
             stamp_ns = arrival_ns
+        if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, numbers.Integral):
+            raise MessageError(f"stamp of a {topic!r} message must be integer nanoseconds, "
+                               f"got {stamp_ns!r}")
+        stamp_ns = int(stamp_ns)
         key = stamp_ns - self.offsets_ns.get(topic, 0)
-        if self._last_emitted is not None and key < self._last_emitted:
-            self.dropped.append(Dropped(topic, stamp_ns, "late"))
+        if self._newest is not None and \
+                key < self._newest - self.jump_back_ns - self.max_delay_ns - self.slop_ns:
+            self._reset()
+        if self._last_emitted is not None and key <= self._last_emitted:
+            self._drop(topic, stamp_ns, "late")
             return []
         self._newest = key if self._newest is None else max(self._newest, key)
         q = self._queues[topic]
-        keys = [it.key for it in q]
-        i = bisect.bisect_left(keys, key)
-        if i < len(q) and q[i].key == key:
-            self.dropped.append(Dropped(topic, q[i].stamp, "duplicate stamp"))
-            q[i] = _Item(key, stamp_ns, msg)
-        else:
-            q.insert(i, _Item(key, stamp_ns, msg))
-        while len(q) > self.queue_size:
-            old = q.pop(0)
-            self.dropped.append(Dropped(topic, old.stamp, "queue overflow"))
+        replaced = q.insert(key, stamp_ns, msg)
+        if replaced is not None:
+            self._drop(topic, replaced[0], "duplicate stamp")
+        if len(q) > self.queue_size:
+            for stamp, _ in q.pop_front(len(q) - self.queue_size):
+                self._drop(topic, stamp, "queue overflow")
         return self._emit()
+
+    def _reset(self) -> None:
+        """Time jumped backwards: what is queued can never match what comes next."""
+        for topic, q in self._queues.items():
+            for stamp, _ in q.clear():
+                self._drop(topic, stamp, "time jump")
+        self._last_emitted = self._newest = None
+        self.jumps += 1
 
     def flush(self) -> list[SyncedSet]:
         """Emit whatever is complete, drop the rest (no more messages will come)."""
         out = self._emit(final=True)
         for topic, q in self._queues.items():
-            self.dropped.extend(Dropped(topic, it.stamp, "no partner") for it in q)
-            q.clear()
+            for stamp, _ in q.clear():
+                self._drop(topic, stamp, "no partner")
         return out
 
     def pending(self) -> dict[str, int]:
         return {t: len(q) for t, q in self._queues.items()}
 
+    def _nearest(self, q: _Queue, anchor: int) -> int | None:
+        """Index of the message nearest the anchor within [anchor, anchor + slop]."""
+        best = None
+        for j in range(len(q)):
+            k = q.key(j)
+            if k - anchor > self.slop_ns:
+                break
+            if best is None or abs(k - anchor) < abs(q.key(best) - anchor):
+                best = j
+        return best
+
     def _emit(self, final: bool = False) -> list[SyncedSet]:
         out = []
-        while all(self._queues.values()):
-            anchor_topic = min(self._queues, key=lambda t: self._queues[t][0].key)
-            anchor = self._queues[anchor_topic][0]
+        while all(len(q) for q in self._queues.values()):
+            anchor_topic = min(self._queues, key=lambda t: self._queues[t].key(0))
+            anchor = self._queues[anchor_topic].key(0)
             chosen, hopeless = {anchor_topic: 0}, False
             for topic, q in self._queues.items():
                 if topic == anchor_topic:
                     continue
-                # Candidates inside [anchor, anchor + slop]; the anchor is the oldest queued.
-                best = None
-                for j, it in enumerate(q):
-                    if it.key - anchor.key > self.slop_ns:
-                        break
-                    if best is None or abs(it.key - anchor.key) < abs(q[best].key - anchor.key):
-                        best = j
+                best = self._nearest(q, anchor)
                 if best is None:
-                    if q[-1].key > anchor.key + self.slop_ns + self.max_delay_ns or final:
+                    if q.key(len(q) - 1) > anchor + self.slop_ns + self.max_delay_ns or final:
                         hopeless = True
                     chosen = None
                     break
@@ -146,19 +237,20 @@ class ApproximateTimeSync:
             if chosen is None:
                 if not hopeless:
                     break  # wait: a partner may still arrive
-                self._queues[anchor_topic].pop(0)
-                self.dropped.append(Dropped(anchor_topic, anchor.stamp, "no partner"))
+                stamp, _ = self._queues[anchor_topic].pop_front()[0]
+                self._drop(anchor_topic, stamp, "no partner")
                 continue
-            items = {t: self._queues[t][j] for t, j in chosen.items()}
             if not final and self.max_delay_ns and \
-                    self._newest < anchor.key + self.slop_ns + self.max_delay_ns:
+                    self._newest < anchor + self.slop_ns + self.max_delay_ns:
                 break  # an earlier set may still arrive out of order: hold this one
+            messages, stamps = {}, {}
             for t, j in chosen.items():
+                taken = self._queues[t].pop_front(j + 1)
                 # Older messages on the topic can never be emitted in time order any more.
-                for old in self._queues[t][:j]:
-                    self.dropped.append(Dropped(t, old.stamp, "no partner"))
-                del self._queues[t][:j + 1]
-            self._last_emitted = anchor.key
-            out.append(SyncedSet(anchor.key, {t: it.msg for t, it in items.items()},
-                                 {t: it.stamp for t, it in items.items()}))
+                for stamp, _ in taken[:-1]:
+                    self._drop(t, stamp, "no partner")
+                stamps[t], messages[t] = taken[-1]
+            self._last_emitted = anchor
+            out.append(SyncedSet(anchor, messages, stamps))
         return out
+

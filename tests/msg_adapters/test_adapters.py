@@ -214,3 +214,65 @@ def test_same_bytes_in_both_worlds():
     # And back: rclpy's serialisation read by rosbags (padding bytes may differ, content not).
     rb2 = TYPESTORE.deserialize_cdr(bytes(serialize_message(rc)), "sensor_msgs/msg/PointCloud2")
     np.testing.assert_array_equal(pointcloud2_to_array(rb2)["y"], pts["y"])
+
+
+# -- edge cases found by trying the adapters as a hostile sender would (issue: hardening) --
+
+def test_overlapping_or_vector_xyz_fields_are_refused(lookup):
+    overlap = [("x", 0, FLOAT32, 1), ("y", 2, FLOAT32, 1), ("z", 8, FLOAT32, 1)]
+    with pytest.raises(MessageError, match="'x' and 'y' overlap"):
+        pointcloud2_to_array(_cloud(lookup, overlap, b"\0" * 24, 2, point_step=12,
+                                    row_step=24))
+    vec = [("x", 0, FLOAT32, 3), ("y", 12, FLOAT32, 1), ("z", 16, FLOAT32, 1)]
+    with pytest.raises(MessageError, match="'x' has count 3"):
+        xyz(pointcloud2_to_array(_cloud(lookup, vec, b"\0" * 40, 2, point_step=20,
+                                        row_step=40)))
+
+
+def test_big_endian_points_with_a_payload_keep_their_values(lookup):
+    pts = np.zeros(3, dtype=[("x", ">f4"), ("y", ">f4"), ("z", ">f4")])
+    pts["x"] = [1.5, -2.0, 3.25]
+    msg = array_to_pointcloud2(lookup, pts, 1, "f", data=pts.tobytes())
+    assert not msg.is_bigendian
+    np.testing.assert_array_equal(pointcloud2_to_array(msg)["x"], [1.5, -2.0, 3.25])
+
+
+def test_rgb8_values_saturate_instead_of_wrapping(lookup):
+    arr = np.array([[[300.7, -1.0, 127.6]]])
+    back = image_to_array(array_to_image(lookup, arr, "rgb8", 0, "c"))
+    assert back[0, 0].tolist() == [255, 0, 128]
+    with pytest.raises(MessageError, match="finite"):
+        array_to_image(lookup, np.full((1, 1, 3), np.nan), "rgb8", 0, "c")
+
+
+def test_occupancy_grid_refuses_non_finite_geometry_and_wrapped_values(lookup):
+    occ = np.zeros((2, 3), np.int8)
+    for info, what in ((GridInfo(0.0, 0.0, float("nan"), 3, 2), "resolution"),
+                       (GridInfo(0.0, 0.0, float("inf"), 3, 2), "resolution"),
+                       (GridInfo(float("nan"), 0.0, 0.5, 3, 2), "origin")):
+        with pytest.raises(MessageError, match=what):
+            occupancy_grid(lookup, occ, info, 0)
+    msg = occupancy_grid(lookup, occ, GridInfo(0.0, 0.0, 0.5, 3, 2), 0)
+    msg.info.origin.orientation.w = float("nan")
+    with pytest.raises(MessageError, match="rotated"):
+        occupancy_to_array(msg)
+
+    class Duck:  # a duck-typed grid whose data is a plain list
+        info = occupancy_grid(lookup, occ, GridInfo(0.0, 0.0, 0.5, 3, 2), 0).info
+        data = [0, 0, 200, 0, 0, 0]
+    with pytest.raises(MessageError, match="outside int8"):
+        occupancy_to_array(Duck())
+
+
+def test_camera_info_must_be_a_pinhole_matrix(lookup):
+    K = np.array([[1266.4, 0, 816.3], [0, 1266.4, 491.5], [7, 8, 1]])
+    with pytest.raises(MessageError, match="pinhole"):
+        camera_info_to_intrinsics(make_camera_info(lookup, K, 1600, 900, 3, "c"))
+
+
+def test_stamps_outside_int32_seconds_are_refused(lookup):
+    with pytest.raises(MessageError, match="int32 seconds"):
+        make_header(lookup, 2**70, "f")
+    with pytest.raises(MessageError, match="integer nanoseconds"):
+        make_header(lookup, 1.5e9, "f")
+    assert make_header(lookup, 2**31 * 10**9 - 1, "f").stamp.sec == 2**31 - 1

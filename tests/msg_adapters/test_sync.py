@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import pytest
 
+from msg_adapters.errors import MessageError
 from msg_adapters.sync import ApproximateTimeSync
 
 MS = 1_000_000
@@ -118,3 +119,68 @@ def test_bad_configuration():
         ApproximateTimeSync(["a"], offsets_ns={"z": 1})
     with pytest.raises(ValueError, match="not synchronised"):
         ApproximateTimeSync(["a"]).add("b", stamped(0))
+
+
+def test_a_set_goes_out_at_most_once_per_stamp():
+    sync = ApproximateTimeSync(["a", "b"], slop_ns=10 * MS)
+    sync.add("a", stamped(100 * MS))
+    assert len(sync.add("b", stamped(102 * MS))) == 1
+    # The same two stamps again (a re-sent set): no second set at stamp 100 ms.
+    assert sync.add("a", stamped(100 * MS)) == []
+    assert sync.add("b", stamped(102 * MS)) == []
+    assert sync.drop_counts[("a", "late")] == 1
+    # b at 102 ms may still anchor a later set (an a in [102, 112] ms); none comes.
+    assert sync.flush() == [] and sync.drop_counts[("b", "no partner")] == 1
+
+
+def test_a_time_jump_backwards_resets_and_sets_form_again():
+    sync = ApproximateTimeSync(["a", "b"], slop_ns=10 * MS, jump_back_ns=2_000 * MS)
+    out = []
+    for _ in range(2):  # a bag replayed twice: stamps go back from 9.5 s to 0 s
+        for k in range(20):
+            out += sync.add("a", stamped(k * 500 * MS))
+            out += sync.add("b", stamped(k * 500 * MS + 3 * MS))
+    assert len(out) == 40 and sync.jumps == 1
+    assert [s.stamp_ns for s in out[20:]] == [k * 500 * MS for k in range(20)]
+    # A small step back (within jump_back_ns) is only late, not a jump.
+    assert sync.add("a", stamped(8_000 * MS)) == [] and sync.jumps == 1
+    assert sync.dropped[-1].reason == "late"
+
+
+def test_drop_records_stay_bounded():
+    sync = ApproximateTimeSync(["a", "b"], queue_size=5, slop_ns=MS, recent_drops=50)
+    for k in range(30_000):
+        sync.add("a", stamped(k * 10 * MS))
+    assert sync.drop_counts[("a", "queue overflow")] == 29_995
+    assert len(sync.dropped) == 50 and sync.dropped[-1].stamp_ns == 29_994 * 10 * MS
+
+
+def test_bad_values_are_refused_with_the_field_named():
+    for kwargs, field in ((dict(slop_ns=float("nan")), "slop_ns"), (dict(queue_size=2.5),
+                          "queue_size"), (dict(queue_size=0), "queue_size"),
+                          (dict(max_delay_ns=-1), "max_delay_ns")):
+        with pytest.raises(ValueError, match=field):
+            ApproximateTimeSync(["a", "b"], **kwargs)
+    with pytest.raises(ValueError, match="list of topic names"):
+        ApproximateTimeSync("ab")
+    with pytest.raises(MessageError, match="integer nanoseconds"):
+        ApproximateTimeSync(["a"]).add("a", object(), stamp_ns="12")
+
+
+def test_the_nearer_of_two_candidates_wins_and_the_slop_is_exact():
+    # Anchor a at 100 ms; b has two candidates inside the slop, at +2 ms and +8 ms.
+    sync = ApproximateTimeSync(["a", "b", "c"], slop_ns=10 * MS, max_delay_ns=50 * MS)
+    sync.add("b", stamped(108 * MS, "far"))
+    sync.add("b", stamped(102 * MS, "near"))
+    sync.add("a", stamped(100 * MS))
+    sync.add("c", stamped(101 * MS))
+    out = sync.add("a", stamped(200 * MS)) + sync.flush()
+    assert out[0].messages["b"].tag == "near" and out[0].stamps_ns["b"] == 102 * MS
+    # A partner exactly slop away is inside; one nanosecond more is outside.
+    edge = ApproximateTimeSync(["a", "b"], slop_ns=10 * MS)
+    edge.add("a", stamped(100 * MS))
+    assert len(edge.add("b", stamped(110 * MS))) == 1
+    over = ApproximateTimeSync(["a", "b"], slop_ns=10 * MS)
+    over.add("a", stamped(100 * MS))
+    assert over.add("b", stamped(110 * MS + 1)) == []
+    assert [(d.topic, d.reason) for d in over.dropped] == [("a", "no partner")]
