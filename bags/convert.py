@@ -24,6 +24,7 @@ from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset, load_nuscene
 from oebevseg_core.data.targets import make_target
 from oebevseg_core.geometry import make_transform
 from oebevseg_core.grid import BevGrid
+from oebevseg_core.interrupt import signals_raise, worker_signals
 from oebevseg_core.rig_yaml import write_rig_yaml
 from oebevseg_core.safety import RefusedPath
 from oebevseg_core.types import CAMERA_ORDER, LIDAR_CHANNEL, CameraModel, CameraRig
@@ -170,14 +171,16 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir()
     tmp = staging / scene_name
-    ds = NuScenesBevDataset(dataroot, version, None, grid=grid, nusc=nusc)
-    rig, calib = scene_rig(nusc, scene, grid)
-    K_by_cam = {c.channel: c.pix_T_cam for c in rig.cameras}
     keyframes = 0
     try:
+        ds = NuScenesBevDataset(dataroot, version, None, grid=grid, nusc=nusc)
+        rig, calib = _inconsistency_as_error(scene_name, scene_rig, nusc, scene, grid)
+        K_by_cam = {c.channel: c.pix_T_cam for c in rig.cameras}
         with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
             bag = _BagOut(writer)
-            sds = scene_sample_data(nusc, scene)
+            sds = _inconsistency_as_error(scene_name, scene_sample_data, nusc, scene)
+            if not sds:
+                raise ValueError(f"scene {scene_name}: no sample_data records")
             first = sm.us_to_ns(sds[0]["timestamp"])
             bag.write("/tf_static", T_TF, first, sm.tf_static_message(calib, first))
             seen_poses = set()
@@ -185,6 +188,9 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
                 stamp, ch, mod = sm.us_to_ns(sd["timestamp"]), sd["channel"], sd[
                     "sensor_modality"]
                 pose = nusc.get("ego_pose", sd["ego_pose_token"])
+                if "translation" not in pose or "rotation" not in pose:
+                    raise ValueError(f"scene {scene_name}: ego_pose {pose['token']} has no "
+                                     "translation or rotation")
                 if pose["timestamp"] not in seen_poses:
                     seen_poses.add(pose["timestamp"])
                     bag.write("/tf", T_TF, sm.us_to_ns(pose["timestamp"]),
@@ -214,9 +220,29 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
                        time.perf_counter() - t0)
 
 
+def _inconsistency_as_error(scene_name: str, fn, *args):
+    """Run ``fn``; a record missing from the tables becomes one clear ValueError."""
+    try:
+        return fn(*args)
+    except (KeyError, IndexError) as e:
+        raise ValueError(f"scene {scene_name}: the nuScenes tables are inconsistent "
+                         f"(missing {e})") from None
+
+
 def _job(args):
     dataroot, version, scene, out, grid, force = args
     return convert_scene(dataroot, version, scene, out, grid, force)
+
+
+def _stop_workers(pool: ProcessPoolExecutor) -> None:
+    """Cancel queued scenes and SIGTERM the running ones (their staging is removed)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in procs:
+        proc.join(timeout=10)
 
 
 def convert(dataroot: str | Path, version: str, out: str | Path,
@@ -247,15 +273,21 @@ def convert(dataroot: str | Path, version: str, out: str | Path,
     workers = workers or min(os.cpu_count() or 1, len(names))
     reports = []
     bar = tqdm(total=len(names), desc="convert scenes", unit="bag", disable=not progress)
-    if workers > 1:
-        jobs = [(str(dataroot), version, n, str(out), grid, force) for n in names]
-        with ProcessPoolExecutor(workers) as pool:
-            for rep in pool.map(_job, jobs):
-                reports.append(rep)
+    with signals_raise():
+        if workers > 1:
+            jobs = [(str(dataroot), version, n, str(out), grid, force) for n in names]
+            pool = ProcessPoolExecutor(workers, initializer=worker_signals)
+            try:
+                for rep in pool.map(_job, jobs):
+                    reports.append(rep)
+                    bar.update()
+            except BaseException:
+                _stop_workers(pool)
+                raise
+            pool.shutdown()
+        else:
+            for n in names:
+                reports.append(convert_scene(dataroot, version, n, out, grid, force, nusc=nusc))
                 bar.update()
-    else:
-        for n in names:
-            reports.append(convert_scene(dataroot, version, n, out, grid, force, nusc=nusc))
-            bar.update()
     bar.close()
     return reports

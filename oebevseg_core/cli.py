@@ -109,17 +109,13 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from oebevseg_core.engine.cli_args import model_config_from, train_config_from
-    from oebevseg_core.engine.trainer import InterruptedTraining, Trainer
+    from oebevseg_core.engine.trainer import Trainer
 
     cfg = train_config_from(args)
     model_cfg = model_config_from(args)
     trainer = Trainer(model_cfg, cfg, Path(args.out), device=args.device, resume=args.resume,
                       progress=not args.quiet)
-    try:
-        st = trainer.fit()
-    except InterruptedTraining as e:
-        print(f"oebevseg train: {e}", file=sys.stderr)
-        return 128 + e.signum
+    st = trainer.fit()  # SIGINT/SIGTERM: InterruptedTraining, one line from main()
     if trainer.ctx.main:
         print(f"trained {st.step} steps; best {cfg.val_protocol} IoU {st.best:.4f} at step "
               f"{st.best_step}; checkpoints in {args.out}")
@@ -264,12 +260,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from oebevseg_core.interrupt import Interrupted
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except (ValueError, OSError) as e:  # bad input, a full disk, a path we may not write
         print(f"oebevseg {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except Interrupted as e:
+        print(f"oebevseg {args.command}: {e}", file=sys.stderr)
+        return 128 + e.signum
     except KeyboardInterrupt:
         print(f"oebevseg {args.command}: interrupted", file=sys.stderr)
         return 130

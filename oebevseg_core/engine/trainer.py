@@ -31,6 +31,7 @@ from oebevseg_core.engine.config import RESUMABLE_FIELDS, TrainConfig, config_mi
 from oebevseg_core.engine.data import BevTrainingData, EpochSampler, make_loader, open_split
 from oebevseg_core.engine.evaluate import eval_loader, evaluate_model
 from oebevseg_core.engine.runlog import RunLog
+from oebevseg_core.interrupt import Interrupted
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.losses import OEBevSegLoss
 from oebevseg_core.models.oebevseg import OEBevSeg
@@ -328,8 +329,8 @@ class Trainer:
         self.log.image(self.state.step, "val/prediction_vs_truth", pic)
 
 
-class InterruptedTraining(Exception):
+class InterruptedTraining(Interrupted):
     def __init__(self, signum: int, step: int, checkpoint: Path) -> None:
-        super().__init__(f"stopped by {signal.Signals(signum).name} after step {step}; "
-                         f"resume with --resume {checkpoint}")
-        self.signum, self.step, self.checkpoint = signum, step, checkpoint
+        super().__init__(signum, f"stopped by {signal.Signals(signum).name} after step {step}; "
+                                 f"resume with --resume {checkpoint}")
+        self.step, self.checkpoint = step, checkpoint

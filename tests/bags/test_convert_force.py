@@ -30,3 +30,32 @@ def test_convert_force_replaces_bags_only_and_clears_stale_partials(synth_root, 
     live = out / f".partial-scene-0002-{1}"  # pid 1 is alive: left alone
     live.mkdir()
     assert remove_stale_partials(out) == [] and live.exists()
+
+
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_an_interrupted_convert_ends_in_one_line_and_leaves_nothing(synth_root, tmp_path,
+                                                                     signame):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "bags"
+    proc = subprocess.Popen([sys.executable, "-m", "oebevseg_core.cli", "convert", "--dataroot",
+                             str(synth_root), "--out", str(out), "--workers", "2", "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while not list(out.glob(".partial-*")) and time.monotonic() - t0 < 120:
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.02)
+    proc.send_signal(getattr(signal, signame))
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:
+        pytest.skip("both scenes finished before the signal landed")
+    assert proc.returncode == 128 + getattr(signal, signame), err
+    assert "Traceback" not in err and f"stopped by {signame}" in err, err
+    time.sleep(0.5)
+    assert not list(out.glob(".partial-*")), list(out.iterdir())
+    for bag in out.iterdir():  # whatever is there under a real name is a whole bag
+        if bag.is_dir():
+            assert (bag / "metadata.yaml").is_file()

@@ -118,3 +118,22 @@ def test_convert_refuses_a_truncated_jpeg(synth_root, tmp_path):
     assert "Traceback" not in res.stderr
     left = [p.name for p in (tmp_path / "bags").iterdir()] if (tmp_path / "bags").exists() else []
     assert not any(n.startswith(".partial") for n in left), left
+
+
+@pytest.mark.parametrize("corrupt", ["empty sample_data", "pose without translation"])
+def test_convert_on_inconsistent_tables_is_one_line_and_leaves_nothing(synth_root, tmp_path,
+                                                                       corrupt):
+    root = tmp_path / "nuscenes"
+    shutil.copytree(synth_root, root, ignore=shutil.ignore_patterns("synth_debug"))
+    if corrupt == "empty sample_data":
+        (root / "v1.0-mini" / "sample_data.json").write_text("[]")
+    else:
+        edit_table(root, "ego_pose", lambda rows: [r.pop("translation") for r in rows[:5]])
+    out = tmp_path / "bags"
+    res = subprocess.run(CLI + ["convert", "--dataroot", str(root), "--out", str(out),
+                                "--workers", "1", "--quiet"], capture_output=True, text=True)
+    assert res.returncode == 2, res.stderr
+    assert "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1, \
+        res.stderr
+    left = list(out.iterdir()) if out.exists() else []
+    assert not [p for p in left if p.name.startswith(".partial")], left
