@@ -19,6 +19,7 @@ import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from bags import scene_messages as sm
+from bags.crc import add_chunk_crcs
 from bags.typestore import TYPESTORE
 from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset, load_nuscenes
 from oebevseg_core.data.targets import make_target
@@ -209,6 +210,8 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
                         keyframes += 1
                 else:
                     bag.write(f"/{ch}", T_CLOUD, stamp, sm.radar_message(dataroot, sd))
+        for mcap in tmp.glob("*.mcap"):
+            add_chunk_crcs(mcap)  # rosbags writes 0; replay and eval-bag verify them
         if final.exists():
             shutil.rmtree(final)
         tmp.rename(final)

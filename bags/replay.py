@@ -13,6 +13,7 @@ are configured already, replay uses ``config/fastdds_large_data.xml`` (bags/dds.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import signal
 import statistics
@@ -96,7 +97,7 @@ def replay(bag: str | Path, rate: float = 1.0, loop: bool = False, start_s: floa
     node = rclpy.create_node("oebevseg_replay")
     old = {s: signal.signal(s, _raise_interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with reader:
+        with contextlib.closing(reader):
             pubs, wanted = {}, []
             for c in reader.connections:
                 if topics and c.topic not in topics:

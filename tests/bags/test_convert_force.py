@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 
 import pytest
@@ -59,3 +60,30 @@ def test_an_interrupted_convert_ends_in_one_line_and_leaves_nothing(synth_root, 
     for bag in out.iterdir():  # whatever is there under a real name is a whole bag
         if bag.is_dir():
             assert (bag / "metadata.yaml").is_file()
+
+
+def test_converted_bags_carry_chunk_crcs_that_readers_verify(bags_dir, tmp_path):
+    from mcap.reader import make_reader
+
+    from bags.crc import check_chunks
+    from bags.reading import BagError, checked_messages, open_bag
+
+    mcap = next((bags_dir / "scene-0001").glob("*.mcap"))
+    verified, missing = check_chunks(mcap)
+    assert verified > 0 and missing == 0
+    with open(mcap, "rb") as f:  # the mcap library checks every chunk CRC on its own
+        assert sum(1 for _ in make_reader(f, validate_crcs=True).iter_messages()) > 100
+    # 200 kB zeroed in the middle: every reader of ours stops, naming the chunk.
+    bad = tmp_path / "scene-0001"
+    shutil.copytree(bags_dir / "scene-0001", bad)
+    target = next(bad.glob("*.mcap"))
+    raw = bytearray(target.read_bytes())
+    mid = len(raw) // 2
+    raw[mid:mid + 200_000] = bytes(min(200_000, len(raw) - mid))
+    target.write_bytes(bytes(raw))
+    with pytest.raises(BagError, match=r"chunk \d+ .*fails its CRC check"):
+        open_bag(bad)
+    reader = open_bag(bad, verify=False)  # rosbags itself now sees a wrong CRC as well
+    with pytest.raises(BagError, match="damaged"), contextlib.closing(reader):
+        for _ in checked_messages(reader, bad):
+            pass
