@@ -87,3 +87,20 @@ def test_converted_bags_carry_chunk_crcs_that_readers_verify(bags_dir, tmp_path)
     with pytest.raises(BagError, match="damaged"), contextlib.closing(reader):
         for _ in checked_messages(reader, bad):
             pass
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing(synth_root, tmp_path):
+    import resource
+    import subprocess
+    import sys
+
+    def small_files():  # what `ulimit -f 2000` does: writes past 2 MB fail with EFBIG
+        resource.setrlimit(resource.RLIMIT_FSIZE, (2_000_000, 2_000_000))
+
+    out = tmp_path / "bags"
+    res = subprocess.run([sys.executable, "-m", "oebevseg_core.cli", "convert", "--dataroot",
+                          str(synth_root), "--out", str(out), "--workers", "2", "--quiet"],
+                         capture_output=True, text=True, preexec_fn=small_files, timeout=300)
+    assert res.returncode == 2 and "File too large" in res.stderr, res.stderr
+    assert "Traceback" not in res.stderr
+    assert list(out.iterdir()) == []
