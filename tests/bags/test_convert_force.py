@@ -103,4 +103,4 @@ def test_a_full_disk_is_one_line_and_leaves_nothing(synth_root, tmp_path):
                          capture_output=True, text=True, preexec_fn=small_files, timeout=300)
     assert res.returncode == 2 and "File too large" in res.stderr, res.stderr
     assert "Traceback" not in res.stderr
-    assert list(out.iterdir()) == []
+    assert not out.exists() or list(out.iterdir()) == []
