@@ -1,0 +1,44 @@
+"""The committed demo checkpoint (models/demo_cl.pt, made by `oebevseg train`, see
+models/README.md) loads safely and segments vehicles in a world it never saw."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from oebevseg_core.checkpoint import load_checkpoint
+from oebevseg_core.engine.batch import predict
+from oebevseg_core.engine.config import TrainConfig
+from oebevseg_core.engine.data import open_split
+from oebevseg_core.engine.metric import IoUCounts, predicted_cells
+
+DEMO = Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt"
+
+
+def test_demo_checkpoint_is_small_loads_with_weights_only_and_records_its_run():
+    assert DEMO.stat().st_size < 25 * 2**20
+    model, extra = load_checkpoint(DEMO)
+    assert model.cfg.modality == "cl" and model.cfg.image_hw == (224, 480)
+    assert "optimizer" not in extra  # weights and configs only
+    t = extra["train_config"]
+    assert t["seed"] == 0 and t["steps"] == 900 and extra["val"]["frames"] == 32
+    assert extra["val"]["iou_unfiltered"] >= 0.40
+
+
+def test_demo_checkpoint_segments_an_unseen_world(synth_root):
+    """The session's test world (seed 3, 480 x 270 images) was never trained on."""
+    model, _ = load_checkpoint(DEMO)
+    model.eval()
+    counts = IoUCounts(model.cfg.grid)
+    for split in ("train", "val"):
+        ds = open_split(TrainConfig(dataroot=str(synth_root), version="v1.0-mini"), model.cfg,
+                        split)
+        for i in range(len(ds)):
+            s = ds[i]
+            pred = predict(model, [s.frame])[0]
+            assert np.isfinite(pred.vehicle_prob).all() and np.isfinite(pred.offset).all()
+            counts.update(predicted_cells(pred.vehicle_prob), s.target.vehicle,
+                          s.target.visibility)
+    # Measured 0.57-0.59 per split when committed; an untrained model gives about 0.02.
+    assert counts.iou()["unfiltered"]["all"] > 0.35, counts.iou()
