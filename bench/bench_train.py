@@ -80,12 +80,14 @@ def plot_curves(runs: list[dict], out_png: Path) -> None:
         tr = [x for x in log if x["kind"] == "train"]
         va = [x for x in log if x["kind"] == "val"]
         name = f"{r['row']} seed {r['seed']}"
-        a.plot([x["wall_s"] / 60 for x in tr], [x["ce"] for x in tr], label=name, lw=1)
-        wall = {x["step"]: x["wall_s"] for x in tr}
-        b.plot([wall.get(x["step"], 0) / 60 for x in va], [x["iou_unfiltered"] for x in va],
-               marker="o", label=name)
-    a.set(xlabel="minutes", ylabel="segmentation loss (weighted BCE)", title="training loss")
-    b.set(xlabel="minutes", ylabel="IoU (unfiltered, all zones)", title="held-out IoU")
+        last = {x["step"]: x for x in tr}  # a resumed run logs some steps twice: keep the last
+        steps = sorted(last)
+        a.plot(steps, [last[k]["ce"] for k in steps], label=name, lw=1)
+        b.plot([x["step"] for x in va], [x["iou_unfiltered"] for x in va], marker="o",
+               label=name)
+    a.set(xlabel="optimizer step", ylabel="segmentation loss (weighted BCE)",
+          title="training loss")
+    b.set(xlabel="optimizer step", ylabel="IoU (unfiltered, all zones)", title="held-out IoU")
     for ax in (a, b):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)

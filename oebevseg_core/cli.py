@@ -113,7 +113,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     cfg = train_config_from(args)
     model_cfg = model_config_from(args)
-    trainer = Trainer(model_cfg, cfg, Path(args.out), device=args.device, resume=args.resume,
+    trainer = Trainer(model_cfg, cfg, args.out, device=args.device, resume=args.resume,
                       progress=not args.quiet)
     st = trainer.fit()  # SIGINT/SIGTERM: InterruptedTraining, one line from main()
     if trainer.ctx.main:

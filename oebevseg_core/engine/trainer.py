@@ -142,11 +142,19 @@ def check_resume(path: Path, payload: dict, model_cfg: ModelConfig, cfg: TrainCo
 
 
 class Trainer:
-    def __init__(self, model_cfg: ModelConfig, cfg: TrainConfig, out_dir: Path,
+    def __init__(self, model_cfg: ModelConfig, cfg: TrainConfig, out_dir: str | Path,
                  device: str = "auto", resume: Path | None = None, progress: bool = True,
                  tensorboard: bool = True) -> None:
+        if str(out_dir).strip() == "":
+            raise ValueError("--out is empty; name a run directory")
+        out_dir = Path(out_dir)
+        if out_dir.exists() and not out_dir.is_dir():
+            raise ValueError(f"--out {out_dir} exists and is not a directory")
+        if resume is None and any((out_dir / n).exists() for n in (LAST, "log.jsonl")):
+            raise ValueError(f"--out {out_dir} already holds a run; continue it with --resume "
+                             f"{out_dir / LAST} or choose another directory")
         self.ctx = distributed.setup(device)
-        self.model_cfg, self.cfg, self.out_dir = model_cfg, cfg, Path(out_dir)
+        self.model_cfg, self.cfg, self.out_dir = model_cfg, cfg, out_dir
         self.progress_bar = progress and self.ctx.main
         seed_everything(cfg.seed)
         dev = self.ctx.device

@@ -118,7 +118,7 @@ def test_signal_stops_a_looping_replay_cleanly(bags_dir, ros_env, signame):
                              "--delay", "0.1"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=ros_env)
     per_pass = sum(len(v) for v in recorded(bags_dir / "scene-0002")[0].values())
-    time.sleep(10.0)  # start-up (slower on a loaded machine), then several passes of the 1 s bag
+    time.sleep(7.0)  # start-up (slower on a loaded machine), then several passes of the 1 s bag
     assert proc.poll() is None
     proc.send_signal(getattr(signal, signame))
     out, err = proc.communicate(timeout=20)

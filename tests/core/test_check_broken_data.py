@@ -86,12 +86,25 @@ def test_check_dataset_fails_on_broken_data(synth_root, tmp_path, corrupt):
     root = tmp_path / "nuscenes"
     shutil.copytree(synth_root, root, ignore=shutil.ignore_patterns("synth_debug"))
     where, what = corrupt(root)
+    try:
+        report = check_dataset(root, "v1.0-mini")
+    except DatasetError as e:  # the devkit itself could not load the tables
+        out = str(e)
+    else:
+        assert not report.ok
+        out = report.summary()
+    assert where in out and what in out, out
+    assert "OK:" not in out, out
+
+
+def test_check_dataset_command_exits_non_zero_with_the_problem(synth_root, tmp_path):
+    root = tmp_path / "nuscenes"
+    shutil.copytree(synth_root, root, ignore=shutil.ignore_patterns("synth_debug"))
+    name, what = truncate_jpeg(root)
     res = subprocess.run(CLI + ["check-dataset", "--dataroot", str(root)], capture_output=True,
                          text=True)
-    out = res.stdout + res.stderr
-    assert res.returncode != 0, out
-    assert where in out and what in out, out
-    assert "Traceback" not in out and "OK:" not in out, out
+    assert res.returncode == 1 and name in res.stdout and what in res.stdout, res.stdout
+    assert "Traceback" not in res.stderr
 
 
 def test_the_loader_refuses_a_truncated_jpeg(synth_root, tmp_path):

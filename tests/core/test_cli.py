@@ -33,6 +33,15 @@ def test_bad_arguments_get_a_clear_error(tmp_path):
     assert out.returncode == 2 and "does not exist" in out.stderr
 
 
+def test_render_sample_refuses_paths_it_cannot_write(synth_root, tmp_path):
+    for target, message in ((tmp_path, "must be a .png file name"),
+                            (tmp_path / "x.jpg", "must be a .png file name"),
+                            (Path("/proc/x.png"), "No such file or directory")):
+        out = run("render-sample", "--dataroot", str(synth_root), "--out", str(target))
+        assert out.returncode == 2 and message in out.stderr, out.stderr
+        assert "wrote" not in out.stdout and "Traceback" not in out.stderr
+
+
 def test_check_and_render_on_the_synthetic_world(synth_root, tmp_path):
     out = run("check-dataset", "--dataroot", str(synth_root), "--samples", "1")
     assert out.returncode == 0, out.stderr

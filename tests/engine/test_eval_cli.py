@@ -68,6 +68,8 @@ def test_eval_and_train_refuse_bad_arguments(train_world, trained_run, tmp_path)
         (["train", "--out", str(tmp_path / "r"), *base, "--steps", "0"], "steps must be >= 1"),
         (["train", "--out", str(tmp_path / "r"), *base, "--image-size", "100x200"],
          "multiples of 16"),
+        (["train", "--out", "", *base], "--out is empty"),
+        (["train", "--out", str(trained_run), *base], "already holds a run"),
     ]
     for args, message in cases:
         res = subprocess.run(CLI + args, capture_output=True, text=True)
