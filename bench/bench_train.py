@@ -126,6 +126,8 @@ def main() -> int:
     p.add_argument("--out", default="out/bench_train")
     args = p.parse_args()
     out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        p.error(f"--out {out} is not empty; its runs would be refused (choose another)")
     plan = [(row, 0) for row in args.rows]
     if args.repeat_seed is not None:
         plan.append((args.rows[0], args.repeat_seed))
