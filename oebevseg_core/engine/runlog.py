@@ -41,6 +41,10 @@ class RunLog:
                 if isinstance(v, (int, float)) and math.isfinite(v):
                     self._tb.add_scalar(f"{kind}/{k}", v, step)
 
+    @property
+    def has_tensorboard(self) -> bool:
+        return self._tb is not None
+
     def image(self, step: int, tag: str, rgb: np.ndarray) -> None:
         """An (H, W, 3) uint8 picture into TensorBoard."""
         if self.enabled and self._tb is not None:

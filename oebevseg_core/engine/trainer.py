@@ -320,7 +320,7 @@ class Trainer:
 
     def _picture(self, val_loader) -> None:
         """One validation keyframe's prediction beside its ground truth, for TensorBoard."""
-        if not self.log.enabled or self.log._tb is None:
+        if not self.log.enabled or not self.log.has_tensorboard:
             return
         from oebevseg_core.viz import heatmap_picture, outcome_picture
 
