@@ -1,7 +1,8 @@
 """`oebevseg convert`: nuScenes (real or synthetic) -> one rosbag2 MCAP bag per scene.
 
 Each bag holds every keyframe and sweep of its scene with header stamp = log time = the
-sample_data timestamp, /tf_static and /tf, and /gt/vehicle_grid per keyframe made by the same
+sample_data timestamp, /tf_static and /tf, /odom (one nav_msgs/Odometry per ego pose, so
+consumers without tf2 can motion-compensate), and /gt/vehicle_grid per keyframe made by the same
 code as the training targets. Beside each bag, ``<scene>.rig.yaml`` (oebevseg_core.rig_yaml).
 Bags are written under a temporary name and renamed when complete.
 """
@@ -21,6 +22,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from bags import scene_messages as sm
 from bags.crc import add_chunk_crcs
 from bags.typestore import TYPESTORE
+from msg_adapters.topics import GT_TOPIC, ODOM_TOPIC, image_topic, info_topic
 from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset, load_nuscenes
 from oebevseg_core.data.targets import make_target
 from oebevseg_core.geometry import make_transform
@@ -35,15 +37,7 @@ T_INFO = "sensor_msgs/msg/CameraInfo"
 T_CLOUD = "sensor_msgs/msg/PointCloud2"
 T_TF = "tf2_msgs/msg/TFMessage"
 T_GRID = "nav_msgs/msg/OccupancyGrid"
-GT_TOPIC = "/gt/vehicle_grid"
-
-
-def image_topic(cam: str) -> str:
-    return f"/{cam}/image_rect_compressed"
-
-
-def info_topic(cam: str) -> str:
-    return f"/{cam}/camera_info"
+T_ODOM = "nav_msgs/msg/Odometry"
 
 
 @dataclass
@@ -170,10 +164,10 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
     # gets its final name) and moved into place when complete.
     staging = out / f".partial-{scene_name}-{os.getpid()}"
     shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir()
     tmp = staging / scene_name
     keyframes = 0
     try:
+        staging.mkdir()
         ds = NuScenesBevDataset(dataroot, version, None, grid=grid, nusc=nusc)
         rig, calib = _inconsistency_as_error(scene_name, scene_rig, nusc, scene, grid)
         K_by_cam = {c.channel: c.pix_T_cam for c in rig.cameras}
@@ -196,6 +190,8 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
                     seen_poses.add(pose["timestamp"])
                     bag.write("/tf", T_TF, sm.us_to_ns(pose["timestamp"]),
                               sm.tf_pose_message(pose))
+                    bag.write(ODOM_TOPIC, T_ODOM, sm.us_to_ns(pose["timestamp"]),
+                              sm.odom_message(pose))
                 if mod == "camera":
                     img, info = sm.camera_messages(dataroot, sd, K_by_cam[ch])
                     bag.write(image_topic(ch), T_IMAGE, stamp, img)
@@ -286,6 +282,7 @@ def convert(dataroot: str | Path, version: str, out: str | Path,
                     bar.update()
             except BaseException:
                 _stop_workers(pool)
+                remove_stale_partials(out)  # a worker stopped before its own clean-up ran
                 raise
             pool.shutdown()
         else:

@@ -92,6 +92,26 @@ def tf_pose_message(ego_pose: dict):
         _transform("map", "base_link", stamp, ego_pose["translation"], ego_pose["rotation"])])
 
 
+def odom_message(ego_pose: dict):
+    """/odom: map -> base_link at one ego pose, stamped with its timestamp. No twist or
+    covariance is known (zeros); consumers use the poses to motion-compensate sensors."""
+    stamp = us_to_ns(ego_pose["timestamp"])
+    w, x, y, z = (float(v) for v in ego_pose["rotation"])
+    tx, ty, tz = (float(v) for v in ego_pose["translation"])
+    vec = lookup("geometry_msgs/msg/Vector3")
+    pose = lookup("geometry_msgs/msg/Pose")(
+        position=lookup("geometry_msgs/msg/Point")(x=tx, y=ty, z=tz),
+        orientation=lookup("geometry_msgs/msg/Quaternion")(x=x, y=y, z=z, w=w))
+    return lookup("nav_msgs/msg/Odometry")(
+        header=make_header(lookup, stamp, "map"), child_frame_id="base_link",
+        pose=lookup("geometry_msgs/msg/PoseWithCovariance")(pose=pose,
+                                                            covariance=np.zeros(36)),
+        twist=lookup("geometry_msgs/msg/TwistWithCovariance")(
+            twist=lookup("geometry_msgs/msg/Twist")(linear=vec(x=0.0, y=0.0, z=0.0),
+                                                    angular=vec(x=0.0, y=0.0, z=0.0)),
+            covariance=np.zeros(36)))
+
+
 def gt_grid_message(target: BevTarget, grid: BevGrid, stamp_ns: int):
     """/gt/vehicle_grid: visibility level per vehicle cell (see GT_SCALE)."""
     values = (target.visibility.astype(np.int16) * GT_SCALE).astype(np.int8)

@@ -23,6 +23,16 @@ a time jump (a bag loop, a simulator
 reset), after which the queues are cleared and matching starts afresh (counted in ``jumps``).
 ``flush`` emits what can still be emitted and drops the rest (end of a bag).
 
+With a ``reference`` topic (LIDAR_TOP, or CAM_FRONT for camera-only) every set is built around
+one of its messages instead: for each other topic the message nearest the reference stamp
+within +-``slop``, decided once no nearer one can still come (a message at or after the
+reference stamp has arrived on that topic, or any topic has passed the window by
+``max_delay_ns``). Messages of the
+other topics are not consumed by a set, so consecutive references may share a partner (a 12 Hz
+camera between 20 Hz LiDAR sweeps), and which partners a reference gets does not depend on
+which other references were fed: a bag scored keyframe by keyframe and the same bag replayed
+live give the same sets for the keyframes.
+
 Messages arriving in time order cost O(1) amortised per ``add`` whatever the queue size.
 """
 
@@ -119,6 +129,7 @@ class ApproximateTimeSync:
     max_delay_ns: int = 0
     jump_back_ns: int = 1_000_000_000
     recent_drops: int = 1000
+    reference: str | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.topics, (str, bytes)) or not all(
@@ -133,6 +144,8 @@ class ApproximateTimeSync:
         _check_int("queue_size", self.queue_size, 1)
         for name in ("slop_ns", "max_delay_ns", "jump_back_ns", "recent_drops"):
             _check_int(name, getattr(self, name), 0)
+        if self.reference is not None and self.reference not in self.topics:
+            raise ValueError(f"reference topic {self.reference!r} is not one of {self.topics}")
         unknown = set(self.offsets_ns) - set(self.topics)
         if unknown:
             raise ValueError(f"offsets for unknown topics {sorted(unknown)}")
@@ -143,6 +156,7 @@ class ApproximateTimeSync:
         self._last_emitted: int | None = None
         self._newest: int | None = None  # newest offset-corrected stamp seen on any topic
         self._recent: deque[Dropped] = deque(maxlen=self.recent_drops)
+        self._used: dict[str, set[int]] = {t: set() for t in self.topics}  # partners, by key
         self.drop_counts: Counter[tuple[str, str]] = Counter()  # (topic, reason) -> count
         self.jumps = 0
 
@@ -175,7 +189,7 @@ class ApproximateTimeSync:
         if self._newest is not None and \
                 key < self._newest - self.jump_back_ns - self.max_delay_ns - self.slop_ns:
             self._reset()
-        if self._last_emitted is not None and key <= self._last_emitted:
+        if self._is_late(topic, key):
             self._drop(topic, stamp_ns, "late")
             return []
         self._newest = key if self._newest is None else max(self._newest, key)
@@ -184,9 +198,31 @@ class ApproximateTimeSync:
         if replaced is not None:
             self._drop(topic, replaced[0], "duplicate stamp")
         if len(q) > self.queue_size:
+            used = self._used[topic]
             for stamp, _ in q.pop_front(len(q) - self.queue_size):
-                self._drop(topic, stamp, "queue overflow")
+                key = stamp - self.offsets_ns.get(topic, 0)
+                if key in used:
+                    used.discard(key)
+                else:
+                    self._drop(topic, stamp, "queue overflow")
         return self._emit()
+
+    def _is_late(self, topic: str, key: int) -> bool:
+        if self._last_emitted is None:
+            return False
+        if self.reference is None or topic == self.reference:
+            return key <= self._last_emitted
+        return key < self._last_emitted - self.slop_ns  # no later reference can use it
+
+    def _discard(self, topic: str, taken: list[tuple[int, Any]]) -> None:
+        """Messages leaving a queue: those never part of a set count as "no partner"."""
+        used = self._used[topic]
+        for stamp, _ in taken:
+            key = stamp - self.offsets_ns.get(topic, 0)
+            if key in used:
+                used.discard(key)
+            else:
+                self._drop(topic, stamp, "no partner")
 
     def _reset(self) -> None:
         """Time jumped backwards: what is queued can never match what comes next."""
@@ -194,15 +230,25 @@ class ApproximateTimeSync:
             for stamp, _ in q.clear():
                 self._drop(topic, stamp, "time jump")
         self._last_emitted = self._newest = None
+        for used in self._used.values():
+            used.clear()
         self.jumps += 1
 
     def flush(self) -> list[SyncedSet]:
         """Emit whatever is complete, drop the rest (no more messages will come)."""
         out = self._emit(final=True)
         for topic, q in self._queues.items():
-            for stamp, _ in q.clear():
-                self._drop(topic, stamp, "no partner")
+            self._discard(topic, q.clear())
         return out
+
+    def advance_to(self, stamp_ns: int) -> list[SyncedSet]:
+        """Declare that the clock stamping the messages has reached ``stamp_ns`` (a live
+        node's estimate when no message has come for a while): windows that closed before it
+        are decided, so the last set of a burst does not wait for the next burst."""
+        if self._newest is None or stamp_ns <= self._newest:
+            return []
+        self._newest = int(stamp_ns)
+        return self._emit()
 
     def pending(self) -> dict[str, int]:
         return {t: len(q) for t, q in self._queues.items()}
@@ -219,6 +265,8 @@ class ApproximateTimeSync:
         return best
 
     def _emit(self, final: bool = False) -> list[SyncedSet]:
+        if self.reference is not None:
+            return self._emit_referenced(final)
         out = []
         while all(len(q) for q in self._queues.values()):
             anchor_topic = min(self._queues, key=lambda t: self._queues[t].key(0))
@@ -254,3 +302,48 @@ class ApproximateTimeSync:
             out.append(SyncedSet(anchor, messages, stamps))
         return out
 
+
+    def _partner(self, q: _Queue, anchor: int, final: bool) -> tuple[bool, int | None]:
+        """(decided, index of the nearest message within +-slop of ``anchor`` or None)."""
+        best = None
+        for j in range(len(q)):
+            k = q.key(j)
+            if k > anchor + self.slop_ns:
+                break
+            if best is None or abs(k - anchor) < abs(q.key(best) - anchor):
+                best = j
+        if final or self._newest > anchor + self.slop_ns + self.max_delay_ns:
+            return True, best  # the window has closed on every topic
+        # Arriving in order, a topic's later messages lie farther from the anchor than one
+        # at or after it.
+        return self.max_delay_ns == 0 and len(q) > 0 and q.key(len(q) - 1) >= anchor, best
+
+    def _emit_referenced(self, final: bool) -> list[SyncedSet]:
+        out, ref_q = [], self._queues[self.reference]
+        while len(ref_q):
+            anchor = ref_q.key(0)
+            chosen, decided = {}, True
+            for topic, q in self._queues.items():
+                if topic == self.reference:
+                    continue
+                old = 0
+                while old < len(q) and q.key(old) < anchor - self.slop_ns:
+                    old += 1
+                if old:  # too old for this reference, hence for every later one
+                    self._discard(topic, q.pop_front(old))
+                done, best = self._partner(q, anchor, final)
+                decided &= done
+                chosen[topic] = best
+            if not decided:
+                break
+            stamp, msg = ref_q.pop_front()[0]
+            if any(j is None for j in chosen.values()):
+                self._drop(self.reference, stamp, "no partner")
+                continue
+            messages, stamps = {self.reference: msg}, {self.reference: stamp}
+            for t, j in chosen.items():
+                stamps[t], messages[t] = self._queues[t].item(j)
+                self._used[t].add(self._queues[t].key(j))
+            self._last_emitted = anchor
+            out.append(SyncedSet(anchor, messages, stamps))
+        return out

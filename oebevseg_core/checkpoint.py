@@ -36,7 +36,9 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many types for a bad file
-        raise CheckpointError(f"checkpoint {path} cannot be read: {e}") from e
+        lines = str(e).strip().splitlines() or [type(e).__name__]
+        raise CheckpointError(f"checkpoint {path} cannot be read (not a complete checkpoint "
+                              f"written by this project): {lines[0].split('. ')[0][:160]}") from e
     if not isinstance(payload, dict) or "model_config" not in payload or \
             "state_dict" not in payload:
         raise CheckpointError(f"checkpoint {path} has no model_config/state_dict")

@@ -138,7 +138,29 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     if args.json:
         from oebevseg_core.files import write_text_atomic
 
-        write_text_atomic(Path(args.json), results_json(results, args.split, args.rasterization))
+        write_text_atomic(Path(args.json), results_json(results, args.rasterization,
+                                                        split=args.split))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_eval_bag(args: argparse.Namespace) -> int:
+    from bags.eval_bag import evaluate_bags
+    from oebevseg_core.engine.evaluate import format_iou_table, results_json
+
+    result, _ = evaluate_bags(args.checkpoint, args.bag, args.out, device=args.device,
+                              force=args.force, workers=args.workers, bf16=args.bf16,
+                              slop_ms=args.slop_ms, rigs=args.rig, progress=not args.quiet)
+    print(f"bags {', '.join(map(str, args.bag))}")
+    print(format_iou_table({str(args.checkpoint): result.counts}, "center"))
+    print(result.summary())
+    print(f"wrote {args.out}")
+    if args.json:
+        from oebevseg_core.files import write_text_atomic
+
+        text = results_json({str(args.checkpoint): result.counts}, "center",
+                            bags=[str(b) for b in args.bag], **result.to_dict())
+        write_text_atomic(Path(args.json), text)
         print(f"wrote {args.json}")
     return 0
 
@@ -245,6 +267,26 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", default=None, help="also write the table as JSON here")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_eval)
+
+    b = sub.add_parser("eval-bag", help="score converted bags offline through the node's path "
+                                        "and write the predictions as a bag")
+    b.add_argument("--checkpoint", required=True)
+    b.add_argument("--bag", nargs="+", required=True, help="rosbag2 directories (with "
+                                                            "/gt/vehicle_grid)")
+    b.add_argument("--out", required=True, help="output rosbag2 directory (MCAP)")
+    b.add_argument("--rig", nargs="+", default=None,
+                   help="rig calibration per bag (default: <bag>.rig.yaml beside each)")
+    b.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    b.add_argument("--workers", type=_non_negative_int, default=None,
+                   help="decoding threads, which run while the model does (0: decode in the "
+                        "main thread; default: 2 on a GPU or with spare cores, else 0)")
+    b.add_argument("--slop-ms", type=_float_in(0.0), default=60.0,
+                   help="sync window around each LIDAR_TOP keyframe")
+    b.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    b.add_argument("--force", action="store_true", help="replace an existing output bag")
+    b.add_argument("--json", default=None, help="also write the table as JSON here")
+    b.add_argument("--quiet", action="store_true")
+    b.set_defaults(func=_cmd_eval_bag)
 
     z = sub.add_parser("visualize", help="PNG per sample: cameras, BEV prediction vs truth, "
                                          "center heatmap, errors")

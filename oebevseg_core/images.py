@@ -32,12 +32,21 @@ def image_bytes_problem(data: bytes | memoryview) -> str | None:
     return f"not a JPEG or PNG (starts with {bytes(data[:4]).hex()})"
 
 
-def decode_rgb(data: bytes) -> np.ndarray:
-    """Whole JPEG/PNG bytes -> uint8 (H, W, 3) RGB; ValueError saying what is wrong."""
+# Decoding at 1/2, 1/4, 1/8 scale: libjpeg's DCT scaling, several times cheaper than decoding
+# whole and resizing (output pixel i averages input pixels [f i, f (i + 1))).
+REDUCTIONS = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
+              4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}
+
+
+def decode_rgb(data: bytes, reduction: int = 1) -> np.ndarray:
+    """Whole JPEG/PNG bytes -> uint8 (H, W, 3) RGB, at 1/``reduction`` of its size (1, 2, 4
+    or 8); ValueError saying what is wrong."""
     problem = image_bytes_problem(data)
     if problem is not None:
         raise ValueError(problem)
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"reduction must be one of {sorted(REDUCTIONS)}, got {reduction}")
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), REDUCTIONS[reduction])
     if img is None:
         raise ValueError(f"image data ({len(data)} bytes) does not decode")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

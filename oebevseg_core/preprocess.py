@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from oebevseg_core.geometry import crop_intrinsics, scale_intrinsics
+from oebevseg_core.images import REDUCTIONS, decode_rgb
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.rasterize import rasterize_lidar, rasterize_radar
 from oebevseg_core.types import SensorFrame
@@ -38,6 +39,33 @@ def resize_crop_plan(in_hw: tuple[int, int], out_hw: tuple[int, int],
     s = max(ow / w, oh / h) * aug.zoom
     rh, rw = max(int(round(h * s)), oh), max(int(round(w * s)), ow)
     return s, (rh, rw), (int(aug.x_frac * (rw - ow)), int(aug.y_frac * (rh - oh)))
+
+
+def decode_reduction(in_hw: tuple[int, int], out_hw: tuple[int, int] | None,
+                     zoom_max: float = 1.0) -> int:
+    """The largest JPEG decoding reduction (1, 2, 4, 8) after which an ``in_hw`` image still
+    covers what ``resize_crop_plan`` makes of it for ``out_hw`` at zoom up to ``zoom_max``
+    (so the reduction only replaces part of the downscale that follows). None: 1."""
+    if out_hw is None:
+        return 1
+    s = max(out_hw[1] / in_hw[1], out_hw[0] / in_hw[0]) * zoom_max
+    return max(f for f in REDUCTIONS if f * s <= 1.0 or f == 1)
+
+
+def decode_camera(data: bytes, pix_T_cam: np.ndarray, in_hw: tuple[int, int],
+                  out_hw: tuple[int, int] | None, zoom_max: float = 1.0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """One camera's JPEG/PNG -> (RGB image, its intrinsics), decoded at the reduction
+    ``decode_reduction`` allows: the one decoding step of the dataset, eval-bag and the node.
+    ``in_hw`` is the size the calibration says; a different decoded size raises ValueError."""
+    f = decode_reduction(in_hw, out_hw, zoom_max)
+    rgb = decode_rgb(data, f)
+    # libjpeg rounds a reduced size up, OpenCV's resize for other formats down.
+    if any(not (n // f <= got <= -(-n // f)) for n, got in zip(in_hw, rgb.shape[:2])):
+        raise ValueError(f"image is {rgb.shape[1] * f}x{rgb.shape[0] * f} but its calibration "
+                         f"says {in_hw[1]}x{in_hw[0]}")
+    K = np.asarray(pix_T_cam, dtype=np.float64)
+    return rgb, (K if f == 1 else scale_intrinsics(K, 1.0 / f, 1.0 / f))
 
 
 def prepare_frame(frame: SensorFrame, cfg: ModelConfig, aug: ResizeCrop = ResizeCrop()

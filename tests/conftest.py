@@ -24,3 +24,13 @@ def nusc(synth_root):
     from nuscenes.nuscenes import NuScenes
 
     return NuScenes(version=SMALL.version, dataroot=str(synth_root), verbose=False)
+
+
+@pytest.fixture(scope="session")
+def bags_dir(synth_root, tmp_path_factory):
+    """The session world converted to bags (one per scene, with rig YAMLs)."""
+    from bags.convert import convert
+
+    out = tmp_path_factory.mktemp("bags")
+    convert(synth_root, "v1.0-mini", out, workers=1, progress=False)
+    return out

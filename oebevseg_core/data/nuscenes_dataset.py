@@ -16,12 +16,20 @@ import numpy as np
 from oebevseg_core.data.targets import EgoBox, make_target
 from oebevseg_core.geometry import invert_rigid, make_transform, quat_to_yaw, transform_points
 from oebevseg_core.grid import BevGrid
-from oebevseg_core.images import decode_rgb
+from oebevseg_core.preprocess import decode_camera
+from oebevseg_core.sweeps import (
+    RadarFilter,
+    lidar_to_ref,
+    radar_to_ref,
+    ref_T_sensor,
+    stack_lidar,
+    stack_radar,
+    time_lag_s,
+)
 from oebevseg_core.types import (
     CAMERA_ORDER,
     LIDAR_CHANNEL,
     RADAR_CHANNELS,
-    RADAR_COLUMNS,
     BevTarget,
     SensorFrame,
 )
@@ -36,19 +44,6 @@ _DEVKIT_SPLITS = {"v1.0-mini": {"train": "mini_train", "val": "mini_val"},
 
 class DatasetError(ValueError):
     """A dataset that cannot be read; the message names the file or record at fault."""
-
-
-@dataclass(frozen=True)
-class RadarFilter:
-    """The devkit's radar state filters (its defaults); use all_states() to keep everything."""
-
-    invalid_states: tuple[int, ...] = (0,)
-    dynprop_states: tuple[int, ...] = tuple(range(7))
-    ambig_states: tuple[int, ...] = (3,)
-
-    @classmethod
-    def all_states(cls) -> "RadarFilter":
-        return cls(tuple(range(18)), tuple(range(18)), tuple(range(18)))
 
 
 @dataclass
@@ -117,6 +112,7 @@ class NuScenesBevDataset:
                  use_lidar: bool = True, use_radar: bool = True, lidar_sweeps: int = 1,
                  radar_sweeps: int = 3, radar_filter: RadarFilter = RadarFilter(),
                  center_sigma_cells: float = 3.0, rasterization: str = "center",
+                 image_hw: tuple[int, int] | None = None, zoom_max: float = 1.0,
                  nusc=None) -> None:
         self.nusc = nusc if nusc is not None else load_nuscenes(dataroot, version)
         self.grid = grid
@@ -125,6 +121,9 @@ class NuScenesBevDataset:
         self.radar_filter = radar_filter
         self.center_sigma_cells = center_sigma_cells
         self.rasterization = rasterization
+        # Images are decoded at the reduction preprocess.decode_camera allows for a model
+        # input of ``image_hw`` at zoom up to ``zoom_max`` (None: whole).
+        self.image_hw, self.zoom_max = image_hw, zoom_max
         # split=None: no sample list, for tools that address samples themselves.
         names = set(split_scene_names(self.nusc, split)) if split is not None else set()
         self.samples: list[tuple[str, str]] = []
@@ -156,7 +155,7 @@ class NuScenesBevDataset:
         """sensor (at its own timestamp) -> keyframe base_link."""
         cs = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         pose = self.nusc.get("ego_pose", sd["ego_pose_token"])
-        return ego_T_global @ _pose(pose) @ _pose(cs)
+        return ref_T_sensor(ego_T_global, _pose(pose), _pose(cs))
 
     def _path(self, sd: dict) -> Path:
         path = Path(self.nusc.dataroot) / sd["filename"]
@@ -174,12 +173,15 @@ class NuScenesBevDataset:
                 raise DatasetError(f"sample {sample_token} has no {cam} keyframe")
             sd = nusc.get("sample_data", sample["data"][cam])
             path = self._path(sd)
+            cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
             try:
-                images.append(decode_rgb(path.read_bytes()))
+                rgb, K = decode_camera(path.read_bytes(), cs["camera_intrinsic"],
+                                       (sd["height"], sd["width"]), self.image_hw,
+                                       self.zoom_max)
             except ValueError as e:
                 raise DatasetError(f"image {path}: {e}") from None
-            cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-            intrinsics.append(np.asarray(cs["camera_intrinsic"], dtype=np.float64))
+            images.append(rgb)
+            intrinsics.append(K)
             ego_T_cams.append(self.ref_T_sensor(sd, ego_T_global))
         shapes = {im.shape for im in images}
         if len(shapes) != 1:
@@ -209,9 +211,9 @@ class NuScenesBevDataset:
             if raw.size % 5:
                 raise DatasetError(f"{path}: size {raw.size * 4} bytes is not a whole number of "
                                    "5-float points")
-            pts = raw.reshape(-1, 5)[:, :4]
-            chunks.append(transform_points(self.ref_T_sensor(sd, ego_T_global), pts))
-        return np.concatenate(chunks).astype(np.float32)
+            chunks.append(lidar_to_ref(raw.reshape(-1, 5)[:, :4],
+                                       self.ref_T_sensor(sd, ego_T_global)))
+        return stack_lidar(chunks)
 
     def radar_points(self, sample: dict, ego_T_global: np.ndarray) -> np.ndarray:
         """Radar sweeps of the five radars in keyframe base_link, float32 (M, 19).
@@ -233,16 +235,9 @@ class NuScenesBevDataset:
                 pts = pc.points.T.astype(np.float64)
                 if len(pts) == 0:
                     continue
-                T = self.ref_T_sensor(sd, ego_T_global)
-                pts[:, :3] = transform_points(T, pts[:, :3])
-                R2 = T[:2, :2]
-                pts[:, 6:8] = pts[:, 6:8] @ R2.T
-                pts[:, 8:10] = pts[:, 8:10] @ R2.T
-                lag = (sample["timestamp"] - sd["timestamp"]) * 1e-6
-                chunks.append(np.c_[pts, np.full(len(pts), lag)])
-        if not chunks:
-            return np.zeros((0, len(RADAR_COLUMNS)), dtype=np.float32)
-        return np.concatenate(chunks).astype(np.float32)
+                lag = time_lag_s(int(sample["timestamp"]) * 1000, int(sd["timestamp"]) * 1000)
+                chunks.append(radar_to_ref(pts, self.ref_T_sensor(sd, ego_T_global), lag))
+        return stack_radar(chunks)
 
     def vehicle_boxes(self, sample: dict, ego_T_global: np.ndarray) -> list[EgoBox]:
         """Every ``vehicle.*`` annotation of the sample as an EgoBox in base_link."""

@@ -74,17 +74,24 @@ def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str,
 
 
 @torch.no_grad()
-def predict(model: OEBevSeg, frames: list[SensorFrame], bf16: bool = False
-            ) -> list[BevPrediction]:
-    """SensorFrames -> BevPredictions through the one preprocessing path and ``run_batch``.
-    The model must be in eval mode; it runs on the device its parameters are on."""
+def predict_prepared(model: OEBevSeg, prepared: list[dict[str, np.ndarray]],
+                     stamps_ns: list[int], bf16: bool = False) -> list[BevPrediction]:
+    """``prepare_frame`` outputs -> BevPredictions through ``run_batch`` (for callers that
+    prepare frames elsewhere, e.g. in decoding threads). The model must be in eval mode; it
+    runs on the device its parameters are on."""
     if model.training:
         raise ValueError("predict() needs model.eval() (training-mode norms would use the "
                          "batch's statistics)")
     device = next(model.parameters()).device
-    batch = collate([prepare_frame(f, model.cfg) for f in frames], device)
-    out = run_batch(model, batch, bf16=bf16).outputs
+    out = run_batch(model, collate(prepared, device), bf16=bf16).outputs
     prob = torch.sigmoid(out["seg"][:, 0]).cpu().numpy()
     center, offset = out["center"][:, 0].cpu().numpy(), out["offset"].cpu().numpy()
     return [BevPrediction(vehicle_prob=prob[i], center=center[i], offset=offset[i],
-                          stamp_ns=int(f.stamp_ns)) for i, f in enumerate(frames)]
+                          stamp_ns=int(s)) for i, s in enumerate(stamps_ns)]
+
+
+def predict(model: OEBevSeg, frames: list[SensorFrame], bf16: bool = False
+            ) -> list[BevPrediction]:
+    """SensorFrames -> BevPredictions through the one preprocessing path and ``run_batch``."""
+    return predict_prepared(model, [prepare_frame(f, model.cfg) for f in frames],
+                            [f.stamp_ns for f in frames], bf16=bf16)

@@ -25,14 +25,17 @@ from oebevseg_core.preprocess import ResizeCrop, prepare_frame, resize_crop_plan
 from oebevseg_core.types import SensorFrame
 
 
-def open_split(cfg: TrainConfig, model_cfg: ModelConfig, split: str, nusc=None
-               ) -> NuScenesBevDataset:
-    """The devkit dataset of ``split`` with the sensors the modality needs."""
+def open_split(cfg: TrainConfig, model_cfg: ModelConfig, split: str, nusc=None,
+               augment: bool = False) -> NuScenesBevDataset:
+    """The devkit dataset of ``split`` with the sensors the modality needs, decoding images
+    at the reduction the model's input (at training's largest zoom with ``augment``) allows,
+    as eval-bag and the node do."""
     return NuScenesBevDataset(
         cfg.dataroot, cfg.version, split, grid=model_cfg.grid,
         use_lidar=model_cfg.modality == "cl", use_radar=model_cfg.modality == "cr",
         lidar_sweeps=cfg.lidar_sweeps, radar_sweeps=cfg.radar_sweeps,
-        rasterization=cfg.rasterization, nusc=nusc)
+        rasterization=cfg.rasterization, image_hw=model_cfg.image_hw,
+        zoom_max=1.0 + cfg.aug_zoom if augment else 1.0, nusc=nusc)
 
 
 def draw_augmentation(rng: np.random.Generator, cfg: TrainConfig) -> ResizeCrop:

@@ -73,9 +73,12 @@ def evaluate_checkpoints(checkpoints: list[Path], dataroot: str, version: str, s
     return results
 
 
-def results_json(results: dict[str, IoUCounts], split: str, rasterization: str) -> str:
-    return json.dumps({"split": split, "rasterization": rasterization,
-                       "checkpoints": {k: v.to_dict() for k, v in results.items()}}, indent=1)
+def results_json(results: dict[str, IoUCounts], rasterization: str, **context) -> str:
+    """`eval --json` and `eval-bag --json`: what was scored (``context``: the split, or the
+    bags), the rasterisation, and per checkpoint ``IoUCounts.to_dict()``."""
+    return json.dumps(context | {"rasterization": rasterization,
+                                 "checkpoints": {k: v.to_dict() for k, v in results.items()}},
+                      indent=1)
 
 
 __all__ = ["evaluate_model", "eval_loader", "evaluate_checkpoints", "format_iou_table",

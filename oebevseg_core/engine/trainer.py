@@ -230,7 +230,7 @@ class Trainer:
 
     def fit(self) -> Progress:
         cfg, ctx, st = self.cfg, self.ctx, self.state
-        train = BevTrainingData(open_split(cfg, self.model_cfg, cfg.train_split),
+        train = BevTrainingData(open_split(cfg, self.model_cfg, cfg.train_split, augment=True),
                                 self.model_cfg, cfg, augment=True)
         if len(train) == 0:
             raise ValueError(f"split {cfg.train_split!r} of {cfg.dataroot} has no keyframes")

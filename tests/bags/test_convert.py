@@ -161,7 +161,8 @@ def test_rclpy_deserialises_every_message_type_it_has(bags_dir):
                                           pointcloud2_to_array(msg)["x"])
         types_checked.add(msgtype)
     assert types_checked == {"sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo",
-                             "sensor_msgs/msg/PointCloud2", "nav_msgs/msg/OccupancyGrid"}
+                             "sensor_msgs/msg/PointCloud2", "nav_msgs/msg/OccupancyGrid",
+                             "nav_msgs/msg/Odometry"}
 
 
 def test_rig_yaml_beside_each_bag(bags_dir, nusc, tmp_path):
@@ -199,3 +200,28 @@ def test_existing_bags_are_refused_and_failures_leave_nothing(bags_dir, synth_ro
     assert list(tmp_path.iterdir()) == []  # no bag that looks whole, no staging left
     with pytest.raises(ValueError, match="scene-9999"):
         convert(synth_root, "v1.0-mini", tmp_path, scenes=["scene-9999"], progress=False)
+
+
+def test_odom_carries_every_ego_pose_at_its_own_stamp(bags_dir, nusc):
+    scene = next(s for s in nusc.scene if s["name"] == "scene-0001")
+    poses = {}
+    for sd in conv.scene_sample_data(nusc, scene):
+        pose = nusc.get("ego_pose", sd["ego_pose_token"])
+        poses[pose["timestamp"] * 1000] = pose
+        assert pose["timestamp"] == sd["timestamp"]  # nuScenes: one pose per sample_data
+    odom = [(t, m) for topic, mt, t, m, _ in read_all(bags_dir / "scene-0001")
+            if topic == "/odom"]
+    assert mt_of(bags_dir / "scene-0001", "/odom") == "nav_msgs/msg/Odometry"
+    assert sorted(t for t, _ in odom) == sorted(poses)
+    for t, m in odom:
+        rec = poses[t]
+        assert stamp_to_ns(m.header.stamp) == t
+        assert m.header.frame_id == "map" and m.child_frame_id == "base_link"
+        p, q = m.pose.pose.position, m.pose.pose.orientation
+        assert [p.x, p.y, p.z] == rec["translation"]
+        assert [q.w, q.x, q.y, q.z] == rec["rotation"]
+
+
+def mt_of(bag, topic):
+    with AnyReader([bag], default_typestore=TYPESTORE) as r:
+        return next(c.msgtype for c in r.connections if c.topic == topic)

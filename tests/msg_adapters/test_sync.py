@@ -184,3 +184,73 @@ def test_the_nearer_of_two_candidates_wins_and_the_slop_is_exact():
     over.add("a", stamped(100 * MS))
     assert over.add("b", stamped(110 * MS + 1)) == []
     assert [(d.topic, d.reason) for d in over.dropped] == [("a", "no partner")]
+
+
+def _feed(sync, msgs):
+    out = []
+    for topic, t in msgs:
+        out += sync.add(topic, stamped(t, (topic, t)))
+    return out + sync.flush()
+
+
+def test_reference_sets_take_the_nearest_partner_on_either_side():
+    sync = ApproximateTimeSync(["ref", "cam"], slop_ns=30 * MS, reference="ref")
+    out = _feed(sync, [("cam", 80 * MS), ("cam", 95 * MS), ("ref", 100 * MS),
+                       ("cam", 103 * MS), ("cam", 120 * MS)])
+    assert len(out) == 1 and out[0].stamp_ns == 100 * MS
+    assert out[0].stamps_ns == {"ref": 100 * MS, "cam": 103 * MS}
+    sync = ApproximateTimeSync(["ref", "cam"], slop_ns=30 * MS, reference="ref")
+    out = _feed(sync, [("cam", 98 * MS), ("ref", 100 * MS), ("cam", 105 * MS)])
+    assert out[0].stamps_ns["cam"] == 98 * MS
+
+
+def test_reference_slop_boundary_is_inclusive_to_the_nanosecond():
+    for dt, matched in ((30 * MS, True), (30 * MS + 1, False), (-30 * MS, True),
+                        (-30 * MS - 1, False)):
+        sync = ApproximateTimeSync(["ref", "cam"], slop_ns=30 * MS, reference="ref")
+        msgs = sorted([("ref", 100 * MS), ("cam", 100 * MS + dt)], key=lambda m: m[1])
+        out = _feed(sync, msgs)
+        assert (len(out) == 1) == matched, dt
+        if not matched:
+            assert sync.drop_counts[("ref", "no partner")] == 1
+
+
+def test_references_share_a_partner_and_the_keyframes_sets_do_not_depend_on_the_sweeps():
+    """A 12 Hz camera between 20 Hz sweeps: every sweep gets its nearest camera, and the
+    sets of the keyframe sweeps are the same whether or not the other sweeps are fed."""
+    cams = [("cam", k * 83 * MS + 7 * MS) for k in range(13)]
+    refs = [("ref", k * 50 * MS) for k in range(21)]
+    everything = sorted(cams + refs, key=lambda m: m[1])
+    keyframes = sorted(cams + refs[::10], key=lambda m: m[1])
+    results = []
+    for msgs in (everything, keyframes):
+        sync = ApproximateTimeSync(["ref", "cam"], slop_ns=60 * MS, reference="ref")
+        results.append({s.stamp_ns: s.stamps_ns["cam"] for s in _feed(sync, msgs)})
+    full, keys = results
+    assert len(full) == 21  # every sweep has a camera within 60 ms
+    assert keys == {t: full[t] for t in (0, 500 * MS, 1000 * MS)}
+    for t, cam in full.items():
+        nearest = min((c for _, c in cams), key=lambda c: abs(c - t))
+        assert cam == nearest
+    assert len(set(full.values())) < len(full)  # partners shared
+
+
+def test_reference_set_waits_until_no_nearer_partner_can_come():
+    sync = ApproximateTimeSync(["ref", "cam", "lidar2"], slop_ns=60 * MS, reference="ref")
+    assert sync.add("cam", stamped(90 * MS)) == []
+    assert sync.add("ref", stamped(100 * MS)) == []
+    assert sync.add("lidar2", stamped(101 * MS)) == []  # cam at 110 may still come
+    out = sync.add("cam", stamped(104 * MS))
+    assert len(out) == 1 and out[0].stamps_ns["cam"] == 104 * MS
+    # A topic that fired only before the reference: decided once anything passes the window.
+    sync = ApproximateTimeSync(["ref", "cam"], slop_ns=60 * MS, reference="ref")
+    sync.add("cam", stamped(80 * MS))
+    assert sync.add("ref", stamped(100 * MS)) == []
+    assert sync.add("ref", stamped(150 * MS)) == []
+    out = sync.add("ref", stamped(161 * MS))
+    assert [s.stamp_ns for s in out] == [100 * MS]
+
+
+def test_reference_must_be_a_topic():
+    with pytest.raises(ValueError, match="reference topic"):
+        ApproximateTimeSync(["a", "b"], reference="c")
