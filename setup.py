@@ -25,6 +25,7 @@ setup(
     entry_points={
         "console_scripts": [
             "oebevseg = oebevseg_core.cli:main",
+            "bev_node = oebevseg_ros.bev_node:main",
         ],
     },
 )

@@ -1,0 +1,340 @@
+"""The node's logic without ROS: messages in, the newest complete set out, predictions and
+diagnostics, all testable without a graph. ``oebevseg_ros.bev_node`` only wires it to rclpy.
+
+Callbacks (any thread) call ``on_message`` / ``on_camera_info`` / ``on_odom``; they never
+wait for the model. The inference thread loops on ``next_set`` and ``process``. When inputs
+come faster than inference, the newest complete set replaces the one waiting (counted as
+"superseded"); every queue is bounded (sync queues, sweep history, pose buffer, latency and
+error rings).
+"""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from msg_adapters.common import header_stamp_ns
+from msg_adapters.errors import MessageError
+from msg_adapters.frame import FrameBuilder, FrameReport, SweepHistory
+from msg_adapters.sync import ApproximateTimeSync, SyncedSet
+from oebevseg_core.poses import PoseBuffer
+from oebevseg_core.types import CAMERA_ORDER, BevPrediction, CameraRig
+
+log = logging.getLogger(__name__)
+
+OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
+
+
+@dataclass
+class LiveTopics:
+    """Input topic names by role."""
+
+    images: dict[str, str]  # camera -> image topic
+    infos: dict[str, str]  # camera -> camera_info topic
+    lidar: str | None = None
+    radars: dict[str, str] = field(default_factory=dict)  # channel -> topic
+    odom: str | None = None
+
+
+@dataclass
+class LiveConfig:
+    reference: str  # the topic whose messages anchor the sets
+    slop_ns: int = 60_000_000
+    max_delay_ns: int = 0
+    queue_size: int = 10
+    offsets_ns: dict[str, int] = field(default_factory=dict)
+    stale_timeout_ns: int = 1_000_000_000
+    degraded_mode: bool = False
+    threshold: float = 0.0  # probabilities below it are published as 0
+    bf16: bool = False
+    lidar_sweeps: int = 1
+    radar_sweeps: int = 3
+
+
+@dataclass
+class LiveOutput:
+    prediction: BevPrediction
+    stamp_ns: int  # the reference message's stamp
+    processing_ms: float  # frame building + inference
+    latency_ms: float  # reference message received -> prediction ready
+    report: FrameReport
+    masked: tuple[str, ...] = ()
+
+
+@dataclass
+class _Pending:
+    synced: SyncedSet
+    received_ns: int  # when the reference message arrived
+    masked: tuple[str, ...]
+
+
+class _Rate:
+    """Arrivals per topic over a sliding window, bounded."""
+
+    def __init__(self, window_ns: int = 2_000_000_000, keep: int = 256) -> None:
+        self.window_ns, self.keep = window_ns, keep
+        self.times: dict[str, deque] = {}
+
+    def add(self, topic: str, now: int) -> None:
+        self.times.setdefault(topic, deque(maxlen=self.keep)).append(now)
+
+    def hz(self, topic: str, now: int) -> float:
+        q = self.times.get(topic)
+        if not q:
+            return 0.0
+        recent = [t for t in q if now - t <= self.window_ns]
+        return len(recent) / (self.window_ns / 1e9)
+
+    def last(self, topic: str) -> int | None:
+        q = self.times.get(topic)
+        return q[-1] if q else None
+
+
+class LivePipeline:
+    """Sync, frames and inference for one checkpoint; thread-safe where the node needs it."""
+
+    def __init__(self, model, rig: CameraRig, topics: LiveTopics, cfg: LiveConfig,
+                 clock=time.monotonic_ns) -> None:
+        if model.training:
+            model.eval()
+        self.model, self.rig, self.topics, self.cfg, self.clock = model, rig, topics, cfg, clock
+        self.modality = model.cfg.modality
+        self.builder = FrameBuilder(rig, self.modality, image_hw=model.cfg.image_hw)
+        self.cam_of = {t: c for c, t in topics.images.items()}
+        self.point_topics = ({topics.lidar} if topics.lidar else set()) | set(
+            topics.radars.values())
+        self.history = SweepHistory(max(cfg.lidar_sweeps, cfg.radar_sweeps) + 2)
+        self.poses = PoseBuffer(capacity=2000) if topics.odom else None
+        self.infos: dict[str, object] = {}
+        self.rates = _Rate()
+        self.errors: Counter = Counter()  # (topic or "frame", reason) -> count
+        self.recent_errors: deque = deque(maxlen=20)
+        self.superseded = 0
+        self.published = 0
+        self.latency_ms: deque = deque(maxlen=200)
+        self.processing_ms: deque = deque(maxlen=200)
+        self.motion: Counter = Counter()
+        self._lock = threading.Lock()
+        self._ready = threading.Condition(self._lock)
+        self._pending: _Pending | None = None
+        self._received: dict[int, int] = {}  # reference stamp -> arrival (bounded below)
+        self._masked: tuple[str, ...] = ()
+        self._clock_offset: int | None = None  # arrival - stamp of the newest message
+        self._stopped = False
+        self._jumps = 0
+        self.sync = self._make_sync()
+
+    # -- inputs (callback threads) ----------------------------------------------------------
+
+    def sync_topics(self, masked: tuple[str, ...] = ()) -> list[str]:
+        topics = [t for c, t in self.topics.images.items() if c not in masked]
+        if self.modality == "cl" or self.cfg.reference == self.topics.lidar:
+            topics.append(self.topics.lidar)
+        if self.modality == "cr":
+            topics += list(self.topics.radars.values())
+        return topics
+
+    def _make_sync(self) -> ApproximateTimeSync:
+        topics = self.sync_topics(self._masked)
+        return ApproximateTimeSync(
+            topics, queue_size=self.cfg.queue_size, slop_ns=self.cfg.slop_ns,
+            offsets_ns={t: v for t, v in self.cfg.offsets_ns.items() if t in topics},
+            max_delay_ns=self.cfg.max_delay_ns, reference=self.cfg.reference)
+
+    def on_message(self, topic: str, msg) -> None:
+        """An image, LiDAR or radar message."""
+        now = self.clock()
+        with self._lock:
+            self.rates.add(topic, now)
+            stamp = header_stamp_ns(msg)
+            if stamp is None:
+                self._error(topic, "no header")
+                return
+            if topic in self.point_topics:
+                self.history.add(topic, msg, stamp)
+            if topic not in self.sync.topics:
+                return  # a masked camera that came back: next stale check restores it
+            if topic == self.cfg.reference:
+                self._received[stamp] = now
+                if len(self._received) > 4 * self.cfg.queue_size + 16:
+                    for old in sorted(self._received)[:len(self._received) // 2]:
+                        del self._received[old]
+            try:
+                sets = self.sync.add(topic, msg, stamp_ns=stamp)
+            except MessageError as e:
+                self._error(topic, str(e))
+                return
+            if self._clock_offset is None or stamp >= self.sync._newest:
+                self._clock_offset = now - stamp
+            if self.sync.jumps != self._jumps:  # a bag loop or a reset: start afresh
+                self._jumps = self.sync.jumps
+                self.history.clear()
+                if topic in self.point_topics:
+                    self.history.add(topic, msg, stamp)
+                if self.poses is not None:
+                    self.poses.clear()
+            self._offer(sets, now)
+
+    def _offer(self, sets: list[SyncedSet], now: int) -> None:
+        """The newest of ``sets`` replaces what waits for inference (lock held)."""
+        if not sets:
+            return
+        if self._pending is not None:
+            self.superseded += 1
+        self.superseded += len(sets) - 1
+        newest = sets[-1]
+        self._pending = _Pending(newest, self._received.get(newest.stamp_ns, now), self._masked)
+        self._ready.notify()
+
+    def tick(self) -> None:
+        """Decide sets whose window has closed by the clock although no message came since
+        (the end of a burst or a bag); the inference thread calls it while it waits."""
+        with self._lock:
+            if self._clock_offset is None:
+                return
+            now = self.clock()
+            self._offer(self.sync.advance_to(now - self._clock_offset), now)
+
+    def on_camera_info(self, camera: str, msg) -> None:
+        with self._lock:
+            self.infos[camera] = msg
+
+    def on_odom(self, msg) -> None:
+        if self.poses is None:
+            return
+        try:
+            p = msg.pose.pose
+            stamp = header_stamp_ns(msg)
+            if self.poses.span_ns and stamp < self.poses.span_ns[1] - 2_000_000_000:
+                self.poses.clear()  # time jumped back (a bag loop)
+            self.poses.add(stamp, (p.position.x, p.position.y, p.position.z),
+                           (p.orientation.w, p.orientation.x, p.orientation.y,
+                            p.orientation.z))
+        except (ValueError, AttributeError) as e:
+            with self._lock:
+                self._error(self.topics.odom, f"bad pose: {e}")
+
+    def _error(self, topic: str, reason: str) -> None:
+        """Count (lock held); the node logs ``recent_errors`` at a limited rate."""
+        short = reason.split(":")[0] if len(reason) > 60 else reason
+        self.errors[(topic, short)] += 1
+        self.recent_errors.append(f"{topic}: {reason}")
+
+    # -- inference (its own thread) --------------------------------------------------------
+
+    def next_set(self, timeout_s: float = 0.2) -> _Pending | None:
+        self.tick()
+        with self._ready:
+            if self._pending is None and not self._stopped:
+                self._ready.wait(timeout_s)
+            p, self._pending = self._pending, None
+            return p
+
+    def stop(self) -> None:
+        with self._ready:
+            self._stopped = True
+            self._ready.notify_all()
+
+    def process(self, pending: _Pending) -> LiveOutput | None:
+        """Build the frame and predict; a bad message is counted and None returned."""
+        from oebevseg_core.engine.batch import predict
+
+        t0 = self.clock()
+        synced = pending.synced
+        with self._lock:
+            infos = dict(self.infos)
+            lidar = radars = None
+            if self.modality == "cl":
+                lidar = self.history.sweeps(self.topics.lidar,
+                                            synced.messages[self.topics.lidar],
+                                            self.cfg.lidar_sweeps,
+                                            synced.stamps_ns[self.topics.lidar])
+            if self.modality == "cr":
+                radars = {ch: self.history.sweeps(t, synced.messages[t], self.cfg.radar_sweeps,
+                                                  synced.stamps_ns[t])
+                          for ch, t in self.topics.radars.items() if t in synced.messages}
+        images = {self.cam_of[t]: m for t, m in synced.messages.items() if t in self.cam_of}
+        ref_stamp = synced.stamps_ns[self.cfg.reference]
+        try:
+            frame, report = self.builder.build(ref_stamp, images, infos, lidar=lidar,
+                                               radars=radars, poses=self.poses,
+                                               masked=pending.masked)
+        except (MessageError, ValueError) as e:
+            with self._lock:
+                topic = next((t for c, t in self.topics.images.items() if str(e).startswith(c)),
+                             "frame")
+                self._error(topic, str(e))
+            return None
+        pred = predict(self.model, [frame], bf16=self.cfg.bf16)[0]
+        if self.cfg.threshold > 0:
+            pred.vehicle_prob = np.where(pred.vehicle_prob >= self.cfg.threshold,
+                                         pred.vehicle_prob, 0.0).astype(np.float32)
+        done = self.clock()
+        out = LiveOutput(pred, ref_stamp, (done - t0) / 1e6, (done - pending.received_ns) / 1e6,
+                         report, pending.masked)
+        with self._lock:
+            self.published += 1
+            self.latency_ms.append(out.latency_ms)
+            self.processing_ms.append(out.processing_ms)
+            self.motion.update(report.poses)
+            if report.nonfinite_points:
+                self._error(self.topics.lidar or "points", "non-finite points dropped")
+        return out
+
+    # -- health ----------------------------------------------------------------------------
+
+    def check_stale(self) -> list[str]:
+        """Topics silent for longer than the stale timeout (never-seen ones included); with
+        degraded mode, stale cameras are masked out of the sync and the frames."""
+        now = self.clock()
+        with self._lock:
+            stale = []
+            for t in self.sync_topics():
+                last = self.rates.last(t)
+                if last is None or now - last > self.cfg.stale_timeout_ns:
+                    stale.append(t)
+            if self.cfg.degraded_mode:
+                masked = tuple(c for c in CAMERA_ORDER if self.topics.images[c] in stale)
+                if len(masked) == len(CAMERA_ORDER):
+                    masked = ()  # nothing left to run on
+                if masked != self._masked:
+                    self._masked = masked
+                    self.sync = self._make_sync()
+                    self._jumps = 0
+            return stale
+
+    def diagnostics(self) -> tuple[int, str, dict[str, str]]:
+        """(level, message, key -> value) for /diagnostics."""
+        stale = self.check_stale()
+        now = self.clock()
+        with self._lock:
+            values = {f"rate {t} (Hz)": f"{self.rates.hz(t, now):.2f}"
+                      for t in self.sync_topics()}
+            for (t, reason), n in sorted(self.sync.drop_counts.items()):
+                values[f"sync drops {t}: {reason}"] = str(n)
+            values["sets superseded (newest wins)"] = str(self.superseded)
+            values["sync time jumps"] = str(self.sync.jumps)
+            for (t, reason), n in sorted(self.errors.items()):
+                values[f"errors {t}: {reason}"] = str(n)
+            values["frames published"] = str(self.published)
+            if self.latency_ms:
+                lat = sorted(self.latency_ms)
+                values["latency p50 (ms)"] = f"{statistics.median(lat):.1f}"
+                values["latency p95 (ms)"] = f"{lat[int(0.95 * (len(lat) - 1))]:.1f}"
+                values["processing p50 (ms)"] = f"{statistics.median(self.processing_ms):.1f}"
+            for kind, n in sorted(self.motion.items()):
+                values[f"motion compensation: {kind}"] = str(n)
+            values["stale topics"] = ", ".join(stale) or "none"
+            values["masked cameras"] = ", ".join(self._masked) or "none"
+            errors = sum(self.errors.values())
+        if stale:
+            return WARN, f"stale: {', '.join(stale)}", values
+        if errors:
+            return WARN, f"{errors} bad messages so far", values
+        return OK, "running", values

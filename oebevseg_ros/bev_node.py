@@ -1,0 +1,358 @@
+"""`bev_node`: six cameras (+ LiDAR or radar) in, the BEV vehicle grid out.
+
+Thin by design: parameters -> msg_adapters.live.LivePipeline (sync, frame, predict) ->
+messages -> publish. The checkpoint loads once, before any subscription; inference runs on
+its own thread, so callbacks only queue; /diagnostics once a second.
+
+    ros2 run oebevseg_ros bev_node --ros-args --params-file config/bev_node.param.yaml
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+RANGES = {  # name -> (min, max) for the numeric parameters
+    "slop_ms": (0.0, 1000.0), "max_delay_ms": (0.0, 5000.0), "queue_size": (1, 1000),
+    "stale_timeout_s": (0.05, 3600.0), "threshold": (0.0, 1.0),
+}
+TRANSPORTS = ("compressed", "raw")
+STATIC = ("checkpoint", "rig_calibration", "device", "image_transport", "camera_topic",
+          "camera_info_topic", "lidar_topic", "radar_topic", "odom_topic", "reference",
+          "grid_topic", "heatmap_topic", "frame_id", "bf16", "queue_size", "camera_offsets_ms",
+          "max_delay_ms")
+
+
+@dataclass(frozen=True)
+class Param:
+    name: str
+    default: object
+    description: str
+
+
+PARAMS = (
+    Param("checkpoint", "", "checkpoint written by `oebevseg train` (required)"),
+    Param("rig_calibration", "", "rig YAML written by `oebevseg convert` (required)"),
+    Param("device", "cpu", "cpu, cuda or cuda:N; an unavailable device is an error"),
+    Param("image_transport", "compressed", "compressed (CompressedImage) or raw (Image)"),
+    Param("camera_topic", "/{camera}/image_rect_compressed", "image topic, {camera} = channel"),
+    Param("camera_info_topic", "/{camera}/camera_info", "camera_info topic, {camera} = channel"),
+    Param("lidar_topic", "/LIDAR_TOP", "PointCloud2 of the LiDAR (camera + LiDAR models)"),
+    Param("radar_topic", "/{radar}", "PointCloud2 per radar, {radar} = channel (cr models)"),
+    Param("odom_topic", "/odom", "nav_msgs/Odometry for motion compensation; '' for none"),
+    Param("reference", "auto", "topic anchoring each set; auto: the LiDAR topic if the model or "
+                               "the rig has one, else CAM_FRONT's image topic"),
+    Param("slop_ms", 60.0, "sync window around the reference stamp"),
+    Param("max_delay_ms", 0.0, "how far out of order messages may arrive"),
+    Param("camera_offsets_ms", [0.0] * 6, "per-camera trigger offsets (six values, "
+                                           "CAMERA_ORDER), subtracted from their stamps "
+                                           "before matching"),
+    Param("queue_size", 10, "messages kept per synchronised topic"),
+    Param("stale_timeout_s", 1.0, "a topic silent this long is stale (diagnostics WARN)"),
+    Param("degraded_mode", False, "keep running without stale cameras (masked out)"),
+    Param("grid_topic", "/bev/vehicle_grid", "OccupancyGrid output"),
+    Param("heatmap_topic", "/bev/center_heatmap", "32FC1 center heatmap output"),
+    Param("publish_heatmap", True, "publish the center heatmap"),
+    Param("frame_id", "base_link", "frame of the outputs"),
+    Param("threshold", 0.0, "probabilities below it are published as 0 (0: all)"),
+    Param("bf16", False, "bf16 autocast for inference"),
+)
+
+
+class StartupError(Exception):
+    """A configuration the node cannot start with; the message names it."""
+
+
+def check_value(name: str, value) -> str | None:
+    """Why ``value`` is not acceptable for parameter ``name``, or None."""
+    if name in RANGES:
+        lo, hi = RANGES[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or \
+                not (lo <= value <= hi) or value != value:
+            return f"{name} must be in [{lo}, {hi}], got {value!r}"
+    if name == "image_transport" and value not in TRANSPORTS:
+        return f"image_transport must be one of {TRANSPORTS}, got {value!r}"
+    if name == "camera_offsets_ms" and (len(value) != 6 or not all(
+            abs(v) <= 1000.0 for v in value)):
+        return f"camera_offsets_ms needs 6 values in [-1000, 1000] ms (CAMERA_ORDER), got " \
+               f"{list(value)}"
+    if name in ("checkpoint", "rig_calibration") and not value:
+        return f"parameter {name} is required (a file path)"
+    return None
+
+
+def _make_node_class():
+    from rcl_interfaces.msg import (
+        FloatingPointRange,
+        IntegerRange,
+        ParameterDescriptor,
+        SetParametersResult,
+    )
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+
+    from msg_adapters.common import rclpy_lookup
+    from msg_adapters.grid import (
+        GridInfo,
+        bev_to_image32,
+        occupancy_grid,
+        probability_to_occupancy,
+    )
+    from msg_adapters.live import LiveConfig, LivePipeline, LiveTopics
+    from oebevseg_core.types import CAMERA_ORDER
+
+    class BevNode(Node):
+        def __init__(self, **kwargs) -> None:
+            super().__init__("bev_node", **kwargs)
+            for p in PARAMS:
+                desc = ParameterDescriptor(description=p.description, read_only=p.name in STATIC)
+                if p.name in RANGES:
+                    lo, hi = RANGES[p.name]
+                    if isinstance(p.default, int):
+                        desc.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=1)]
+                    else:
+                        desc.floating_point_range = [FloatingPointRange(from_value=lo,
+                                                                        to_value=hi)]
+                self.declare_parameter(p.name, p.default, desc)
+            values = {p.name: self._get(p.name) for p in PARAMS}
+            for name, v in values.items():
+                problem = check_value(name, v)
+                if problem:
+                    raise StartupError(problem)
+            self.values = values
+            self.pipeline = self._make_pipeline(values)
+            self.add_on_set_parameters_callback(self._on_set)
+            self._make_publishers(values)
+            self._make_subscriptions(values)
+            self._stopping = threading.Event()
+            self._worker = threading.Thread(target=self._infer_loop, name="bev_infer",
+                                            daemon=True)
+            self._worker.start()
+            self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+            m = self.pipeline.model.cfg
+            self.get_logger().info(
+                f"bev_node: {values['checkpoint']} (modality {m.modality}, input "
+                f"{m.image_hw[0]}x{m.image_hw[1]}) on {values['device']}; reference "
+                f"{self.pipeline.cfg.reference}; publishing {values['grid_topic']}")
+
+        def _get(self, name: str):
+            v = self.get_parameter(name).value
+            return [float(x) for x in v] if name == "camera_offsets_ms" else v
+
+        # -- set-up ------------------------------------------------------------------------
+
+        def _make_pipeline(self, v: dict) -> LivePipeline:
+            from oebevseg_core.checkpoint import load_checkpoint
+            from oebevseg_core.engine.distributed import resolve_device
+            from oebevseg_core.rig_yaml import load_rig
+
+            try:
+                device = resolve_device(v["device"])
+            except ValueError as e:
+                raise StartupError(str(e)) from None
+            model, extra = load_checkpoint(v["checkpoint"], map_location=device)
+            rig = load_rig(v["rig_calibration"])
+            modality = model.cfg.modality
+            if modality == "cl" and rig.ego_T_lidar is None:
+                raise StartupError(f"checkpoint {v['checkpoint']} is a camera + LiDAR model but"
+                                   f" the rig {v['rig_calibration']} has no LiDAR mounting")
+            if modality == "cr" and not rig.ego_T_radars:
+                raise StartupError(f"checkpoint {v['checkpoint']} is a camera + radar model but"
+                                   f" the rig {v['rig_calibration']} has no radar mountings")
+            images = {c: v["camera_topic"].format(camera=c) for c in CAMERA_ORDER}
+            lidar = v["lidar_topic"] if (modality == "cl" or rig.ego_T_lidar is not None) and \
+                v["lidar_topic"] else None
+            topics = LiveTopics(
+                images=images, infos={c: v["camera_info_topic"].format(camera=c)
+                                      for c in CAMERA_ORDER},
+                lidar=lidar, odom=v["odom_topic"] or None,
+                radars={ch: v["radar_topic"].format(radar=ch) for ch in rig.ego_T_radars}
+                if modality == "cr" else {})
+            reference = v["reference"]
+            if reference == "auto":
+                reference = lidar or images["CAM_FRONT"]
+            offsets = dict(zip(images.values(), (int(ms * 1e6) for ms in
+                                                 v["camera_offsets_ms"])))
+            train = extra.get("train_config", {})
+            cfg = LiveConfig(reference=reference, slop_ns=int(v["slop_ms"] * 1e6),
+                             max_delay_ns=int(v["max_delay_ms"] * 1e6),
+                             queue_size=v["queue_size"], offsets_ns=offsets,
+                             stale_timeout_ns=int(v["stale_timeout_s"] * 1e9),
+                             degraded_mode=v["degraded_mode"], threshold=v["threshold"],
+                             bf16=v["bf16"], lidar_sweeps=train.get("lidar_sweeps", 1),
+                             radar_sweeps=train.get("radar_sweeps", 3))
+            try:
+                pipeline = LivePipeline(model, rig, topics, cfg)
+            except ValueError as e:
+                raise StartupError(str(e)) from None
+            if reference not in pipeline.sync_topics():
+                raise StartupError(f"reference {reference!r} is not one of the synchronised "
+                                   f"topics {pipeline.sync_topics()}")
+            return pipeline
+
+        def _make_publishers(self, v: dict) -> None:
+            L = rclpy_lookup
+            self.grid_pub = self.create_publisher(L("nav_msgs/msg/OccupancyGrid"),
+                                                  v["grid_topic"], 10)
+            self.heat_pub = self.create_publisher(L("sensor_msgs/msg/Image"),
+                                                  v["heatmap_topic"], 10)
+            self.proc_pub = self.create_publisher(L("std_msgs/msg/Float64"),
+                                                  "~/processing_time_ms", 10)
+            self.lat_pub = self.create_publisher(L("std_msgs/msg/Float64"),
+                                                 "~/pipeline_latency_ms", 10)
+            self.diag_pub = self.create_publisher(L("diagnostic_msgs/msg/DiagnosticArray"),
+                                                  "/diagnostics", 10)
+
+        def _make_subscriptions(self, v: dict) -> None:
+            L, pl, t = rclpy_lookup, self.pipeline, self.pipeline.topics
+            img_type = L("sensor_msgs/msg/CompressedImage" if v["image_transport"] ==
+                         "compressed" else "sensor_msgs/msg/Image")
+            qos = qos_profile_sensor_data
+            self._subs = []
+            for cam in CAMERA_ORDER:
+                self._subs.append(self.create_subscription(
+                    img_type, t.images[cam], lambda m, topic=t.images[cam]: pl.on_message(
+                        topic, m), qos))
+                self._subs.append(self.create_subscription(
+                    L("sensor_msgs/msg/CameraInfo"), t.infos[cam],
+                    lambda m, cam=cam: pl.on_camera_info(cam, m), qos))
+            for topic in ([t.lidar] if t.lidar else []) + list(t.radars.values()):
+                self._subs.append(self.create_subscription(
+                    L("sensor_msgs/msg/PointCloud2"), topic,
+                    lambda m, topic=topic: pl.on_message(topic, m), qos))
+            if t.odom:
+                self._subs.append(self.create_subscription(L("nav_msgs/msg/Odometry"), t.odom,
+                                                           pl.on_odom, 50))
+
+        def _on_set(self, params) -> SetParametersResult:
+            for p in params:
+                if p.name in STATIC:
+                    return SetParametersResult(successful=False,
+                                               reason=f"{p.name} is fixed at start-up")
+                problem = check_value(p.name, p.value)
+                if problem:
+                    return SetParametersResult(successful=False, reason=problem)
+            cfg = self.pipeline.cfg
+            for p in params:
+                if p.name == "slop_ms":
+                    cfg.slop_ns = int(p.value * 1e6)
+                    self.pipeline.sync.slop_ns = cfg.slop_ns
+                elif p.name == "stale_timeout_s":
+                    cfg.stale_timeout_ns = int(p.value * 1e9)
+                elif p.name == "degraded_mode":
+                    cfg.degraded_mode = bool(p.value)
+                elif p.name == "threshold":
+                    cfg.threshold = float(p.value)
+                elif p.name == "publish_heatmap":
+                    self.values["publish_heatmap"] = bool(p.value)
+            return SetParametersResult(successful=True)
+
+        # -- running -----------------------------------------------------------------------
+
+        def _infer_loop(self) -> None:
+            last_log = 0.0
+            while not self._stopping.is_set():
+                pending = self.pipeline.next_set(0.2)
+                if pending is None:
+                    continue
+                out = self.pipeline.process(pending)
+                if out is None:
+                    now = time.monotonic()
+                    if now - last_log > 5.0:
+                        last_log = now
+                        self.get_logger().warning(
+                            f"skipped a frame: {self.pipeline.recent_errors[-1]}")
+                    continue
+                if not self._stopping.is_set():
+                    self._publish(out)
+
+        def _publish(self, out) -> None:
+            L, g = rclpy_lookup, self.pipeline.model.cfg.grid
+            info = GridInfo(g.xmin, g.ymin, g.resolution, g.nx, g.ny)
+            fid = self.values["frame_id"]
+            self.grid_pub.publish(occupancy_grid(
+                L, probability_to_occupancy(out.prediction.vehicle_prob), info, out.stamp_ns,
+                fid))
+            if self.values["publish_heatmap"]:
+                self.heat_pub.publish(bev_to_image32(L, out.prediction.center, out.stamp_ns,
+                                                     fid))
+            F = L("std_msgs/msg/Float64")
+            self.proc_pub.publish(F(data=float(out.processing_ms)))
+            self.lat_pub.publish(F(data=float(out.latency_ms)))
+
+        def _publish_diagnostics(self) -> None:
+            L = rclpy_lookup
+            level, message, values = self.pipeline.diagnostics()
+            status = L("diagnostic_msgs/msg/DiagnosticStatus")(
+                level=bytes([level]), name="oebevseg: bev_node", message=message,
+                hardware_id="", values=[L("diagnostic_msgs/msg/KeyValue")(key=k, value=v)
+                                        for k, v in values.items()])
+            arr = L("diagnostic_msgs/msg/DiagnosticArray")(status=[status])
+            arr.header.stamp = self.get_clock().now().to_msg()
+            self.diag_pub.publish(arr)
+
+        def shutdown(self) -> None:
+            self._stopping.set()
+            self.pipeline.stop()
+            self._worker.join(timeout=4.0)
+
+    return BevNode
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `ros2 run oebevseg_ros bev_node`; exits 0 on SIGINT / SIGTERM."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    from bags.dds import use_large_data_transport
+    from oebevseg_core.checkpoint import CheckpointError
+    from oebevseg_core.rig_yaml import RigError
+
+    use_large_data_transport()
+    argv = sys.argv if argv is None else argv
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    executor = SingleThreadedExecutor()
+    stopping = threading.Event()
+
+    def on_signal(signum, frame):
+        stopping.set()  # the spin loop below wakes within 0.1 s
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    node = None
+    try:
+        try:
+            node = _make_node_class()()
+        except (StartupError, CheckpointError, RigError, OSError) as e:
+            print(f"bev_node: error: {e}", file=sys.stderr)
+            return 2
+        except Exception as e:  # noqa: BLE001 - e.g. rclpy's range check on a YAML value
+            if type(e).__name__ in ("InvalidParameterValueException",
+                                    "ParameterNotDeclaredException",
+                                    "InvalidParameterTypeException"):
+                print(f"bev_node: error: {e}", file=sys.stderr)
+                return 2
+            raise
+        executor.add_node(node)
+        while not stopping.is_set():
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except ExternalShutdownException:
+                break
+        return 0
+    finally:
+        if node is not None:
+            node.shutdown()
+            executor.remove_node(node)
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,236 @@
+"""bev_node as a real process on real DDS (loopback): `oebevseg replay` feeds it, a plain rclpy
+listener here receives what it publishes."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from bags.eval_bag import evaluate_bags, rig_path_for
+from msg_adapters.common import rclpy_lookup, stamp_to_ns
+from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
+from tests.rostools import Listener
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = ROOT / "models" / "demo_cl.pt"
+SCENE = "scene-0001"
+
+
+@pytest.fixture(scope="module")
+def ros_env():
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(20 + os.getpid() % 150)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(ROOT / "config" / "fastdds_large_data.xml")
+    env.pop("FASTDDS_BUILTIN_TRANSPORTS", None)
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    yield env
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+
+
+def params_file(tmp_path, **values) -> Path:
+    doc = yaml.safe_load((ROOT / "config" / "bev_node.param.yaml").read_text())
+    doc["/**"]["ros__parameters"].update(values)
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def start_node(params: Path, env, *extra) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "oebevseg_ros.bev_node", "--ros-args",
+                             "--params-file", str(params), *extra], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def replay(bag, env, *args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "oebevseg_core.cli", "replay", str(bag),
+                           "--delay", "2.0", *args], env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+TOPICS = {"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+          "/bev/center_heatmap": "sensor_msgs/msg/Image",
+          "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+          "/bev_node/processing_time_ms": "std_msgs/msg/Float64"}
+
+
+@pytest.fixture(scope="module")
+def live(bags_dir, ros_env, tmp_path_factory):
+    """The node running on the demo checkpoint, a listener, and eval-bag's predictions."""
+    tmp = tmp_path_factory.mktemp("node")
+    bag = bags_dir / SCENE
+    params = params_file(tmp, checkpoint=str(DEMO), rig_calibration=str(rig_path_for(bag)),
+                         slop_ms=45.5, stale_timeout_s=2.0)
+    proc = start_node(params, ros_env)
+    listener = Listener(TOPICS)
+    try:
+        listener.wait_for("/diagnostics", proc=proc, timeout=60)
+        result, _ = evaluate_bags(DEMO, [bag], tmp / "eval_bag", device="cpu",
+                                  keep_predictions=True, progress=False, slop_ms=45.5)
+        yield proc, listener, bag, result
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        listener.close()
+
+
+def values_of(diag_msg) -> dict:
+    return {kv.key: kv.value for kv in diag_msg.status[0].values}
+
+
+def test_replayed_bag_gives_eval_bag_s_grids(live, ros_env):
+    proc, listener, bag, result = live
+    res = replay(bag, ros_env, "--rate", "0.5")
+    assert res.returncode == 0, res.stderr
+    try:
+        grids = listener.wait_for("/bev/vehicle_grid", n=3, proc=proc)
+    except AssertionError as e:
+        raise AssertionError(f"{e}; diagnostics: "
+                             f"{values_of(listener.messages('/diagnostics')[-1])}") from None
+    heat = listener.wait_for("/bev/center_heatmap", n=3, proc=proc)
+    assert listener.wait_for("/bev_node/processing_time_ms", n=3)[0].data > 0
+    want = {stamp: pred for (_, stamp), pred in result.predictions.items()}
+    assert len(want) == 3
+    by_stamp = {stamp_to_ns(g.header.stamp): g for g in grids}
+    assert set(by_stamp) == set(want)  # every keyframe, stamped with its LIDAR_TOP stamp
+    for stamp, grid in by_stamp.items():
+        values, info = occupancy_to_array(grid)
+        assert grid.header.frame_id == "base_link"
+        assert (info.xmin, info.ymin, info.resolution, info.width, info.height) == (
+            -50.0, -50.0, 0.5, 200, 200)
+        expected = probability_to_occupancy(want[stamp].vehicle_prob)
+        assert np.abs(values.astype(int) - expected).max() <= 1
+        assert (values == expected).mean() > 0.999
+    h = heat[0]
+    assert (h.encoding, h.width, h.height) == ("32FC1", 200, 200)
+
+
+def test_parameters_from_the_yaml_are_in_effect_and_bad_values_are_refused(live):
+    from rclpy.parameter import Parameter
+
+    _, listener, _, _ = live
+    req = rclpy_lookup("rcl_interfaces/srv/GetParameters").Request(
+        names=["slop_ms", "stale_timeout_s", "queue_size"])
+    res = listener.call("rcl_interfaces/srv/GetParameters", "/bev_node/get_parameters", req)
+    assert [v.double_value for v in res.values[:2]] == [45.5, 2.0]
+    assert res.values[2].integer_value == 10
+
+    def set_param(name, value):
+        req = rclpy_lookup("rcl_interfaces/srv/SetParameters").Request(
+            parameters=[Parameter(name, value=value).to_parameter_msg()])
+        return listener.call("rcl_interfaces/srv/SetParameters", "/bev_node/set_parameters",
+                             req).results[0]
+
+    for name, value in (("slop_ms", 5000.0), ("threshold", -0.5), ("checkpoint", "x.pt"),
+                        ("image_transport", "h264")):
+        r = set_param(name, value)
+        assert not r.successful and r.reason, (name, r)
+    assert set_param("threshold", 0.0).successful
+
+
+def test_garbage_on_every_input_is_counted_and_the_node_keeps_running(live):
+    from msg_adapters.camera_info import make_camera_info
+    from msg_adapters.image import make_compressed_image
+    from msg_adapters.pointcloud2 import array_to_pointcloud2
+    from oebevseg_core.types import CAMERA_ORDER
+
+    proc, listener, _, _ = live
+    L = rclpy_lookup
+    stamp = 1_900_000_000 * 10**9  # a jump forwards: a fresh start for the sync
+    good = (ROOT / "docs" / "synthetic_sample.png").read_bytes()
+    sent = []
+    for cam in CAMERA_ORDER:
+        data = good[:500] if cam == "CAM_BACK" else b"\xff\xd8garbage\xff\xd9"
+        sent.append((f"/{cam}/camera_info",
+                     make_camera_info(L, np.eye(3), 7, 5, stamp, f"{cam}_optical"), None))
+        sent.append((f"/{cam}/image_rect_compressed",
+                     make_compressed_image(L, data, "jpeg", stamp, f"{cam}_optical"), None))
+    pts = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
+    pts["x"] = np.nan
+    cloud = array_to_pointcloud2(L, pts, stamp, "LIDAR_TOP")
+    cloud.point_step = 4  # fields run past it
+    odom = L("nav_msgs/msg/Odometry")()
+    odom.header.stamp.sec = stamp // 10**9
+    odom.pose.pose.position.x = float("nan")
+    later = array_to_pointcloud2(L, pts, stamp + 10**8, "LIDAR_TOP")
+    v = {}
+    for _ in range(3):  # best-effort samples may be lost while discovery settles
+        for topic, msg, qos in sent + [("/LIDAR_TOP", cloud, None), ("/odom", odom, 50),
+                                       ("/LIDAR_TOP", later, None)]:
+            listener.publish(topic, msg, qos)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 5:
+            diag = listener.messages("/diagnostics")[-1]
+            v = values_of(diag)
+            errors = {k: n for k, n in v.items() if k.startswith("errors")}
+            if any("/odom" in k for k in errors) and len(errors) >= 2:
+                break
+            time.sleep(0.2)
+        else:
+            continue
+        break
+    assert proc.poll() is None
+    errors = {k: n for k, n in v.items() if k.startswith("errors")}
+    assert errors, v
+    assert any("/odom" in k for k in errors), errors
+    assert diag.status[0].level == b"\x01"  # WARN
+
+
+def test_loop_replay_keeps_publishing_after_the_time_jump(live, ros_env):
+    proc, listener, bag, result = live
+    before = len(listener.messages("/bev/vehicle_grid"))
+    p = subprocess.Popen([sys.executable, "-m", "oebevseg_core.cli", "replay", str(bag),
+                          "--loop", "--rate", "0.5", "--delay", "0.5"], env=ros_env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        listener.wait_for("/bev/vehicle_grid", n=before + 5, timeout=60, proc=proc)
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.communicate(timeout=10)
+    stamps = [stamp_to_ns(g.header.stamp) for g in listener.messages("/bev/vehicle_grid")]
+    later = stamps[before:]
+    assert any(b < a for a, b in zip(later, later[1:])), later  # went round at least once
+    assert set(later) <= {s for _, s in result.scored}
+    v = values_of(listener.messages("/diagnostics")[-1])
+    assert int(v["sync time jumps"]) >= 1
+
+
+def test_sigterm_exits_zero_quickly_without_a_traceback(live):
+    proc = live[0]
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+    assert time.monotonic() - t0 < 5.0
+    assert "Traceback" not in err
+
+
+def test_bad_start_up_is_one_line_and_a_non_zero_exit(bags_dir, ros_env, tmp_path):
+    rig = rig_path_for(bags_dir / SCENE)
+    (tmp_path / "foreign.pt").write_bytes(b"not a checkpoint")
+    cases = [
+        (dict(checkpoint=str(tmp_path / "missing.pt"), rig_calibration=str(rig)),
+         "does not exist"),
+        (dict(checkpoint=str(tmp_path / "foreign.pt"), rig_calibration=str(rig)),
+         "cannot be read"),
+        (dict(checkpoint=str(DEMO), rig_calibration=str(rig), device="cuda:3"), "cuda"),
+        (dict(checkpoint=str(DEMO), rig_calibration=str(rig), slop_ms=-3.0), "slop_ms"),
+        (dict(checkpoint=str(DEMO), rig_calibration=""), "rig_calibration"),
+    ]
+    for values, expect in cases:
+        proc = start_node(params_file(tmp_path, **values), ros_env)
+        out, err = proc.communicate(timeout=60)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert proc.returncode != 0 and "Traceback" not in err, (values, err)
+        assert any(expect in ln for ln in lines) and len(lines) <= 2, (values, err)
