@@ -26,10 +26,10 @@ import numpy as np
 
 from bags.convert import T_GRID, _BagOut, check_bag_target, remove_stale_partials
 from bags.crc import add_chunk_crcs
-from bags.reading import BagError, cdr_header_stamp, checked_messages, open_bag
+from bags.reading import BagError, checked_messages, open_bag
 from bags.scene_messages import GT_SCALE
 from bags.typestore import TYPESTORE, lookup
-from msg_adapters.common import header_stamp_ns
+from msg_adapters.common import LazyMessage, cdr_header_stamp, header_stamp_ns
 from msg_adapters.errors import MessageError
 from msg_adapters.frame import FrameBuilder, SweepHistory
 from msg_adapters.grid import (
@@ -191,22 +191,7 @@ class _Inline:
         return fut
 
 
-class _Lazy:
-    """A message read but not yet deserialised (most of a bag's sweeps and poses are never
-    used); ``load`` deserialises it once."""
-
-    __slots__ = ("reader", "raw", "msgtype", "_msg")
-
-    def __init__(self, reader, raw, msgtype: str) -> None:
-        self.reader, self.raw, self.msgtype, self._msg = reader, raw, msgtype, None
-
-    def load(self):
-        if self._msg is None:
-            self._msg = self.reader.deserialize(self.raw, self.msgtype)
-        return self._msg
-
-
-def _odom_pose(lazy: _Lazy):
+def _odom_pose(lazy: LazyMessage):
     p = lazy.load().pose.pose
     return ((p.position.x, p.position.y, p.position.z),
             (p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z))
@@ -326,7 +311,9 @@ class BagEvaluator:
             for conn, t, raw in checked_messages(reader, bag, connections=wanted):
                 while pending and max(pending[0].stamps_ns.values()) < t:
                     submit(pending.popleft())
-                topic, lazy = conn.topic, _Lazy(reader, raw, conn.msgtype)
+                topic = conn.topic
+                lazy = LazyMessage(raw, functools.partial(TYPESTORE.deserialize_cdr,
+                                                          typename=conn.msgtype))
                 stamp = cdr_header_stamp(raw)
                 if stamp is None:
                     stamp = header_stamp_ns(lazy.load())

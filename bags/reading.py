@@ -3,7 +3,6 @@ through here: replay, and bag evaluation)."""
 
 from __future__ import annotations
 
-import struct
 import sys
 from pathlib import Path
 
@@ -43,16 +42,6 @@ def open_bag(bag: str | Path, verify: bool = True) -> AnyReader:
     except (AnyReaderError, ReaderError, OSError, ValueError, KeyError, TypeError) as e:
         raise BagError(f"cannot read bag {bag}: {e}") from None
     return reader
-
-
-def cdr_header_stamp(raw) -> int | None:
-    """The header stamp (ns) of a serialised message whose first field is std_msgs/Header
-    (every sensor message, Odometry, OccupancyGrid), read from its first bytes without
-    deserialising it; None when the bytes are not little-endian CDR."""
-    if len(raw) < 12 or raw[0] != 0 or raw[1] != 1:
-        return None
-    sec, nsec = struct.unpack_from("<iI", raw, 4)
-    return sec * 1_000_000_000 + nsec
 
 
 def checked_messages(reader: AnyReader, bag: str | Path, **kwargs):

@@ -9,6 +9,7 @@ and rosbags requires).
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Callable
 from typing import Any
 
@@ -58,6 +59,36 @@ def as_bytes(data) -> memoryview:
         return memoryview(data).cast("B")
     except TypeError:
         return memoryview(bytes(data))
+
+
+class LazyMessage:
+    """A message kept serialised until something needs its fields (most sweeps between
+    keyframes never are); ``load`` deserialises it once with ``deserialize(raw)``."""
+
+    __slots__ = ("raw", "_deserialize", "_msg")
+
+    def __init__(self, raw, deserialize: Callable[[Any], Any]) -> None:
+        self.raw, self._deserialize, self._msg = raw, deserialize, None
+
+    def load(self):
+        if self._msg is None:
+            self._msg = self._deserialize(self.raw)
+        return self._msg
+
+
+def loaded(msg):
+    """``msg`` itself, or the message a LazyMessage holds."""
+    return msg.load() if isinstance(msg, LazyMessage) else msg
+
+
+def cdr_header_stamp(raw) -> int | None:
+    """The header stamp (ns) of a serialised message whose first field is std_msgs/Header
+    (every sensor message, Odometry, OccupancyGrid), read from its first bytes without
+    deserialising it; None when the bytes are not little-endian CDR."""
+    if len(raw) < 12 or raw[0] != 0 or raw[1] != 1:
+        return None
+    sec, nsec = struct.unpack_from("<iI", raw, 4)
+    return sec * 1_000_000_000 + nsec
 
 
 def header_stamp_ns(msg) -> int | None:

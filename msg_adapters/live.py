@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from msg_adapters.common import header_stamp_ns
+from msg_adapters.common import LazyMessage, cdr_header_stamp, header_stamp_ns, loaded
 from msg_adapters.errors import MessageError
 from msg_adapters.frame import FrameBuilder, FrameReport, SweepHistory
 from msg_adapters.sync import ApproximateTimeSync, SyncedSet
@@ -74,6 +74,15 @@ class _Pending:
     masked: tuple[str, ...]
 
 
+@dataclass
+class _Prepared:
+    pending: _Pending
+    stamp_ns: int
+    inputs: dict  # prepare_frame's arrays
+    report: FrameReport
+    started_ns: int
+
+
 class _Rate:
     """Arrivals per topic over a sliding window, bounded."""
 
@@ -119,6 +128,8 @@ class LivePipeline:
         self.published = 0
         self.latency_ms: deque = deque(maxlen=200)
         self.processing_ms: deque = deque(maxlen=200)
+        self.prepare_ms: deque = deque(maxlen=200)
+        self.infer_ms: deque = deque(maxlen=200)
         self.motion: Counter = Counter()
         self._lock = threading.Lock()
         self._ready = threading.Condition(self._lock)
@@ -148,11 +159,22 @@ class LivePipeline:
             max_delay_ns=self.cfg.max_delay_ns, reference=self.cfg.reference)
 
     def on_message(self, topic: str, msg) -> None:
-        """An image, LiDAR or radar message."""
+        """An image, LiDAR or radar message (or a LazyMessage holding one serialised: the
+        node subscribes raw, so the sweeps no frame uses are never deserialised)."""
         now = self.clock()
+        if isinstance(msg, LazyMessage):
+            stamp = cdr_header_stamp(msg.raw)
+            if stamp is None:
+                try:
+                    stamp = header_stamp_ns(msg.load())
+                except Exception as e:  # noqa: BLE001 - whatever the deserialiser raises
+                    with self._lock:
+                        self._error(topic, f"cannot deserialise: {e}")
+                    return
+        else:
+            stamp = header_stamp_ns(msg)
         with self._lock:
             self.rates.add(topic, now)
-            stamp = header_stamp_ns(msg)
             if stamp is None:
                 self._error(topic, "no header")
                 return
@@ -243,7 +265,13 @@ class LivePipeline:
 
     def process(self, pending: _Pending) -> LiveOutput | None:
         """Build the frame and predict; a bad message is counted and None returned."""
-        from oebevseg_core.engine.batch import predict
+        built = self.prepare(pending)
+        return None if built is None else self.infer(built)
+
+    def prepare(self, pending: _Pending) -> _Prepared | None:
+        """The frame of a set, decoded and preprocessed for the model (the part of the work
+        that can run beside inference); a bad message is counted and None returned."""
+        from oebevseg_core.preprocess import prepare_frame
 
         t0 = self.clock()
         synced = pending.synced
@@ -259,31 +287,47 @@ class LivePipeline:
                 radars = {ch: self.history.sweeps(t, synced.messages[t], self.cfg.radar_sweeps,
                                                   synced.stamps_ns[t])
                           for ch, t in self.topics.radars.items() if t in synced.messages}
-        images = {self.cam_of[t]: m for t, m in synced.messages.items() if t in self.cam_of}
         ref_stamp = synced.stamps_ns[self.cfg.reference]
         try:
+            images = {self.cam_of[t]: loaded(m) for t, m in synced.messages.items()
+                      if t in self.cam_of}
+            lidar = [loaded(m) for m in lidar] if lidar else lidar
+            radars = {ch: [loaded(m) for m in ms] for ch, ms in radars.items()} if radars \
+                else radars
             frame, report = self.builder.build(ref_stamp, images, infos, lidar=lidar,
                                                radars=radars, poses=self.poses,
                                                masked=pending.masked)
-        except (MessageError, ValueError) as e:
+            inputs = prepare_frame(frame, self.model.cfg)
+        except Exception as e:  # noqa: BLE001 - a bad message must never stop the node
             with self._lock:
                 topic = next((t for c, t in self.topics.images.items() if str(e).startswith(c)),
                              "frame")
                 self._error(topic, str(e))
             return None
-        pred = predict(self.model, [frame], bf16=self.cfg.bf16)[0]
+        with self._lock:
+            self.prepare_ms.append((self.clock() - t0) / 1e6)
+        return _Prepared(pending, ref_stamp, inputs, report, t0)
+
+    def infer(self, built: _Prepared) -> LiveOutput:
+        from oebevseg_core.engine.batch import predict_prepared
+
+        t0 = self.clock()
+        pred = predict_prepared(self.model, [built.inputs], [built.stamp_ns],
+                                bf16=self.cfg.bf16)[0]
         if self.cfg.threshold > 0:
             pred.vehicle_prob = np.where(pred.vehicle_prob >= self.cfg.threshold,
                                          pred.vehicle_prob, 0.0).astype(np.float32)
         done = self.clock()
-        out = LiveOutput(pred, ref_stamp, (done - t0) / 1e6, (done - pending.received_ns) / 1e6,
-                         report, pending.masked)
+        out = LiveOutput(pred, built.stamp_ns, (done - built.started_ns) / 1e6,
+                         (done - built.pending.received_ns) / 1e6, built.report,
+                         built.pending.masked)
         with self._lock:
             self.published += 1
             self.latency_ms.append(out.latency_ms)
             self.processing_ms.append(out.processing_ms)
-            self.motion.update(report.poses)
-            if report.nonfinite_points:
+            self.infer_ms.append((done - t0) / 1e6)
+            self.motion.update(built.report.poses)
+            if built.report.nonfinite_points:
                 self._error(self.topics.lidar or "points", "non-finite points dropped")
         return out
 
@@ -328,6 +372,8 @@ class LivePipeline:
                 values["latency p50 (ms)"] = f"{statistics.median(lat):.1f}"
                 values["latency p95 (ms)"] = f"{lat[int(0.95 * (len(lat) - 1))]:.1f}"
                 values["processing p50 (ms)"] = f"{statistics.median(self.processing_ms):.1f}"
+                values["processing: frame p50 (ms)"] = f"{statistics.median(self.prepare_ms):.1f}"
+                values["processing: model p50 (ms)"] = f"{statistics.median(self.infer_ms):.1f}"
             for kind, n in sorted(self.motion.items()):
                 values[f"motion compensation: {kind}"] = str(n)
             values["stale topics"] = ", ".join(stale) or "none"

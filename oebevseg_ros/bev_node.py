@@ -9,6 +9,8 @@ its own thread, so callbacks only queue; /diagnostics once a second.
 
 from __future__ import annotations
 
+import functools
+import os
 import signal
 import sys
 import threading
@@ -17,13 +19,13 @@ from dataclasses import dataclass
 
 RANGES = {  # name -> (min, max) for the numeric parameters
     "slop_ms": (0.0, 1000.0), "max_delay_ms": (0.0, 5000.0), "queue_size": (1, 1000),
-    "stale_timeout_s": (0.05, 3600.0), "threshold": (0.0, 1.0),
+    "stale_timeout_s": (0.05, 3600.0), "threshold": (0.0, 1.0), "torch_threads": (0, 256),
 }
 TRANSPORTS = ("compressed", "raw")
 STATIC = ("checkpoint", "rig_calibration", "device", "image_transport", "camera_topic",
           "camera_info_topic", "lidar_topic", "radar_topic", "odom_topic", "reference",
           "grid_topic", "heatmap_topic", "frame_id", "bf16", "queue_size", "camera_offsets_ms",
-          "max_delay_ms")
+          "max_delay_ms", "torch_threads")
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,8 @@ PARAMS = (
     Param("frame_id", "base_link", "frame of the outputs"),
     Param("threshold", 0.0, "probabilities below it are published as 0 (0: all)"),
     Param("bf16", False, "bf16 autocast for inference"),
+    Param("torch_threads", 0, "intra-op threads for inference (0: one per core but one, which "
+                              "is left to decoding and callbacks)"),
 )
 
 
@@ -93,8 +97,9 @@ def _make_node_class():
     )
     from rclpy.node import Node
     from rclpy.qos import qos_profile_sensor_data
+    from rclpy.serialization import deserialize_message
 
-    from msg_adapters.common import rclpy_lookup
+    from msg_adapters.common import LazyMessage, rclpy_lookup
     from msg_adapters.grid import (
         GridInfo,
         bev_to_image32,
@@ -128,9 +133,12 @@ def _make_node_class():
             self._make_publishers(values)
             self._make_subscriptions(values)
             self._stopping = threading.Event()
-            self._worker = threading.Thread(target=self._infer_loop, name="bev_infer",
-                                            daemon=True)
-            self._worker.start()
+            self._slot, self._slot_ready = None, threading.Condition()
+            loops = ((self._prepare_loop, "bev_prepare"), (self._infer_loop, "bev_infer"))
+            self._workers = [threading.Thread(target=fn, name=name, daemon=True)
+                             for fn, name in loops]
+            for w in self._workers:
+                w.start()
             self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
             m = self.pipeline.model.cfg
             self.get_logger().info(
@@ -145,10 +153,12 @@ def _make_node_class():
         # -- set-up ------------------------------------------------------------------------
 
         def _make_pipeline(self, v: dict) -> LivePipeline:
+            import torch
+
             from oebevseg_core.checkpoint import load_checkpoint
             from oebevseg_core.engine.distributed import resolve_device
             from oebevseg_core.rig_yaml import load_rig
-
+            torch.set_num_threads(v["torch_threads"] or max(1, (os.cpu_count() or 2) - 1))
             try:
                 device = resolve_device(v["device"])
             except ValueError as e:
@@ -212,17 +222,22 @@ def _make_node_class():
                          "compressed" else "sensor_msgs/msg/Image")
             qos = qos_profile_sensor_data
             self._subs = []
+            def raw_handler(topic: str, cls):
+                """Kept serialised until a frame uses it (most LiDAR sweeps never are)."""
+                load = functools.partial(deserialize_message, message_type=cls)
+                return lambda raw: pl.on_message(topic, LazyMessage(raw, load))
+
             for cam in CAMERA_ORDER:
                 self._subs.append(self.create_subscription(
-                    img_type, t.images[cam], lambda m, topic=t.images[cam]: pl.on_message(
-                        topic, m), qos))
+                    img_type, t.images[cam], raw_handler(t.images[cam], img_type), qos,
+                    raw=True))
                 self._subs.append(self.create_subscription(
                     L("sensor_msgs/msg/CameraInfo"), t.infos[cam],
                     lambda m, cam=cam: pl.on_camera_info(cam, m), qos))
+            cloud = L("sensor_msgs/msg/PointCloud2")
             for topic in ([t.lidar] if t.lidar else []) + list(t.radars.values()):
                 self._subs.append(self.create_subscription(
-                    L("sensor_msgs/msg/PointCloud2"), topic,
-                    lambda m, topic=topic: pl.on_message(topic, m), qos))
+                    cloud, topic, raw_handler(topic, cloud), qos, raw=True))
             if t.odom:
                 self._subs.append(self.create_subscription(L("nav_msgs/msg/Odometry"), t.odom,
                                                            pl.on_odom, 50))
@@ -252,20 +267,37 @@ def _make_node_class():
 
         # -- running -----------------------------------------------------------------------
 
-        def _infer_loop(self) -> None:
+        def _prepare_loop(self) -> None:
+            """Frames are decoded and prepared here while the model runs on the previous one;
+            the newest prepared frame waits in a one-slot hand-off (newest wins again)."""
             last_log = 0.0
             while not self._stopping.is_set():
                 pending = self.pipeline.next_set(0.2)
                 if pending is None:
                     continue
-                out = self.pipeline.process(pending)
-                if out is None:
+                built = self.pipeline.prepare(pending)
+                if built is None:
                     now = time.monotonic()
                     if now - last_log > 5.0:
                         last_log = now
                         self.get_logger().warning(
                             f"skipped a frame: {self.pipeline.recent_errors[-1]}")
                     continue
+                with self._slot_ready:
+                    if self._slot is not None:
+                        self.pipeline.superseded += 1
+                    self._slot = built
+                    self._slot_ready.notify()
+
+        def _infer_loop(self) -> None:
+            while not self._stopping.is_set():
+                with self._slot_ready:
+                    if self._slot is None:
+                        self._slot_ready.wait(0.2)
+                    built, self._slot = self._slot, None
+                if built is None:
+                    continue
+                out = self.pipeline.infer(built)
                 if not self._stopping.is_set():
                     self._publish(out)
 
@@ -297,7 +329,10 @@ def _make_node_class():
         def shutdown(self) -> None:
             self._stopping.set()
             self.pipeline.stop()
-            self._worker.join(timeout=4.0)
+            with self._slot_ready:
+                self._slot_ready.notify_all()
+            for w in self._workers:
+                w.join(timeout=4.0)
 
     return BevNode
 
@@ -313,6 +348,10 @@ def main(argv: list[str] | None = None) -> int:
     from oebevseg_core.rig_yaml import RigError
 
     use_large_data_transport()
+    # The executor thread's callbacks and the inference thread share the GIL; torch drops it
+    # in every op and must get it back after each, so a short switch interval keeps the
+    # model from waiting on callbacks (measured in bench/bench_node.py).
+    sys.setswitchinterval(float(os.environ.get("OEBEVSEG_SWITCH_INTERVAL", "0.0005")))
     argv = sys.argv if argv is None else argv
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     executor = SingleThreadedExecutor()

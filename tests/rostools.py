@@ -19,6 +19,7 @@ class Listener:
         rclpy.init(context=self.ctx)
         self.node = rclpy.create_node("bev_node_test_listener", context=self.ctx)
         self.got = defaultdict(list)
+        self.arrivals = defaultdict(list)  # topic -> time.monotonic() of each message
         self.lock = threading.Lock()
         for topic, typ in topics.items():
             self.node.create_subscription(rclpy_lookup(typ), topic,
@@ -38,6 +39,7 @@ class Listener:
     def _add(self, topic, msg):
         with self.lock:
             self.got[topic].append(msg)
+            self.arrivals[topic].append(time.monotonic())
 
     def messages(self, topic):
         with self.lock:

@@ -153,3 +153,21 @@ def test_pose_buffer_slerp_and_bounds():
     with pytest.raises(ValueError, match="zero or non-finite norm"):
         b.add(9 * MS, [0, 0, 0], [0, 0, 0, 0])
     assert len(b) == 3
+
+
+def test_raw_images_are_accepted_as_well(lookup):
+    from msg_adapters.image import array_to_image
+
+    rgb = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    images = {ch: array_to_image(lookup, rgb, "bgr8" if i % 2 else "rgb8", T0, f"{ch}_optical")
+              for i, ch in enumerate(CAMERA_ORDER)}
+    mono = array_to_image(lookup, rgb[..., 0], "mono8", T0, "x")
+    images["CAM_BACK"] = mono
+    frame, _ = FrameBuilder(rig(), "c", image_hw=(32, 48)).build(T0, images)
+    for i, ch in enumerate(CAMERA_ORDER):
+        want = np.repeat(rgb[..., :1], 3, 2) if ch == "CAM_BACK" else rgb
+        np.testing.assert_array_equal(frame.images[i], want)  # raw images are never reduced
+    images["CAM_FRONT"] = array_to_image(lookup, np.zeros((48, 64), np.float32), "32FC1", T0,
+                                         "x")
+    with pytest.raises(MessageError, match="CAM_FRONT.*not a camera image"):
+        FrameBuilder(rig(), "c").build(T0, images)

@@ -1,0 +1,122 @@
+"""bev_node end to end on this machine: replay -> DDS -> node -> DDS -> a listener.
+
+    .venv/bin/python bench/bench_node.py [--minutes 0] [--scenes 1 --samples-per-scene 20]
+
+Generates a world (six 1600x900 JPEG cameras, LiDAR at 20 Hz, five radars), converts it,
+starts bev_node on the demo checkpoint and replays the bag at 1x with `oebevseg replay`, all
+on the same cores. Prints the sustained output rate, the node's pipeline latency (the
+reference LiDAR message's arrival -> grid published; replay publishes each message within a
+few ms of its recorded time, so this is input stamp -> publish) p50 / p95, and the drops by
+reason from /diagnostics. With ``--minutes M`` the bag loops for M minutes (a soak) and the
+node's resident memory is sampled every 10 s: growth after a 2-minute warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bags.convert import convert  # noqa: E402
+from oebevseg_core.synth.config import SynthConfig  # noqa: E402
+from oebevseg_core.synth.generate import generate  # noqa: E402
+from tests.rostools import Listener  # noqa: E402
+
+
+def rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--minutes", type=float, default=0.0, help="soak: loop the bag this long")
+    p.add_argument("--scenes", type=int, default=1)
+    p.add_argument("--samples-per-scene", type=int, default=20)
+    p.add_argument("--image-size", default="1600x900")
+    p.add_argument("--checkpoint", type=Path, default=ROOT / "models" / "demo_cl.pt")
+    p.add_argument("--torch-threads", type=int, default=0, help="the node's torch_threads")
+    p.add_argument("--bf16", action="store_true", help="the node's bf16")
+    args = p.parse_args()
+    env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100),
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               FASTRTPS_DEFAULT_PROFILES_FILE=str(ROOT / "config" / "fastdds_large_data.xml"))
+    os.environ.update(env)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        w, h = (int(v) for v in args.image_size.split("x"))
+        root = generate(SynthConfig(scenes=args.scenes, samples_per_scene=args.samples_per_scene,
+                                    seed=505, image_width=w, image_height=h), tmp / "ns",
+                        progress=False)
+        convert(root, "v1.0-mini", tmp / "bags", workers=1, progress=False)
+        bag = tmp / "bags" / "scene-0001"
+        node = subprocess.Popen([sys.executable, "-m", "oebevseg_ros.bev_node", "--ros-args",
+                                 "-p", f"checkpoint:={args.checkpoint}",
+                                 "-p", f"rig_calibration:={bag}.rig.yaml",
+                                 "-p", f"torch_threads:={args.torch_threads}",
+                                 "-p", f"bf16:={str(args.bf16).lower()}"], env=env,
+                                stderr=subprocess.PIPE, text=True)
+        listener = Listener({"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+                             "/bev_node/pipeline_latency_ms": "std_msgs/msg/Float64",
+                             "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+        try:
+            listener.wait_for("/diagnostics", timeout=120, proc=node)
+            cmd = [sys.executable, "-m", "oebevseg_core.cli", "replay", str(bag), "--delay",
+                   "2.0"] + (["--loop"] if args.minutes else [])
+            t0 = time.monotonic()
+            replay = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE,
+                                      stderr=subprocess.PIPE, text=True)
+            rss = []
+            if args.minutes:
+                while time.monotonic() - t0 < args.minutes * 60:
+                    time.sleep(10)
+                    rss.append((time.monotonic() - t0, rss_mib(node.pid)))
+                replay.send_signal(signal.SIGINT)
+            out, _ = replay.communicate(timeout=600)
+            time.sleep(2.0)
+            wall = time.monotonic() - t0 - 2.0  # replay's discovery delay
+            grids = listener.messages("/bev/vehicle_grid")
+            arrivals = list(listener.arrivals["/bev/vehicle_grid"])
+            lat = sorted(m.data for m in listener.messages("/bev_node/pipeline_latency_ms"))
+            diag = {kv.key: kv.value for kv in
+                    listener.messages("/diagnostics")[-1].status[0].values}
+        finally:
+            listener.close()
+            node.send_signal(signal.SIGTERM)
+            node.communicate(timeout=20)
+        keyframes = args.scenes * args.samples_per_scene
+        print(f"bev_node (torch_threads {args.torch_threads}, bf16 {args.bf16}), "
+              f"{args.checkpoint.name}, six {w}x{h} JPEG cameras + LiDAR, replay at "
+              f"1x on the same {os.cpu_count()} cores; {out.strip()}")
+        span = arrivals[-1] - arrivals[0] if len(arrivals) > 1 else float("nan")
+        print(f"  grids published: {len(grids)} in {wall:.1f} s of replay; sustained "
+              f"{(len(grids) - 1) / span:.2f} Hz from the first grid to the last (the bag has "
+              f"{keyframes} keyframes per {keyframes / 2:.0f} s pass, 2 Hz)")
+        if lat:
+            print(f"  pipeline latency: p50 {statistics.median(lat):.0f} ms, p95 "
+                  f"{lat[int(0.95 * (len(lat) - 1))]:.0f} ms, max {lat[-1]:.0f} ms "
+                  f"({len(lat)} grids)")
+        for k, v in diag.items():
+            if k.startswith(("sync drops", "sets superseded", "errors", "sync time jumps",
+                             "processing")):
+                print(f"  {k}: {v}")
+        if rss:
+            warm = [m for t, m in rss if t >= 120] or [rss[-1][1]]
+            print(f"  node RSS: {rss[0][1]:.0f} MiB at 10 s, {warm[0]:.0f} MiB after warm-up, "
+                  f"{rss[-1][1]:.0f} MiB at the end ({100 * (rss[-1][1] / warm[0] - 1):+.1f} % "
+                  f"after warm-up, max {max(m for _, m in rss):.0f} MiB)")
+
+
+if __name__ == "__main__":
+    main()
