@@ -285,7 +285,9 @@ class BagEvaluator:
             cam_of = {image_topic(c): c for c in CAMERA_ORDER}
             info_cam = {info_topic(c): c for c in CAMERA_ORDER}
             point_topics = {LIDAR_TOPIC} | {radar_topic(ch) for ch in self._radar_channels}
-            history = SweepHistory(max(self.lidar_sweeps, self.radar_sweeps) + 2)
+            # Sets are submitted a few sweeps after their reference (the window must close):
+            # keep enough that a set's earlier sweeps are still there.
+            history = SweepHistory(max(self.lidar_sweeps, self.radar_sweeps) + 32)
             poses = PoseBuffer(capacity=1_000_000) if ODOM_TOPIC in conns else None
             infos: dict[str, object] = {}
             seen: dict[str, list[int]] = {t: [] for t in sync_topics}

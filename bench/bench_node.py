@@ -116,6 +116,9 @@ def main() -> None:
             print(f"  node RSS: {rss[0][1]:.0f} MiB at 10 s, {warm[0]:.0f} MiB after warm-up, "
                   f"{rss[-1][1]:.0f} MiB at the end ({100 * (rss[-1][1] / warm[0] - 1):+.1f} % "
                   f"after warm-up, max {max(m for _, m in rss):.0f} MiB)")
+            marks = [(t, m) for t, m in rss if int(t) // 300 != int(t - 10) // 300]
+            print("  node RSS every 5 min: " + ", ".join(f"{t / 60:.0f} min {m:.0f} MiB"
+                                                       for t, m in marks))
 
 
 if __name__ == "__main__":

@@ -72,6 +72,7 @@ class _Pending:
     synced: SyncedSet
     received_ns: int  # when the reference message arrived
     masked: tuple[str, ...]
+    sweeps: dict[str, list]  # point topic -> the set's message and its earlier sweeps
 
 
 @dataclass
@@ -118,7 +119,8 @@ class LivePipeline:
         self.cam_of = {t: c for c, t in topics.images.items()}
         self.point_topics = ({topics.lidar} if topics.lidar else set()) | set(
             topics.radars.values())
-        self.history = SweepHistory(max(cfg.lidar_sweeps, cfg.radar_sweeps) + 2)
+        # A set is decided a few sweeps after its reference; its earlier sweeps are taken then.
+        self.history = SweepHistory(max(cfg.lidar_sweeps, cfg.radar_sweeps) + 16)
         self.poses = PoseBuffer(capacity=2000) if topics.odom else None
         self.infos: dict[str, object] = {}
         self.rates = _Rate()
@@ -211,8 +213,18 @@ class LivePipeline:
             self.superseded += 1
         self.superseded += len(sets) - 1
         newest = sets[-1]
-        self._pending = _Pending(newest, self._received.get(newest.stamp_ns, now), self._masked)
+        self._pending = _Pending(newest, self._received.get(newest.stamp_ns, now), self._masked,
+                                 self._sweeps_of(newest))
         self._ready.notify()
+
+    def _sweeps_of(self, synced: SyncedSet) -> dict[str, list]:
+        """Taken when the set is decided (lock held): by the time a frame is built, newer
+        sweeps may have pushed its earlier ones out of the bounded history."""
+        n = {self.topics.lidar: self.cfg.lidar_sweeps} if self.modality == "cl" else {}
+        if self.modality == "cr":
+            n = {t: self.cfg.radar_sweeps for t in self.topics.radars.values()}
+        return {t: self.history.sweeps(t, synced.messages[t], k, synced.stamps_ns[t])
+                for t, k in n.items() if t in synced.messages}
 
     def tick(self) -> None:
         """Decide sets whose window has closed by the clock although no message came since
@@ -241,6 +253,11 @@ class LivePipeline:
         except (ValueError, AttributeError) as e:
             with self._lock:
                 self._error(self.topics.odom, f"bad pose: {e}")
+
+    def count_error(self, topic: str, reason: str) -> None:
+        """Count a problem met outside the pipeline (the node's publishing)."""
+        with self._lock:
+            self._error(topic, reason)
 
     def _error(self, topic: str, reason: str) -> None:
         """Count (lock held); the node logs ``recent_errors`` at a limited rate."""
@@ -277,16 +294,9 @@ class LivePipeline:
         synced = pending.synced
         with self._lock:
             infos = dict(self.infos)
-            lidar = radars = None
-            if self.modality == "cl":
-                lidar = self.history.sweeps(self.topics.lidar,
-                                            synced.messages[self.topics.lidar],
-                                            self.cfg.lidar_sweeps,
-                                            synced.stamps_ns[self.topics.lidar])
-            if self.modality == "cr":
-                radars = {ch: self.history.sweeps(t, synced.messages[t], self.cfg.radar_sweeps,
-                                                  synced.stamps_ns[t])
-                          for ch, t in self.topics.radars.items() if t in synced.messages}
+        lidar = pending.sweeps.get(self.topics.lidar) if self.modality == "cl" else None
+        radars = {ch: pending.sweeps[t] for ch, t in self.topics.radars.items()
+                  if t in pending.sweeps} if self.modality == "cr" else None
         ref_stamp = synced.stamps_ns[self.cfg.reference]
         try:
             images = {self.cam_of[t]: loaded(m) for t, m in synced.messages.items()

@@ -297,9 +297,14 @@ def _make_node_class():
                     built, self._slot = self._slot, None
                 if built is None:
                     continue
-                out = self.pipeline.infer(built)
-                if not self._stopping.is_set():
-                    self._publish(out)
+                try:
+                    out = self.pipeline.infer(built)
+                    if not self._stopping.is_set():
+                        self._publish(out)
+                except Exception as e:  # noqa: BLE001 - e.g. a stamp no Time can carry
+                    self.pipeline.count_error("output", f"{type(e).__name__}: {e}")
+                    self.get_logger().warning(f"could not publish a frame: {e}",
+                                              throttle_duration_sec=5.0)
 
         def _publish(self, out) -> None:
             L, g = rclpy_lookup, self.pipeline.model.cfg.grid

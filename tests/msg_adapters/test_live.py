@@ -14,8 +14,15 @@ from bags.typestore import TYPESTORE
 from msg_adapters.common import header_stamp_ns
 from msg_adapters.frame import MASKED_EGO_T_CAM
 from msg_adapters.live import WARN, LiveConfig, LivePipeline, LiveTopics
-from msg_adapters.topics import GT_TOPIC, LIDAR_TOPIC, ODOM_TOPIC, image_topic, info_topic
-from oebevseg_core.checkpoint import load_checkpoint
+from msg_adapters.topics import (
+    GT_TOPIC,
+    LIDAR_TOPIC,
+    ODOM_TOPIC,
+    image_topic,
+    info_topic,
+    radar_topic,
+)
+from oebevseg_core.checkpoint import load_checkpoint, save_checkpoint
 from oebevseg_core.engine.batch import predict
 from oebevseg_core.models import preset
 from oebevseg_core.models.oebevseg import OEBevSeg
@@ -59,24 +66,38 @@ def feed(pipe, msgs, skip=()):
     return sets
 
 
-def test_fed_in_order_a_bag_gives_eval_bag_s_predictions(bags_dir, tmp_path):
+@pytest.mark.parametrize("modality", ["cl", "cr"])
+def test_fed_in_order_a_bag_gives_eval_bag_s_predictions(bags_dir, tmp_path, modality):
+    """Frames are built only after the whole bag went in (a slow model): each set must still
+    get its own earlier sweeps (three radar sweeps for cr)."""
     bag = bags_dir / "scene-0001"
-    model, _ = load_checkpoint(DEMO)
-    pipe = LivePipeline(model, load_rig(rig_path_for(bag)), TOPICS,
-                        LiveConfig(reference=LIDAR_TOPIC))
+    ckpt = DEMO
+    if modality == "cr":
+        torch.manual_seed(0)
+        ckpt = save_checkpoint(tmp_path / "cr.pt",
+                               OEBevSeg(preset("tiny", modality="cr", image_hw=(64, 112))),
+                               train_config={"radar_sweeps": 3, "lidar_sweeps": 1})
+    model, _ = load_checkpoint(ckpt)
+    rig = load_rig(rig_path_for(bag))
+    topics = TOPICS if modality == "cl" else LiveTopics(
+        TOPICS.images, TOPICS.infos, lidar=LIDAR_TOPIC, odom=ODOM_TOPIC,
+        radars={ch: radar_topic(ch) for ch in rig.ego_T_radars})
+    pipe = LivePipeline(model, rig, topics, LiveConfig(reference=LIDAR_TOPIC, radar_sweeps=3))
     sets = feed(pipe, bag_messages(bag))
-    assert len(sets) == 2  # the last keyframe's window is still open: CAM_BACK* fire before
-    time.sleep(0.15)  # the LiDAR; once the clock has passed it, the set goes out
-    sets.append(pipe.next_set(0))
+    if modality == "cl":  # the last keyframe's window is still open (CAM_BACK* fire before
+        assert len(sets) == 2  # the LiDAR); once the clock has passed it, the set goes out
+        time.sleep(0.15)
+        sets.append(pipe.next_set(0))
+    assert len(sets) == 3  # (for cr, a radar message after the window closed it already)
     outs = [pipe.process(p) for p in sets]
-    result, _ = evaluate_bags(DEMO, [bag], tmp_path / "out", device="cpu",
+    result, _ = evaluate_bags(ckpt, [bag], tmp_path / "out", device="cpu",
                               keep_predictions=True, progress=False)
     want = {s: p for (_, s), p in result.predictions.items()}
     assert sorted(o.stamp_ns for o in outs) == sorted(want)
     for o in outs:
         np.testing.assert_allclose(o.prediction.vehicle_prob, want[o.stamp_ns].vehicle_prob,
                                    atol=1e-6)
-        assert o.report.poses == {"exact": 7} and o.processing_ms > 0
+        assert set(o.report.poses) == {"exact"} and o.processing_ms > 0
     assert pipe.published == 3 and pipe.superseded == 0
 
 
