@@ -37,3 +37,68 @@ def test_every_rig_camera_is_the_devkit_s_calibration(bags_dir, nusc):
         T = transform_matrix(cs["translation"], Quaternion(cs["rotation"]))
         np.testing.assert_allclose(model.ego_T_cam, T, rtol=0, atol=1e-9, err_msg=cam)
         assert (model.width, model.height) == (sd["width"], sd["height"])
+
+
+def test_footprints_of_asymmetric_yaws_are_the_devkit_s_points_in_box():
+    """A 30 deg and a -70 deg box, cell by cell against the devkit's points_in_box on the cell
+    centres (a -yaw rasterisation would swap which corners the footprint reaches)."""
+    from nuscenes.utils.data_classes import Box
+    from nuscenes.utils.geometry_utils import points_in_box
+
+    from oebevseg_core.data.targets import EgoBox, make_target
+    from oebevseg_core.grid import BevGrid
+
+    grid = BevGrid(xmin=-10, xmax=10, ymin=-10, ymax=10, resolution=0.25)
+    rows, cols = np.mgrid[0:grid.ny, 0:grid.nx]
+    centres = np.stack([grid.xmin + (cols.ravel() + 0.5) * grid.resolution,
+                        grid.ymin + (rows.ravel() + 0.5) * grid.resolution,
+                        np.zeros(rows.size)])  # (3, N), devkit layout
+    for yaw_deg, center in ((30.0, (3.1, -2.2, 0.0)), (-70.0, (-4.3, 5.05, 0.0))):
+        yaw = np.radians(yaw_deg)
+        box = EgoBox(center=center, size=(1.9, 4.6, 1.6), yaw=yaw, visibility=4)
+        got = make_target(grid, [box]).vehicle.astype(bool)
+        devkit = Box(list(center), [1.9, 4.6, 1.6], Quaternion(axis=[0, 0, 1], angle=yaw))
+        want = points_in_box(devkit, centres).reshape(grid.ny, grid.nx)
+        assert want.sum() > 100
+        np.testing.assert_array_equal(got, want, err_msg=f"yaw {yaw_deg}")
+
+
+def test_radar_points_and_velocities_are_rotated_into_base_link_as_the_devkit_does(
+        synth_root, nusc):
+    """Positions and both velocity pairs of one radar sweep against pyquaternion rotations
+    composed here: sensor -> ego at the sweep -> global -> ego at the keyframe."""
+    from nuscenes.utils.data_classes import RadarPointCloud
+
+    from oebevseg_core.data import RadarFilter
+
+    ds = NuScenesBevDataset(synth_root, "v1.0-mini", "train", use_lidar=False,
+                            radar_sweeps=1, radar_filter=RadarFilter.all_states(), nusc=nusc)
+    sample = nusc.get("sample", ds.samples[1][0])
+    got = ds.radar_points(sample, ds.ego_T_global(sample))
+    ref = nusc.get("ego_pose", nusc.get("sample_data",
+                                        sample["data"]["LIDAR_TOP"])["ego_pose_token"])
+    want_rows, moving = [], 0
+    for ch in ("RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT",
+               "RADAR_BACK_RIGHT"):
+        sd = nusc.get("sample_data", sample["data"][ch])
+        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        pose = nusc.get("ego_pose", sd["ego_pose_token"])
+        pc = RadarPointCloud.from_file(nusc.get_sample_data_path(sd["token"]),
+                                       list(range(18)), list(range(18)), list(range(18)))
+        pts = pc.points
+        q = Quaternion(ref["rotation"]).inverse * Quaternion(pose["rotation"]) * \
+            Quaternion(cs["rotation"])
+        xyz = np.array([Quaternion(ref["rotation"]).inverse.rotate(
+            Quaternion(pose["rotation"]).rotate(Quaternion(cs["rotation"]).rotate(p)
+                                                + cs["translation"]) + pose["translation"]
+            - ref["translation"]) for p in pts[:3].T])
+        for k in range(pts.shape[1]):
+            v = q.rotate([pts[6, k], pts[7, k], 0.0])[:2]
+            vc = q.rotate([pts[8, k], pts[9, k], 0.0])[:2]
+            moving += abs(pts[8, k]) > 0.5
+            want_rows.append(np.r_[xyz[k], v, vc])
+    want = np.array(want_rows)
+    assert len(got) == len(want) > 10 and moving > 0
+    np.testing.assert_allclose(got[:, :3], want[:, :3], atol=1e-4)
+    np.testing.assert_allclose(got[:, 6:8], want[:, 3:5], atol=1e-4)
+    np.testing.assert_allclose(got[:, 8:10], want[:, 5:7], atol=1e-4)
