@@ -102,3 +102,53 @@ def test_radar_points_and_velocities_are_rotated_into_base_link_as_the_devkit_do
     np.testing.assert_allclose(got[:, :3], want[:, :3], atol=1e-4)
     np.testing.assert_allclose(got[:, 6:8], want[:, 3:5], atol=1e-4)
     np.testing.assert_allclose(got[:, 8:10], want[:, 5:7], atol=1e-4)
+
+
+def test_bag_ground_truth_is_the_devkit_s_boxes_on_the_message_s_own_grid(bags_dir, nusc):
+    """Each /gt/vehicle_grid against the devkit's vehicle boxes moved into the keyframe's ego
+    frame with pyquaternion, rasterised on the cell centres that the message's own origin and
+    resolution give: the union of the boxes, each box's cells at 25 x its visibility."""
+    from nuscenes.utils.geometry_utils import points_in_box
+    from rosbags.highlevel import AnyReader
+
+    from bags.typestore import TYPESTORE
+    from msg_adapters.common import stamp_to_ns
+
+    with AnyReader([bags_dir / "scene-0001"], default_typestore=TYPESTORE) as r:
+        conns = [c for c in r.connections if c.topic == "/gt/vehicle_grid"]
+        grids = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages(connections=conns)]
+    by_stamp = {s["timestamp"] * 1000: s for s in nusc.sample}
+    checked = 0
+    for msg in grids:
+        # Read straight from the message's fields (not through our reader): row-major from
+        # the cell at the origin, as nav_msgs/OccupancyGrid defines it.
+        info = msg.info
+        assert (info.origin.orientation.w, info.origin.orientation.z) == (1.0, 0.0)
+        ox, oy, res = info.origin.position.x, info.origin.position.y, info.resolution
+        values = np.asarray(msg.data, dtype=np.int8).reshape(info.height, info.width)
+        sample = by_stamp[stamp_to_ns(msg.header.stamp)]
+        lidar = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+        pose = nusc.get("ego_pose", lidar["ego_pose_token"])
+        rows, cols = np.mgrid[0:info.height, 0:info.width]
+        centres = np.stack([ox + (cols.ravel() + 0.5) * res, oy + (rows.ravel() + 0.5) * res,
+                            np.zeros(rows.size)])
+        want = np.zeros(values.shape, dtype=np.int16)
+        boxes_at = np.zeros(values.shape, dtype=np.int16)
+        for ann_tok in sample["anns"]:
+            ann = nusc.get("sample_annotation", ann_tok)
+            if not ann["category_name"].startswith("vehicle."):
+                continue
+            box = nusc.get_box(ann_tok)
+            box.translate(-np.array(pose["translation"]))
+            box.rotate(Quaternion(pose["rotation"]).inverse)
+            box.center[2] = 0.0  # the footprint: cell centres lie in the z = 0 plane
+            inside = points_in_box(box, centres).reshape(values.shape)
+            want[inside] = 25 * int(ann["visibility_token"])
+            boxes_at[inside] += 1
+            checked += int(inside.any())
+        np.testing.assert_array_equal(values.astype(np.int16) > 0, want > 0)
+        # Where boxes do not overlap, each cell carries its own box's visibility.
+        alone = boxes_at == 1
+        assert alone.sum() > 0
+        np.testing.assert_array_equal(values[alone].astype(np.int16), want[alone])
+    assert checked > 5
