@@ -104,6 +104,22 @@ def remove_stale_partials(out: Path) -> list[Path]:
     return removed
 
 
+def rig_path_for(bag: Path) -> Path:
+    """Where a bag's rig calibration lives: ``<bag>.rig.yaml`` beside it."""
+    bag = Path(bag).resolve()
+    return bag.parent / f"{bag.name}.rig.yaml"
+
+
+def finish_bag(tmp: Path, final: Path) -> None:
+    """A complete bag written at ``tmp``: chunk CRCs filled in (rosbags writes 0; replay and
+    eval-bag verify them), then moved to ``final`` (replacing a bag already there)."""
+    for mcap in tmp.glob("*.mcap"):
+        add_chunk_crcs(mcap)
+    if final.exists():
+        shutil.rmtree(final)
+    tmp.rename(final)
+
+
 def scene_sample_data(nusc, scene: dict) -> list[dict]:
     """Every sample_data (keyframes and sweeps) of a scene, in time order.
 
@@ -206,14 +222,10 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
                         keyframes += 1
                 else:
                     bag.write(f"/{ch}", T_CLOUD, stamp, sm.radar_message(dataroot, sd))
-        for mcap in tmp.glob("*.mcap"):
-            add_chunk_crcs(mcap)  # rosbags writes 0; replay and eval-bag verify them
-        if final.exists():
-            shutil.rmtree(final)
-        tmp.rename(final)
+        finish_bag(tmp, final)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    write_rig_yaml(out / f"{scene_name}.rig.yaml", rig, grid,
+    write_rig_yaml(rig_path_for(final), rig, grid,
                    source=f"nuScenes {version} {scene_name} ({dataroot})")
     return SceneReport(scene_name, final, keyframes, bag.count, bag.bytes,
                        time.perf_counter() - t0)

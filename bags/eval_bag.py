@@ -24,12 +24,18 @@ from pathlib import Path
 
 import numpy as np
 
-from bags.convert import T_GRID, _BagOut, check_bag_target, remove_stale_partials
-from bags.crc import add_chunk_crcs
+from bags.convert import (
+    T_GRID,
+    _BagOut,
+    check_bag_target,
+    finish_bag,
+    remove_stale_partials,
+    rig_path_for,
+)
 from bags.reading import BagError, checked_messages, open_bag
 from bags.scene_messages import GT_SCALE
 from bags.typestore import TYPESTORE, lookup
-from msg_adapters.common import LazyMessage, cdr_header_stamp, header_stamp_ns
+from msg_adapters.common import LazyMessage, cdr_header_stamp, header_stamp_ns, odometry_pose
 from msg_adapters.errors import MessageError
 from msg_adapters.frame import FrameBuilder, SweepHistory
 from msg_adapters.grid import (
@@ -96,12 +102,6 @@ class BagEvalResult:
                 "motion_compensation": dict(self.motion)}
 
 
-def rig_path_for(bag: Path) -> Path:
-    """Where `oebevseg convert` writes a bag's rig calibration: beside it."""
-    bag = Path(bag).resolve()
-    return bag.parent / f"{bag.name}.rig.yaml"
-
-
 def ground_truth(msg, grid: BevGrid, bag: Path) -> tuple[np.ndarray, np.ndarray]:
     """/gt/vehicle_grid -> (vehicle {0, 1}, visibility 0..4), both (Y, X), checked against the
     model's grid."""
@@ -152,24 +152,13 @@ class _Output:
 
     def commit(self) -> None:
         self.writer.close()
-        tmp = self.staging / self.final.name
-        for mcap in tmp.glob("*.mcap"):
-            add_chunk_crcs(mcap)
-        if self.final.exists():
-            shutil.rmtree(self.final)
-        tmp.rename(self.final)
+        finish_bag(self.staging / self.final.name, self.final)
         shutil.rmtree(self.staging, ignore_errors=True)
 
     def abandon(self) -> None:
         with contextlib.suppress(Exception):
             self.writer.close()
         shutil.rmtree(self.staging, ignore_errors=True)
-
-
-def _lower_priority() -> None:
-    import threading
-    with contextlib.suppress(OSError, AttributeError):
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
 
 
 class _Inline:
@@ -189,12 +178,6 @@ class _Inline:
         except Exception as e:  # noqa: BLE001 - handed to whoever reads the future
             fut.set_exception(e)
         return fut
-
-
-def _odom_pose(lazy: LazyMessage):
-    p = lazy.load().pose.pose
-    return ((p.position.x, p.position.y, p.position.z),
-            (p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z))
 
 
 @dataclass
@@ -252,8 +235,7 @@ class BagEvaluator:
         result = BagEvalResult(IoUCounts(self.cfg.grid),
                                predictions={} if self.keep_predictions else None)
         output = None
-        pool_cm = ThreadPoolExecutor(self.workers, initializer=_lower_priority) \
-            if self.workers else _Inline()
+        pool_cm = ThreadPoolExecutor(self.workers) if self.workers else _Inline()
         with signals_raise(), pool_cm as pool:
             try:
                 output = _Output(out, force)
@@ -320,7 +302,7 @@ class BagEvaluator:
                 if stamp is None:
                     stamp = header_stamp_ns(lazy.load())
                 if topic == ODOM_TOPIC:
-                    poses.add_deferred(stamp, functools.partial(_odom_pose, lazy))
+                    poses.add_deferred(stamp, functools.partial(odometry_pose, lazy))
                     continue
                 if topic == GT_TOPIC:  # read before any set it scores is submitted
                     gt[stamp] = raw

@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bags.convert import convert  # noqa: E402
+from msg_adapters.live import percentile  # noqa: E402
 from oebevseg_core.synth.config import SynthConfig  # noqa: E402
 from oebevseg_core.synth.generate import generate  # noqa: E402
 from tests.rostools import Listener  # noqa: E402
@@ -105,7 +106,7 @@ def main() -> None:
               f"{keyframes} keyframes per {keyframes / 2:.0f} s pass, 2 Hz)")
         if lat:
             print(f"  pipeline latency: p50 {statistics.median(lat):.0f} ms, p95 "
-                  f"{lat[int(0.95 * (len(lat) - 1))]:.0f} ms, max {lat[-1]:.0f} ms "
+                  f"{percentile(lat, 95):.0f} ms, max {lat[-1]:.0f} ms "
                   f"({len(lat)} grids)")
         for k, v in diag.items():
             if k.startswith(("sync drops", "sets superseded", "errors", "sync time jumps",

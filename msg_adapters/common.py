@@ -91,6 +91,14 @@ def cdr_header_stamp(raw) -> int | None:
     return sec * 1_000_000_000 + nsec
 
 
+def odometry_pose(msg) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+    """nav_msgs/Odometry (or a LazyMessage of one) -> (translation, rotation (w, x, y, z)) of
+    its pose, as PoseBuffer and nuScenes' ego_pose take them."""
+    p = loaded(msg).pose.pose
+    return ((p.position.x, p.position.y, p.position.z),
+            (p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z))
+
+
 def header_stamp_ns(msg) -> int | None:
     header = getattr(msg, "header", None)
     return None if header is None else stamp_to_ns(header.stamp)

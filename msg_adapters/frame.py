@@ -18,9 +18,9 @@ from typing import Any
 import numpy as np
 
 from msg_adapters.camera_info import camera_info_to_intrinsics
-from msg_adapters.common import as_bytes, header_stamp_ns
+from msg_adapters.common import header_stamp_ns
 from msg_adapters.errors import MessageError
-from msg_adapters.image import image_to_array
+from msg_adapters.image import compressed_bytes, image_to_array
 from msg_adapters.pointcloud2 import pointcloud2_to_array
 from oebevseg_core.geometry import invert_rigid, scale_intrinsics
 from oebevseg_core.poses import PoseBuffer
@@ -70,11 +70,9 @@ def decode_image(msg, K: np.ndarray, hw: tuple[int, int],
     its intrinsics). A compressed image is decoded as the dataset decodes it
     (``decode_camera``, reduced when ``out_hw`` allows); mono is expanded to RGB."""
     if hasattr(msg, "format"):
-        fmt = str(msg.format).lower()
-        if not any(k in fmt for k in ("jpeg", "jpg", "png")):
-            raise MessageError(f"CompressedImage format {msg.format!r} is not jpeg or png")
+        data = compressed_bytes(msg)
         try:
-            return decode_camera(as_bytes(msg.data), K, hw, out_hw)
+            return decode_camera(data, K, hw, out_hw)
         except ValueError as e:
             raise MessageError(f"CompressedImage ({msg.format!r}): {e}") from None
     arr = image_to_array(msg)

@@ -2,33 +2,33 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from msg_adapters.common import Lookup, as_bytes, make_header
 from msg_adapters.errors import MessageError
-from oebevseg_core.images import image_bytes_problem
+from oebevseg_core.images import decode_rgb
 
 # encoding -> (numpy dtype, channels)
 _ENCODINGS = {"rgb8": (np.uint8, 3), "bgr8": (np.uint8, 3), "mono8": (np.uint8, 1),
               "32FC1": (np.float32, 1)}
 
 
-def compressed_to_rgb(msg) -> np.ndarray:
-    """CompressedImage (jpeg or png, colour or mono) -> uint8 (H, W, 3) RGB."""
+def compressed_bytes(msg) -> memoryview:
+    """A CompressedImage's payload, once its format is known to be JPEG or PNG."""
     fmt = str(msg.format).lower()
     if not any(k in fmt for k in ("jpeg", "jpg", "png")):
         raise MessageError(f"CompressedImage format {msg.format!r} is not jpeg or png")
-    data = as_bytes(msg.data)
-    problem = image_bytes_problem(data)
-    if problem is not None:
-        raise MessageError(f"CompressedImage ({msg.format!r}): {problem}")
-    buf = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR)  # BGR, mono expanded
-    if img is None:
-        raise MessageError(f"CompressedImage data ({buf.size} bytes) does not decode as "
-                           f"{msg.format!r}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return as_bytes(msg.data)
+
+
+def compressed_to_rgb(msg) -> np.ndarray:
+    """CompressedImage (jpeg or png, colour or mono) -> uint8 (H, W, 3) RGB."""
+    try:
+        return decode_rgb(compressed_bytes(msg))
+    except MessageError:
+        raise
+    except ValueError as e:
+        raise MessageError(f"CompressedImage ({msg.format!r}): {e}") from None
 
 
 def image_to_array(msg) -> np.ndarray:

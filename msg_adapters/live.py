@@ -11,6 +11,7 @@ error rings).
 from __future__ import annotations
 
 import logging
+import math
 import statistics
 import threading
 import time
@@ -19,7 +20,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from msg_adapters.common import LazyMessage, cdr_header_stamp, header_stamp_ns, loaded
+from msg_adapters.common import (
+    LazyMessage,
+    cdr_header_stamp,
+    header_stamp_ns,
+    loaded,
+    odometry_pose,
+)
 from msg_adapters.errors import MessageError
 from msg_adapters.frame import FrameBuilder, FrameReport, SweepHistory
 from msg_adapters.sync import ApproximateTimeSync, SyncedSet
@@ -29,6 +36,13 @@ from oebevseg_core.types import CAMERA_ORDER, BevPrediction, CameraRig
 log = logging.getLogger(__name__)
 
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
+
+
+def percentile(values, q: float) -> float:
+    """Nearest-rank percentile (``q`` in (0, 100]): the smallest value with at least q % of the
+    values at or below it."""
+    v = sorted(values)
+    return v[max(0, min(len(v), math.ceil(q / 100 * len(v))) - 1)]
 
 
 @dataclass
@@ -243,16 +257,18 @@ class LivePipeline:
         if self.poses is None:
             return
         try:
-            p = msg.pose.pose
             stamp = header_stamp_ns(msg)
             if self.poses.span_ns and stamp < self.poses.span_ns[1] - 2_000_000_000:
                 self.poses.clear()  # time jumped back (a bag loop)
-            self.poses.add(stamp, (p.position.x, p.position.y, p.position.z),
-                           (p.orientation.w, p.orientation.x, p.orientation.y,
-                            p.orientation.z))
+            self.poses.add(stamp, *odometry_pose(msg))
         except (ValueError, AttributeError) as e:
             with self._lock:
                 self._error(self.topics.odom, f"bad pose: {e}")
+
+    def set_slop(self, slop_ns: int) -> None:
+        """A new sync window, in effect for the sets decided from now on."""
+        with self._lock:
+            self.cfg.slop_ns = self.sync.slop_ns = int(slop_ns)
 
     def count_error(self, topic: str, reason: str) -> None:
         """Count a problem met outside the pipeline (the node's publishing)."""
@@ -380,7 +396,7 @@ class LivePipeline:
             if self.latency_ms:
                 lat = sorted(self.latency_ms)
                 values["latency p50 (ms)"] = f"{statistics.median(lat):.1f}"
-                values["latency p95 (ms)"] = f"{lat[int(0.95 * (len(lat) - 1))]:.1f}"
+                values["latency p95 (ms)"] = f"{percentile(lat, 95):.1f}"
                 values["processing p50 (ms)"] = f"{statistics.median(self.processing_ms):.1f}"
                 values["processing: frame p50 (ms)"] = f"{statistics.median(self.prepare_ms):.1f}"
                 values["processing: model p50 (ms)"] = f"{statistics.median(self.infer_ms):.1f}"

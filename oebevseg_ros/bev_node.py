@@ -22,6 +22,7 @@ RANGES = {  # name -> (min, max) for the numeric parameters
     "stale_timeout_s": (0.05, 3600.0), "threshold": (0.0, 1.0), "torch_threads": (0, 256),
 }
 TRANSPORTS = ("compressed", "raw")
+SENSOR_DEPTH = 32  # reader history per sensor subscription (bounded: 32 messages)
 STATIC = ("checkpoint", "rig_calibration", "device", "image_transport", "camera_topic",
           "camera_info_topic", "lidar_topic", "radar_topic", "odom_topic", "reference",
           "grid_topic", "heatmap_topic", "frame_id", "bf16", "queue_size", "camera_offsets_ms",
@@ -96,7 +97,7 @@ def _make_node_class():
         SetParametersResult,
     )
     from rclpy.node import Node
-    from rclpy.qos import qos_profile_sensor_data
+    from rclpy.qos import HistoryPolicy, QoSProfile, qos_profile_sensor_data
     from rclpy.serialization import deserialize_message
 
     from msg_adapters.common import LazyMessage, rclpy_lookup
@@ -220,7 +221,12 @@ def _make_node_class():
             L, pl, t = rclpy_lookup, self.pipeline, self.pipeline.topics
             img_type = L("sensor_msgs/msg/CompressedImage" if v["image_transport"] ==
                          "compressed" else "sensor_msgs/msg/Image")
-            qos = qos_profile_sensor_data
+            # Sensor-data QoS (best effort, volatile), with a reader history deep enough for a
+            # second of 20 Hz sweeps: if the executor falls behind while inference runs,
+            # sensor QoS's depth 5 can overwrite a keyframe's sweep before it is taken.
+            qos = QoSProfile(depth=SENSOR_DEPTH, history=HistoryPolicy.KEEP_LAST,
+                             reliability=qos_profile_sensor_data.reliability,
+                             durability=qos_profile_sensor_data.durability)
             self._subs = []
             def raw_handler(topic: str, cls):
                 """Kept serialised until a frame uses it (most LiDAR sweeps never are)."""
@@ -253,8 +259,7 @@ def _make_node_class():
             cfg = self.pipeline.cfg
             for p in params:
                 if p.name == "slop_ms":
-                    cfg.slop_ns = int(p.value * 1e6)
-                    self.pipeline.sync.slop_ns = cfg.slop_ns
+                    self.pipeline.set_slop(int(p.value * 1e6))
                 elif p.name == "stale_timeout_s":
                     cfg.stale_timeout_ns = int(p.value * 1e9)
                 elif p.name == "degraded_mode":
