@@ -32,6 +32,13 @@ def _int_at_least(lo: int):
 _positive_int, _non_negative_int = _int_at_least(1), _int_at_least(0)
 
 
+def _file_path(text: str) -> str:
+    """A path for a file to write: not empty, not '.' or a directory."""
+    if text.strip() in ("", ".") or Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"needs a file path, got {text!r}")
+    return text
+
+
 def _float_in(lo: float, hi: float = math.inf, lo_open: bool = False):
     """A finite float in [lo, hi] ((lo, hi] with ``lo_open``), checked at parse time."""
     def parse(text: str) -> float:
@@ -264,7 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--batch-size", type=_positive_int, default=1)
     e.add_argument("--workers", type=_non_negative_int, default=0)
     e.add_argument("--bf16", action="store_true", help="bf16 autocast")
-    e.add_argument("--json", default=None, help="also write the table as JSON here")
+    e.add_argument("--json", type=_file_path, default=None,
+                   help="also write the table as JSON here")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_eval)
 
@@ -284,7 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sync window around each LIDAR_TOP keyframe")
     b.add_argument("--bf16", action="store_true", help="bf16 autocast")
     b.add_argument("--force", action="store_true", help="replace an existing output bag")
-    b.add_argument("--json", default=None, help="also write the table as JSON here")
+    b.add_argument("--json", type=_file_path, default=None,
+                   help="also write the table as JSON here")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=_cmd_eval_bag)
 

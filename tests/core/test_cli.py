@@ -6,6 +6,9 @@ import sys
 from pathlib import Path
 
 import cv2
+import pytest
+
+from oebevseg_core.cli import main
 
 EXE = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
 
@@ -64,3 +67,13 @@ def test_model_summary_json_lists_every_table_ii_row():
     assert set(rows[0]) == {"row", "ebc", "cioe_bev", "cioe_pv", "params", "norm_affine",
                             "comparable"}
     assert rows[0]["params"] < rows[1]["params"] < rows[3]["params"] < rows[5]["params"]
+
+
+def test_json_outputs_need_a_file_path(capsys, tmp_path):
+    for value in ("", ".", str(tmp_path)):
+        for cmd in (["eval", "--checkpoint", "c.pt", "--dataroot", "d"],
+                    ["eval-bag", "--checkpoint", "c.pt", "--bag", "b", "--out", "o"]):
+            with pytest.raises(SystemExit) as e:
+                main(cmd + ["--json", value])
+            assert e.value.code == 2
+            assert "--json: needs a file path" in capsys.readouterr().err
