@@ -1,7 +1,8 @@
 # Two commands do all the set-up on a fresh clone:
-#   make demo   generate the embedded synthetic nuScenes world and check it
+#   make demo   the main job: synthetic world -> bags -> live bev_node -> recorded outputs ->
+#               IoU table and pictures (oebevseg demo)
 #   make test   run the test suite
-# Both create .venv from requirements.lock the first time and reuse it afterwards.
+# Both create .venv from requirements.txt + constraints.txt the first time and reuse it afterwards.
 
 PY      ?= python3
 VENV    := .venv
@@ -20,9 +21,7 @@ $(STAMP): requirements.txt constraints.txt setup.py setup.cfg
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/oebevseg synth --out $(DEMO)/nuscenes --scenes 4 --samples-per-scene 10 --seed 0 --force
-	$(VENV)/bin/oebevseg check-dataset --dataroot $(DEMO)/nuscenes --version v1.0-mini
-	$(VENV)/bin/oebevseg render-sample --dataroot $(DEMO)/nuscenes --version v1.0-mini --out $(DEMO)/sample.png
+	$(VENV)/bin/oebevseg demo --out $(DEMO)
 
 test: $(STAMP)
 	$(VPY) -m pytest -q

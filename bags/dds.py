@@ -9,18 +9,24 @@ PROFILE_NAME = "fastdds_large_data.xml"
 _ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 
 
-def large_data_profile() -> Path | None:
-    """Our Fast DDS profile: from the source tree, else the installed package's share dir."""
-    here = Path(__file__).resolve().parents[1] / "config" / PROFILE_NAME
+def package_file(relpath: str) -> Path | None:
+    """A file the package ships (``config/...``): from the source tree, else the installed
+    package's share directory; None when neither has it."""
+    here = Path(__file__).resolve().parents[1] / relpath
     if here.is_file():
         return here
     try:
         from ament_index_python.packages import get_package_share_directory
 
-        p = Path(get_package_share_directory("oebevseg_ros")) / "config" / PROFILE_NAME
+        p = Path(get_package_share_directory("oebevseg_ros")) / relpath
         return p if p.is_file() else None
     except Exception:  # noqa: BLE001 - no ament index (pip-only install)
         return None
+
+
+def large_data_profile() -> Path | None:
+    """Our Fast DDS profile."""
+    return package_file(f"config/{PROFILE_NAME}")
 
 
 def use_large_data_transport() -> Path | None:

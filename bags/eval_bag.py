@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
-import shutil
 import time
 from collections import Counter, deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -24,16 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bags.convert import (
-    T_GRID,
-    _BagOut,
-    check_bag_target,
-    finish_bag,
-    remove_stale_partials,
-    rig_path_for,
-)
+from bags.convert import T_GRID, rig_path_for
 from bags.reading import BagError, checked_messages, open_bag
 from bags.scene_messages import GT_SCALE
+from bags.staged import StagedBag
 from bags.typestore import TYPESTORE, lookup
 from msg_adapters.common import LazyMessage, cdr_header_stamp, header_stamp_ns, odometry_pose
 from msg_adapters.errors import MessageError
@@ -120,45 +113,17 @@ def ground_truth(msg, grid: BevGrid, bag: Path) -> tuple[np.ndarray, np.ndarray]
     return (v > 0).astype(np.float32), (v // GT_SCALE).astype(np.int64)
 
 
-class _Output:
-    """The output bag, staged as <out>/../.partial-<name>-<pid>/<name> until complete."""
+class _Output(StagedBag):
+    """The output bag: predictions and the ground truth, all at the keyframe stamp."""
 
-    def __init__(self, out: Path, force: bool) -> None:
-        self.final = out
-        check_bag_target(out, force)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        remove_stale_partials(out.parent)  # of runs that were SIGKILLed
-        self.staging = out.parent / f".partial-{out.name}-{os.getpid()}"
-        shutil.rmtree(self.staging, ignore_errors=True)
-        self.staging.mkdir()
-        from rosbags.rosbag2 import StoragePlugin, Writer
-
-        self.writer = Writer(self.staging / out.name, version=9,
-                             storage_plugin=StoragePlugin.MCAP)
-        self.writer.open()
-        self.bag = _BagOut(self.writer)
-        self._gt_conn = None
-
-    def write(self, pred: BevPrediction, grid: BevGrid, gt_raw: bytes) -> None:
+    def write_prediction(self, pred: BevPrediction, grid: BevGrid, gt_raw: bytes) -> None:
         stamp = pred.stamp_ns
         info = GridInfo(grid.xmin, grid.ymin, grid.resolution, grid.nx, grid.ny)
-        self.bag.write(GRID_OUT, T_GRID, stamp,
-                       occupancy_grid(lookup, probability_to_occupancy(pred.vehicle_prob), info,
-                                      stamp, "base_link"))
-        self.bag.write(HEATMAP_OUT, T_IMAGE32, stamp, bev_to_image32(lookup, pred.center, stamp))
-        if self._gt_conn is None:
-            self._gt_conn = self.writer.add_connection(GT_TOPIC, T_GRID, typestore=TYPESTORE)
-        self.writer.write(self._gt_conn, stamp, gt_raw)  # the bytes as they were
-
-    def commit(self) -> None:
-        self.writer.close()
-        finish_bag(self.staging / self.final.name, self.final)
-        shutil.rmtree(self.staging, ignore_errors=True)
-
-    def abandon(self) -> None:
-        with contextlib.suppress(Exception):
-            self.writer.close()
-        shutil.rmtree(self.staging, ignore_errors=True)
+        self.write(GRID_OUT, T_GRID, stamp,
+                   occupancy_grid(lookup, probability_to_occupancy(pred.vehicle_prob), info,
+                                  stamp, "base_link"))
+        self.write(HEATMAP_OUT, T_IMAGE32, stamp, bev_to_image32(lookup, pred.center, stamp))
+        self.write_raw(GT_TOPIC, T_GRID, stamp, gt_raw)  # the bytes as they were
 
 
 class _Inline:
@@ -365,7 +330,7 @@ class BagEvaluator:
         result.scored.append((kf.bag, kf.stamp_ns))
         if result.predictions is not None:
             result.predictions[(kf.bag, kf.stamp_ns)] = pred
-        output.write(pred, self.cfg.grid, kf.gt_raw)
+        output.write_prediction(pred, self.cfg.grid, kf.gt_raw)
 
     def _why_unsynced(self, stamp: int, seen: dict[str, list[int]], topics: list[str]) -> str:
         if stamp not in seen[LIDAR_TOPIC]:

@@ -1,5 +1,5 @@
-"""`oebevseg replay`: publish a bag's topics with rclpy at their recorded timing (our
-``ros2 bag play``).
+"""`oebevseg replay`: publish bags' topics with rclpy at their recorded timing (our
+``ros2 bag play``); several bags play back to back.
 
 Messages go out as the bag's serialised bytes (no decode / re-encode). Sensor topics
 (images, camera info, point clouds) use the sensor-data QoS profile (best effort), /tf_static
@@ -66,11 +66,12 @@ def _qos(topic: str, msgtype: str):
                       reliability=ReliabilityPolicy.RELIABLE)
 
 
-def replay(bag: str | Path, rate: float = 1.0, loop: bool = False, start_s: float = 0.0,
-           delay_s: float = 0.5, topics: list[str] | None = None, log=print,
-           linger_s: float = 0.5) -> ReplayStats:
-    """Publish ``bag`` until it ends (or forever with ``loop``); Ctrl-C and SIGTERM stop
-    cleanly with the summary."""
+def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = False,
+           start_s: float = 0.0, delay_s: float = 0.5, topics: list[str] | None = None,
+           log=print, linger_s: float = 0.5) -> ReplayStats:
+    """Publish ``bags`` one after the other until the last ends (or forever with ``loop``);
+    Ctrl-C and SIGTERM stop cleanly with the summary. Every bag is opened (and its chunk
+    CRCs checked) before anything is published; ``start_s`` applies to each."""
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
@@ -78,63 +79,84 @@ def replay(bag: str | Path, rate: float = 1.0, loop: bool = False, start_s: floa
                         ("delay", delay_s, delay_s >= 0)):
         if not (math.isfinite(v) and ok):
             raise ValueError(f"--{name} {v} is out of range")
-    bag = Path(bag)
-    if not (bag / "metadata.yaml").is_file():
-        raise FileNotFoundError(f"{bag} is not a rosbag2 directory (no metadata.yaml)")
+    bags = [Path(b) for b in ([bags] if isinstance(bags, (str, Path)) else bags)]
+    if not bags:
+        raise ValueError("name at least one bag")
+    for bag in bags:
+        if not (bag / "metadata.yaml").is_file():
+            raise FileNotFoundError(f"{bag} is not a rosbag2 directory (no metadata.yaml)")
     stats = ReplayStats()
     from bags.dds import use_large_data_transport
     from bags.reading import open_bag  # noqa: I001
 
-    reader = open_bag(bag)  # a damaged bag fails here, before anything is published
-    start_ns = reader.start_time + int(start_s * 1e9)
-    if start_ns >= reader.end_time and reader.message_count:
-        duration = (reader.end_time - reader.start_time) * 1e-9
-        reader.close()
-        raise ValueError(f"--start {start_s} s is past the end of {bag} ({duration:.2f} s long)")
+    readers = []
+    try:
+        for bag in bags:  # a damaged bag fails here, before anything is published
+            reader = open_bag(bag)
+            readers.append(reader)
+            if reader.start_time + int(start_s * 1e9) >= reader.end_time and \
+                    reader.message_count:
+                duration = (reader.end_time - reader.start_time) * 1e-9
+                raise ValueError(f"--start {start_s} s is past the end of {bag} "
+                                 f"({duration:.2f} s long)")
+    except BaseException:
+        for r in readers:
+            r.close()
+        raise
     use_large_data_transport()  # a 64 MiB SHM segment, so best-effort sweeps are not lost
     # Our own handlers: rclpy's would invalidate the context mid-publish on SIGTERM.
     rclpy.init(args=None, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("oebevseg_replay")
     old = {s: signal.signal(s, _raise_interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with contextlib.closing(reader):
-            pubs, wanted = {}, []
+        pubs: dict[tuple[str, str], object] = {}
+        wanted: list[list] = []
+        for reader in readers:
+            conns = []
             for c in reader.connections:
                 if topics and c.topic not in topics:
                     continue
-                try:
-                    cls = rclpy_lookup(c.msgtype)
-                except (ImportError, AttributeError):
-                    stats.skipped_topics.append(c.topic)
-                    continue
-                pubs[c.id] = node.create_publisher(cls, c.topic, _qos(c.topic, c.msgtype))
-                wanted.append(c)
-            if stats.skipped_topics:
-                log(f"replay: skipping {sorted(set(stats.skipped_topics))}: their message "
-                    "types are not installed in this Python environment", file=sys.stderr)
-            time.sleep(delay_s)  # let DDS discovery match subscribers first
-            while rclpy.ok():
+                key = (c.topic, c.msgtype)
+                if key not in pubs:
+                    try:
+                        cls = rclpy_lookup(c.msgtype)
+                    except (ImportError, AttributeError):
+                        stats.skipped_topics.append(c.topic)
+                        continue
+                    pubs[key] = node.create_publisher(cls, c.topic, _qos(c.topic, c.msgtype))
+                conns.append(c)
+            wanted.append(conns)
+        if stats.skipped_topics:
+            log(f"replay: skipping {sorted(set(stats.skipped_topics))}: their message "
+                "types are not installed in this Python environment", file=sys.stderr)
+        time.sleep(delay_s)  # let DDS discovery match subscribers first
+        while rclpy.ok():
+            for bag, reader, conns in zip(bags, readers, wanted):
+                start_ns = reader.start_time + int(start_s * 1e9)
                 t_wall0 = time.perf_counter()
-                for conn, t_ns, raw in checked_messages(reader, bag, connections=wanted,
+                for conn, t_ns, raw in checked_messages(reader, bag, connections=conns,
                                                         start=start_ns):
                     target = t_wall0 + (t_ns - start_ns) * 1e-9 / rate
                     now = time.perf_counter()
                     if target > now:
                         time.sleep(target - now)
-                    pubs[conn.id].publish(bytes(raw))
+                    pubs[(conn.topic, conn.msgtype)].publish(bytes(raw))
                     stats.lateness_ms.append((time.perf_counter() - target) * 1e3)
                     stats.published += 1
                     if not rclpy.ok():
                         break
-                if not loop:
-                    break
-            if rclpy.ok():
-                time.sleep(linger_s)  # let the last best-effort samples leave before teardown
+            if not loop:
+                break
+        if rclpy.ok():
+            time.sleep(linger_s)  # let the last best-effort samples leave before teardown
     except KeyboardInterrupt:
         pass
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        for r in readers:
+            with contextlib.suppress(Exception):
+                r.close()
         node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()

@@ -29,10 +29,23 @@ class GridInfo:
     height: int
 
 
+# A published cell is a vehicle when its value is above this: exactly the metric's decision
+# (probability > 0.5, oebevseg_core.engine.metric.predicted_cells), so a recorded grid scores
+# the same as the probabilities it came from.
+OCCUPIED_ABOVE = 50
+
+
 def probability_to_occupancy(prob: np.ndarray, unknown: np.ndarray | None = None) -> np.ndarray:
-    """[Y, X] probabilities in [0, 1] -> int8 0..100, -1 where unknown or not finite."""
+    """[Y, X] probabilities in [0, 1] -> int8 0..100, -1 where unknown or not finite.
+
+    Rounded to the nearest percent, except that the 0.5 decision survives: p > 0.5 gives at
+    least 51 and p <= 0.5 at most 50 (plain rounding would publish 0.503 as 50)."""
     p = np.asarray(prob, dtype=np.float32)
-    occ = np.round(np.clip(np.nan_to_num(p, nan=0.0), 0.0, 1.0) * 100).astype(np.int8)
+    clean = np.nan_to_num(p, nan=0.0)
+    occ = np.round(np.clip(clean, 0.0, 1.0) * 100)
+    above = clean > 0.5
+    occ = np.where(above, np.maximum(occ, OCCUPIED_ABOVE + 1),
+                   np.minimum(occ, OCCUPIED_ABOVE)).astype(np.int8)
     bad = ~np.isfinite(p)
     if unknown is not None:
         bad |= np.asarray(unknown, dtype=bool)
@@ -92,6 +105,11 @@ def occupancy_to_array(msg) -> tuple[np.ndarray, GridInfo]:
                    float(info.resolution), w, h)
     _check_info(out)
     return raw.reshape(h, w), out
+
+
+def occupied_cells(values: np.ndarray) -> np.ndarray:
+    """Bool [Y, X]: the vehicle cells of a published grid (unknown cells are not)."""
+    return np.asarray(values) > OCCUPIED_ABOVE
 
 
 def bev_to_image32(lookup: Lookup, bev: np.ndarray, stamp_ns: int, frame_id: str = "base_link"):

@@ -69,6 +69,11 @@ class LiveConfig:
     bf16: bool = False
     lidar_sweeps: int = 1
     radar_sweeps: int = 3
+    # How long after a window closes by the clock ``tick`` may decide it. The clock runs ahead
+    # of the messages when the executor falls behind (they wait in the DDS reader) or a bag
+    # replays slower than real time; without this margin the last set of a burst was decided
+    # before its late cameras were taken (seen in the demo: a keyframe lost as "no partner").
+    tick_grace_ns: int = 300_000_000
 
 
 @dataclass
@@ -247,7 +252,8 @@ class LivePipeline:
             if self._clock_offset is None:
                 return
             now = self.clock()
-            self._offer(self.sync.advance_to(now - self._clock_offset), now)
+            self._offer(self.sync.advance_to(now - self._clock_offset - self.cfg.tick_grace_ns),
+                        now)
 
     def on_camera_info(self, camera: str, msg) -> None:
         with self._lock:

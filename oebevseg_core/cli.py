@@ -7,6 +7,8 @@ import math
 import sys
 from pathlib import Path
 
+DEMO_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "demo_cl.pt"
+
 
 def _image_size(text: str) -> tuple[int, int]:
     try:
@@ -108,9 +110,37 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 def _cmd_replay(args: argparse.Namespace) -> int:
     from bags.replay import replay
 
-    stats = replay(Path(args.bag), rate=args.rate, loop=args.loop, start_s=args.start,
+    stats = replay([Path(b) for b in args.bag], rate=args.rate, loop=args.loop, start_s=args.start,
                    delay_s=args.delay)
     print(stats.summary())
+    return 0
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from bags.record import record
+
+    rec = record(args.out, args.topic, duration_s=args.duration, force=args.force)
+    print(rec.summary())
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from bags.demo import DemoError, DemoOptions, run_demo
+
+    opts = DemoOptions(out=args.out, checkpoint=Path(args.checkpoint), scenes=args.scenes,
+                       samples_per_scene=args.samples_per_scene, seed=args.seed,
+                       image_size=args.image_size, rate=args.rate, pictures=args.pictures,
+                       domain_id=args.ros_domain_id, progress=not args.quiet)
+    try:
+        result = run_demo(opts)
+    except DemoError as e:
+        print(f"oebevseg demo: failed: {e}", file=sys.stderr)
+        return 1
+    if not result.equal_to_eval_bag:
+        print("oebevseg demo: failed: the recorded live grids differ from eval-bag's",
+              file=sys.stderr)
+        return 1
     return 0
 
 
@@ -238,8 +268,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_cmd_convert)
 
-    y = sub.add_parser("replay", help="publish a bag's topics at their recorded timing")
-    y.add_argument("bag")
+    y = sub.add_parser("replay", help="publish bags' topics at their recorded timing (several "
+                                      "play back to back)")
+    y.add_argument("bag", nargs="+")
     y.add_argument("--rate", type=_float_in(0.0, lo_open=True), default=1.0,
                    help="speed factor")
     y.add_argument("--loop", action="store_true")
@@ -247,6 +278,34 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--delay", type=_float_in(0.0), default=0.5,
                    help="seconds to wait for subscribers before the first message")
     y.set_defaults(func=_cmd_replay)
+
+    d = sub.add_parser("demo", help="the main job: synthetic world -> bags -> bev_node (live) -> "
+                                    "recorded outputs -> IoU table and pictures")
+    d.add_argument("--out", default="out/demo", help="directory for everything it writes")
+    d.add_argument("--checkpoint", default=str(DEMO_CHECKPOINT),
+                   help="default: the committed demo checkpoint")
+    d.add_argument("--scenes", type=_positive_int, default=4)
+    d.add_argument("--samples-per-scene", type=_int_at_least(2), default=10)
+    d.add_argument("--seed", type=_non_negative_int, default=0,
+                   help="world seed (the demo checkpoint trained on 101)")
+    d.add_argument("--image-size", type=_image_size, default=(1600, 900), help="WxH")
+    d.add_argument("--rate", type=_float_in(0.0, 100.0, lo_open=True), default=0.5,
+                   help="replay speed factor (0.5: keyframes at 1 Hz)")
+    d.add_argument("--pictures", type=_non_negative_int, default=4)
+    d.add_argument("--ros-domain-id", type=_int_at_least(0), default=None,
+                   help="ROS_DOMAIN_ID for its processes (default: one of its own)")
+    d.add_argument("--quiet", action="store_true", help="no progress bars")
+    d.set_defaults(func=_cmd_demo)
+
+    rec = sub.add_parser("record", help="record live topics into an MCAP bag until Ctrl-C "
+                                        "(our ros2 bag record)")
+    rec.add_argument("topic", nargs="+", help="/name, or /name:pkg/msg/Type to insist on a "
+                                              "type")
+    rec.add_argument("--out", required=True, help="output rosbag2 directory (MCAP)")
+    rec.add_argument("--duration", type=_float_in(0.0, lo_open=True), default=None,
+                     help="stop after this many seconds (default: at Ctrl-C / SIGTERM)")
+    rec.add_argument("--force", action="store_true", help="replace a bag at --out")
+    rec.set_defaults(func=_cmd_record)
 
     from oebevseg_core.engine.cli_args import add_model_args, add_train_config
 

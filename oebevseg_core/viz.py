@@ -20,9 +20,17 @@ def bev_to_picture(bev: np.ndarray) -> np.ndarray:
 
 def target_picture(target: BevTarget, grid: BevGrid, scale: int = 3) -> np.ndarray:
     """RGB picture of a BevTarget: vehicles by visibility, centerness glow, zones, ego."""
-    img = _VIS_COLORS[target.visibility].astype(np.float32)
-    glow = target.center[..., None] * np.array([90, 140, 255], dtype=np.float32)
-    img = np.clip(img * (1 - 0.6 * target.center[..., None]) + 0.6 * glow, 0, 255)
+    return truth_picture(target.visibility, grid, target.center, scale)
+
+
+def truth_picture(visibility: np.ndarray, grid: BevGrid, center: np.ndarray | None = None,
+                  scale: int = 3) -> np.ndarray:
+    """Ground truth by visibility level (0 background, 1..4), with the centerness glow when
+    given (a bag's /gt/vehicle_grid carries visibility only)."""
+    img = _VIS_COLORS[np.asarray(visibility)].astype(np.float32)
+    if center is not None:
+        glow = center[..., None] * np.array([90, 140, 255], dtype=np.float32)
+        img = np.clip(img * (1 - 0.6 * center[..., None]) + 0.6 * glow, 0, 255)
     return bev_picture(img.astype(np.uint8), grid, scale)
 
 

@@ -177,6 +177,9 @@ def check_dataset(dataroot: Path, version: str, samples: int = 2) -> CheckReport
                 names = split_scene_names(nusc, split)
             except ValueError:
                 continue
+            if not names and split == "val":
+                loaded.append("split val: no scenes (a one-scene world trains on it all)")
+                continue
             ds = NuScenesBevDataset(dataroot, version, split, nusc=nusc)
             if len(ds) == 0:
                 report.problems.append(f"split {split}: {len(names)} scenes but 0 keyframes "

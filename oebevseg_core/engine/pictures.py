@@ -9,27 +9,31 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from oebevseg_core.engine.metric import predicted_cells
 from oebevseg_core.grid import BevGrid
-from oebevseg_core.types import BevPrediction, BevTarget, SensorFrame
 from oebevseg_core.viz import (
     cameras_picture,
     heatmap_picture,
     label,
     outcome_picture,
-    target_picture,
+    truth_picture,
 )
 
 
-def prediction_sheet(frame: SensorFrame, pred: BevPrediction, target: BevTarget | None,
-                     grid: BevGrid, title: str = "") -> np.ndarray:
-    """One RGB sheet: cameras on top; prediction, truth, errors and center heatmap below."""
-    cams = cameras_picture(frame.images, width=400)
-    tiles = [label(heatmap_picture(pred.vehicle_prob, grid, 2), "vehicle probability")]
-    if target is not None:
-        tiles.append(label(target_picture(target, grid, 2), "ground truth (by visibility)"))
-        tiles.append(label(outcome_picture(pred.vehicle_prob > 0.5, target.vehicle, grid, 2),
-                           "hit / false pos. (red) / false neg. (blue)"))
-    tiles.append(label(heatmap_picture(pred.center, grid, 2), "center heatmap"))
+def prediction_sheet(images: np.ndarray, vehicle_prob: np.ndarray, center: np.ndarray,
+                     grid: BevGrid, visibility: np.ndarray | None = None,
+                     target_center: np.ndarray | None = None, title: str = "",
+                     what: str = "vehicle probability") -> np.ndarray:
+    """One RGB sheet: the six cameras on top; below, the prediction, the ground truth (by
+    visibility level, when given), per-cell errors and the center heatmap."""
+    cams = cameras_picture(images, width=400)
+    tiles = [label(heatmap_picture(vehicle_prob, grid, 2), what)]
+    if visibility is not None:
+        tiles.append(label(truth_picture(visibility, grid, target_center, 2),
+                           "ground truth (by visibility)"))
+        tiles.append(label(outcome_picture(predicted_cells(vehicle_prob), visibility > 0, grid,
+                                           2), "hit / false pos. (red) / false neg. (blue)"))
+    tiles.append(label(heatmap_picture(center, grid, 2), "center heatmap"))
     row = np.concatenate(tiles, axis=1)
     w = cams.shape[1]
     row = cv2.resize(row, (w, int(round(row.shape[0] * w / row.shape[1]))),
@@ -61,7 +65,8 @@ def visualize(checkpoint: Path, dataroot: str, version: str, split: str, out_dir
     for i in np.linspace(0, len(ds) - 1, min(samples, len(ds))).round().astype(int):
         s = ds[int(i)]
         pred = predict(model, [s.frame])[0]
-        sheet = prediction_sheet(s.frame, pred, s.target, model.cfg.grid,
+        sheet = prediction_sheet(s.frame.images, pred.vehicle_prob, pred.center,
+                                 model.cfg.grid, s.target.visibility, s.target.center,
                                  f"{s.scene_name} {s.sample_token}")
         paths.append(write_png(out_dir / f"{i:04d}_{s.sample_token}.png", sheet))
     return paths

@@ -15,7 +15,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from bags.eval_bag import evaluate_bags, rig_path_for
 from bags.typestore import TYPESTORE
 from msg_adapters.common import stamp_to_ns
-from msg_adapters.grid import image32_to_bev, occupancy_to_array
+from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
 from msg_adapters.topics import GRID_OUT, GT_TOPIC, HEATMAP_OUT, image_topic
 from oebevseg_core.checkpoint import save_checkpoint
 from oebevseg_core.cli import main
@@ -110,7 +110,9 @@ def test_output_bag_reads_back_with_rosbags_and_mcap(demo_eval_bag, bags_dir):
             -50.0, -50.0, 0.5, 200, 200)
         assert grid.header.frame_id == "base_link"
         assert values.min() >= 0 and values.max() <= 100
-        np.testing.assert_array_equal(values, np.round(pred.vehicle_prob * 100).astype(np.int8))
+        # Percent, rounded, except that the metric's decision (p > 0.5) reads back exactly.
+        assert np.abs(values - pred.vehicle_prob * 100).max() <= 1.0
+        np.testing.assert_array_equal(occupied_cells(values), pred.vehicle_prob > 0.5)
         heat = image32_to_bev(by_topic[HEATMAP_OUT][stamp][0])
         np.testing.assert_array_equal(heat, pred.center)
         assert bytes(by_topic[GT_TOPIC][stamp][1]) == bytes(gt_in[stamp])

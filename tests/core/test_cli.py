@@ -21,11 +21,20 @@ def test_help_lists_only_working_subcommands():
     out = run("--help")
     assert out.returncode == 0
     for cmd in ("synth", "check-dataset", "render-sample", "model-summary", "convert",
-                "replay", "train", "eval", "visualize"):
+                "replay", "train", "eval", "eval-bag", "visualize", "demo", "record"):
         assert cmd in out.stdout
 
 
 def test_bad_arguments_get_a_clear_error(tmp_path):
+    for bad in (("--rate", "0"), ("--rate", "nan"), ("--scenes", "0"),
+                ("--samples-per-scene", "1"), ("--image-size", "big")):
+        out = run("demo", "--out", str(tmp_path / "d"), *bad)
+        assert out.returncode == 2 and f"argument {bad[0]}" in out.stderr, bad
+    out = run("demo", "--out", "")
+    assert out.returncode == 2 and "--out is empty" in out.stderr
+    out = run("demo", "--out", str(tmp_path / "d"), "--checkpoint", str(tmp_path / "no.pt"))
+    assert out.returncode == 1 and "no.pt does not exist" in out.stderr
+    assert not (tmp_path / "d").exists()
     out = run("synth", "--out", str(tmp_path / "x"), "--scenes", "0")
     assert out.returncode == 2 and "argument --scenes: must be >= 1" in out.stderr
     out = run("synth", "--out", str(tmp_path / "x"), "--seed", "-1")

@@ -14,6 +14,7 @@ from msg_adapters.grid import (
     image32_to_bev,
     occupancy_grid,
     occupancy_to_array,
+    occupied_cells,
     probability_to_occupancy,
 )
 from msg_adapters.image import (
@@ -192,6 +193,25 @@ def test_occupancy_grid_order_and_unknown(lookup):
     assert info2 == info
     with pytest.raises(MessageError, match="do not match"):
         occupancy_grid(lookup, occ[:2], info, 0)
+
+
+def test_published_grid_keeps_the_metric_s_decision_exactly():
+    from oebevseg_core.engine.metric import predicted_cells
+
+    # Values around the 0.5 boundary, where rounding to percent alone would move cells across.
+    prob = np.array([[0.0, 0.004, 0.4951, 0.5, np.nextafter(np.float32(0.5), np.float32(1))],
+                     [0.5001, 0.503, 0.5049, 0.506, 1.0]], dtype=np.float32)
+    occ = probability_to_occupancy(prob)
+    np.testing.assert_array_equal(occ, [[0, 0, 50, 50, 51], [51, 51, 51, 51, 100]])
+    np.testing.assert_array_equal(occupied_cells(occ), predicted_cells(prob))
+    rng = np.random.default_rng(4)
+    many = np.concatenate([rng.random(20000), 0.5 + rng.normal(0, 0.004, 20000)]).astype(
+        np.float32)
+    np.testing.assert_array_equal(occupied_cells(probability_to_occupancy(many)),
+                                  predicted_cells(many))
+    # Away from the boundary it is plain rounding to the nearest percent.
+    assert np.abs(probability_to_occupancy(many).astype(int) - np.clip(
+        many, 0, 1) * 100).max() <= 1.0
 
 
 def test_bev_image32_round_trip(lookup):

@@ -86,7 +86,7 @@ def test_fed_in_order_a_bag_gives_eval_bag_s_predictions(bags_dir, tmp_path, mod
     sets = feed(pipe, bag_messages(bag))
     if modality == "cl":  # the last keyframe's window is still open (CAM_BACK* fire before
         assert len(sets) == 2  # the LiDAR); once the clock has passed it, the set goes out
-        time.sleep(0.15)
+        time.sleep(0.15 + pipe.cfg.tick_grace_ns / 1e9)
         sets.append(pipe.next_set(0))
     assert len(sets) == 3  # (for cr, a radar message after the window closed it already)
     outs = [pipe.process(p) for p in sets]
@@ -118,6 +118,41 @@ def test_the_newest_complete_set_wins(bags_dir):
     assert pipe.next_set(0).synced.stamp_ns == gt[2]
     level, _, values = pipe.diagnostics()
     assert values["sets superseded (newest wins)"] == "1"
+
+
+def test_the_clock_decides_a_last_set_only_after_a_grace_for_late_messages(bags_dir):
+    """The last keyframe of a bag: no message follows it, so only the clock can decide it.
+    A camera still waiting in the DDS reader (the executor behind, or a slow replay) must get
+    in if it comes within the grace; one that never comes makes it a "no partner" drop."""
+    bag = bags_dir / "scene-0001"
+    model = OEBevSeg(preset("tiny", modality="cl", image_hw=(64, 112)))
+    msgs = bag_messages(bag)
+    gt = sorted(header_stamp_ns(m) for t, m in msgs if t == GT_TOPIC)
+    late = image_topic("CAM_BACK")
+    last = [(t, m) for t, m in msgs if t in (LIDAR_TOPIC, late) or t in TOPICS.images.values()]
+    last = [(t, m) for t, m in last if abs(header_stamp_ns(m) - gt[-1]) < 60_000_000 and
+            (t != LIDAR_TOPIC or header_stamp_ns(m) == gt[-1])]  # one reference
+    held = [(t, m) for t, m in last if t == late]
+    assert len(held) == 1
+    for come_late in (True, False):
+        clock = Clock()
+        pipe = LivePipeline(model, load_rig(rig_path_for(bag)), TOPICS,
+                            LiveConfig(reference=LIDAR_TOPIC), clock=clock)
+        for topic, msg in last:
+            if topic != late:
+                pipe.on_message(topic, msg)
+        clock.t += 60_000_000 + 100_000_000  # the window closed 100 ms ago by the clock
+        assert pipe.next_set(0) is None  # ... but within the grace: not decided yet
+        if come_late:
+            pipe.on_message(*held[0])
+        clock.t += pipe.cfg.tick_grace_ns
+        got = pipe.next_set(0)
+        if come_late:
+            assert got is not None and got.synced.stamp_ns == gt[-1]
+            assert late in got.synced.messages
+        else:
+            assert got is None
+            assert pipe.sync.drop_counts[(LIDAR_TOPIC, "no partner")] == 1
 
 
 def test_a_stale_camera_is_masked_out_in_degraded_mode(bags_dir):
