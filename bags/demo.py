@@ -234,9 +234,12 @@ def _live(opts: DemoOptions, bags: list[Path], keyframes: int, stage, log,
                         time.sleep(0.1)
                     log(f"  bev_node is up ({time.monotonic() - t0:.1f} s); replaying "
                         + ", ".join(b.name for b in group))
+                    # Replay waits 3 s before its first message: best-effort samples sent
+                    # before DDS has matched the node's subscriptions are lost (with 1 s, the
+                    # first keyframe's cameras were, once in a full run).
                     replay = subprocess.Popen(
                         [sys.executable, "-m", "oebevseg_core.cli", "replay", *map(str, group),
-                         "--rate", str(opts.rate), "--delay", "1.0"],
+                         "--rate", str(opts.rate), "--delay", "3.0"],
                         env=env, stdout=rlog, stderr=subprocess.STDOUT)
                     while replay.poll() is None:
                         bar.n = recorder.counts[GRID_OUT]

@@ -8,7 +8,8 @@ on the same cores. Prints the sustained output rate, the node's pipeline latency
 reference LiDAR message's arrival -> grid published; replay publishes each message within a
 few ms of its recorded time, so this is input stamp -> publish) p50 / p95, and the drops by
 reason from /diagnostics. With ``--minutes M`` the bag loops for M minutes (a soak) and the
-node's resident memory is sampled every 10 s: growth after a 2-minute warm-up.
+node's resident memory (with its model process) is sampled every 10 s: growth after a
+2-minute warm-up.
 """
 
 from __future__ import annotations
@@ -40,6 +41,13 @@ def rss_mib(pid: int) -> float:
     return float("nan")
 
 
+def tree_rss_mib(pid: int) -> float:
+    """The node's resident memory with its children's (the model process)."""
+    kids = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
+    return rss_mib(pid) + sum(rss_mib(int(k)) for k in kids.split()
+                              if Path(f"/proc/{k}").exists())
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--minutes", type=float, default=0.0, help="soak: loop the bag this long")
@@ -49,6 +57,8 @@ def main() -> None:
     p.add_argument("--checkpoint", type=Path, default=ROOT / "models" / "demo_cl.pt")
     p.add_argument("--torch-threads", type=int, default=0, help="the node's torch_threads")
     p.add_argument("--bf16", action="store_true", help="the node's bf16")
+    p.add_argument("--model-process", choices=("true", "false"), default="true",
+                   help="the node's model_process (false: the model in a thread of the node)")
     args = p.parse_args()
     env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
@@ -66,7 +76,8 @@ def main() -> None:
                                  "-p", f"checkpoint:={args.checkpoint}",
                                  "-p", f"rig_calibration:={bag}.rig.yaml",
                                  "-p", f"torch_threads:={args.torch_threads}",
-                                 "-p", f"bf16:={str(args.bf16).lower()}"], env=env,
+                                 "-p", f"bf16:={str(args.bf16).lower()}",
+                                 "-p", f"model_process:={args.model_process}"], env=env,
                                 stderr=subprocess.PIPE, text=True)
         listener = Listener({"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
                              "/bev_node/pipeline_latency_ms": "std_msgs/msg/Float64",
@@ -82,7 +93,7 @@ def main() -> None:
             if args.minutes:
                 while time.monotonic() - t0 < args.minutes * 60:
                     time.sleep(10)
-                    rss.append((time.monotonic() - t0, rss_mib(node.pid)))
+                    rss.append((time.monotonic() - t0, tree_rss_mib(node.pid)))
                 replay.send_signal(signal.SIGINT)
             out, _ = replay.communicate(timeout=600)
             time.sleep(2.0)
@@ -97,7 +108,8 @@ def main() -> None:
             node.send_signal(signal.SIGTERM)
             node.communicate(timeout=20)
         keyframes = args.scenes * args.samples_per_scene
-        print(f"bev_node (torch_threads {args.torch_threads}, bf16 {args.bf16}), "
+        print(f"bev_node (torch_threads {args.torch_threads}, bf16 {args.bf16}, model_process "
+              f"{args.model_process}), "
               f"{args.checkpoint.name}, six {w}x{h} JPEG cameras + LiDAR, replay at "
               f"1x on the same {os.cpu_count()} cores; {out.strip()}")
         span = arrivals[-1] - arrivals[0] if len(arrivals) > 1 else float("nan")

@@ -25,4 +25,5 @@
     frame_id: base_link
     threshold: 0.0                           # [0, 1], settable: cells below it publish 0
     bf16: false
-    torch_threads: 0                         # [0, 256]; 0: one per core but one
+    torch_threads: 0                         # [0, 256]; 0: one per core (model process)
+    model_process: true                      # the model in a child process (its own GIL)

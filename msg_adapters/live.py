@@ -129,10 +129,13 @@ class LivePipeline:
     """Sync, frames and inference for one checkpoint; thread-safe where the node needs it."""
 
     def __init__(self, model, rig: CameraRig, topics: LiveTopics, cfg: LiveConfig,
-                 clock=time.monotonic_ns) -> None:
+                 clock=time.monotonic_ns, predictor=None) -> None:
+        """``predictor(prepared, stamps) -> predictions`` runs the model elsewhere (the node's
+        ``ModelProcess``); by default ``predict_prepared`` runs it in the calling thread."""
         if model.training:
             model.eval()
         self.model, self.rig, self.topics, self.cfg, self.clock = model, rig, topics, cfg, clock
+        self.predictor = predictor
         self.modality = model.cfg.modality
         self.builder = FrameBuilder(rig, self.modality, image_hw=model.cfg.image_hw)
         self.cam_of = {t: c for c, t in topics.images.items()}
@@ -344,8 +347,11 @@ class LivePipeline:
         from oebevseg_core.engine.batch import predict_prepared
 
         t0 = self.clock()
-        pred = predict_prepared(self.model, [built.inputs], [built.stamp_ns],
-                                bf16=self.cfg.bf16)[0]
+        if self.predictor is not None:
+            pred = self.predictor([built.inputs], [built.stamp_ns])[0]
+        else:
+            pred = predict_prepared(self.model, [built.inputs], [built.stamp_ns],
+                                    bf16=self.cfg.bf16)[0]
         if self.cfg.threshold > 0:
             pred.vehicle_prob = np.where(pred.vehicle_prob >= self.cfg.threshold,
                                          pred.vehicle_prob, 0.0).astype(np.float32)

@@ -26,7 +26,7 @@ SENSOR_DEPTH = 32  # reader history per sensor subscription (bounded: 32 message
 STATIC = ("checkpoint", "rig_calibration", "device", "image_transport", "camera_topic",
           "camera_info_topic", "lidar_topic", "radar_topic", "odom_topic", "reference",
           "grid_topic", "heatmap_topic", "frame_id", "bf16", "queue_size", "camera_offsets_ms",
-          "max_delay_ms", "torch_threads")
+          "max_delay_ms", "torch_threads", "model_process")
 
 
 @dataclass(frozen=True)
@@ -62,8 +62,10 @@ PARAMS = (
     Param("frame_id", "base_link", "frame of the outputs"),
     Param("threshold", 0.0, "probabilities below it are published as 0 (0: all)"),
     Param("bf16", False, "bf16 autocast for inference"),
-    Param("torch_threads", 0, "intra-op threads for inference (0: one per core but one, which "
-                              "is left to decoding and callbacks)"),
+    Param("torch_threads", 0, "intra-op threads for inference (0: one per core in the model "
+                              "process; one per core but one without it)"),
+    Param("model_process", True, "run the model in a child process, whose GIL the executor and "
+                                 "decoding threads do not share (false: in a thread of the node)"),
 )
 
 
@@ -144,7 +146,8 @@ def _make_node_class():
             m = self.pipeline.model.cfg
             self.get_logger().info(
                 f"bev_node: {values['checkpoint']} (modality {m.modality}, input "
-                f"{m.image_hw[0]}x{m.image_hw[1]}) on {values['device']}; reference "
+                f"{m.image_hw[0]}x{m.image_hw[1]}) on {values['device']}"
+                f"{' in a model process' if self.model_process else ''}; reference "
                 f"{self.pipeline.cfg.reference}; publishing {values['grid_topic']}")
 
         def _get(self, name: str):
@@ -159,7 +162,12 @@ def _make_node_class():
             from oebevseg_core.checkpoint import load_checkpoint
             from oebevseg_core.engine.distributed import resolve_device
             from oebevseg_core.rig_yaml import load_rig
-            torch.set_num_threads(v["torch_threads"] or max(1, (os.cpu_count() or 2) - 1))
+            # A model process has its own GIL, so all cores help it (bench/bench_node.py:
+            # 1.55-1.68 Hz with 2 threads, 1.34-1.39 Hz with 1, on this 2-core CPU); in a
+            # thread of the node, one core is left to decoding and callbacks.
+            cores = os.cpu_count() or 2
+            threads = v["torch_threads"] or (cores if v["model_process"] else max(1, cores - 1))
+            torch.set_num_threads(threads)
             try:
                 device = resolve_device(v["device"])
             except ValueError as e:
@@ -195,8 +203,18 @@ def _make_node_class():
                              degraded_mode=v["degraded_mode"], threshold=v["threshold"],
                              bf16=v["bf16"], lidar_sweeps=train.get("lidar_sweeps", 1),
                              radar_sweeps=train.get("radar_sweeps", 3))
+            self.model_process = None
+            if v["model_process"]:
+                from oebevseg_core.engine.model_process import ModelProcess, ModelProcessError
+                try:
+                    self.model_process = ModelProcess(v["checkpoint"], str(device), threads,
+                                                      v["bf16"])
+                except ModelProcessError as e:
+                    raise StartupError(str(e)) from None
             try:
-                pipeline = LivePipeline(model, rig, topics, cfg)
+                pipeline = LivePipeline(
+                    model, rig, topics, cfg,
+                    predictor=self.model_process.predict if self.model_process else None)
             except ValueError as e:
                 raise StartupError(str(e)) from None
             if reference not in pipeline.sync_topics():
@@ -328,6 +346,9 @@ def _make_node_class():
         def _publish_diagnostics(self) -> None:
             L = rclpy_lookup
             level, message, values = self.pipeline.diagnostics()
+            mp = self.model_process
+            values["model process"] = "off (in a thread)" if mp is None else \
+                f"pid {mp.pid}, {mp.threads} threads, restarts {mp.restarts}"
             status = L("diagnostic_msgs/msg/DiagnosticStatus")(
                 level=bytes([level]), name="oebevseg: bev_node", message=message,
                 hardware_id="", values=[L("diagnostic_msgs/msg/KeyValue")(key=k, value=v)
@@ -343,6 +364,8 @@ def _make_node_class():
                 self._slot_ready.notify_all()
             for w in self._workers:
                 w.join(timeout=4.0)
+            if self.model_process is not None:
+                self.model_process.close()
 
     return BevNode
 

@@ -206,14 +206,22 @@ def test_loop_replay_keeps_publishing_after_the_time_jump(live, ros_env):
     assert int(v["sync time jumps"]) >= 1
 
 
-def test_sigterm_exits_zero_quickly_without_a_traceback(live):
-    proc = live[0]
+def test_sigterm_exits_zero_quickly_without_a_traceback_or_a_child_left(live):
+    proc, listener = live[0], live[1]
+    assert values_of(listener.messages("/diagnostics")[-1])["model process"].startswith("pid ")
+    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True,
+                              text=True).stdout.split()
+    assert children  # the model process
     t0 = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
     assert time.monotonic() - t0 < 5.0
     assert "Traceback" not in err
+    t0 = time.monotonic()  # the model process and multiprocessing's resource tracker
+    while [c for c in children if Path(f"/proc/{c}").exists()] and time.monotonic() - t0 < 5:
+        time.sleep(0.1)
+    assert not [c for c in children if Path(f"/proc/{c}").exists()], children
 
 
 def test_bad_start_up_is_one_line_and_a_non_zero_exit(bags_dir, ros_env, tmp_path):

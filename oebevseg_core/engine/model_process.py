@@ -1,0 +1,157 @@
+"""The model in a process of its own, for callers whose other threads keep Python busy (the node:
+its executor, its decoding thread).
+
+Why: PyTorch releases the GIL inside each operator and takes it back after; the tiny model
+runs a few thousand operators per frame, and every other thread that wants the GIL meanwhile
+holds it for up to the switch interval. Measured on this 2-core CPU: the demo checkpoint's
+forward took 0.5 s alone and 11.6 s beside one busy Python thread (5 ms switch interval),
+2.3 s with the node's 0.5 ms; in the node, 1.3-1.6 s instead of 0.5 s. A child process has a
+GIL of its own.
+
+Prepared frames (``prepare_frame``'s arrays) go over a pipe and the predictions come back
+(about 8 MB and 0.5 MB a frame at 224x480: a few ms). The child ignores SIGINT (its parent
+decides when to stop) and ends when the pipe closes, so it never outlives the node.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from oebevseg_core.types import BevPrediction
+
+
+class ModelProcessError(RuntimeError):
+    """The model process failed to start or died; the message says how."""
+
+
+def _serve(conn, checkpoint: str, device: str, threads: int, bf16: bool) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        import torch
+
+        from oebevseg_core.checkpoint import load_checkpoint
+        from oebevseg_core.engine.batch import predict_prepared
+        from oebevseg_core.engine.distributed import resolve_device
+
+        if threads:
+            torch.set_num_threads(threads)
+        model, _ = load_checkpoint(checkpoint, map_location=resolve_device(device))
+        model.eval()
+    except Exception as e:  # noqa: BLE001 - reported to the parent, which raises it
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+        return
+    conn.send(("ready", torch.get_num_threads()))
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            return  # the parent is gone or closed the pipe
+        if job is None:
+            return
+        inputs, stamps = job
+        t0 = time.perf_counter()
+        try:
+            preds = predict_prepared(model, inputs, stamps, bf16=bf16)
+        except Exception as e:  # noqa: BLE001 - a frame the model cannot take
+            preds, error = None, f"{type(e).__name__}: {e}"
+        if preds is None:
+            try:
+                conn.send(("error", error))
+            except (BrokenPipeError, OSError):
+                return
+            continue
+        try:
+            conn.send(("ok", [(p.vehicle_prob, p.center, p.offset, p.stamp_ns) for p in preds],
+                       time.perf_counter() - t0))
+        except (BrokenPipeError, OSError):
+            return  # the parent went away while the frame ran
+
+
+class ModelProcess:
+    """``predict(prepared, stamps)`` runs ``predict_prepared`` in a child process.
+
+    If the child dies, the call raises ModelProcessError and the next call starts a new one
+    (``restarts`` counts them)."""
+
+    def __init__(self, checkpoint: str | Path, device: str = "cpu", threads: int = 0,
+                 bf16: bool = False, start_timeout_s: float = 300.0) -> None:
+        self.args = (str(checkpoint), device, int(threads), bool(bf16))
+        self.start_timeout_s = start_timeout_s
+        self.restarts = 0
+        self.threads = None
+        self.last_model_s = float("nan")  # the child's own time for the last call
+        self._proc = self._conn = None
+        self._start()
+
+    def _start(self) -> None:
+        ctx = mp.get_context("spawn")  # never fork a process that runs DDS threads
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, *self.args), daemon=True,
+                                 name="oebevseg-model")
+        self._proc.start()
+        child.close()
+        if not self._conn.poll(self.start_timeout_s):
+            self.close()
+            raise ModelProcessError(f"the model process did not start in "
+                                    f"{self.start_timeout_s:g} s")
+        try:
+            kind, value = self._conn.recv()
+        except (EOFError, OSError):
+            code = self._proc.exitcode
+            self.close()
+            raise ModelProcessError(f"the model process exited at start-up (code {code})"
+                                    ) from None
+        if kind != "ready":
+            self.close()
+            raise ModelProcessError(f"the model process could not load "
+                                    f"{self.args[0]}: {value}")
+        self.threads = value
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
+
+    def predict(self, prepared: list[dict[str, np.ndarray]], stamps_ns: list[int]
+                ) -> list[BevPrediction]:
+        if self._proc is None or not self._proc.is_alive():
+            self.restarts += 1
+            self.close()
+            self._start()
+        try:
+            self._conn.send((prepared, [int(s) for s in stamps_ns]))
+            kind, value, *rest = self._conn.recv()
+        except (EOFError, OSError) as e:
+            code = self._proc.exitcode if self._proc is not None else None
+            if self._proc is not None:
+                self._proc.join(1.0)
+                code = self._proc.exitcode
+            self.close()
+            raise ModelProcessError(f"the model process died (exit code {code}): "
+                                    f"{type(e).__name__}; the next frame starts a new one"
+                                    ) from None
+        if kind != "ok":
+            raise ModelProcessError(f"the model process could not run a frame: {value}")
+        self.last_model_s = rest[0]
+        return [BevPrediction(vehicle_prob=p, center=c, offset=o, stamp_ns=s)
+                for p, c, o, s in value]
+
+    def close(self) -> None:
+        """Ask the child to stop and wait for it (then kill it)."""
+        proc, conn = self._proc, self._conn
+        self._proc = self._conn = None
+        if conn is not None:
+            try:
+                conn.send(None)
+            except (OSError, ValueError):
+                pass
+            conn.close()
+        if proc is not None:
+            proc.join(5.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(5.0)

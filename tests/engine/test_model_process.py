@@ -1,0 +1,95 @@
+"""The model in a child process gives what it gives in this one, and survives its child."""
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from oebevseg_core.checkpoint import load_checkpoint, save_checkpoint
+from oebevseg_core.engine.batch import predict_prepared
+from oebevseg_core.engine.model_process import ModelProcess, ModelProcessError
+from oebevseg_core.models import preset
+from oebevseg_core.models.oebevseg import OEBevSeg
+from oebevseg_core.preprocess import prepare_frame
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("mp") / "tiny.pt"
+    return save_checkpoint(path, OEBevSeg(preset("tiny", modality="cl", image_hw=(64, 112))))
+
+
+@pytest.fixture(scope="module")
+def frames(checkpoint, nusc, synth_root):
+    from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset
+
+    model, _ = load_checkpoint(checkpoint)
+    ds = NuScenesBevDataset(synth_root, "v1.0-mini", "train", nusc=nusc)
+    return [prepare_frame(ds[i].frame, model.cfg) for i in range(2)]
+
+
+def test_predictions_equal_the_in_process_ones(checkpoint, frames):
+    model, _ = load_checkpoint(checkpoint)
+    model.eval()
+    torch.set_num_threads(1)
+    want = predict_prepared(model, frames, [1, 2])
+    mp = ModelProcess(checkpoint, threads=1)
+    try:
+        got = mp.predict(frames, [1, 2])
+        assert mp.threads == 1 and mp.last_model_s > 0
+    finally:
+        mp.close()
+    for g, w in zip(got, want):
+        assert g.stamp_ns == w.stamp_ns
+        np.testing.assert_allclose(g.vehicle_prob, w.vehicle_prob, atol=1e-6)
+        np.testing.assert_allclose(g.center, w.center, atol=1e-6)
+        np.testing.assert_allclose(g.offset, w.offset, atol=1e-6)
+
+
+def test_a_child_that_dies_mid_frame_is_an_error_and_the_next_frame_starts_another(
+        checkpoint, frames):
+    import threading
+
+    mp = ModelProcess(checkpoint, threads=1)
+    try:
+        first = mp.pid
+        errors = []
+
+        def run():
+            try:
+                mp.predict(frames, [1, 2])
+            except ModelProcessError as e:
+                errors.append(str(e))
+
+        for _ in range(5):  # kill it while it runs the frame (a forward takes ~0.1 s here)
+            t = threading.Thread(target=run)
+            t.start()
+            time.sleep(0.03)
+            if t.is_alive():
+                os.kill(first, signal.SIGKILL)
+            t.join(30)
+            if errors:
+                break
+        assert errors and "died" in errors[0], errors
+        pred = mp.predict(frames[:1], [5])[0]
+        assert mp.restarts == 1 and mp.pid != first and pred.stamp_ns == 5
+        # A child found dead before a frame is sent is replaced too, counted.
+        os.kill(mp.pid, signal.SIGKILL)
+        time.sleep(0.3)
+        assert mp.predict(frames[:1], [6])[0].stamp_ns == 6 and mp.restarts == 2
+    finally:
+        pid = mp.pid
+        mp.close()
+    assert not Path(f"/proc/{pid}").exists()
+
+
+def test_a_bad_checkpoint_fails_at_start_naming_it(tmp_path):
+    bad = tmp_path / "foreign.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ModelProcessError, match="foreign.pt"):
+        ModelProcess(bad)
