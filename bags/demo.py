@@ -321,6 +321,17 @@ def _camera_images(bag: Path, stamp: int, slop_ns: int = 60_000_000) -> np.ndarr
     return np.stack([compressed_to_rgb(best[image_topic(cam)][1]) for cam in CAMERA_ORDER])
 
 
+def clear_pictures(pics: Path) -> None:
+    """Remove an earlier run's pictures: PNG files only, or the folder is not ours to empty."""
+    if not pics.exists():
+        return
+    old = list(pics.iterdir()) if pics.is_dir() else [pics]
+    if not pics.is_dir() or any(not (f.is_file() and f.suffix == ".png") for f in old):
+        raise DemoError(f"{pics} holds something other than the demo's pictures; move it")
+    for f in old:
+        f.unlink()
+
+
 def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
            result: DemoResult) -> None:
     from bags.eval_bag import evaluate_bags
@@ -378,6 +389,7 @@ def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
         node=result.node_counters))
 
     pics = opts.out / "pictures"
+    clear_pictures(pics)
     chosen = [scored[int(i)] for i in np.unique(np.linspace(
         0, len(scored) - 1, min(opts.pictures, len(scored))).round().astype(int))]
     written = []

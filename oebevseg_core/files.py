@@ -11,6 +11,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+_UMASK = os.umask(0)  # read once (setting it is process-wide, so never in a writer's path)
+os.umask(_UMASK)
+
 
 @contextlib.contextmanager
 def atomic_output(path: str | Path):
@@ -22,6 +25,7 @@ def atomic_output(path: str | Path):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # what open() would give, not mkstemp's 0600
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()

@@ -103,3 +103,18 @@ def test_the_demo_writes_pictures_and_leaves_no_process_or_staging(demo):
     assert (out / "bev_node.log").read_text().strip()
     assert np.isfinite(json.loads((out / "results.json").read_text())["checkpoints"][
         "bev_node (recorded live)"]["iou"]["unfiltered"]["all"])
+
+
+def test_an_earlier_run_s_pictures_are_replaced_but_nothing_else_is_touched(tmp_path):
+    from bags.demo import DemoError, clear_pictures
+
+    pics = tmp_path / "pictures"
+    pics.mkdir()
+    (pics / "old.png").write_bytes(b"png")
+    clear_pictures(pics)
+    assert list(pics.iterdir()) == []
+    (pics / "notes.txt").write_text("mine")
+    (pics / "a.png").write_bytes(b"png")
+    with pytest.raises(DemoError, match="other than the demo's pictures"):
+        clear_pictures(pics)
+    assert sorted(p.name for p in pics.iterdir()) == ["a.png", "notes.txt"]
