@@ -212,8 +212,7 @@ def _live(opts: DemoOptions, bags: list[Path], keyframes: int, stage, log,
         env = dict(os.environ)
         recorder = Recorder(live, RECORDED, force=True, node_name="oebevseg_demo_record")
         try:
-            bar = tqdm(total=keyframes, desc="grids recorded", unit="grid",
-                       disable=not opts.progress, leave=False)
+            bar = None
             with open(node_log, "w") as nlog, open(replay_log, "w") as rlog:
                 for group in groups.values():
                     rig = rig_of[group[0]]
@@ -234,6 +233,9 @@ def _live(opts: DemoOptions, bags: list[Path], keyframes: int, stage, log,
                         time.sleep(0.1)
                     log(f"  bev_node is up ({time.monotonic() - t0:.1f} s); replaying "
                         + ", ".join(b.name for b in group))
+                    if bar is None:
+                        bar = tqdm(total=keyframes, desc="grids recorded", unit="grid",
+                                   disable=not opts.progress, leave=False)
                     # Replay waits 3 s before its first message: best-effort samples sent
                     # before DDS has matched the node's subscriptions are lost (with 1 s, the
                     # first keyframe's cameras were, once in a full run).
@@ -266,7 +268,8 @@ def _live(opts: DemoOptions, bags: list[Path], keyframes: int, stage, log,
                         raise DemoError(f"bev_node exited {result.node_exit} on SIGINT (0 "
                                         f"expected):\n{_tail(node_log)}")
                     log(f"  bev_node stopped on SIGINT, exit {result.node_exit}")
-            bar.close()
+            if bar is not None:
+                bar.close()
         except BaseException:
             _stop(replay)
             _stop(node)

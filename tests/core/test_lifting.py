@@ -35,7 +35,20 @@ def test_feature_at_projection_lands_in_the_points_cell(cam):
     E = torch.tensor(np.stack([m.ego_T_sensor for m in rig])).float()[None]
     bev = BilinearLifting(grid)(feats, K, E, IMG_HW)  # (1, 1 * Z, Y, X)
     r, c = grid.xy_to_cell(x, y)
-    assert bev[0, zb, r, c] > 0.3  # bilinear weight of the spike at this voxel
+    # Expected, by hand: the bilinear weight of the spike at the projection (pixel i has its
+    # centre at coordinate i), averaged over the cameras that see the voxel (in front, inside
+    # the feature map's edges at -0.5 and size - 0.5). A half-pixel slip in the intrinsics of
+    # any camera moves (u, v) and changes it.
+    weight = max(0.0, 1 - abs(u - round(u))) * max(0.0, 1 - abs(v - round(v)))
+    seeing = 0
+    for m in rig:
+        Kf = scale_intrinsics(m.intrinsic, FEAT_HW[1] / IMG_HW[1], FEAT_HW[0] / IMG_HW[0])
+        p_cam = transform_points(invert_rigid(m.ego_T_sensor), p_ego)
+        (uu, vv), = project_points(Kf, p_cam)[0]
+        seeing += bool(p_cam[0, 2] > 0.1 and -0.5 <= uu <= FEAT_HW[1] - 0.5
+                       and -0.5 <= vv <= FEAT_HW[0] - 0.5)
+    assert seeing >= 1
+    assert float(bev[0, zb, r, c]) == pytest.approx(weight / seeing, abs=1e-4), (u, v, seeing)
     # Lifting has no depth: the feature spreads along the camera ray through the point, and
     # only there. Every responding cell lies within about a feature pixel of that ray.
     rows, cols = torch.nonzero(bev[0, zb] > 0.05, as_tuple=True)

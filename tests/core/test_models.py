@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from oebevseg_core.grid import BevGrid
 from oebevseg_core.models import OEBevSeg, preset
 from oebevseg_core.models.config import MODALITIES, TABLE_II_ROWS, ModelConfig
 from oebevseg_core.models.losses import OEBevSegLoss, balanced_mse
@@ -63,18 +64,24 @@ def test_tiny_is_the_paper_structure_with_small_widths():
 
 @pytest.mark.parametrize("row,modality", list(itertools.product(ROWS, MODALITIES)))
 def test_tiny_every_ablation_and_modality(row, modality):
+    """Small images (the BEV side, where the switches act, keeps its 200 x 200 grid; the
+    448 x 800 encoder shapes are checked above)."""
     ebc, bev, pv = row
-    check_forward_backward(preset("tiny", ebc=ebc, cioe_bev=bev, cioe_pv=pv, modality=modality))
+    check_forward_backward(preset("tiny", image_hw=(64, 112), ebc=ebc, cioe_bev=bev, cioe_pv=pv,
+                                  modality=modality))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("row,modality", [(ROWS[0], "c"), (ROWS[0], "cr"), (ROWS[0], "cl"),
                                           (ROWS[-1], "c")])
 def test_paper_widths(row, modality):
-    """The paper preset's full widths and grid, on small images so a CPU can run it."""
+    """The paper preset's full widths, on small images so a CPU can run it; the full model
+    on a 128 x 128 grid (the same modules, 41 % of the tokens; it took 41 s
+    on the 200 x 200 grid), the baseline rows on the paper's grid."""
     ebc, bev, pv = row
+    grid = BevGrid(resolution=100 / 128) if ebc != "none" else BevGrid()
     check_forward_backward(preset("paper", image_hw=(64, 112), ebc=ebc, cioe_bev=bev,
-                                  cioe_pv=pv, modality=modality))
+                                  cioe_pv=pv, modality=modality, grid=grid))
 
 
 @pytest.mark.parametrize("modality", MODALITIES)
@@ -98,6 +105,30 @@ def test_bf16_autocast_forward_and_backward(modality):
     assert all(v.dtype == torch.bfloat16 and torch.isfinite(v).all() for v in out.values())
     sum(v.float().mean() for v in out.values()).backward()
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_bf16_autocast_predicts_what_float32_does(synth_root, nusc):
+    """The trained demo checkpoint on a real frame: bf16 autocast (the node's and eval's
+    switch) stays close to float32 (measured: max 0.023, mean 0.0002, 99.99 % of the cells
+    decided alike)."""
+    from pathlib import Path
+
+    from oebevseg_core.checkpoint import load_checkpoint
+    from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset
+    from oebevseg_core.engine.batch import predict_prepared
+    from oebevseg_core.preprocess import prepare_frame
+
+    model, _ = load_checkpoint(Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt")
+    model.eval()
+    ds = NuScenesBevDataset(synth_root, "v1.0-mini", "train", nusc=nusc)
+    prepared = [prepare_frame(ds[0].frame, model.cfg)]
+    f32 = predict_prepared(model, prepared, [0])[0]
+    b16 = predict_prepared(model, prepared, [0], bf16=True)[0]
+    diff = np.abs(f32.vehicle_prob - b16.vehicle_prob)
+    assert diff.max() < 0.1 and diff.mean() < 0.002, (diff.max(), diff.mean())
+    assert ((f32.vehicle_prob > 0.5) == (b16.vehicle_prob > 0.5)).mean() > 0.999
+    assert np.abs(f32.center - b16.center).max() < 0.1
+    assert (f32.vehicle_prob > 0.5).sum() > 100  # it does see vehicles: not a trivial match
 
 
 def test_eval_mode_is_deterministic():
