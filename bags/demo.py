@@ -49,6 +49,12 @@ RECORDED = {GRID_OUT: T_GRID, HEATMAP_OUT: T_IMAGE32, "/diagnostics": T_DIAG,
             "/bev_node/processing_time_ms": T_FLOAT, "/bev_node/pipeline_latency_ms": T_FLOAT}
 
 
+# What the demo writes under --out (sample.png: what an earlier `make demo` drew); anything else
+# there makes it refuse the directory, so it never replaces a user's data.
+DEMO_ENTRIES = {"nuscenes", "bags", "live", "eval_bag", "pictures", "results.json",
+                "bev_node.log", "replay.log", "sample.png"}
+
+
 class DemoError(RuntimeError):
     """A stage that failed; the message says which and why."""
 
@@ -419,6 +425,13 @@ def run_demo(opts: DemoOptions, log=print) -> DemoResult:
         raise DemoError(f"checkpoint {opts.checkpoint} does not exist")
     if not (opts.rate > 0 and np.isfinite(opts.rate)):
         raise ValueError(f"--rate must be a positive number, got {opts.rate}")
+    if opts.out.is_dir():
+        foreign = sorted(p.name for p in opts.out.iterdir() if p.name not in DEMO_ENTRIES
+                         and not p.name.startswith(".partial-"))
+        if foreign:
+            raise DemoError(f"--out {opts.out} holds {foreign[:5]}, which the demo did not "
+                            "write; name a new directory (the demo replaces what it wrote "
+                            "there on every run)")
     opts.out.mkdir(parents=True, exist_ok=True)
     result = DemoResult()
     stage = _Stages(6, log)

@@ -24,3 +24,16 @@ def test_model_benchmark_runs_at_small_sizes():
                    "full model, modality cr", "of its baseline", "= EBC + CIOE",
                    "bf16 autocast"):
         assert needle in out.stdout, out.stdout
+
+
+def test_training_stage_benchmark_runs_at_small_sizes():
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_train_stages.py"),
+                          "--presets", "tiny", "--rounds", "1", "--image-size", "64x112"],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    for needle in ("tiny preset", "encoder", "ebc", "pv_enhance", "other (between)",
+                   "optimizer", "full / baseline", "peak RSS"):
+        assert needle in out.stdout, out.stdout
+    ebc = next(line for line in out.stdout.splitlines() if line.strip().startswith("ebc "))
+    base_f, base_b, full_f, full_b = map(float, ebc.split()[1:5])
+    assert base_f == base_b == 0.0 and full_f > 0 and full_b > 0  # only the full model has it

@@ -35,6 +35,12 @@ def test_bad_arguments_get_a_clear_error(tmp_path):
     out = run("demo", "--out", str(tmp_path / "d"), "--checkpoint", str(tmp_path / "no.pt"))
     assert out.returncode == 1 and "no.pt does not exist" in out.stderr
     assert not (tmp_path / "d").exists()
+    mine = tmp_path / "mine"
+    (mine / "bags").mkdir(parents=True)
+    (mine / "thesis.tex").write_text("not the demo's")
+    out = run("demo", "--out", str(mine))
+    assert out.returncode == 1 and "thesis.tex" in out.stderr and "did not write" in out.stderr
+    assert sorted(p.name for p in mine.iterdir()) == ["bags", "thesis.tex"]
     out = run("synth", "--out", str(tmp_path / "x"), "--scenes", "0")
     assert out.returncode == 2 and "argument --scenes: must be >= 1" in out.stderr
     out = run("synth", "--out", str(tmp_path / "x"), "--seed", "-1")

@@ -1,0 +1,169 @@
+"""Where a training step's time goes, stage by stage: the baseline row against the full model.
+
+    .venv/bin/python bench/bench_train_stages.py [--presets tiny paper] [--rounds 3]
+        [--image-size 448x800] [--bf16]
+
+One training step = zero_grad + forward + loss + backward + clip 5 + AdamW step, batch 1, six
+cameras, random inputs and targets. Forward time per top-level module comes from forward
+pre/post hooks; backward time from full backward pre/post hooks (gradient w.r.t. the module's
+output ready -> gradient w.r.t. its input done), summed over calls (the center block and head
+run twice with PV enhance). "other" is what falls between stages (concatenation, sigmoid, the
+losses' own backward, autograd's bookkeeping). The images require grad so that the encoder's
+backward has an end to time (one extra input gradient). Each (preset, row) runs in a fresh
+process per round, the rounds interleaved, and its peak resident memory (VmHWM) is printed;
+figures are medians over the rounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+STAGES = ("encoder", "lifting", "ebc", "compressor", "decoder", "center_block", "center_head",
+          "pv_enhance", "bev_enhance", "seg_head", "offset_head")
+ROWS = {"baseline": dict(ebc="none", cioe_bev=False, cioe_pv=False),
+        "full": dict(ebc="surround", cioe_bev=True, cioe_pv=True)}
+
+
+def _vmhwm_mib() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool) -> dict:
+    """One warm-up step and one timed step of one model; per-stage seconds."""
+    import torch
+
+    from oebevseg_core.engine.batch import autocast_context
+    from oebevseg_core.models import OEBevSeg, preset
+    from oebevseg_core.models.losses import OEBevSegLoss
+    from tests.core.test_models import inputs
+
+    torch.manual_seed(0)
+    cfg = preset(preset_name, image_hw=image_hw, modality="c", **ROWS[row])
+    model = OEBevSeg(cfg).train()
+    loss_fn = OEBevSegLoss()
+    opt = torch.optim.AdamW(list(model.parameters()) + list(loss_fn.parameters()), lr=5e-4,
+                            weight_decay=1e-7)
+    images, K, E, pts = inputs(cfg)
+    images.requires_grad_(True)
+    ny, nx = cfg.grid.shape
+    g = torch.Generator().manual_seed(1)
+    vehicle = (torch.rand(1, 1, ny, nx, generator=g) > 0.97).float()
+    target = {"vehicle": vehicle, "valid": torch.ones_like(vehicle),
+              "center": torch.rand(1, 1, ny, nx, generator=g) * vehicle,
+              "offset": torch.randn(1, 2, ny, nx, generator=g) * vehicle}
+    fwd, bwd = defaultdict(float), defaultdict(float)
+    started: dict[str, float] = {}
+
+    for name in STAGES:
+        mod = getattr(model, name, None)
+        if mod is None:
+            continue
+
+        def pre(m, args, name=name):
+            started["f" + name] = time.perf_counter()
+
+        def post(m, args, out, name=name):
+            fwd[name] += time.perf_counter() - started["f" + name]
+
+        def bpre(m, grad_out, name=name):
+            started["b" + name] = time.perf_counter()
+
+        def bpost(m, grad_in, grad_out, name=name):
+            bwd[name] += time.perf_counter() - started["b" + name]
+
+        mod.register_forward_pre_hook(pre)
+        mod.register_forward_hook(post)
+        mod.register_full_backward_pre_hook(bpre)
+        mod.register_full_backward_hook(bpost)
+
+    def step() -> dict:
+        fwd.clear()
+        bwd.clear()
+        t0 = time.perf_counter()
+        opt.zero_grad(set_to_none=True)
+        with autocast_context(torch.device("cpu"), bf16):
+            out = model(images, K, E, pts)
+        t1 = time.perf_counter()
+        loss, _ = loss_fn({k: v.float() for k, v in out.items()}, target)
+        t2 = time.perf_counter()
+        loss.backward()
+        t3 = time.perf_counter()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        opt.step()
+        t4 = time.perf_counter()
+        return {"forward": t1 - t0, "loss": t2 - t1, "backward": t3 - t2,
+                "optimizer": t4 - t3, "step": t4 - t0,
+                "fwd": dict(fwd), "bwd": dict(bwd)}
+
+    step()  # warm-up (allocator, AdamW state)
+    r = step()
+    r["params_m"] = sum(p.numel() for p in model.parameters()) / 1e6
+    r["peak_mib"] = _vmhwm_mib()
+    return r
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--presets", nargs="+", default=["tiny", "paper"])
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--image-size", default="448x800", help="HxW")
+    p.add_argument("--bf16", action="store_true")
+    p.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    h, w = (int(v) for v in args.image_size.lower().split("x"))
+    if args.child:
+        print(json.dumps(measure(args.child[0], args.child[1], (h, w), args.bf16)))
+        return
+    runs = defaultdict(list)
+    for _ in range(args.rounds):  # interleaved: every config sees the same machine states
+        for preset_name in args.presets:
+            for row in ROWS:
+                cmd = [sys.executable, __file__, "--child", preset_name, row,
+                       "--image-size", args.image_size] + (["--bf16"] if args.bf16 else [])
+                out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+                runs[(preset_name, row)].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    med = statistics.median
+    print(f"training step, batch 1, six cameras at {h}x{w}, {'bf16' if args.bf16 else 'float32'}"
+          f", medians of {args.rounds} interleaved rounds (seconds)")
+    for preset_name in args.presets:
+        base, full = runs[(preset_name, "baseline")], runs[(preset_name, "full")]
+        print(f"\n{preset_name} preset{'':<14}{'baseline':>20}{'full model':>22}")
+        print(f"{'':<22}{'forward':>10}{'backward':>10}{'forward':>11}{'backward':>11}")
+        for name in STAGES:
+            vals = [med([r["fwd"].get(name, 0.0) for r in rs]) for rs in (base, full)]
+            bvals = [med([r["bwd"].get(name, 0.0) for r in rs]) for rs in (base, full)]
+            if max(vals + bvals) == 0:
+                continue
+            print(f"  {name:<20}{vals[0]:>10.3f}{bvals[0]:>10.3f}{vals[1]:>11.3f}"
+                  f"{bvals[1]:>11.3f}")
+        o = [(med([r["forward"] - sum(r["fwd"].values()) for r in rs]),
+              med([r["backward"] - sum(r["bwd"].values()) for r in rs])) for rs in (base, full)]
+        print(f"  {'other (between)':<20}{o[0][0]:>10.3f}{o[0][1]:>10.3f}{o[1][0]:>11.3f}"
+              f"{o[1][1]:>11.3f}")
+        for key in ("loss", "optimizer"):
+            print(f"  {key:<20}{med([r[key] for r in base]):>20.3f}"
+                  f"{med([r[key] for r in full]):>22.3f}")
+        sb, sf = med([r["step"] for r in base]), med([r["step"] for r in full])
+        print(f"  {'step':<20}{sb:>20.3f}{sf:>22.3f}   full / baseline = {sf / sb:.2f}x "
+              f"(target 1.3x)")
+        print(f"  {'parameters (M)':<20}{base[0]['params_m']:>20.2f}{full[0]['params_m']:>22.2f}")
+        print(f"  {'peak RSS (MiB)':<20}{med([r['peak_mib'] for r in base]):>20.0f}"
+              f"{med([r['peak_mib'] for r in full]):>22.0f}")
+
+
+if __name__ == "__main__":
+    main()
