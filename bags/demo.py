@@ -5,7 +5,8 @@ saw, through the real node.
 2. converted to MCAP bags (`oebevseg convert`);
 3. the committed checkpoint loaded (its configs printed);
 4. `bev_node` started as a ROS 2 process, the bags replayed into it by `oebevseg replay` (another
-   process), its /bev outputs and /diagnostics recorded into an MCAP bag (``Recorder``);
+   process), its /bev outputs and /diagnostics recorded into an MCAP bag
+   (``bags.live_run``);
 5. the recorded grids scored against the bags' ground truth with the one metric, and compared,
    keyframe by keyframe, with `oebevseg eval-bag` on the same bags and checkpoint (the
    published grid's cells above 50 are exactly the metric's decision, so the two must agree
@@ -20,20 +21,15 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
-import signal
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from bags.convert import T_GRID, rig_path_for
-from bags.dds import package_file, use_large_data_transport
+from bags.convert import T_GRID
 from bags.eval_bag import T_IMAGE32, ground_truth
+from bags.live_run import LiveRunError, run_live
 from bags.reading import checked_messages, open_bag
 from bags.typestore import TYPESTORE
 from msg_adapters.common import header_stamp_ns
@@ -150,139 +146,18 @@ def _checkpoint(opts: DemoOptions, stage, log) -> dict:
     return {"modality": cfg.modality, "grid": cfg.grid}
 
 
-def _ros_env(opts: DemoOptions) -> dict:
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(opts.domain_id if opts.domain_id is not None
-                               else 100 + os.getpid() % 100)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    return env
-
-
-@contextlib.contextmanager
-def _environ(env: dict):
-    saved = dict(os.environ)
-    os.environ.clear()
-    os.environ.update(env)
-    try:
-        yield
-    finally:
-        os.environ.clear()
-        os.environ.update(saved)
-
-
-def _stop(proc: subprocess.Popen | None, timeout: float = 10.0) -> int | None:
-    """SIGINT, then SIGKILL if it does not end in ``timeout``; its exit code."""
-    if proc is None:
-        return None
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
-
-
-def _tail(path: Path, n: int = 15) -> str:
-    with contextlib.suppress(OSError):
-        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
-    return ""
-
-
 def _live(opts: DemoOptions, bags: list[Path], keyframes: int, stage, log,
           result: DemoResult) -> Path:
-    """Node + replay + recorder; returns the recorded bag."""
-    from tqdm import tqdm
-
-    from bags.record import Recorder
-
+    """Node + replay + recorder (``bags.live_run``); returns the recorded bag."""
     stage(f"live: bev_node as a ROS 2 process, the bags replayed into it at {opts.rate:g}x, "
           "its outputs recorded")
-    rig_of = {b: rig_path_for(b) for b in bags}
-    groups: dict[str, list[Path]] = {}  # one node per distinct rig calibration
-    for b in bags:
-        doc = yaml.safe_load(rig_of[b].read_text())
-        doc.pop("source", None)  # which scene it came from: not part of the calibration
-        groups.setdefault(json.dumps(doc, sort_keys=True), []).append(b)
-    env = _ros_env(opts)
-    log(f"  ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}, discovery on this host only")
-    params = package_file("config/bev_node.param.yaml")
-    live = opts.out / "live"
-    node_log = opts.out / "bev_node.log"
-    replay_log = opts.out / "replay.log"
-    stale = max(1.0, 3 * 0.5 / opts.rate)  # three keyframe intervals of replayed time
-    node = replay = None
-    with _environ(env):
-        use_large_data_transport()
-        env = dict(os.environ)
-        recorder = Recorder(live, RECORDED, force=True, node_name="oebevseg_demo_record")
-        try:
-            bar = None
-            with open(node_log, "w") as nlog, open(replay_log, "w") as rlog:
-                for group in groups.values():
-                    rig = rig_of[group[0]]
-                    cmd = [sys.executable, "-m", "oebevseg_ros.bev_node", "--ros-args",
-                           "--params-file", str(params), "-p", f"checkpoint:={opts.checkpoint}",
-                           "-p", f"rig_calibration:={rig}", "-p", f"stale_timeout_s:={stale}"]
-                    log(f"  starting bev_node (log: {node_log}) with {rig.name}")
-                    node = subprocess.Popen(cmd, env=env, stdout=nlog, stderr=subprocess.STDOUT)
-                    diags = recorder.counts["/diagnostics"]
-                    t0 = time.monotonic()
-                    while recorder.counts["/diagnostics"] <= diags:
-                        if node.poll() is not None:
-                            raise DemoError(f"bev_node exited {node.returncode} at start-up:\n"
-                                            f"{_tail(node_log)}")
-                        if time.monotonic() - t0 > 120:
-                            raise DemoError("bev_node published no /diagnostics in 120 s; "
-                                            f"its log:\n{_tail(node_log)}")
-                        time.sleep(0.1)
-                    log(f"  bev_node is up ({time.monotonic() - t0:.1f} s); replaying "
-                        + ", ".join(b.name for b in group))
-                    if bar is None:
-                        bar = tqdm(total=keyframes, desc="grids recorded", unit="grid",
-                                   disable=not opts.progress, leave=False)
-                    # Replay waits 3 s before its first message: best-effort samples sent
-                    # before DDS has matched the node's subscriptions are lost (with 1 s, the
-                    # first keyframe's cameras were, once in a full run).
-                    replay = subprocess.Popen(
-                        [sys.executable, "-m", "oebevseg_core.cli", "replay", *map(str, group),
-                         "--rate", str(opts.rate), "--delay", "3.0"],
-                        env=env, stdout=rlog, stderr=subprocess.STDOUT)
-                    while replay.poll() is None:
-                        bar.n = recorder.counts[GRID_OUT]
-                        bar.refresh()
-                        if node.poll() is not None:
-                            raise DemoError(f"bev_node exited {node.returncode} during the "
-                                            f"replay:\n{_tail(node_log)}")
-                        time.sleep(0.2)
-                    if replay.returncode != 0:
-                        raise DemoError(f"oebevseg replay exited {replay.returncode}:\n"
-                                        f"{_tail(replay_log)}")
-                    # The node finishes the frames it has: wait until grids stop coming.
-                    last, quiet_since = recorder.counts[GRID_OUT], time.monotonic()
-                    while time.monotonic() - quiet_since < 5.0 and \
-                            recorder.counts[GRID_OUT] < keyframes:
-                        time.sleep(0.2)
-                        if recorder.counts[GRID_OUT] != last:
-                            last, quiet_since = recorder.counts[GRID_OUT], time.monotonic()
-                    bar.n = recorder.counts[GRID_OUT]
-                    bar.refresh()
-                    time.sleep(1.5)  # one more /diagnostics with the final counters
-                    result.node_exit = _stop(node)
-                    if result.node_exit != 0:
-                        raise DemoError(f"bev_node exited {result.node_exit} on SIGINT (0 "
-                                        f"expected):\n{_tail(node_log)}")
-                    log(f"  bev_node stopped on SIGINT, exit {result.node_exit}")
-            if bar is not None:
-                bar.close()
-        except BaseException:
-            _stop(replay)
-            _stop(node)
-            recorder.abandon()
-            raise
-        recorder.stop()
-    log(f"  {recorder.summary()}")
+    try:
+        live, result.node_exit = run_live(
+            bags, opts.checkpoint, opts.out, RECORDED, rate=opts.rate,
+            domain_id=opts.domain_id, expected_grids=keyframes, progress=opts.progress,
+            log=log)
+    except LiveRunError as e:
+        raise DemoError(str(e)) from None
     return live
 
 
@@ -376,9 +251,9 @@ def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
         else:
             differing += cells.size  # eval-bag could not score what the node published
     result.differing_cells = differing
-    result.equal_to_eval_bag = differing == 0 and all(s in preds for s in scored) and bool(
-        (live_counts.intersection == same_counts.intersection).all()
-        and (live_counts.union == same_counts.union).all())
+    # Equal cells on every keyframe (one eval-bag did not score counts all its cells) imply
+    # equal integer counts.
+    result.equal_to_eval_bag = differing == 0
     rows = {"bev_node (recorded live)": live_counts, "eval-bag, same keyframes": same_counts}
     if result.dropped:
         rows["eval-bag, every keyframe"] = ev.counts

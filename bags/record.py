@@ -67,6 +67,9 @@ class Recorder:
             ReliabilityPolicy,
         )
 
+        if len(self._subs) == len(self.wanted):
+            self._timer.cancel()  # every topic has its subscription: nothing left to find
+            return
         for topic, want in self.wanted.items():
             if topic in self._subs:
                 continue

@@ -126,10 +126,8 @@ class ModelProcess:
             self._conn.send((prepared, [int(s) for s in stamps_ns]))
             kind, value, *rest = self._conn.recv()
         except (EOFError, OSError) as e:
-            code = self._proc.exitcode if self._proc is not None else None
-            if self._proc is not None:
-                self._proc.join(1.0)
-                code = self._proc.exitcode
+            self._proc.join(1.0)
+            code = self._proc.exitcode
             self.close()
             raise ModelProcessError(f"the model process died (exit code {code}): "
                                     f"{type(e).__name__}; the next frame starts a new one"
