@@ -18,6 +18,7 @@ $(STAMP): requirements.txt constraints.txt setup.py setup.cfg
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install --quiet -r requirements.txt -c constraints.txt
 	$(VPY) -m pip install --quiet --no-deps --no-build-isolation -e . --config-settings editable_mode=compat
+	$(VPY) -m oebevseg_core.ops.build
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -16,8 +16,9 @@ setup(
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
         (f"share/{PACKAGE}/launch", glob("launch/*.py")),
     ],
+    package_data={"oebevseg_core.ops": ["cpu_kernels.cpp"]},  # built on the target machine
     install_requires=["setuptools"],
-    zip_safe=True,
+    zip_safe=False,
     maintainer="OE-BevSeg ROS 2 maintainers",
     maintainer_email="oebevseg@example.org",
     description="OE-BevSeg BEV vehicle segmentation for ROS 2 Jazzy",

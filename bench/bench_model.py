@@ -21,7 +21,7 @@ from common import interleaved_medians, peak_extra_mib  # noqa: E402
 
 from oebevseg_core.models import OEBevSeg, preset  # noqa: E402
 from oebevseg_core.models.config import TABLE_II_ROWS  # noqa: E402
-from oebevseg_core.ops import selective_scan, selective_scan_ref  # noqa: E402
+from oebevseg_core.ops import cpu_kernels, selective_scan, selective_scan_ref  # noqa: E402
 from oebevseg_core.synth.rig import build_rig  # noqa: E402
 
 SCAN_SIZE = dict(b=1, d=256, l=10000, n=16)  # the EBC-sized scan of the model issue
@@ -47,20 +47,27 @@ def _setup(size):
     return scan_inputs(size)
 
 
-def _run_chunked(t):
-    _fwd_bwd(selective_scan, t)
+def chunked_scan(**kw):
+    """selective_scan on its pure-PyTorch chunked algorithm (the fused kernel turned off)."""
+    with cpu_kernels.turned_off():
+        return selective_scan(**kw)
 
 
-def _run_loop(t):
-    _fwd_bwd(selective_scan_ref, t)
+SCANS = {"fused": selective_scan, "chunked": chunked_scan, "loop": selective_scan_ref}
+
+
+def _run_scan(name, t):  # module level: peak_extra_mib runs it in a fresh process
+    _fwd_bwd(SCANS[name], t)
 
 
 def bench_scan(size: dict, rounds: int) -> None:
     print(f"selective_scan at b={size['b']} d={size['d']} l={size['l']} "
           f"n={size['n']}, float32, {torch.get_num_threads()} threads")
-    # Interleaved (chunked, loop, chunked, loop, ...) and medians: this machine is noisy, so
-    # both sides see the same conditions.
-    fns = {"chunked": selective_scan, "loop": selective_scan_ref}
+    fns = dict(SCANS)
+    if not cpu_kernels.available(torch.zeros(1)):
+        print("  (the fused kernel is not built here: 'fused' below is the chunked scan)")
+    # Interleaved (fused, chunked, loop, fused, ...) and medians: this machine is noisy, so
+    # every implementation sees the same conditions.
     t = scan_inputs(size)
 
     def forward(fn):
@@ -72,17 +79,19 @@ def bench_scan(size: dict, rounds: int) -> None:
         jobs[("fwd", name)] = lambda fn=fn: forward(fn)
         jobs[("both", name)] = lambda fn=fn: _fwd_bwd(fn, t)
     med = interleaved_medians(jobs, rounds=rounds)
-    rows = {k: (med[("fwd", k)], med[("both", k)]) for k in fns}
     setup = functools.partial(_setup, size)
-    rows["chunked"] += (peak_extra_mib(setup, _run_chunked),)
-    rows["loop"] += (peak_extra_mib(setup, _run_loop),)
+    rows = {k: (med[("fwd", k)], med[("both", k)],
+                peak_extra_mib(setup, functools.partial(_run_scan, k))) for k in fns}
     for name, (fwd, both, mem) in rows.items():
         print(f"  {name:<8} forward {fwd * 1e3:8.1f} ms   forward+backward {both * 1e3:8.1f} ms"
               f"   peak extra memory (fwd+bwd) {mem:7.1f} MiB"
               f"   (medians of {rounds}, interleaved)")
-    f = rows["loop"][0] / rows["chunked"][0]
-    fb = rows["loop"][1] / rows["chunked"][1]
-    print(f"  speed-up over the loop: forward {f:.1f}x, forward+backward {fb:.1f}x")
+    for name in ("fused", "chunked"):
+        f = rows["loop"][0] / rows[name][0]
+        fb = rows["loop"][1] / rows[name][1]
+        print(f"  {name} over the loop: forward {f:.1f}x, forward+backward {fb:.1f}x")
+    f, fb = (rows["chunked"][i] / rows["fused"][i] for i in (0, 1))
+    print(f"  fused over chunked: forward {f:.1f}x, forward+backward {fb:.1f}x")
     t = {k: v.detach().to(torch.bfloat16) for k, v in scan_inputs(size).items()}
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         y = selective_scan(**t, delta_softplus=True)

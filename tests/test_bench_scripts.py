@@ -20,7 +20,8 @@ def test_model_benchmark_runs_at_small_sizes():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_model.py"), "--small"],
                          capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr
-    for needle in ("speed-up over the loop", "state kept in float32", "surround+bev+pv",
+    for needle in ("fused over the loop", "chunked over the loop", "state kept in float32",
+                   "surround+bev+pv",
                    "full model, modality cr", "of its baseline", "= EBC + CIOE",
                    "bf16 autocast"):
         assert needle in out.stdout, out.stdout

@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from oebevseg_core.ops.causal_conv import causal_conv_silu
 from oebevseg_core.ops.selective_scan import selective_scan_batched
 
 SCAN_BRANCHES = ("forward", "forward_surround", "backward_surround")
@@ -94,11 +95,15 @@ class EBC(nn.Module):
         orders = scan_orders(h, w)
         # Token i of branch g is raster token orders[g][i]; raster token j of branch g's output
         # is that output's token inverse[g][j].
+        G, L = len(self.branch_names), h * w
         order = torch.stack([orders[n] for n in self.branch_names], 1)  # (L, G)
-        self.register_buffer("order", order.flatten(), persistent=False)  # (L * G,)
-        inverse = torch.stack([torch.argsort(orders[n]) + g * h * w
-                               for g, n in enumerate(self.branch_names)])  # (G, L)
-        self.register_buffer("inverse", inverse, persistent=False)
+        self.register_buffer("order", order.flatten()[None], persistent=False)  # (1, L * G)
+        argsorts = torch.stack([torch.argsort(orders[n]) for n in self.branch_names])  # (G, L)
+        branch = torch.arange(G)[:, None]
+        self.register_buffer("inverse", argsorts + branch * L, persistent=False)  # (G, L)
+        # The adjoints of both gathers (their backward passes, as gathers too).
+        self.register_buffer("order_adjoint", argsorts * G + branch, persistent=False)
+        self.register_buffer("inverse_adjoint", order.t().reshape(1, -1), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Any memory layout in; channels-last out (no copy when x is channels-last)."""
@@ -123,10 +128,12 @@ class EBC(nn.Module):
         b, length, di = xs.shape
         g = len(self.branches)
         br = self.branches
-        xg = xs.index_select(1, self.order).view(b, length, g, di)  # token i of every branch
-        xc = F.silu(_causal_depthwise_conv(
-            xg, torch.stack([m.conv1d.weight[:, 0] for m in br]),  # (G, d, k)
-            torch.stack([m.conv1d.bias for m in br])))
+        xg = gather_sum(xs, self.order, self.order_adjoint).view(b, length, g, di)  # token i
+        # of every branch
+        xc = causal_conv_silu(
+            xg.view(b, length, g * di),
+            torch.stack([m.conv1d.weight[:, 0] for m in br]).flatten(0, 1),  # (G * d, k)
+            torch.stack([m.conv1d.bias for m in br]).flatten()).view(b, length, g, di)
         wx = torch.stack([m.x_proj.weight for m in br])  # (G, R + 2n, d)
         dbc = torch.einsum("blgd,god->bglo", xc, wx)  # (B, G, L, R + 2n)
         r, n = br[0].dt_rank, br[0].d_state
@@ -142,25 +149,35 @@ class EBC(nn.Module):
             flat(bias.expand(b, -1, -1)), chunk=self.scan_chunk)  # (B * G, L, d)
         # Back to raster order and summed over branches: a gather through the inverse orders
         # (measured 2.5x faster than scattering with index_add_).
-        ys = ys.reshape(b, g * length, di)
-        y = ys.index_select(1, self.inverse[0])
-        for inv in self.inverse[1:]:
-            y += ys.index_select(1, inv)
+        y = gather_sum(ys.reshape(b, g * length, di), self.inverse, self.inverse_adjoint)
         return y.to(xs.dtype)
 
 
-def _causal_depthwise_conv(x: torch.Tensor, weight: torch.Tensor,
-                           bias: torch.Tensor) -> torch.Tensor:
-    """Causal depthwise conv1d along the tokens of x (B, L, G, d); weight (G, d, k) and bias
-    (G, d) per branch and channel. nn.Conv1d with padding k - 1, cut to L.
+class _GatherSum(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, index, adjoint):
+        ctx.save_for_backward(index, adjoint)
+        return _gathered(x, index)
 
-    Token-major x is already a channels-last (B, G*d, 1, L) image, so this is one depthwise
-    conv2d with no layout change (it measured faster than k shifted multiply-adds, and than
-    transposing for conv1d).
-    """
-    b, length, g, d = x.shape
-    k = weight.shape[-1]
-    img = x.reshape(b, length, g * d).transpose(1, 2).unsqueeze(2)  # (B, G*d, 1, L)
-    out = F.conv2d(img, weight.reshape(g * d, 1, 1, k), bias.reshape(-1), padding=(0, k - 1),
-                   groups=g * d)[..., :length]
-    return out.squeeze(2).transpose(1, 2).reshape(b, length, g, d)
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):
+        index, adjoint = ctx.saved_tensors
+        return _gathered(g.contiguous(), adjoint), None, None
+
+
+def _gathered(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    out = x.index_select(1, index[0])
+    for idx in index[1:]:
+        out += x.index_select(1, idx)
+    return out
+
+
+def gather_sum(x: torch.Tensor, index: torch.Tensor, adjoint: torch.Tensor) -> torch.Tensor:
+    """sum over rows r of x.index_select(1, index[r]), for x (B, N, D) and index (R, M), whose
+    backward is the same op with ``adjoint`` (R', N) instead of autograd's zero-filled
+    index_add_ scatter: index_add_ and its zero fill measured 31 ms of the tiny EBC's 0.17 s
+    training step. ``adjoint`` must be index's transpose as a 0/1 matrix: every (row, m) of
+    index pointing at n appears once as adjoint[r', n] = m (EBC's orders are permutations,
+    so it is a gather too). The EBC tests hold the gradients to autograd's."""
+    return _GatherSum.apply(x, index, adjoint)

@@ -5,16 +5,20 @@
 
 Shapes: u, delta, z (b, d, l); A (d, n) real; B, C (b, n, l); D, delta_bias (d,).
 
-Three implementations behind one function:
+Four implementations behind one function:
 
 * ``selective_scan_ref``: a plain loop with autograd (the reference the others are held to).
-* the default, ``_ChunkedScan``: a two-level blocked scan. The sequence is cut into chunks of
-  ``chunk`` steps; a loop over the steps of a chunk runs all chunks at once from a zero state,
-  a short loop over chunks carries the true start state of each chunk, and a second pass over
-  the steps produces the outputs. The custom backward recomputes the states chunk group by
-  chunk group instead of keeping the (b, d, l, n) state from the forward pass. Decays are only
-  ever multiplied (never exp of a difference of cumulative sums, which overflows at real step
-  sizes), and the state is float32 even under autocast.
+* the default on CPU, ``fused_scan.FusedScan``: the recurrence in C++ (``cpu_kernels.cpp``),
+  one pass over the sequence per block of 16 channels with the state in registers and cache,
+  built with the compiler at hand at set-up or on first use.
+* where that cannot be built, ``_ChunkedScan``: a two-level blocked scan in pure PyTorch. The
+  sequence is cut into chunks of ``chunk`` steps; a loop over the steps of a chunk runs all
+  chunks at once from a zero state, a short loop over chunks carries the true start state of
+  each chunk, and a second pass over the steps produces the outputs. The custom backward
+  recomputes the states chunk group by chunk group instead of keeping the (b, d, l, n) state
+  from the forward pass. Decays are only ever multiplied (never exp of a difference of
+  cumulative sums, which overflows at real step sizes), and the state is float32 even under
+  autocast.
 
   Internally everything is token-major with the channel axis innermost: inputs become
   step-major (T, b, chunks, d) and states are (b, chunks, n, d). Every per-step broadcast then
@@ -30,6 +34,8 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+
+from oebevseg_core.ops import cpu_kernels, fused_scan
 
 try:  # optional fast path
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _mamba_scan_fn
@@ -352,7 +358,10 @@ def _use_kernel(u: torch.Tensor) -> bool:
 
 
 def _scan_padded(uf, df, Af, Bf, Cf, Df, biasf, softplus: bool, chunk: int) -> torch.Tensor:
-    """Token-major float32 (b, l, d) / (b, l, n) in, (b, l, d) out."""
+    """Token-major float32 (b, l, d) / (b, l, n) in, (b, l, d) out: the fused C++ kernel
+    where it is built (CPU), else the chunked algorithm."""
+    if cpu_kernels.available(uf):
+        return fused_scan.FusedScan.apply(uf, df, Af, Bf, Cf, Df, biasf, softplus)
     length = uf.shape[1]
     T = max(1, min(chunk, length))
     pad = (-length) % T

@@ -1,6 +1,9 @@
-"""The chunked selective scan against the loop reference: outputs and every gradient."""
+"""The fused and the chunked selective scan against the loop reference: outputs and every
+gradient. Tests that take ``impl`` run once per implementation; the chunked algorithm's own
+mechanics (groups of chunks, channel blocks, padding) run on it alone."""
 
 import importlib
+import shutil
 
 import pytest
 import torch
@@ -8,6 +11,32 @@ import torch
 from oebevseg_core.ops import selective_scan, selective_scan_ref
 
 ss = importlib.import_module("oebevseg_core.ops.selective_scan")  # the module, not the function
+
+
+def pytest_generate_tests(metafunc):
+    if "impl" in metafunc.fixturenames:
+        metafunc.parametrize("impl", ["fused", "chunked"], indirect=True)
+
+
+def force_chunked(monkeypatch):
+    monkeypatch.setattr(ss.cpu_kernels, "available", lambda t: False)
+
+
+@pytest.fixture
+def impl(request, monkeypatch):
+    """Which implementation selective_scan runs on CPU."""
+    if request.param == "chunked":
+        force_chunked(monkeypatch)
+    elif ss.cpu_kernels.library() is None:
+        if shutil.which("c++") or shutil.which("g++"):
+            pytest.fail("a C++ compiler is here, yet the fused scan did not build")
+        pytest.skip("no C++ compiler: the fused scan cannot be built here")
+    return request.param
+
+
+@pytest.fixture
+def chunked(monkeypatch):
+    force_chunked(monkeypatch)
 
 
 def _inputs(b=2, d=6, length=230, n=4, seed=0, big_steps=False):
@@ -28,7 +57,7 @@ def _run(fn, inputs, softplus=True, **kw):
 
 
 @pytest.mark.parametrize("length,chunk", [(230, 50), (100, 100), (7, 100), (64, 1), (301, 64)])
-def test_matches_loop_reference_outputs_and_gradients(length, chunk):
+def test_matches_loop_reference_outputs_and_gradients(length, chunk, impl):
     inputs = _inputs(length=length)
     ref, gref = _run(selective_scan_ref, inputs)
     out, gout = _run(selective_scan, inputs, chunk=chunk)
@@ -38,7 +67,7 @@ def test_matches_loop_reference_outputs_and_gradients(length, chunk):
         torch.testing.assert_close(gout[k], gref[k], rtol=1e-3, atol=1e-3, msg=k)
 
 
-def test_without_softplus_matches_loop_reference():
+def test_without_softplus_matches_loop_reference(impl):
     """delta used as given (plus the bias): positive steps, no softplus."""
     inputs = _inputs(length=230)
     inputs["delta"] = inputs["delta"].abs() * 0.1
@@ -50,7 +79,7 @@ def test_without_softplus_matches_loop_reference():
         torch.testing.assert_close(gout[k], gref[k], rtol=1e-3, atol=1e-3, msg=k)
 
 
-def test_backward_in_groups_of_chunks_matches(monkeypatch):
+def test_backward_in_groups_of_chunks_matches(chunked, monkeypatch):
     """Backward recomputes states a few chunks at a time when they would not fit."""
     inputs = _inputs(length=400)
     ref, gref = _run(selective_scan, inputs, chunk=40)
@@ -61,7 +90,7 @@ def test_backward_in_groups_of_chunks_matches(monkeypatch):
         torch.testing.assert_close(gout[k], gref[k], rtol=1e-5, atol=1e-5, msg=k)
 
 
-def test_optional_arguments_are_optional():
+def test_optional_arguments_are_optional(impl):
     inputs = _inputs(length=90)
     for drop in ("D", "z", "delta_bias"):
         kw = {k: v for k, v in inputs.items() if k != drop}
@@ -70,7 +99,7 @@ def test_optional_arguments_are_optional():
                                    rtol=1e-3, atol=1e-3)
 
 
-def test_large_steps_over_long_sequences_stay_finite():
+def test_large_steps_over_long_sequences_stay_finite(impl):
     """delta * A summed over a chunk reaches -1e3: cumulative-log formulations overflow."""
     inputs = _inputs(b=1, d=4, length=3000, big_steps=True)
     out, grads = _run(selective_scan, inputs)
@@ -80,7 +109,7 @@ def test_large_steps_over_long_sequences_stay_finite():
     torch.testing.assert_close(out, ref, rtol=1e-3, atol=1e-3)
 
 
-def test_float32_state_under_autocast():
+def test_float32_state_under_autocast(impl):
     inputs = {k: v.to(torch.bfloat16) for k, v in _inputs(length=500).items()}
     with torch.autocast("cpu", dtype=torch.bfloat16):
         out = selective_scan(**inputs, delta_softplus=True)
@@ -105,7 +134,7 @@ def test_cuda_path_matches_reference():
     torch.testing.assert_close(out, ref, rtol=1e-3, atol=1e-3)
 
 
-def test_channel_blocks_match_one_call(monkeypatch):
+def test_channel_blocks_match_one_call(chunked, monkeypatch):
     """Wide inputs scan in blocks of channels (cache-sized slices); blocks change nothing."""
     inputs = _inputs(b=1, d=40, length=120)
     ref, gref = _run(selective_scan, inputs, chunk=30)
@@ -117,7 +146,7 @@ def test_channel_blocks_match_one_call(monkeypatch):
         torch.testing.assert_close(gout[k], gref[k], msg=k)
 
 
-def test_padding_steps_leave_no_trace_even_with_growing_states():
+def test_padding_steps_leave_no_trace_even_with_growing_states(impl):
     """The tail that pads the sequence to whole chunks must not step the state: with A > 0 and
     softplus(bias) > 0 a stepping tail would overflow and poison the gradients with NaN."""
     inputs = _inputs(b=1, d=4, length=230)
@@ -132,7 +161,7 @@ def test_padding_steps_leave_no_trace_even_with_growing_states():
         torch.testing.assert_close(gout[k], gref[k], rtol=1e-3, atol=1e-3, msg=k)
 
 
-def test_batched_scan_per_element_and_through_the_kernel_path(monkeypatch):
+def test_batched_scan_per_element_and_through_the_kernel_path(monkeypatch, impl):
     """selective_scan_batched equals one selective_scan per element (own A, D, bias), and its
     mamba_ssm path (one kernel call per element, (b, d, l) layout) is wired the same way:
     here the loop reference stands in for the CUDA kernel."""
@@ -155,7 +184,7 @@ def test_batched_scan_per_element_and_through_the_kernel_path(monkeypatch):
                                rtol=1e-4, atol=1e-4)
 
 
-def test_output_is_contiguous_b_d_l_like_mamba_ssm():
+def test_output_is_contiguous_b_d_l_like_mamba_ssm(impl):
     for length, chunk in ((300, 100), (230, 100)):  # whole chunks, and a padded tail
         out = selective_scan(**_inputs(length=length), delta_softplus=True, chunk=chunk)
         assert out.shape == (2, 6, length) and out.is_contiguous()

@@ -1,0 +1,79 @@
+"""The fused selective scan on CPU: autograd around ``cpu_kernels.cpp``'s scan."""
+
+from __future__ import annotations
+
+import torch
+
+from oebevseg_core.ops.cpu_kernels import library
+
+CHECKPOINT_STEPS = 64  # states kept every this many steps for the backward's recompute
+
+
+def _ptr(t: torch.Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+def _per_batch(p: torch.Tensor | None, b: int) -> torch.Tensor | None:
+    """A per-channel parameter (d,) or (b, d) -> contiguous float32 (b, d)."""
+    return None if p is None else (p[None] if p.dim() == 1 else p).expand(b, -1).contiguous()
+
+
+def _to_shape(g: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    return g.sum(0) if p.dim() == 1 else g
+
+
+def _strides(*ts: torch.Tensor) -> torch.Tensor:
+    """The (b, l, channel) strides of each tensor, as the kernel's int64 array."""
+    return torch.tensor([t.stride() for t in ts], dtype=torch.int64)
+
+
+class FusedScan(torch.autograd.Function):
+    """out (b, l, d) = scan(u, delta') + D u, delta' = softplus(delta + delta_bias) (each part
+    optional), on float32 u, delta (b, l, d), A (d, n) or (b, d, n), B, C (b, l, n) of any
+    strides; D and delta_bias (d,) or (b, d). The output has u's memory layout, so a (b, d, l)
+    caller gets a (b, d, l)-contiguous result without a transpose. The states live only
+    inside the kernel: the backward recomputes them from checkpoints every CHECKPOINT_STEPS
+    steps, so the forward keeps its inputs and b * l / CHECKPOINT_STEPS * n * d floats."""
+
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C, D, delta_bias, softplus: bool):
+        b, length, d = u.shape
+        n = A.shape[-1]
+        An = A.transpose(-1, -2).expand(b, n, d).contiguous()  # (b, n, d)
+        Db, biasb = _per_batch(D, b), _per_batch(delta_bias, b)
+        y = torch.empty_like(u)
+        grad = any(ctx.needs_input_grad[:7])
+        ckpt = torch.empty(b, -(-length // CHECKPOINT_STEPS), n, d) if grad else None
+        strides = _strides(u, delta, B, C, y)
+        library().oebevseg_scan_fwd(
+            _ptr(u), _ptr(delta), _ptr(biasb), _ptr(Db), _ptr(An), _ptr(B), _ptr(C), _ptr(y),
+            _ptr(ckpt), _ptr(strides), b, length, d, n, CHECKPOINT_STEPS, int(softplus),
+            torch.get_num_threads())
+        if grad:
+            ctx.save_for_backward(u, delta, A, An, B, C, ckpt, D, delta_bias, Db, biasb)
+        ctx.softplus = softplus
+        return y
+
+    @staticmethod
+    def backward(ctx, gy):
+        u, delta, A, An, B, C, ckpt, D, delta_bias, Db, biasb = ctx.saved_tensors
+        b, length, d = u.shape
+        n = A.shape[-1]
+        g = gy.float()
+        du, ddelta, dA = torch.empty_like(u), torch.empty_like(u), torch.empty(b, n, d)
+        dB, dC = torch.empty_like(B), torch.empty_like(C)
+        want_D = D is not None and ctx.needs_input_grad[5]
+        want_bias = delta_bias is not None and ctx.needs_input_grad[6]
+        dD = torch.empty(b, d) if want_D else None
+        dbias = torch.empty(b, d) if want_bias else None
+        strides = _strides(u, delta, B, C, g, du, ddelta, dB, dC)
+        library().oebevseg_scan_bwd(
+            _ptr(u), _ptr(delta), _ptr(biasb), _ptr(Db), _ptr(An), _ptr(B), _ptr(C),
+            _ptr(ckpt), _ptr(g), _ptr(du), _ptr(ddelta), _ptr(dA), _ptr(dB), _ptr(dC),
+            _ptr(dD), _ptr(dbias), _ptr(strides), b, length, d, n, CHECKPOINT_STEPS,
+            int(ctx.softplus), torch.get_num_threads())
+        dA = dA.transpose(1, 2)
+        dA = dA.sum(0) if A.dim() == 2 else dA
+        gD = _to_shape(dD, D) if want_D else None
+        gbias = _to_shape(dbias, delta_bias) if want_bias else None
+        return du, ddelta, dA, dB, dC, gD, gbias, None
