@@ -21,7 +21,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from oebevseg_core.ops.causal_conv import causal_conv_silu
-from oebevseg_core.ops.selective_scan import selective_scan_batched
+from oebevseg_core.ops.gather import gather_sum
+from oebevseg_core.ops.selective_scan import selective_scan_merged
 
 SCAN_BRANCHES = ("forward", "forward_surround", "backward_surround")
 
@@ -93,17 +94,15 @@ class EBC(nn.Module):
         self.out_proj = nn.Linear(d_inner, d_model, bias=False)
         h, w = grid_hw[0] // patch, grid_hw[1] // patch
         orders = scan_orders(h, w)
-        # Token i of branch g is raster token orders[g][i]; raster token j of branch g's output
-        # is that output's token inverse[g][j].
-        G, L = len(self.branch_names), h * w
+        # Token i of branch g is raster token orders[g][i].
+        G = len(self.branch_names)
         order = torch.stack([orders[n] for n in self.branch_names], 1)  # (L, G)
         self.register_buffer("order", order.flatten()[None], persistent=False)  # (1, L * G)
+        self.register_buffer("orders", order.t().contiguous(), persistent=False)  # (G, L)
+        # The input gather's adjoint (its backward, as a gather too).
         argsorts = torch.stack([torch.argsort(orders[n]) for n in self.branch_names])  # (G, L)
-        branch = torch.arange(G)[:, None]
-        self.register_buffer("inverse", argsorts + branch * L, persistent=False)  # (G, L)
-        # The adjoints of both gathers (their backward passes, as gathers too).
-        self.register_buffer("order_adjoint", argsorts * G + branch, persistent=False)
-        self.register_buffer("inverse_adjoint", order.t().reshape(1, -1), persistent=False)
+        self.register_buffer("order_adjoint", argsorts * G + torch.arange(G)[:, None],
+                             persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Any memory layout in; channels-last out (no copy when x is channels-last)."""
@@ -143,41 +142,9 @@ class EBC(nn.Module):
         D = torch.stack([m.D for m in br]).float()
         bias = torch.stack([m.dt_proj.bias for m in br]).float()
         flat = lambda t: t.reshape(b * g, *t.shape[2:])  # noqa: E731
-        ys = selective_scan_batched(
+        # Scanned, back in raster order and summed over the branches (B, L, d).
+        y = selective_scan_merged(
             flat(xc.transpose(1, 2)), flat(delta), flat(A.expand(b, -1, -1, -1)),
             flat(dbc[..., r:r + n]), flat(dbc[..., r + n:]), flat(D.expand(b, -1, -1)),
-            flat(bias.expand(b, -1, -1)), chunk=self.scan_chunk)  # (B * G, L, d)
-        # Back to raster order and summed over branches: a gather through the inverse orders
-        # (measured 2.5x faster than scattering with index_add_).
-        y = gather_sum(ys.reshape(b, g * length, di), self.inverse, self.inverse_adjoint)
+            flat(bias.expand(b, -1, -1)), self.orders, chunk=self.scan_chunk)
         return y.to(xs.dtype)
-
-
-class _GatherSum(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x, index, adjoint):
-        ctx.save_for_backward(index, adjoint)
-        return _gathered(x, index)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, g):
-        index, adjoint = ctx.saved_tensors
-        return _gathered(g.contiguous(), adjoint), None, None
-
-
-def _gathered(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    out = x.index_select(1, index[0])
-    for idx in index[1:]:
-        out += x.index_select(1, idx)
-    return out
-
-
-def gather_sum(x: torch.Tensor, index: torch.Tensor, adjoint: torch.Tensor) -> torch.Tensor:
-    """sum over rows r of x.index_select(1, index[r]), for x (B, N, D) and index (R, M), whose
-    backward is the same op with ``adjoint`` (R', N) instead of autograd's zero-filled
-    index_add_ scatter: index_add_ and its zero fill measured 31 ms of the tiny EBC's 0.17 s
-    training step. ``adjoint`` must be index's transpose as a 0/1 matrix: every (row, m) of
-    index pointing at n appears once as adjoint[r', n] = m (EBC's orders are permutations,
-    so it is a gather too). The EBC tests hold the gradients to autograd's."""
-    return _GatherSum.apply(x, index, adjoint)

@@ -113,13 +113,21 @@ inline void store(vf v, float* row, int64_t j0, int64_t d) {
 }
 
 // A (b, l, k) tensor of any strides (in floats): token-major, or a transposed view of a
-// (b, k, l) one (the mamba_ssm layout), read and written in place without a copy.
+// (b, k, l) one (the mamba_ssm layout), read and written in place without a copy. With
+// ``rows``, step t of element bi is row rows[bi * l + t] (a row is sl floats): EBC's branches
+// write their outputs, and read those outputs' gradients, at their tokens' raster rows.
 struct View {
     int64_t sb, sl, sc;
+    const int64_t* rows = nullptr;
+    int64_t l = 0;
+
+    int64_t at(int64_t bi, int64_t t) const {
+        return rows ? rows[bi * l + t] * sl : bi * sb + t * sl;
+    }
 };
 
 inline vf load(const float* p, const View& v, int64_t bi, int64_t t, int64_t j0, int64_t d) {
-    const float* row = p + bi * v.sb + t * v.sl;
+    const float* row = p + v.at(bi, t);
     if (v.sc == 1) return load(row, j0, d);
     vf out{};
     const int64_t w = std::min<int64_t>(W, d - j0);
@@ -129,7 +137,7 @@ inline vf load(const float* p, const View& v, int64_t bi, int64_t t, int64_t j0,
 
 inline void store(vf x, float* p, const View& v, int64_t bi, int64_t t, int64_t j0,
                   int64_t d) {
-    float* row = p + bi * v.sb + t * v.sl;
+    float* row = p + v.at(bi, t);
     if (v.sc == 1) return store(x, row, j0, d);
     const int64_t w = std::min<int64_t>(W, d - j0);
     for (int64_t j = 0; j < w; ++j) row[(j0 + j) * v.sc] = x[j];
@@ -147,7 +155,7 @@ inline void prefetch(const float* p, const View& v, int64_t bi, int64_t t, int64
                      int64_t l, int64_t d) {
     if (t < 0 || t >= l || v.sc != 1) return;
     for (int64_t j = j0; j < std::min<int64_t>(d, j0 + G * W); j += W)
-        __builtin_prefetch(p + bi * v.sb + t * v.sl + j);
+        __builtin_prefetch(p + v.at(bi, t) + j);
 }
 
 struct Shape {
@@ -161,8 +169,9 @@ struct Group {
     vf bias[G], D[G];
     std::vector<vf> A;
 
-    Group(const Shape& s, int64_t task, const float* bias_, const float* D_, const float* A_)
-        : bi(task / s.groups), j0((task % s.groups) * G * W), bias{}, D{}, A(s.n * G) {
+    Group(const Shape& s, int64_t bi_, int64_t group, const float* bias_, const float* D_,
+          const float* A_)
+        : bi(bi_), j0(group * G * W), bias{}, D{}, A(s.n * G) {
         for (int g = 0; g < G; ++g) {
             const int64_t j = j0 + g * W;
             if (bias_) bias[g] = load(bias_ + bi * s.d, j, s.d);
@@ -242,45 +251,60 @@ struct ConvTile {
 extern "C" {
 
 // Forward: y and, unless ckpt is null (no gradient wanted), the chunk checkpoints.
-// strides: 5 x (b, l, channel) strides of u, delta, B, C, y.
+// strides: 5 x (b, l, channel) strides of u, delta, B, C, y. With out_rows (b x l), step t of
+// element bi goes to row out_rows[bi * l + t] of y, and each run of ``branches`` consecutive
+// elements adds into the same rows (y zeroed by the caller): EBC's branch merge.
 void oebevseg_scan_fwd(const float* u, const float* delta, const float* bias, const float* D,
                        const float* A, const float* B, const float* C, float* y, float* ckpt,
-                       const int64_t* strides, int64_t b, int64_t l, int64_t d, int64_t n,
-                       int64_t T, int softplus, int threads) {
+                       const int64_t* strides, const int64_t* out_rows, int64_t branches,
+                       int64_t b, int64_t l, int64_t d, int64_t n, int64_t T, int softplus,
+                       int threads) {
     const Shape s{b, l, d, n, T, (l + T - 1) / T, (d + G * W - 1) / (G * W)};
     const View vu = view(strides, 0), vd = view(strides, 1), vB = view(strides, 2),
-               vC = view(strides, 3), vy = view(strides, 4);
-    parallel_tasks(b * s.groups, threads, [&](int64_t task, int) {
-        const Group grp(s, task, bias, D, A);
-        const int64_t bi = grp.bi, j0 = grp.j0;
-        std::vector<vf> h(n * G);
-        for (int64_t t = 0; t < l; ++t) {
-            if (ckpt && t % T == 0) {
-                float* ck = ckpt + (bi * s.nck + t / T) * n * d;
-                for (int64_t k = 0; k < n; ++k)
-                    for (int g = 0; g < G; ++g) store(h[k * G + g], ck + k * d, j0 + g * W, d);
-            }
-            prefetch(delta, vd, bi, t + PREFETCH, j0, l, d);
-            prefetch(u, vu, bi, t + PREFETCH, j0, l, d);
-            prefetch(y, vy, bi, t + PREFETCH, j0, l, d);
-            vf dt[G], dtu[G], yt[G];
-            for (int g = 0; g < G; ++g) {
-                const vf pre = load(delta, vd, bi, t, j0 + g * W, d) + grp.bias[g];
-                const vf ut = load(u, vu, bi, t, j0 + g * W, d);
-                dt[g] = softplus ? vsoftplus(pre) : pre;
-                dtu[g] = dt[g] * ut;
-                yt[g] = grp.D[g] * ut;
-            }
-            const float *Bt = B + bi * vB.sb + t * vB.sl, *Ct = C + bi * vC.sb + t * vC.sl;
-            for (int64_t k = 0; k < n; ++k) {
-                const float bk = Bt[k * vB.sc], ck = Ct[k * vC.sc];
+               vC = view(strides, 3);
+    View vy = view(strides, 4);
+    vy.rows = out_rows;
+    vy.l = l;
+    const bool add = branches > 1;
+    // One task per (run of branches, group): a run's branches share output rows, so they go
+    // one after another in the same task.
+    parallel_tasks(b / branches * s.groups, threads, [&](int64_t task, int) {
+        for (int64_t br = 0; br < branches; ++br) {
+            const Group grp(s, task / s.groups * branches + br, task % s.groups, bias, D, A);
+            const int64_t bi = grp.bi, j0 = grp.j0;
+            std::vector<vf> h(n * G);
+            for (int64_t t = 0; t < l; ++t) {
+                if (ckpt && t % T == 0) {
+                    float* ck = ckpt + (bi * s.nck + t / T) * n * d;
+                    for (int64_t k = 0; k < n; ++k)
+                        for (int g = 0; g < G; ++g)
+                            store(h[k * G + g], ck + k * d, j0 + g * W, d);
+                }
+                prefetch(delta, vd, bi, t + PREFETCH, j0, l, d);
+                prefetch(u, vu, bi, t + PREFETCH, j0, l, d);
+                prefetch(y, vy, bi, t + PREFETCH, j0, l, d);
+                vf dt[G], dtu[G], yt[G];
                 for (int g = 0; g < G; ++g) {
-                    vf& hk = h[k * G + g];
-                    hk = vexp(dt[g] * grp.A[k * G + g]) * hk + dtu[g] * bk;
-                    yt[g] += ck * hk;
+                    const vf pre = load(delta, vd, bi, t, j0 + g * W, d) + grp.bias[g];
+                    const vf ut = load(u, vu, bi, t, j0 + g * W, d);
+                    dt[g] = softplus ? vsoftplus(pre) : pre;
+                    dtu[g] = dt[g] * ut;
+                    yt[g] = grp.D[g] * ut;
+                }
+                const float *Bt = B + bi * vB.sb + t * vB.sl, *Ct = C + bi * vC.sb + t * vC.sl;
+                for (int64_t k = 0; k < n; ++k) {
+                    const float bk = Bt[k * vB.sc], ck = Ct[k * vC.sc];
+                    for (int g = 0; g < G; ++g) {
+                        vf& hk = h[k * G + g];
+                        hk = vexp(dt[g] * grp.A[k * G + g]) * hk + dtu[g] * bk;
+                        yt[g] += ck * hk;
+                    }
+                }
+                for (int g = 0; g < G; ++g) {
+                    const int64_t j = j0 + g * W;
+                    store(add ? load(y, vy, bi, t, j, d) + yt[g] : yt[g], y, vy, bi, t, j, d);
                 }
             }
-            for (int g = 0; g < G; ++g) store(yt[g], y, vy, bi, t, j0 + g * W, d);
         }
     });
 }
@@ -288,16 +312,21 @@ void oebevseg_scan_fwd(const float* u, const float* delta, const float* bias, co
 // Backward from g = dL/dy: du, ddelta, dA, dB, dC, and dD, dbias where not null. Each
 // chunk's states are recomputed from its checkpoint, then the adjoint
 // lam_t = C_t g_t + a_{t+1} lam_{t+1} runs back through it.
-// strides: 9 x (b, l, channel) strides of u, delta, B, C, g, du, ddelta, dB, dC.
+// strides: 9 x (b, l, channel) strides of u, delta, B, C, g, du, ddelta, dB, dC; with
+// out_rows, g is read from the rows the forward wrote.
 void oebevseg_scan_bwd(const float* u, const float* delta, const float* bias, const float* D,
                        const float* A, const float* B, const float* C, const float* ckpt,
                        const float* gy, float* du, float* ddelta, float* dA, float* dB,
-                       float* dC, float* dD, float* dbias, const int64_t* strides, int64_t b,
-                       int64_t l, int64_t d, int64_t n, int64_t T, int softplus, int threads) {
+                       float* dC, float* dD, float* dbias, const int64_t* strides,
+                       const int64_t* out_rows, int64_t b, int64_t l, int64_t d, int64_t n,
+                       int64_t T, int softplus, int threads) {
     const Shape s{b, l, d, n, T, (l + T - 1) / T, (d + G * W - 1) / (G * W)};
     const View vu = view(strides, 0), vd = view(strides, 1), vB = view(strides, 2),
-               vC = view(strides, 3), vg = view(strides, 4), vdu = view(strides, 5),
-               vdd = view(strides, 6), vdB = view(strides, 7), vdC = view(strides, 8);
+               vC = view(strides, 3), vdu = view(strides, 5), vdd = view(strides, 6),
+               vdB = view(strides, 7), vdC = view(strides, 8);
+    View vg = view(strides, 4);
+    vg.rows = out_rows;
+    vg.l = l;
     threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, b * s.groups)));
     // dB and dC sum over every channel, so each worker adds into its own (b, l, n) copy.
     std::vector<std::vector<float>> partial(threads);
@@ -305,7 +334,7 @@ void oebevseg_scan_bwd(const float* u, const float* delta, const float* bias, co
         auto& mine = partial[worker];
         if (mine.empty()) mine.assign(2 * b * l * n, 0.0f);
         float *pB = mine.data(), *pC = pB + b * l * n;
-        const Group grp(s, task, bias, D, A);
+        const Group grp(s, task / s.groups, task % s.groups, bias, D, A);
         const int64_t bi = grp.bi, j0 = grp.j0, nG = n * G;
         // One chunk's states, decays and step sizes, recomputed from its checkpoint.
         std::vector<vf> h(nG), lam(nG), gA(nG), hs(T * nG), as(T * nG), dts(T * G);
@@ -476,6 +505,6 @@ void oebevseg_causal_conv_bwd(const float* x, const float* w, const float* bias,
 }
 
 // The library's interface version, checked by the loader.
-int oebevseg_scan_abi() { return 4; }
+int oebevseg_scan_abi() { return 5; }
 
 }  // extern "C"

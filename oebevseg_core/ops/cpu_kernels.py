@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 
 SOURCE = Path(__file__).with_name("cpu_kernels.cpp")
-ABI = 4
+ABI = 5
 FLAGS = ["-O3", "-march=native", "-std=c++17", "-fPIC", "-shared", "-fopenmp",
          "-fno-math-errno", "-fno-trapping-math"]
 if platform.machine() in ("x86_64", "AMD64"):
@@ -130,8 +130,8 @@ def _load(path: Path):
     if lib.oebevseg_scan_abi() != ABI:
         raise RuntimeError(f"{path} has interface {lib.oebevseg_scan_abi()}, expected {ABI}")
     p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
-    lib.oebevseg_scan_fwd.argtypes = [p] * 10 + [i64] * 5 + [i32] * 2
-    lib.oebevseg_scan_bwd.argtypes = [p] * 17 + [i64] * 5 + [i32] * 2
+    lib.oebevseg_scan_fwd.argtypes = [p] * 11 + [i64] * 6 + [i32] * 2
+    lib.oebevseg_scan_bwd.argtypes = [p] * 18 + [i64] * 5 + [i32] * 2
     lib.oebevseg_causal_conv_fwd.argtypes = [p] * 4 + [i64] * 4 + [i32]
     lib.oebevseg_causal_conv_bwd.argtypes = [p] * 7 + [i64] * 4 + [i32]
     for f in (lib.oebevseg_scan_fwd, lib.oebevseg_scan_bwd, lib.oebevseg_causal_conv_fwd,

@@ -36,6 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from oebevseg_core.ops import cpu_kernels, fused_scan
+from oebevseg_core.ops.gather import gather_sum
 
 try:  # optional fast path
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _mamba_scan_fn
@@ -350,6 +351,33 @@ def selective_scan_batched(u, delta, A, B, C, D, delta_bias, chunk: int = DEFAUL
         out = _scan_padded(u.float(), delta.float(), A.float(), B.float(), C.float(), D.float(),
                            delta_bias.float(), True, chunk)
     return out.to(dtype_in)
+
+
+def selective_scan_merged(u, delta, A, B, C, D, delta_bias, orders: torch.Tensor,
+                          chunk: int = DEFAULT_CHUNK):
+    """``selective_scan_batched`` over G branches per batch element, each branch's output put
+    back in raster order and the branches summed: EBC's scan.
+
+    u, delta (b * G, L, d) etc. as ``selective_scan_batched``, element e = batch * G + branch;
+    orders (G, L): token t of branch g is raster token orders[g, t]. Returns (b, L, d). On CPU
+    with the C++ kernels, the scan writes each output row at its raster row and adds the
+    branches there (no gather of (b * G, L, d) outputs, and the backward reads the merged
+    gradient through the same rows); elsewhere a gather per branch and a sum.
+    """
+    g, length = orders.shape
+    e = u.shape[0]
+    if cpu_kernels.available(u) and not _use_kernel(u):
+        rows = orders.repeat(e // g, 1) + (torch.arange(e) // g * length)[:, None]
+        dtype_in = u.dtype
+        with torch.autocast(device_type=u.device.type, enabled=False):
+            out = fused_scan.FusedScan.apply(u.float(), delta.float(), A.float(), B.float(),
+                                             C.float(), D.float(), delta_bias.float(), True,
+                                             rows, g)
+        return out.to(dtype_in)
+    ys = selective_scan_batched(u, delta, A, B, C, D, delta_bias, chunk=chunk)
+    inverse = (torch.argsort(orders, dim=1)
+               + torch.arange(g, device=orders.device)[:, None] * length)
+    return gather_sum(ys.reshape(e // g, g * length, -1), inverse, orders.reshape(1, -1))
 
 
 def _use_kernel(u: torch.Tensor) -> bool:

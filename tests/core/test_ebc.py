@@ -1,10 +1,13 @@
 """EBC runs its branches fused; hold it to a plain per-branch Algorithm 1 with the loop scan."""
 
+import contextlib
+
+import pytest
 import torch
 import torch.nn.functional as F
 
 from oebevseg_core.models.ebc import EBC, scan_orders
-from oebevseg_core.ops import selective_scan_ref
+from oebevseg_core.ops import cpu_kernels, selective_scan_ref
 
 
 def algorithm_1(ebc: EBC, x: torch.Tensor) -> torch.Tensor:
@@ -30,8 +33,17 @@ def algorithm_1(ebc: EBC, x: torch.Tensor) -> torch.Tensor:
     return x + F.interpolate(out, scale_factor=ebc.patch, mode="nearest")
 
 
-def test_fused_branches_equal_algorithm_1():
+@pytest.mark.parametrize("kernels", ["cpu kernels", "pure pytorch"])
+def test_fused_branches_equal_algorithm_1(kernels):
+    """Both paths: the C++ scan merging the branches at their raster rows and the C++ conv,
+    or the chunked scan, gathers and conv2d."""
     torch.manual_seed(0)
+    off = cpu_kernels.turned_off() if kernels == "pure pytorch" else contextlib.nullcontext()
+    with off:
+        _check_against_algorithm_1()
+
+
+def _check_against_algorithm_1():
     for mode in ("normal", "surround"):
         ebc = EBC(16, (24, 24), mode=mode, d_state=4, scan_chunk=50)
         x = torch.randn(2, 16, 24, 24, requires_grad=True)
