@@ -2,7 +2,8 @@
 #   make demo   the main job: synthetic world -> bags -> live bev_node -> recorded outputs ->
 #               IoU table and pictures (oebevseg demo)
 #   make test   run the test suite
-# Both create .venv from requirements.txt + constraints.txt the first time and reuse it afterwards.
+# Both create .venv from requirements.txt + constraints.txt the first time and reuse it afterwards;
+# the venv step also compiles the model's CPU kernels (oebevseg_core/ops/build.py; optional).
 
 PY      ?= python3
 VENV    := .venv

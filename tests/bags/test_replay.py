@@ -72,7 +72,9 @@ def test_replay_reaches_a_subscriber_in_another_process(bags_dir, ros_env):
         node.create_subscription(rclpy_lookup(msgtype), topic, cb_for(topic),
                                  QoSProfile(depth=50, reliability=rel))
     exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
-    proc = subprocess.Popen([exe, "replay", str(bag), "--rate", str(RATE), "--delay", "2.0"],
+    # 4 s of discovery before the first message: with 2 s, a busy machine once matched /odom
+    # 0.6 s late and the first 59 messages went to nobody.
+    proc = subprocess.Popen([exe, "replay", str(bag), "--rate", str(RATE), "--delay", "4.0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=ros_env)
     try:
