@@ -60,7 +60,12 @@ def main() -> int:
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
         p.error(f"--out {out} is not empty; its runs would be refused (choose another)")
-    runs = [run(args, False, out / "fp32"), run(args, True, out / "bf16")]
+    try:
+        runs = [run(args, False, out / "fp32"), run(args, True, out / "bf16")]
+    except subprocess.CalledProcessError as e:
+        print(f"bench_bf16_train: oebevseg train failed (exit {e.returncode}); its message is "
+              "above", file=sys.stderr)
+        return 1
     fp, bf = (r["train"] for r in runs)
     print(f"{args.row}, {args.preset} at {args.image_size}, batch {args.batch_size}, "
           f"{args.steps} steps, seed {args.seed}")

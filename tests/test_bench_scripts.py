@@ -38,3 +38,23 @@ def test_training_stage_benchmark_runs_at_small_sizes():
     ebc = next(line for line in out.stdout.splitlines() if line.strip().startswith("ebc "))
     base_f, base_b, full_f, full_b = map(float, ebc.split()[1:5])
     assert base_f == base_b == 0.0 and full_f > 0 and full_b > 0  # only the full model has it
+
+
+def test_bf16_training_benchmark_runs_two_real_trainings(tmp_path):
+    from oebevseg_core.synth.config import SynthConfig
+    from oebevseg_core.synth.generate import generate
+
+    world = generate(SynthConfig(scenes=2, samples_per_scene=3, seed=5, image_width=480,
+                                 image_height=270, val_fraction=0.5, workers=1),
+                     tmp_path / "nuscenes", progress=False)
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_bf16_train.py"),
+                          "--dataroot", str(world), "--steps", "5", "--image-size", "64x112",
+                          "--batch-size", "1", "--val-samples", "1", "--out",
+                          str(tmp_path / "runs")],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    for needle in ("loss fp32", "loss bf16", "seconds per step", "held-out IoU"):
+        assert needle in out.stdout, out.stdout
+    assert (tmp_path / "runs" / "bf16_curves.png").stat().st_size > 10_000
+    for run in ("fp32", "bf16"):  # two real runs, each with its own checkpoint and log
+        assert (tmp_path / "runs" / run / "last.pt").exists()

@@ -90,6 +90,8 @@ def build(verbose: bool = False) -> Path:
         raise RuntimeError(f"{cxx} --version failed: {e}") from None
     if out.exists():
         return out
+    if out.parent.exists() and not out.parent.is_dir():
+        raise RuntimeError(f"the build cache {out.parent} is not a directory")
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         _remove_stale_partials(out.parent)
@@ -125,6 +127,17 @@ def _remove_stale_partials(cache: Path, age_s: float = 600.0) -> None:
                 p.unlink()
 
 
+def _load_or_rebuild():
+    """Load the built library; one that does not load (damaged after it was written: builds
+    are atomic) is removed and built again, once."""
+    path = build()
+    try:
+        return _load(path)
+    except OSError:
+        path.unlink(missing_ok=True)
+        return _load(build())
+
+
 def _load(path: Path):
     lib = ctypes.CDLL(str(path))
     if lib.oebevseg_scan_abi() != ABI:
@@ -147,7 +160,7 @@ def library():
             _state["lib"] = None
             if os.environ.get("OEBEVSEG_CPU_KERNELS", "1") != "0":
                 try:
-                    _state["lib"] = _load(build())
+                    _state["lib"] = _load_or_rebuild()
                 except (RuntimeError, OSError) as e:
                     warnings.warn(f"CPU kernels unavailable ({e}); using the pure-PyTorch "
                                   "selective scan and conv", RuntimeWarning, stacklevel=2)

@@ -188,3 +188,25 @@ def test_a_killed_build_leaves_only_a_partial_that_a_later_build_removes(tmp_pat
     built = cpu_kernels.build()
     assert built.parent == cache and built.exists()
     assert not stale.exists() and fresh.exists()
+
+
+@needs_library
+def test_a_damaged_library_is_built_again_without_a_warning(tmp_path, monkeypatch):
+    monkeypatch.setenv("OEBEVSEG_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("CXX", raising=False)
+    path = cpu_kernels.library_path(cpu_kernels._compiler())
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"not a shared library")
+    res = _run_python(SCAN_SCRIPT, {}, tmp_path)
+    assert res.returncode == 0 and "scan ok" in res.stdout, res.stderr
+    assert "CPU kernels" not in res.stderr
+    assert path.stat().st_size > 10_000
+
+
+@needs_library
+def test_a_file_where_the_cache_should_be_is_named(tmp_path, monkeypatch):
+    (tmp_path / "cache").write_text("")
+    monkeypatch.setenv("OEBEVSEG_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("CXX", raising=False)
+    with pytest.raises(RuntimeError, match="build cache .*cache is not a directory"):
+        cpu_kernels.build()
