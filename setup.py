@@ -16,7 +16,8 @@ setup(
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
         (f"share/{PACKAGE}/launch", glob("launch/*.py")),
     ],
-    package_data={"oebevseg_core.ops": ["cpu_kernels.cpp"]},  # built on the target machine
+    # C++ sources, built on the target machine
+    package_data={"oebevseg_core.ops": ["kernels/*.cpp", "kernels/*.h"]},
     install_requires=["setuptools"],
     zip_safe=False,
     maintainer="OE-BevSeg ROS 2 maintainers",

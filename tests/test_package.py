@@ -45,6 +45,9 @@ def test_colcon_build_lays_out_the_ros_install_and_ros2_run_works(tmp_path, bags
     assert (inst / "lib" / "oebevseg_ros" / "oebevseg").is_file()
     assert (inst / "share" / "oebevseg_ros" / "config" / "bev_node.param.yaml").is_file()
     assert (inst / "share" / "oebevseg_ros" / "launch" / "bev_node.launch.py").is_file()
+    # The CPU kernels' sources travel with the package, to be compiled on the target.
+    for name in ("scan.cpp", "causal_conv.cpp", "vec.h"):
+        assert list(inst.rglob(f"oebevseg_core/ops/kernels/{name}")), name
     _ros2_run_bev_node(tmp_path / "install", bags_dir, tmp_path)
 
 

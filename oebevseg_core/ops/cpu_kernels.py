@@ -1,5 +1,5 @@
-"""The CPU kernels (``cpu_kernels.cpp``: the fused selective scan, EBC's causal depthwise
-conv), built with the C++ compiler at hand.
+"""The CPU kernels (``kernels/``: the fused selective scan, EBC's causal depthwise conv),
+built with the C++ compiler at hand into one library.
 
 The library is compiled once per source, compiler and CPU (``-O3 -march=native``) into a cache
 directory, ``$OEBEVSEG_CACHE`` or ``$XDG_CACHE_HOME/oebevseg`` (``~/.cache/oebevseg``), by
@@ -32,7 +32,9 @@ from pathlib import Path
 
 import torch
 
-SOURCE = Path(__file__).with_name("cpu_kernels.cpp")
+KERNELS = Path(__file__).with_name("kernels")
+SOURCES = (KERNELS / "scan.cpp", KERNELS / "causal_conv.cpp")
+HEADERS = (KERNELS / "vec.h",)
 ABI = 5
 FLAGS = ["-O3", "-march=native", "-std=c++17", "-fPIC", "-shared", "-fopenmp",
          "-fno-math-errno", "-fno-trapping-math"]
@@ -74,7 +76,8 @@ def library_path(cxx: str) -> Path:
     """Where the library built from this source by this compiler for this CPU lives."""
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True,
                              timeout=30).stdout
-    key = hashlib.sha256("\0".join([SOURCE.read_text(), " ".join(FLAGS), version, _cpu_id()])
+    texts = [p.read_text() for p in SOURCES + HEADERS]
+    key = hashlib.sha256("\0".join([*texts, " ".join(FLAGS), version, _cpu_id()])
                          .encode()).hexdigest()[:16]
     return cache_dir() / f"cpu_kernels-{key}.so"
 
@@ -100,7 +103,7 @@ def build(verbose: bool = False) -> Path:
     except OSError as e:
         raise RuntimeError(f"cannot write the build cache {out.parent}: {e}") from None
     try:
-        cmd = [cxx, *FLAGS, str(SOURCE), "-o", tmp]
+        cmd = [cxx, *FLAGS, *map(str, SOURCES), "-o", tmp]
         if verbose:
             print(" ".join(cmd), file=sys.stderr)
         try:
@@ -109,7 +112,7 @@ def build(verbose: bool = False) -> Path:
             raise RuntimeError(f"{Path(cxx).name} could not run: {e}") from None
         if res.returncode != 0:
             tail = (res.stderr or res.stdout).strip().splitlines()[-5:]
-            raise RuntimeError(f"{Path(cxx).name} failed on {SOURCE.name}: " + " | ".join(tail))
+            raise RuntimeError(f"{Path(cxx).name} failed on {KERNELS.name}/: " + " | ".join(tail))
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):

@@ -1,4 +1,4 @@
-"""The fused selective scan on CPU: autograd around ``cpu_kernels.cpp``'s scan."""
+"""The fused selective scan on CPU: autograd around the scan of ``kernels/scan.cpp``."""
 
 from __future__ import annotations
 

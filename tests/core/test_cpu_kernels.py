@@ -63,11 +63,11 @@ def test_turned_off_by_environment_without_a_warning(tmp_path):
 def test_a_compile_error_is_named_and_leaves_nothing(tmp_path, monkeypatch):
     fake = tmp_path / "broken-c++"
     fake.write_text("#!/bin/sh\n[ \"$1\" = --version ] && { echo broken 1.0; exit 0; }\n"
-                    "echo 'cpu_kernels.cpp:1: error: out of cheese' >&2\nexit 1\n")
+                    "echo 'scan.cpp:1: error: out of cheese' >&2\nexit 1\n")
     fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
     monkeypatch.setenv("CXX", str(fake))
     monkeypatch.setenv("OEBEVSEG_CACHE", str(tmp_path / "cache"))
-    with pytest.raises(RuntimeError, match="broken-c\\+\\+ failed on cpu_kernels.cpp: .*"
+    with pytest.raises(RuntimeError, match="broken-c\\+\\+ failed on kernels/: .*"
                                            "out of cheese"):
         cpu_kernels.build()
     assert list((tmp_path / "cache").iterdir()) == []

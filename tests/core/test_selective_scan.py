@@ -11,6 +11,7 @@ import torch
 from oebevseg_core.ops import selective_scan, selective_scan_ref
 
 ss = importlib.import_module("oebevseg_core.ops.selective_scan")  # the module, not the function
+cs = importlib.import_module("oebevseg_core.ops.chunked_scan")
 
 
 def pytest_generate_tests(metafunc):
@@ -83,7 +84,7 @@ def test_backward_in_groups_of_chunks_matches(chunked, monkeypatch):
     """Backward recomputes states a few chunks at a time when they would not fit."""
     inputs = _inputs(length=400)
     ref, gref = _run(selective_scan, inputs, chunk=40)
-    monkeypatch.setattr(ss, "_BACKWARD_STATE_BUDGET", 2 * 6 * 40 * 4 * 3)  # b d T n x 3 chunks
+    monkeypatch.setattr(cs, "_BACKWARD_STATE_BUDGET", 2 * 6 * 40 * 4 * 3)  # b d T n x 3 chunks
     out, gout = _run(selective_scan, inputs, chunk=40)
     torch.testing.assert_close(out, ref)
     for k in inputs:
@@ -138,8 +139,8 @@ def test_channel_blocks_match_one_call(chunked, monkeypatch):
     """Wide inputs scan in blocks of channels (cache-sized slices); blocks change nothing."""
     inputs = _inputs(b=1, d=40, length=120)
     ref, gref = _run(selective_scan, inputs, chunk=30)
-    monkeypatch.setattr(ss, "_SLICE_ELEMENTS", 16 * 4 * 4)  # blocks of 16, 16 and 8 channels
-    assert ss._channel_block(1, 4, 4, 40) == 16
+    monkeypatch.setattr(cs, "_SLICE_ELEMENTS", 16 * 4 * 4)  # blocks of 16, 16 and 8 channels
+    assert cs._channel_block(1, 4, 4, 40) == 16
     out, gout = _run(selective_scan, inputs, chunk=30)
     torch.testing.assert_close(out, ref)
     for k in inputs:

@@ -1,6 +1,5 @@
-// CPU kernels for EBC: Mamba's selective scan, fused (one pass over the sequence per block
-// of 16 channels, the state (n x 16) kept in cache, every per-step quantity computed in
-// registers), and the causal depthwise conv1d + SiLU in front of it.
+// Mamba's selective scan for EBC, fused: one pass over the sequence per block of 16
+// channels, the state (n x 16) kept in cache, every per-step quantity computed in registers.
 //
 //   dt_t = softplus(delta_t + bias)   (softplus and bias optional)
 //   h_t  = exp(dt_t A) h_{t-1} + dt_t u_t B_t      y_t = C_t . h_t + D u_t     (per channel)
@@ -12,136 +11,12 @@
 // each chunk. Autocast and the z gate stay in PyTorch (oebevseg_core/ops/fused_scan.py).
 //
 // Built by oebevseg_core/ops/cpu_kernels.py with the compiler at hand into a plain shared
-// library (no Python or torch headers) and called through ctypes, which releases the GIL.
+// library (no Python or torch headers) with causal_conv.cpp, called through ctypes, which
+// releases the GIL.
 
-#include <algorithm>
-#include <cmath>
-#include <cstdint>
-#include <cstring>
-#include <vector>
-
-#include <omp.h>
+#include "vec.h"
 
 namespace {
-
-constexpr int W = 16;  // channels per block
-// W floats as one value: the compiler maps it to one AVX-512 register, two AVX2 ones, or
-// whatever the CPU has (GCC/Clang vector extensions).
-typedef float vf __attribute__((vector_size(W * sizeof(float))));
-typedef int32_t vi __attribute__((vector_size(W * sizeof(int32_t))));
-
-// exp on every lane: Cephes' expf (round to nearest by ln 2, degree-6 polynomial), without
-// branches or libm calls. Relative error about 2e-7; 0 below about -87.3 (where the true
-// value leaves float's normal range).
-inline vf vexp(vf v) {
-    const vf lo = vf{} - 100.0f, hi = vf{} + 88.0f;
-    v = v < lo ? lo : v;
-    v = v > hi ? hi : v;
-    const vf magic = vf{} + 12582912.0f;  // 1.5 * 2^23: adding it rounds to an integer
-    const vf k = (v * 1.44269504088896341f + magic) - magic;
-    const vf r = v - k * 0.693359375f + k * 2.12194440e-4f;
-    vf p = vf{} + 1.9875691500e-4f;
-    p = p * r + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    p = p * r * r + r + 1.0f;
-    vi e = __builtin_convertvector(k, vi) + 127;  // the biased exponent of 2^k
-    e = e < 0 ? vi{} : e;                         // 2^k = 0 below the normal range
-    vf s;
-    e <<= 23;
-    std::memcpy(&s, &e, sizeof s);
-    return p * s;
-}
-
-// log(1 + y) for y in [0, 1] (Cephes' logf polynomial on the mantissa, the argument kept
-// as y itself below sqrt(2) - 1, so small y lose nothing to the rounding of 1 + y).
-inline vf vlog1p01(vf y) {
-    const auto big = y > 0.41421356237f;
-    const vf f = big ? (y - 1.0f) * 0.5f : y;
-    const vf e = big ? vf{} + 1.0f : vf{};
-    const vf z = f * f;
-    vf p = vf{} + 7.0376836292e-2f;
-    p = p * f - 1.1514610310e-1f;
-    p = p * f + 1.1676998740e-1f;
-    p = p * f - 1.2420140846e-1f;
-    p = p * f + 1.4249322787e-1f;
-    p = p * f - 1.6668057665e-1f;
-    p = p * f + 2.0000714765e-1f;
-    p = p * f - 2.4999993993e-1f;
-    p = p * f + 3.3333331174e-1f;
-    return f + (p * f * z - 0.5f * z) + e * 0.69314718056f;
-}
-
-inline vf vabs(vf x) { return x < 0.0f ? -x : x; }
-
-// softplus(x) = max(x, 0) + log(1 + exp(-|x|)), and its derivative sigmoid(x).
-inline vf vsoftplus(vf x) { return (x > 0.0f ? x : vf{}) + vlog1p01(vexp(-vabs(x))); }
-inline vf vsigmoid(vf x) { return 1.0f / (1.0f + vexp(-x)); }
-
-// The sum of the lanes, as a tree of rotations (a plain loop would add them one by one: float
-// addition is not associative, so the compiler keeps the order).
-inline float hsum(vf v) {
-    v += __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7);
-    v += __builtin_shufflevector(v, v, 4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11);
-    v += __builtin_shufflevector(v, v, 2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13);
-    v += __builtin_shufflevector(v, v, 1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14);
-    return v[0];
-}
-
-// W lanes of a (.., d) row starting at channel j0, zero past the last channel. (Whole blocks
-// copy a constant size, which compiles to one vector move instead of a memcpy call.)
-inline vf load(const float* row, int64_t j0, int64_t d) {
-    vf out{};
-    if (j0 >= d) return out;
-    if (j0 + W <= d) {
-        std::memcpy(&out, row + j0, sizeof out);
-    } else {
-        std::memcpy(&out, row + j0, (d - j0) * sizeof(float));
-    }
-    return out;
-}
-
-inline void store(vf v, float* row, int64_t j0, int64_t d) {
-    if (j0 >= d) return;
-    if (j0 + W <= d) {
-        std::memcpy(row + j0, &v, sizeof v);
-    } else {
-        std::memcpy(row + j0, &v, (d - j0) * sizeof(float));
-    }
-}
-
-// A (b, l, k) tensor of any strides (in floats): token-major, or a transposed view of a
-// (b, k, l) one (the mamba_ssm layout), read and written in place without a copy. With
-// ``rows``, step t of element bi is row rows[bi * l + t] (a row is sl floats): EBC's branches
-// write their outputs, and read those outputs' gradients, at their tokens' raster rows.
-struct View {
-    int64_t sb, sl, sc;
-    const int64_t* rows = nullptr;
-    int64_t l = 0;
-
-    int64_t at(int64_t bi, int64_t t) const {
-        return rows ? rows[bi * l + t] * sl : bi * sb + t * sl;
-    }
-};
-
-inline vf load(const float* p, const View& v, int64_t bi, int64_t t, int64_t j0, int64_t d) {
-    const float* row = p + v.at(bi, t);
-    if (v.sc == 1) return load(row, j0, d);
-    vf out{};
-    const int64_t w = std::min<int64_t>(W, d - j0);
-    for (int64_t j = 0; j < w; ++j) out[j] = row[(j0 + j) * v.sc];
-    return out;
-}
-
-inline void store(vf x, float* p, const View& v, int64_t bi, int64_t t, int64_t j0,
-                  int64_t d) {
-    float* row = p + v.at(bi, t);
-    if (v.sc == 1) return store(x, row, j0, d);
-    const int64_t w = std::min<int64_t>(W, d - j0);
-    for (int64_t j = 0; j < w; ++j) row[(j0 + j) * v.sc] = x[j];
-}
 
 // Each task scans G neighbouring blocks of channels together: per step it reads G * 64
 // contiguous bytes of each token-major row (one line per block would be a new cache line and,
@@ -179,70 +54,6 @@ struct Group {
             for (int64_t k = 0; k < s.n; ++k)
                 A[k * G + g] = load(A_ + (bi * s.n + k) * s.d, j, s.d);
         }
-    }
-};
-
-// Runs task(i, worker) for i in [0, count) on `threads` OpenMP threads, each worker a
-// contiguous range of tasks in order (a fixed thread count gives the same sums bit for bit).
-// OpenMP, not std::thread: the library links libgomp.so.1, which resolves to the copy torch
-// already loaded, so the kernels share torch's thread pool. Threads of their own measured
-// 2-4x slower inside a training step, competing with torch's spinning OpenMP workers.
-template <class F>
-void parallel_tasks(int64_t count, int threads, F task) {
-    threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(threads, count)));
-#pragma omp parallel num_threads(threads)
-    {
-        const int worker = omp_get_thread_num(), used = omp_get_num_threads();
-        const int64_t begin = count * worker / used, end = count * (worker + 1) / used;
-        for (int64_t i = begin; i < end; ++i) task(i, worker);
-    }
-}
-
-View view(const int64_t* strides, int i) {
-    return {strides[3 * i], strides[3 * i + 1], strides[3 * i + 2]};
-}
-
-constexpr int64_t MAX_TAPS = 16;
-constexpr int64_t CONV_STEPS = 256, CONV_BLOCKS = 16;
-
-// The causal conv's tiles: (batch element, CONV_STEPS steps, CONV_BLOCKS blocks of channels),
-// the channel groups innermost.
-struct ConvTiles {
-    int64_t b, l, c, tchunks, cgroups;
-    ConvTiles(int64_t b_, int64_t l_, int64_t c_)
-        : b(b_), l(l_), c(c_), tchunks((l_ + CONV_STEPS - 1) / CONV_STEPS),
-          cgroups((c_ + CONV_BLOCKS * W - 1) / (CONV_BLOCKS * W)) {}
-    int64_t count() const { return b * tchunks * cgroups; }
-};
-
-struct ConvTile {
-    int64_t bi, t0, t1, j0, blocks;
-    vf w[CONV_BLOCKS * MAX_TAPS], bias[CONV_BLOCKS];
-
-    ConvTile(const ConvTiles& s, int64_t task, const float* w_, const float* bias_, int64_t k) {
-        const int64_t cg = task % s.cgroups, rest = task / s.cgroups;
-        bi = rest / s.tchunks;
-        t0 = (rest % s.tchunks) * CONV_STEPS;
-        t1 = std::min(s.l, t0 + CONV_STEPS);
-        j0 = cg * CONV_BLOCKS * W;
-        blocks = std::min<int64_t>(CONV_BLOCKS, (s.c - j0 + W - 1) / W);
-        for (int64_t m = 0; m < blocks; ++m) {
-            const int64_t lanes = std::min<int64_t>(W, s.c - j0 - m * W);
-            for (int64_t i = 0; i < k; ++i) {
-                vf& wi = w[m * MAX_TAPS + i];
-                wi = vf{};
-                for (int64_t j = 0; j < lanes; ++j) wi[j] = w_[(j0 + m * W + j) * k + i];
-            }
-            bias[m] = load(bias_, j0 + m * W, s.c);
-        }
-    }
-
-    // pre-activation of block m at step t.
-    vf pre(const float* x, int64_t t, int64_t m, int64_t c, int64_t k) const {
-        vf acc = bias[m];
-        for (int64_t i = std::max<int64_t>(0, k - 1 - t); i < k; ++i)
-            acc += w[m * MAX_TAPS + i] * load(x + (t - k + 1 + i) * c, j0 + m * W, c);
-        return acc;
     }
 };
 
@@ -427,79 +238,6 @@ void oebevseg_scan_bwd(const float* u, const float* delta, const float* bias, co
                 dB[bi * vdB.sb + t * vdB.sl + k * vdB.sc] = sB;
                 dC[bi * vdC.sb + t * vdC.sl + k * vdC.sc] = sC;
             }
-        }
-    }
-}
-
-// EBC's causal depthwise conv1d along the tokens, then SiLU:
-//   pre_t = bias + sum_i w_i x_{t-k+1+i}  (x_t = 0 for t < 0),   out_t = silu(pre_t)
-// x, out, g, gx (b, l, c) contiguous; w, gw (c, k); bias, gbias (c). No recurrence, so a task
-// is a tile of CONV_STEPS steps x CONV_BLOCKS blocks of channels, read row by row. The
-// backward recomputes pre from x.
-void oebevseg_causal_conv_fwd(const float* x, const float* w, const float* bias, float* out,
-                              int64_t b, int64_t l, int64_t c, int64_t k, int threads) {
-    const ConvTiles tiles(b, l, c);
-    parallel_tasks(tiles.count(), threads, [&](int64_t task, int) {
-        const ConvTile tile(tiles, task, w, bias, k);
-        const float* xb = x + tile.bi * l * c;
-        for (int64_t t = tile.t0; t < tile.t1; ++t) {
-            for (int64_t m = 0; m < tile.blocks; ++m) {
-                const vf p = tile.pre(xb, t, m, c, k);
-                store(p * vsigmoid(p), out + (tile.bi * l + t) * c, tile.j0 + m * W, c);
-            }
-        }
-    });
-}
-
-void oebevseg_causal_conv_bwd(const float* x, const float* w, const float* bias, const float* g,
-                              float* gx, float* gw, float* gbias, int64_t b, int64_t l,
-                              int64_t c, int64_t k, int threads) {
-    const ConvTiles tiles(b, l, c);
-    // Each tile's weight and bias gradients, added up in tile order afterwards.
-    std::vector<float> part_w(tiles.count() * CONV_BLOCKS * W * (k + 1), 0.0f);
-    parallel_tasks(tiles.count(), threads, [&](int64_t task, int) {
-        const ConvTile tile(tiles, task, w, bias, k);
-        const float* xb = x + tile.bi * l * c;
-        const int64_t nb = tile.blocks, steps = std::min(l, tile.t1 + k - 1) - tile.t0;
-        // dL/dpre for this tile's steps and the k - 1 after it (their taps reach back here).
-        std::vector<vf> gp(steps * nb);
-        for (int64_t s = 0; s < steps; ++s) {
-            const int64_t t = tile.t0 + s;
-            for (int64_t m = 0; m < nb; ++m) {
-                const vf p = tile.pre(xb, t, m, c, k), sg = vsigmoid(p);
-                gp[s * nb + m] = load(g + (tile.bi * l + t) * c, tile.j0 + m * W, c) * sg *
-                                 (1.0f + p * (1.0f - sg));
-            }
-        }
-        std::vector<vf> dw(nb * (k + 1));  // k taps and the bias per block
-        for (int64_t t = tile.t0; t < tile.t1; ++t) {
-            const int64_t s = t - tile.t0;
-            for (int64_t m = 0; m < nb; ++m) {
-                const int64_t j = tile.j0 + m * W;
-                vf acc{};
-                for (int64_t i = std::max<int64_t>(0, s + k - steps); i < k; ++i)
-                    acc += tile.w[m * MAX_TAPS + i] * gp[(s + k - 1 - i) * nb + m];
-                store(acc, gx + (tile.bi * l + t) * c, j, c);
-                const vf gpt = gp[s * nb + m];
-                for (int64_t i = std::max<int64_t>(0, k - 1 - t); i < k; ++i)
-                    dw[m * (k + 1) + i] += gpt * load(xb + (t - k + 1 + i) * c, j, c);
-                dw[m * (k + 1) + k] += gpt;
-            }
-        }
-        float* mine = &part_w[task * CONV_BLOCKS * W * (k + 1)];
-        for (int64_t m = 0; m < nb; ++m)
-            for (int64_t i = 0; i <= k; ++i)
-                for (int j = 0; j < W; ++j)
-                    mine[(m * W + j) * (k + 1) + i] = dw[m * (k + 1) + i][j];
-    });
-    std::fill(gw, gw + c * k, 0.0f);
-    std::fill(gbias, gbias + c, 0.0f);
-    for (int64_t task = 0; task < tiles.count(); ++task) {
-        const int64_t j0 = (task % tiles.cgroups) * CONV_BLOCKS * W;
-        const float* part = &part_w[task * CONV_BLOCKS * W * (k + 1)];
-        for (int64_t j = j0; j < std::min(c, j0 + CONV_BLOCKS * W); ++j) {
-            for (int64_t i = 0; i < k; ++i) gw[j * k + i] += part[(j - j0) * (k + 1) + i];
-            gbias[j] += part[(j - j0) * (k + 1) + k];
         }
     }
 }
