@@ -127,8 +127,8 @@ class EBC(nn.Module):
         b, length, di = xs.shape
         g = len(self.branches)
         br = self.branches
-        xg = gather_sum(xs, self.order, self.order_adjoint).view(b, length, g, di)  # token i
-        # of every branch
+        # Token i of every branch: (B, L, G, d).
+        xg = gather_sum(xs, self.order, self.order_adjoint).view(b, length, g, di)
         xc = causal_conv_silu(
             xg.view(b, length, g * di),
             torch.stack([m.conv1d.weight[:, 0] for m in br]).flatten(0, 1),  # (G * d, k)

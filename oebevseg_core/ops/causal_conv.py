@@ -2,7 +2,7 @@
 
 On CPU with the C++ kernels built (``cpu_kernels``), one pass per block of 16 channels
 forward and one backward: PyTorch's depthwise conv backward measured 47 ms of the tiny EBC's
-270 ms training step (forward 1.7 ms). Elsewhere, conv2d on the token-major layout.
+270 ms forward + backward (its forward 1.7 ms). Elsewhere, conv2d on the token-major layout.
 """
 
 from __future__ import annotations
