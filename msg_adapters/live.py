@@ -131,13 +131,22 @@ class LivePipeline:
     def __init__(self, model, rig: CameraRig, topics: LiveTopics, cfg: LiveConfig,
                  clock=time.monotonic_ns, predictor=None) -> None:
         """``predictor(prepared, stamps) -> predictions`` runs the model elsewhere (the node's
-        ``ModelProcess``); by default ``predict_prepared`` runs it in the calling thread."""
-        if model.training:
+        ``ModelProcess``), and then ``model`` may be only its ModelConfig; by default
+        ``predict_prepared`` runs ``model`` in the calling thread."""
+        from oebevseg_core.models.config import ModelConfig
+
+        if isinstance(model, ModelConfig):
+            if predictor is None:
+                raise ValueError("LivePipeline: a ModelConfig without a model needs a predictor")
+            model_cfg, model = model, None
+        else:
             model.eval()
-        self.model, self.rig, self.topics, self.cfg, self.clock = model, rig, topics, cfg, clock
+            model_cfg = model.cfg
+        self.model, self.model_cfg, self.rig, self.topics, self.cfg, self.clock = (
+            model, model_cfg, rig, topics, cfg, clock)
         self.predictor = predictor
-        self.modality = model.cfg.modality
-        self.builder = FrameBuilder(rig, self.modality, image_hw=model.cfg.image_hw)
+        self.modality = model_cfg.modality
+        self.builder = FrameBuilder(rig, self.modality, image_hw=model_cfg.image_hw)
         self.cam_of = {t: c for c, t in topics.images.items()}
         self.point_topics = ({topics.lidar} if topics.lidar else set()) | set(
             topics.radars.values())
@@ -332,7 +341,7 @@ class LivePipeline:
             frame, report = self.builder.build(ref_stamp, images, infos, lidar=lidar,
                                                radars=radars, poses=self.poses,
                                                masked=pending.masked)
-            inputs = prepare_frame(frame, self.model.cfg)
+            inputs = prepare_frame(frame, self.model_cfg)
         except Exception as e:  # noqa: BLE001 - a bad message must never stop the node
             with self._lock:
                 topic = next((t for c, t in self.topics.images.items() if str(e).startswith(c)),

@@ -143,7 +143,7 @@ def _make_node_class():
             for w in self._workers:
                 w.start()
             self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
-            m = self.pipeline.model.cfg
+            m = self.pipeline.model_cfg
             self.get_logger().info(
                 f"bev_node: {values['checkpoint']} (modality {m.modality}, input "
                 f"{m.image_hw[0]}x{m.image_hw[1]}) on {values['device']}"
@@ -172,9 +172,34 @@ def _make_node_class():
                 device = resolve_device(v["device"])
             except ValueError as e:
                 raise StartupError(str(e)) from None
-            model, extra = load_checkpoint(v["checkpoint"], map_location=device)
-            rig = load_rig(v["rig_calibration"])
-            modality = model.cfg.modality
+            rig = load_rig(v["rig_calibration"])  # its errors are quick: before the model
+            self.model_process = None
+            if v["model_process"]:
+                # The child loads the checkpoint and sends its configs; this process needs no
+                # model of its own.
+                from oebevseg_core.engine.model_process import ModelProcess, ModelProcessError
+                try:
+                    self.model_process = ModelProcess(v["checkpoint"], str(device), threads,
+                                                      v["bf16"])
+                except ModelProcessError as e:
+                    raise StartupError(str(e)) from None
+                model, train = self.model_process.model_config, self.model_process.train_config
+            else:
+                model, extra = load_checkpoint(v["checkpoint"], map_location=device)
+                train = extra.get("train_config", {})
+            try:
+                return self._make_live_pipeline(v, model, rig, train)
+            except BaseException:
+                if self.model_process is not None:
+                    self.model_process.close()
+                raise
+
+        def _make_live_pipeline(self, v: dict, model, rig, train: dict) -> LivePipeline:
+            """``model``: the network, or its ModelConfig when the model process runs it."""
+            from oebevseg_core.models.config import ModelConfig
+
+            model_cfg = model if isinstance(model, ModelConfig) else model.cfg
+            modality = model_cfg.modality
             if modality == "cl" and rig.ego_T_lidar is None:
                 raise StartupError(f"checkpoint {v['checkpoint']} is a camera + LiDAR model but"
                                    f" the rig {v['rig_calibration']} has no LiDAR mounting")
@@ -195,7 +220,6 @@ def _make_node_class():
                 reference = lidar or images["CAM_FRONT"]
             offsets = dict(zip(images.values(), (int(ms * 1e6) for ms in
                                                  v["camera_offsets_ms"])))
-            train = extra.get("train_config", {})
             cfg = LiveConfig(reference=reference, slop_ns=int(v["slop_ms"] * 1e6),
                              max_delay_ns=int(v["max_delay_ms"] * 1e6),
                              queue_size=v["queue_size"], offsets_ns=offsets,
@@ -203,14 +227,6 @@ def _make_node_class():
                              degraded_mode=v["degraded_mode"], threshold=v["threshold"],
                              bf16=v["bf16"], lidar_sweeps=train.get("lidar_sweeps", 1),
                              radar_sweeps=train.get("radar_sweeps", 3))
-            self.model_process = None
-            if v["model_process"]:
-                from oebevseg_core.engine.model_process import ModelProcess, ModelProcessError
-                try:
-                    self.model_process = ModelProcess(v["checkpoint"], str(device), threads,
-                                                      v["bf16"])
-                except ModelProcessError as e:
-                    raise StartupError(str(e)) from None
             try:
                 pipeline = LivePipeline(
                     model, rig, topics, cfg,
@@ -330,7 +346,7 @@ def _make_node_class():
                                               throttle_duration_sec=5.0)
 
         def _publish(self, out) -> None:
-            L, g = rclpy_lookup, self.pipeline.model.cfg.grid
+            L, g = rclpy_lookup, self.pipeline.model_cfg.grid
             info = GridInfo(g.xmin, g.ymin, g.resolution, g.nx, g.ny)
             fid = self.values["frame_id"]
             self.grid_pub.publish(occupancy_grid(

@@ -40,12 +40,15 @@ def _serve(conn, checkpoint: str, device: str, threads: int, bf16: bool) -> None
 
         if threads:
             torch.set_num_threads(threads)
-        model, _ = load_checkpoint(checkpoint, map_location=resolve_device(device))
+        model, extra = load_checkpoint(checkpoint, map_location=resolve_device(device))
         model.eval()
     except Exception as e:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(("error", f"{type(e).__name__}: {e}"))
         return
-    conn.send(("ready", torch.get_num_threads()))
+    # The configs go to the parent, which then needs no copy of the model (and does not read
+    # the checkpoint a second time).
+    conn.send(("ready", (torch.get_num_threads(), model.cfg.to_dict(),
+                         dict(extra.get("train_config") or {}))))
     while True:
         try:
             job = conn.recv()
@@ -84,6 +87,8 @@ class ModelProcess:
         self.start_timeout_s = start_timeout_s
         self.restarts = 0
         self.threads = None
+        self.model_config = None  # the checkpoint's ModelConfig, from the child
+        self.train_config: dict = {}  # its training config (empty if it has none)
         self.last_model_s = float("nan")  # the child's own time for the last call
         self._proc = self._conn = None
         self._start()
@@ -110,7 +115,11 @@ class ModelProcess:
             self.close()
             raise ModelProcessError(f"the model process could not load "
                                     f"{self.args[0]}: {value}")
-        self.threads = value
+        from oebevseg_core.models.config import ModelConfig
+
+        threads, cfg, train = value
+        self.threads, self.model_config, self.train_config = (
+            threads, ModelConfig.from_dict(cfg), train)
 
     @property
     def pid(self) -> int | None:

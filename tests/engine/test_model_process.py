@@ -93,3 +93,19 @@ def test_a_bad_checkpoint_fails_at_start_naming_it(tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(ModelProcessError, match="foreign.pt"):
         ModelProcess(bad)
+
+
+def test_the_child_sends_the_configs_so_the_parent_needs_no_model(checkpoint, frames):
+    """The node builds its pipeline from these alone (its process holds no copy of the
+    network); a pipeline given only a ModelConfig refuses to run without a predictor."""
+    from msg_adapters.live import LiveConfig, LivePipeline, LiveTopics
+
+    model, extra = load_checkpoint(checkpoint)
+    mp = ModelProcess(checkpoint, threads=1)
+    try:
+        assert mp.model_config == model.cfg
+        assert mp.train_config == dict(extra.get("train_config") or {})
+    finally:
+        mp.close()
+    with pytest.raises(ValueError, match="needs a predictor"):
+        LivePipeline(model.cfg, None, LiveTopics(images={}, infos={}), LiveConfig(reference="x"))
