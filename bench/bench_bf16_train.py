@@ -28,8 +28,8 @@ def _log(run_dir: Path) -> tuple[dict[int, dict], list[dict]]:
 
 
 def run(args, bf16: bool, out: Path) -> dict:
-    args.bf16 = bf16
-    cmd = train_args(args, args.row, args.seed, args.steps, out)
+    cmd = train_args(argparse.Namespace(**{**vars(args), "bf16": bf16}), args.row, args.seed,
+                     args.steps, out)
     cmd[cmd.index("--val-every") + 1] = str(args.steps)  # one validation, at the end
     cmd[cmd.index("--log-every") + 1] = "1"
     subprocess.run(cmd + ["--val-samples", str(args.val_samples)], check=True, cwd=ROOT)

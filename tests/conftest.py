@@ -34,3 +34,21 @@ def bags_dir(synth_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("bags")
     convert(synth_root, "v1.0-mini", out, workers=1, progress=False)
     return out
+
+
+def require_cpu_kernels() -> None:
+    """Skip only where no C++ compiler exists (the pure-PyTorch paths are then the product);
+    where one does, kernels that did not build are a failure, never a skip."""
+    from oebevseg_core.ops import cpu_kernels
+
+    try:
+        cpu_kernels.find_compiler()
+    except RuntimeError as e:
+        pytest.skip(f"the CPU kernels cannot be built here: {e}")
+    assert cpu_kernels.library() is not None, \
+        "a C++ compiler is here, yet the CPU kernels did not build (see the warning above)"
+
+
+@pytest.fixture
+def cpu_kernels_built() -> None:
+    require_cpu_kernels()

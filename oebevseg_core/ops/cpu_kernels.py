@@ -53,7 +53,7 @@ def cache_dir() -> Path:
     return Path(xdg) / "oebevseg"
 
 
-def _compiler() -> str:
+def find_compiler() -> str:
     """$CXX when set (and then only it), else the first of c++, g++, clang++ on PATH."""
     chosen = os.environ.get("CXX")
     for name in [chosen] if chosen else ["c++", "g++", "clang++"]:
@@ -73,7 +73,7 @@ def _cpu_id() -> str:
 
 
 def library_path(cxx: str) -> Path:
-    """Where the library built from this source by this compiler for this CPU lives."""
+    """Where the library built from these sources by this compiler for this CPU lives."""
     version = subprocess.run([cxx, "--version"], capture_output=True, text=True,
                              timeout=30).stdout
     texts = [p.read_text() for p in SOURCES + HEADERS]
@@ -86,7 +86,7 @@ def build(verbose: bool = False) -> Path:
     """Compile the library if this source/compiler/CPU has none yet; returns its path.
 
     Raises RuntimeError naming what failed (no compiler, compile error, unwritable cache)."""
-    cxx = _compiler()
+    cxx = find_compiler()
     try:
         out = library_path(cxx)
     except (OSError, subprocess.SubprocessError) as e:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from oebevseg_core.ops.chunked_scan import _to_shape  # (b, d) -> the parameter's shape
 from oebevseg_core.ops.cpu_kernels import library
 
 CHECKPOINT_STEPS = 64  # states kept every this many steps for the backward's recompute
@@ -16,10 +17,6 @@ def _ptr(t: torch.Tensor | None) -> int | None:
 def _per_batch(p: torch.Tensor | None, b: int) -> torch.Tensor | None:
     """A per-channel parameter (d,) or (b, d) -> contiguous float32 (b, d)."""
     return None if p is None else (p[None] if p.dim() == 1 else p).expand(b, -1).contiguous()
-
-
-def _to_shape(g: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    return g.sum(0) if p.dim() == 1 else g
 
 
 def _strides(*ts: torch.Tensor) -> torch.Tensor:

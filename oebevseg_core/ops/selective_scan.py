@@ -108,7 +108,7 @@ def selective_scan_merged(u, delta, A, B, C, D, delta_bias, orders: torch.Tensor
     """
     g, length = orders.shape
     e = u.shape[0]
-    if cpu_kernels.available(u) and not _use_kernel(u):
+    if cpu_kernels.available(u):  # CPU only: CUDA takes the per-branch path below
         rows = orders.repeat(e // g, 1) + (torch.arange(e) // g * length)[:, None]
         dtype_in = u.dtype
         with torch.autocast(device_type=u.device.type, enabled=False):

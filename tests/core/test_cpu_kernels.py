@@ -19,8 +19,7 @@ from oebevseg_core.ops.causal_conv import causal_conv_silu
 
 ss = importlib.import_module("oebevseg_core.ops.selective_scan")
 
-needs_library = pytest.mark.skipif(cpu_kernels.library() is None,
-                                   reason="the fused scan is not built here")
+needs_library = pytest.mark.usefixtures("cpu_kernels_built")
 
 SCAN_SCRIPT = textwrap.dedent("""
     import torch
@@ -73,10 +72,9 @@ def test_a_compile_error_is_named_and_leaves_nothing(tmp_path, monkeypatch):
     assert list((tmp_path / "cache").iterdir()) == []
 
 
+@needs_library
 def test_the_set_up_step_builds_once_atomically_and_exits_0_without_a_compiler(tmp_path):
     res = _run_python(["-m", "oebevseg_core.ops.build"], {}, tmp_path)
-    if cpu_kernels.library() is None:
-        pytest.skip("the fused scan is not built here")
     assert res.returncode == 0, res.stderr
     built = sorted((tmp_path / "cache").iterdir())
     assert [p.suffix for p in built] == [".so"] and built[0].name.startswith("cpu_kernels-")
@@ -174,6 +172,7 @@ def test_causal_conv_is_causal():
     assert (a[:, 25:29] != b[:, 25:29]).all(dim=-1).any()
 
 
+@needs_library
 def test_a_killed_build_leaves_only_a_partial_that_a_later_build_removes(tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     cache.mkdir()
@@ -183,8 +182,6 @@ def test_a_killed_build_leaves_only_a_partial_that_a_later_build_removes(tmp_pat
     os.utime(stale, (time.time() - 3600,) * 2)
     monkeypatch.setenv("OEBEVSEG_CACHE", str(cache))
     monkeypatch.delenv("CXX", raising=False)
-    if cpu_kernels.library() is None:
-        pytest.skip("no compiler here")
     built = cpu_kernels.build()
     assert built.parent == cache and built.exists()
     assert not stale.exists() and fresh.exists()
@@ -194,7 +191,7 @@ def test_a_killed_build_leaves_only_a_partial_that_a_later_build_removes(tmp_pat
 def test_a_damaged_library_is_built_again_without_a_warning(tmp_path, monkeypatch):
     monkeypatch.setenv("OEBEVSEG_CACHE", str(tmp_path / "cache"))
     monkeypatch.delenv("CXX", raising=False)
-    path = cpu_kernels.library_path(cpu_kernels._compiler())
+    path = cpu_kernels.library_path(cpu_kernels.find_compiler())
     path.parent.mkdir(parents=True)
     path.write_bytes(b"not a shared library")
     res = _run_python(SCAN_SCRIPT, {}, tmp_path)

@@ -3,12 +3,12 @@ gradient. Tests that take ``impl`` run once per implementation; the chunked algo
 mechanics (groups of chunks, channel blocks, padding) run on it alone."""
 
 import importlib
-import shutil
 
 import pytest
 import torch
 
 from oebevseg_core.ops import selective_scan, selective_scan_ref
+from tests.conftest import require_cpu_kernels
 
 ss = importlib.import_module("oebevseg_core.ops.selective_scan")  # the module, not the function
 cs = importlib.import_module("oebevseg_core.ops.chunked_scan")
@@ -28,10 +28,8 @@ def impl(request, monkeypatch):
     """Which implementation selective_scan runs on CPU."""
     if request.param == "chunked":
         force_chunked(monkeypatch)
-    elif ss.cpu_kernels.library() is None:
-        if shutil.which("c++") or shutil.which("g++"):
-            pytest.fail("a C++ compiler is here, yet the fused scan did not build")
-        pytest.skip("no C++ compiler: the fused scan cannot be built here")
+    else:
+        require_cpu_kernels()
     return request.param
 
 
