@@ -17,6 +17,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         path = cpu_kernels.build(verbose="-v" in argv)
+    except KeyboardInterrupt:
+        print("CPU kernels: interrupted; nothing built (the next use builds them)",
+              file=sys.stderr)
+        return 130
     except RuntimeError as e:
         print(f"CPU kernels: not built ({e}); the pure-PyTorch paths will be used",
               file=sys.stderr)

@@ -113,6 +113,8 @@ def build(verbose: bool = False) -> Path:
         if res.returncode != 0:
             tail = (res.stderr or res.stdout).strip().splitlines()[-5:]
             raise RuntimeError(f"{Path(cxx).name} failed on {KERNELS.name}/: " + " | ".join(tail))
+        if os.path.getsize(tmp) == 0:  # exit 0 but nothing written (a compiler cut short)
+            raise RuntimeError(f"{Path(cxx).name} exited 0 but wrote no library")
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):

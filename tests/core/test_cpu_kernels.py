@@ -207,3 +207,15 @@ def test_a_file_where_the_cache_should_be_is_named(tmp_path, monkeypatch):
     monkeypatch.delenv("CXX", raising=False)
     with pytest.raises(RuntimeError, match="build cache .*cache is not a directory"):
         cpu_kernels.build()
+
+
+def test_a_compiler_that_exits_0_without_output_leaves_no_library(tmp_path, monkeypatch):
+    """A 0-byte file under the real name would look built; it must not be renamed there."""
+    fake = tmp_path / "lazy-c++"
+    fake.write_text("#!/bin/sh\n[ \"$1\" = --version ] && { echo lazy 1.0; exit 0; }\nexit 0\n")
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    monkeypatch.setenv("CXX", str(fake))
+    monkeypatch.setenv("OEBEVSEG_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(RuntimeError, match="lazy-c\\+\\+ exited 0 but wrote no library"):
+        cpu_kernels.build()
+    assert list((tmp_path / "cache").iterdir()) == []
