@@ -25,9 +25,10 @@ reset), after which the queues are cleared and matching starts afresh (counted i
 
 With a ``reference`` topic (LIDAR_TOP, or CAM_FRONT for camera-only) every set is built around
 one of its messages instead: for each other topic the message nearest the reference stamp
-within +-``slop``, decided once no nearer one can still come (a message at or after the
-reference stamp has arrived on that topic, or any topic has passed the window by
-``max_delay_ns``). Messages of the
+within +-``slop``, decided once no nearer one can still come: a message at or after the
+reference stamp has arrived on that topic, or any topic has passed the reference by as much
+as the nearest candidate lies before it (or passed the whole window), by ``max_delay_ns``
+more. Messages of the
 other topics are not consumed by a set, so consecutive references may share a partner (a 12 Hz
 camera between 20 Hz LiDAR sweeps), and which partners a reference gets does not depend on
 which other references were fed: a bag scored keyframe by keyframe and the same bag replayed
@@ -314,6 +315,11 @@ class ApproximateTimeSync:
                 best = j
         if final or self._newest > anchor + self.slop_ns + self.max_delay_ns:
             return True, best  # the window has closed on every topic
+        if best is not None and \
+                self._newest > 2 * anchor - q.key(best) + self.max_delay_ns:
+            # The streams have passed as far beyond the anchor as ``best`` lies before it: a
+            # nearer message would have had to arrive by now (``max_delay_ns`` out of order).
+            return True, best
         # Arriving in order, a topic's later messages lie farther from the anchor than one
         # at or after it.
         return self.max_delay_ns == 0 and len(q) > 0 and q.key(len(q) - 1) >= anchor, best

@@ -242,13 +242,30 @@ def test_reference_set_waits_until_no_nearer_partner_can_come():
     assert sync.add("lidar2", stamped(101 * MS)) == []  # cam at 110 may still come
     out = sync.add("cam", stamped(104 * MS))
     assert len(out) == 1 and out[0].stamps_ns["cam"] == 104 * MS
-    # A topic that fired only before the reference: decided once anything passes the window.
+    # A topic that fired only before the reference, 20 ms before it: decided once anything
+    # passes the reference by 20 ms (a nearer one would lie before 120 ms), not the window.
     sync = ApproximateTimeSync(["ref", "cam"], slop_ns=60 * MS, reference="ref")
     sync.add("cam", stamped(80 * MS))
     assert sync.add("ref", stamped(100 * MS)) == []
-    assert sync.add("ref", stamped(150 * MS)) == []
-    out = sync.add("ref", stamped(161 * MS))
-    assert [s.stamp_ns for s in out] == [100 * MS]
+    assert sync.add("ref", stamped(120 * MS)) == []  # a camera at 119.9 ms would be nearer
+    out = sync.add("ref", stamped(120 * MS + 1))
+    assert [(s.stamp_ns, s.stamps_ns["cam"]) for s in out] == [(100 * MS, 80 * MS)]
+    # Allowing messages to arrive 30 ms out of order moves the decision by as much.
+    sync = ApproximateTimeSync(["ref", "cam", "lidar2"], slop_ns=60 * MS, reference="ref",
+                               max_delay_ns=30 * MS)
+    sync.add("cam", stamped(80 * MS))
+    sync.add("ref", stamped(100 * MS))
+    assert sync.add("lidar2", stamped(150 * MS)) == []  # 120 + 30: still undecided
+    # A camera arriving out of order, 10 ms after the reference, is nearer and wins; no
+    # nearer one (90-110 ms) can still come once the streams are at 150 ms.
+    out = sync.add("cam", stamped(110 * MS))
+    assert [(s.stamp_ns, s.stamps_ns["cam"]) for s in out] == [(100 * MS, 110 * MS)]
+    sync = ApproximateTimeSync(["ref", "cam", "lidar2"], slop_ns=60 * MS, reference="ref",
+                               max_delay_ns=30 * MS)
+    sync.add("cam", stamped(80 * MS))
+    sync.add("ref", stamped(100 * MS))
+    out = sync.add("lidar2", stamped(150 * MS + 1))
+    assert [(s.stamp_ns, s.stamps_ns["cam"]) for s in out] == [(100 * MS, 80 * MS)]
 
 
 def test_reference_must_be_a_topic():
