@@ -41,11 +41,23 @@ def rss_mib(pid: int) -> float:
     return float("nan")
 
 
-def tree_rss_mib(pid: int) -> float:
-    """The node's resident memory with its children's (the model process)."""
+def tree_rss_mib(pid: int) -> tuple[float, float]:
+    """The node's resident memory and its children's (the model process)."""
+    return rss_mib(pid), sum(rss_mib(k) for k in children(pid) if Path(f"/proc/{k}").exists())
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (0 once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def children(pid: int) -> list[int]:
     kids = subprocess.run(["pgrep", "-P", str(pid)], capture_output=True, text=True).stdout
-    return rss_mib(pid) + sum(rss_mib(int(k)) for k in kids.split()
-                              if Path(f"/proc/{k}").exists())
+    return [int(k) for k in kids.split()]
 
 
 def main() -> None:
@@ -89,13 +101,28 @@ def main() -> None:
             t0 = time.monotonic()
             replay = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE,
                                       stderr=subprocess.PIPE, text=True)
+            model_pids = children(node.pid)
+            cpu0 = {"node": cpu_s(node.pid), "model process": sum(map(cpu_s, model_pids)),
+                    "listener (this process)": time.process_time()}
             rss = []
             if args.minutes:
                 while time.monotonic() - t0 < args.minutes * 60:
                     time.sleep(10)
-                    rss.append((time.monotonic() - t0, tree_rss_mib(node.pid)))
+                    own, kids = tree_rss_mib(node.pid)
+                    rss.append((time.monotonic() - t0, own + kids, own, kids))
                 replay.send_signal(signal.SIGINT)
+            # The replay's CPU time is read just before it exits: after SIGINT it finishes
+            # within a second, so stop at its last sample.
+            replay_cpu = 0.0
+            while replay.poll() is None:
+                replay_cpu = max(replay_cpu, cpu_s(replay.pid))
+                time.sleep(0.2)
             out, _ = replay.communicate(timeout=600)
+            cpu = {"node": cpu_s(node.pid) - cpu0["node"],
+                   "model process": sum(map(cpu_s, model_pids)) - cpu0["model process"],
+                   "replay": replay_cpu,
+                   "listener (this process)": time.process_time() - cpu0[
+                       "listener (this process)"]}
             time.sleep(2.0)
             wall = time.monotonic() - t0 - 2.0  # replay's discovery delay
             grids = listener.messages("/bev/vehicle_grid")
@@ -122,16 +149,19 @@ def main() -> None:
                   f"({len(lat)} grids)")
         for k, v in diag.items():
             if k.startswith(("sync drops", "sets superseded", "errors", "sync time jumps",
-                             "processing")):
+                             "processing", "latency:")):
                 print(f"  {k}: {v}")
+        print(f"  CPU time over the replay (s, of {wall * os.cpu_count():.0f} core-seconds): "
+              + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items()))
         if rss:
-            warm = [m for t, m in rss if t >= 120] or [rss[-1][1]]
-            print(f"  node RSS: {rss[0][1]:.0f} MiB at 10 s, {warm[0]:.0f} MiB after warm-up, "
-                  f"{rss[-1][1]:.0f} MiB at the end ({100 * (rss[-1][1] / warm[0] - 1):+.1f} % "
-                  f"after warm-up, max {max(m for _, m in rss):.0f} MiB)")
-            marks = [(t, m) for t, m in rss if int(t) // 300 != int(t - 10) // 300]
-            print("  node RSS every 5 min: " + ", ".join(f"{t / 60:.0f} min {m:.0f} MiB"
-                                                       for t, m in marks))
+            warm = [r for r in rss if r[0] >= 120] or [rss[-1]]
+            print(f"  node RSS (with its model process): {rss[0][1]:.0f} MiB at 10 s, "
+                  f"{warm[0][1]:.0f} MiB after warm-up, {rss[-1][1]:.0f} MiB at the end "
+                  f"({100 * (rss[-1][1] / warm[0][1] - 1):+.1f} % after warm-up, max "
+                  f"{max(r[1] for r in rss):.0f} MiB)")
+            marks = [r for r in rss if int(r[0]) // 300 != int(r[0] - 10) // 300]
+            print("  every 5 min, node + model process: " + ", ".join(
+                f"{t / 60:.0f} min {own:.0f} + {kids:.0f} MiB" for t, _, own, kids in marks))
 
 
 if __name__ == "__main__":

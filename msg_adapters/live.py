@@ -92,6 +92,7 @@ class _Pending:
     received_ns: int  # when the reference message arrived
     masked: tuple[str, ...]
     sweeps: dict[str, list]  # point topic -> the set's message and its earlier sweeps
+    decided_ns: int = 0  # when the sync decided the set
 
 
 @dataclass
@@ -101,6 +102,7 @@ class _Prepared:
     inputs: dict  # prepare_frame's arrays
     report: FrameReport
     started_ns: int
+    prepared_ns: int = 0  # when the frame was ready for the model
 
 
 class _Rate:
@@ -163,6 +165,10 @@ class LivePipeline:
         self.processing_ms: deque = deque(maxlen=200)
         self.prepare_ms: deque = deque(maxlen=200)
         self.infer_ms: deque = deque(maxlen=200)
+        # Where the latency goes: reference arrival -> set decided (the sync window), and a
+        # prepared frame's wait for the model to finish the one before.
+        self.sync_wait_ms: deque = deque(maxlen=200)
+        self.model_wait_ms: deque = deque(maxlen=200)
         self.motion: Counter = Counter()
         self._lock = threading.Lock()
         self._ready = threading.Condition(self._lock)
@@ -245,7 +251,7 @@ class LivePipeline:
         self.superseded += len(sets) - 1
         newest = sets[-1]
         self._pending = _Pending(newest, self._received.get(newest.stamp_ns, now), self._masked,
-                                 self._sweeps_of(newest))
+                                 self._sweeps_of(newest), decided_ns=now)
         self._ready.notify()
 
     def _sweeps_of(self, synced: SyncedSet) -> dict[str, list]:
@@ -348,9 +354,10 @@ class LivePipeline:
                              "frame")
                 self._error(topic, str(e))
             return None
+        done = self.clock()
         with self._lock:
-            self.prepare_ms.append((self.clock() - t0) / 1e6)
-        return _Prepared(pending, ref_stamp, inputs, report, t0)
+            self.prepare_ms.append((done - t0) / 1e6)
+        return _Prepared(pending, ref_stamp, inputs, report, t0, prepared_ns=done)
 
     def infer(self, built: _Prepared) -> LiveOutput:
         from oebevseg_core.engine.batch import predict_prepared
@@ -373,6 +380,8 @@ class LivePipeline:
             self.latency_ms.append(out.latency_ms)
             self.processing_ms.append(out.processing_ms)
             self.infer_ms.append((done - t0) / 1e6)
+            self.sync_wait_ms.append((built.pending.decided_ns - built.pending.received_ns) / 1e6)
+            self.model_wait_ms.append((t0 - built.prepared_ns) / 1e6)
             self.motion.update(built.report.poses)
             if built.report.nonfinite_points:
                 self._error(self.topics.lidar or "points", "non-finite points dropped")
@@ -421,6 +430,10 @@ class LivePipeline:
                 values["processing p50 (ms)"] = f"{statistics.median(self.processing_ms):.1f}"
                 values["processing: frame p50 (ms)"] = f"{statistics.median(self.prepare_ms):.1f}"
                 values["processing: model p50 (ms)"] = f"{statistics.median(self.infer_ms):.1f}"
+                values["latency: sync window p50 (ms)"] = \
+                    f"{statistics.median(self.sync_wait_ms):.1f}"
+                values["latency: frame waits for the model p50 (ms)"] = \
+                    f"{statistics.median(self.model_wait_ms):.1f}"
             for kind, n in sorted(self.motion.items()):
                 values[f"motion compensation: {kind}"] = str(n)
             values["stale topics"] = ", ".join(stale) or "none"

@@ -115,9 +115,17 @@ def test_the_newest_complete_set_wins(bags_dir):
     assert pending.synced.stamp_ns == gt[1] and pipe.superseded == 1
     assert pipe.next_set(0) is None
     clock.t += 10**9  # a second without messages: the last keyframe's window has closed
-    assert pipe.next_set(0).synced.stamp_ns == gt[2]
+    last = pipe.next_set(0)
+    assert last.synced.stamp_ns == gt[2]
+    for p in (pending, last):  # the clock stands still while they run
+        pipe.process(p)
     level, _, values = pipe.diagnostics()
     assert values["sets superseded (newest wins)"] == "1"
+    # Where the latency went: the last set waited the second for its window (the first none),
+    # and neither frame waited for the model.
+    assert list(pipe.sync_wait_ms) == [0.0, 1000.0] and list(pipe.model_wait_ms) == [0.0, 0.0]
+    assert values["latency: sync window p50 (ms)"] == "500.0"
+    assert values["latency: frame waits for the model p50 (ms)"] == "0.0"
 
 
 def test_the_clock_decides_a_last_set_only_after_a_grace_for_late_messages(bags_dir):
