@@ -394,9 +394,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from bags.dds import use_large_data_transport
     from oebevseg_core.checkpoint import CheckpointError
+    from oebevseg_core.heap import fix_mmap_threshold
     from oebevseg_core.rig_yaml import RigError
 
     use_large_data_transport()
+    fix_mmap_threshold()  # resident memory must not creep up over hours (oebevseg_core.heap)
     # The executor thread's callbacks and the inference thread share the GIL; torch drops it
     # in every op and must get it back after each, so a short switch interval keeps the
     # model from waiting on callbacks (measured in bench/bench_node.py).
