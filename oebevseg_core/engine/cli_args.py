@@ -7,7 +7,8 @@ import argparse
 import math
 from dataclasses import MISSING, fields, replace
 
-from oebevseg_core.engine.config import TrainConfig
+from oebevseg_core.data.targets import RASTERIZATIONS
+from oebevseg_core.engine.config import SCHEDULES, TrainConfig
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.models.config import EBC_MODES, MODALITIES, PRESETS, ModelConfig, preset
 
@@ -55,10 +56,14 @@ HELP = {
     "bf16": "bf16 autocast (CUDA, or CPUs with AMX)",
     "visibility_filter": "ignore cells of visibility-1 vehicles in the training target",
     "rasterization": "ground truth: center (cell centre in footprint) or simplebev (fillPoly)",
+    "schedule": "learning rate after the warm-up: onecycle (anneals, the paper's) or constant",
     "cache_frames": "decode each keyframe once and keep it in memory (small datasets)",
     "max_minutes": "stop with a checkpoint after this wall time (0: no limit)",
     "val_every": "steps between validations (0: only at the end)",
 }
+
+
+CHOICES = {"rasterization": RASTERIZATIONS, "schedule": SCHEDULES}
 
 
 def add_train_config(p: argparse.ArgumentParser) -> None:
@@ -70,8 +75,7 @@ def add_train_config(p: argparse.ArgumentParser) -> None:
         else:
             conv = _finite(kind) if kind in (int, float) else kind
             p.add_argument(flag, type=conv, default=None, help=HELP.get(f.name),
-                           choices=("center", "simplebev") if f.name == "rasterization"
-                           else None)
+                           choices=CHOICES.get(f.name))
 
 
 def add_model_args(p: argparse.ArgumentParser) -> None:

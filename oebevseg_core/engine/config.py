@@ -7,6 +7,8 @@ from dataclasses import asdict, dataclass, fields
 
 from oebevseg_core.data.targets import RASTERIZATIONS
 
+SCHEDULES = ("onecycle", "constant")
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -23,6 +25,7 @@ class TrainConfig:
     lr: float = 5e-4
     weight_decay: float = 1e-7
     pct_start: float = 0.05  # one-cycle warm-up share of the steps
+    schedule: str = "onecycle"  # onecycle (the paper's) | constant (after the same warm-up)
     grad_clip: float = 5.0
     seed: int = 0
     workers: int = 4  # DataLoader processes per training process
@@ -57,6 +60,9 @@ class TrainConfig:
             raise ValueError("TrainConfig.lr must be > 0")
         if not 0 < self.pct_start < 1:
             raise ValueError(f"TrainConfig.pct_start must be in (0, 1), got {self.pct_start}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"TrainConfig.schedule must be one of {SCHEDULES}, "
+                             f"got {self.schedule!r}")
         if self.rasterization not in RASTERIZATIONS:
             raise ValueError(f"TrainConfig.rasterization must be one of {RASTERIZATIONS}, "
                              f"got {self.rasterization!r}")

@@ -83,10 +83,12 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
 
 
-def one_cycle(steps: int, pct_start: float, div: float = 25.0, final_div: float = 1e4):
+def one_cycle(steps: int, pct_start: float, div: float = 25.0, final_div: float = 1e4,
+              anneal: bool = True):
     """The one-cycle schedule (Smith and Topin; torch's OneCycleLR with linear annealing and
     its default factors) as a LambdaLR factor: linear warm-up from lr / div over
-    ``pct_start`` of the steps (at least one), then linear decay to lr / (div * final_div).
+    ``pct_start`` of the steps (at least one), then linear decay to lr / (div * final_div),
+    or, without ``anneal``, the peak rate to the end (the ``constant`` schedule).
     OneCycleLR itself goes negative when pct_start * steps < 1 (short runs, tests)."""
     warm = max(1, round(pct_start * steps))
     lo, end = 1.0 / div, 1.0 / (div * final_div)
@@ -94,6 +96,8 @@ def one_cycle(steps: int, pct_start: float, div: float = 25.0, final_div: float 
     def factor(step: int) -> float:
         if step < warm:
             return lo + (1.0 - lo) * step / warm
+        if not anneal:
+            return 1.0
         return 1.0 + (end - 1.0) * min((step - warm) / max(steps - warm, 1), 1.0)
     return factor
 
@@ -134,7 +138,9 @@ def check_resume(path: Path, payload: dict, model_cfg: ModelConfig, cfg: TrainCo
                               "it can be evaluated but not resumed")
     diffs = [f"model {d}" for d in config_mismatch(payload["model_config_dict"],
                                                    model_cfg.to_dict())]
-    diffs += [f"train {d}" for d in config_mismatch(payload["train_config"], cfg.to_dict(),
+    # A field added since the checkpoint was written had its default in that run.
+    saved = TrainConfig().to_dict() | payload["train_config"]
+    diffs += [f"train {d}" for d in config_mismatch(saved, cfg.to_dict(),
                                                     ignore=RESUMABLE_FIELDS)]
     if diffs:
         raise CheckpointError(f"checkpoint {path} was trained with another config: "
@@ -162,7 +168,8 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(self.trainable.parameters(), lr=cfg.lr,
                                            weight_decay=cfg.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
-            self.optimizer, one_cycle(cfg.steps, cfg.pct_start))
+            self.optimizer, one_cycle(cfg.steps, cfg.pct_start,
+                                      anneal=cfg.schedule == "onecycle"))
         self.state = Progress()
         if resume is not None:
             self._resume(Path(resume))

@@ -72,6 +72,18 @@ def test_one_cycle_schedule_warms_up_then_anneals_and_never_goes_negative():
     g = one_cycle(1000, 0.05)
     assert g(25) == pytest.approx(1 / 25 + (1 - 1 / 25) / 2) and g(50) == 1.0
     assert g(525) == pytest.approx(1 + (1 / 25e4 - 1) / 2)
+    c = one_cycle(1000, 0.05, anneal=False)  # --schedule constant: the same warm-up, no decay
+    assert [c(s) for s in (0, 25, 50, 999)] == [g(0), g(25), 1.0, 1.0]
+
+
+def test_schedule_is_checked_and_reaches_the_optimizer(train_cfg, tmp_path):
+    with pytest.raises(ValueError, match="schedule must be one of"):
+        replace(train_cfg, schedule="cosine")
+    for schedule, end in (("onecycle", 1 / 25e4), ("constant", 1.0)):
+        t = Trainer(SMALL_MODEL, replace(train_cfg, steps=40, schedule=schedule),
+                    tmp_path / schedule, device="cpu", progress=False, tensorboard=False)
+        assert t.scheduler.lr_lambdas[0](40) == pytest.approx(end)
+        assert t.optimizer.param_groups[0]["lr"] == pytest.approx(train_cfg.lr / 25)
 
 
 def _train_cli(train_cfg, out, steps, extra=()):
@@ -175,6 +187,21 @@ def test_bad_checkpoints_give_one_clear_line(train_cfg, tmp_path):
                                 train_cfg.dataroot, "--version", train_cfg.version],
                          capture_output=True, text=True)
     assert res.returncode == 2 and "foreign.pt has no model_config" in res.stderr
+
+
+def test_a_checkpoint_from_before_a_field_existed_resumes_with_its_default(trained_run):
+    """Checkpoints written before ``schedule`` existed ran the one-cycle schedule."""
+    from oebevseg_core.engine.config import TrainConfig
+    from oebevseg_core.engine.trainer import check_resume
+
+    path = trained_run / "last.pt"
+    net, payload = load_checkpoint(path)
+    payload["model_config_dict"] = net.cfg.to_dict()
+    cfg = TrainConfig.from_dict(payload["train_config"])
+    del payload["train_config"]["schedule"]
+    check_resume(path, payload, net.cfg, cfg)  # no error: the default is what it ran
+    with pytest.raises(CheckpointError, match="train schedule: 'onecycle' != 'constant'"):
+        check_resume(path, payload, net.cfg, replace(cfg, schedule="constant"))
 
 
 def test_predict_is_run_batch_on_prepared_frames(train_cfg, tmp_path):
