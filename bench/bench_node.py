@@ -3,13 +3,13 @@
     .venv/bin/python bench/bench_node.py [--minutes 0] [--scenes 1 --samples-per-scene 20]
 
 Generates a world (six 1600x900 JPEG cameras, LiDAR at 20 Hz, five radars), converts it,
-starts bev_node on the demo checkpoint and replays the bag at 1x with `oebevseg replay`, all
-on the same cores. Prints the sustained output rate, the node's pipeline latency (the
-reference LiDAR message's arrival -> grid published; replay publishes each message within a
-few ms of its recorded time, so this is input stamp -> publish) p50 / p95, and the drops by
-reason from /diagnostics. With ``--minutes M`` the bag loops for M minutes (a soak) and the
-node's resident memory (with its model process) is sampled every 10 s: growth after a
-2-minute warm-up.
+starts bev_node on the demo checkpoint and replays the bag at 1x (``--rate``) with
+`oebevseg replay`, all on the same cores. Prints the sustained output rate, the node's
+pipeline latency (the reference LiDAR message's arrival -> grid published; replay publishes
+each message within a few ms of its recorded time, so this is input stamp -> publish) p50 /
+p95, where it went, the drops by reason from /diagnostics and each process's CPU time.
+With ``--minutes M`` the bag loops for M minutes (a soak) and the node's resident memory
+(with its model process) is sampled every 10 s: growth after a 2-minute warm-up.
 """
 
 from __future__ import annotations
@@ -69,6 +69,9 @@ def main() -> None:
     p.add_argument("--checkpoint", type=Path, default=ROOT / "models" / "demo_cl.pt")
     p.add_argument("--torch-threads", type=int, default=0, help="the node's torch_threads")
     p.add_argument("--bf16", action="store_true", help="the node's bf16")
+    p.add_argument("--rate", type=float, default=1.0,
+                   help="replay speed (above 1 the keyframes come faster than 2 Hz, which "
+                        "measures how many a second the node can take)")
     p.add_argument("--model-process", choices=("true", "false"), default="true",
                    help="the node's model_process (false: the model in a thread of the node)")
     args = p.parse_args()
@@ -97,7 +100,7 @@ def main() -> None:
         try:
             listener.wait_for("/diagnostics", timeout=120, proc=node)
             cmd = [sys.executable, "-m", "oebevseg_core.cli", "replay", str(bag), "--delay",
-                   "2.0"] + (["--loop"] if args.minutes else [])
+                   "2.0", "--rate", str(args.rate)] + (["--loop"] if args.minutes else [])
             t0 = time.monotonic()
             replay = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE,
                                       stderr=subprocess.PIPE, text=True)
@@ -138,11 +141,15 @@ def main() -> None:
         print(f"bev_node (torch_threads {args.torch_threads}, bf16 {args.bf16}, model_process "
               f"{args.model_process}), "
               f"{args.checkpoint.name}, six {w}x{h} JPEG cameras + LiDAR, replay at "
-              f"1x on the same {os.cpu_count()} cores; {out.strip()}")
+              f"{args.rate:g}x on the same {os.cpu_count()} cores; {out.strip()}")
         span = arrivals[-1] - arrivals[0] if len(arrivals) > 1 else float("nan")
+        gaps = [b - a for a, b in zip(arrivals, arrivals[1:])]
         print(f"  grids published: {len(grids)} in {wall:.1f} s of replay; sustained "
-              f"{(len(grids) - 1) / span:.2f} Hz from the first grid to the last (the bag has "
-              f"{keyframes} keyframes per {keyframes / 2:.0f} s pass, 2 Hz)")
+              f"{(len(grids) - 1) / span:.2f} Hz from the first grid to the last, "
+              f"{1 / statistics.median(gaps) if gaps else float('nan'):.2f} Hz by the median "
+              f"interval (the bag has {keyframes} keyframes per {keyframes / 2:.0f} s pass: "
+              f"{2 * args.rate:g} Hz at this rate; the last set of a pass waits for the clock, "
+              f"which lengthens the first-to-last span)")
         if lat:
             print(f"  pipeline latency: p50 {statistics.median(lat):.0f} ms, p95 "
                   f"{percentile(lat, 95):.0f} ms, max {lat[-1]:.0f} ms "

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import subprocess
 import sys
 import time
@@ -40,7 +41,8 @@ def train_args(args, row: str, seed: int, steps: int, out: Path) -> list[str]:
                   "--accumulate", "1", "--lr", str(args.lr), "--workers", "0",
                   "--cache-frames", "true", "--seed", str(seed), "--val-every",
                   str(max(steps // 6, 1)), "--log-every", "5", "--checkpoint-every", "50",
-                  "--quiet", "--out", str(out)] + (["--bf16", "true"] if args.bf16 else [])
+                  "--quiet", "--out", str(out)] + (["--bf16", "true"] if args.bf16 else []) \
+        + shlex.split(args.train_args)
 
 
 def seconds_per_step(args, row: str, out: Path) -> float:
@@ -123,6 +125,9 @@ def main() -> int:
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--bf16", action="store_true")
+    p.add_argument("--train-args", default="",
+                   help="more `oebevseg train` flags for every row, e.g. "
+                        "'--schedule constant --aug-zoom 0 --aug-crop false'")
     p.add_argument("--out", default="out/bench_train")
     args = p.parse_args()
     out = Path(args.out)

@@ -386,10 +386,28 @@ def _make_node_class():
     return BevNode
 
 
+def make_executor():
+    """rclpy's EventsExecutor (C++, in Jazzy's rclpy as ``rclpy.experimental``) where it
+    exists, else the SingleThreadedExecutor; ``OEBEVSEG_EXECUTOR=single`` picks the latter.
+    The Python executor rebuilds its wait set in Python on every spin: with the node's 14
+    subscriptions and their event handlers that took about 40 % of a core at 1x replay (py-spy,
+    docs/benchmarks.md), on cores the model needs."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    if os.environ.get("OEBEVSEG_EXECUTOR", "events") != "single":
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:
+            pass
+        else:
+            return EventsExecutor()
+    return SingleThreadedExecutor()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `ros2 run oebevseg_ros bev_node`; exits 0 on SIGINT / SIGTERM."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
 
     from bags.dds import use_large_data_transport
@@ -405,7 +423,7 @@ def main(argv: list[str] | None = None) -> int:
     sys.setswitchinterval(float(os.environ.get("OEBEVSEG_SWITCH_INTERVAL", "0.0005")))
     argv = sys.argv if argv is None else argv
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    executor = SingleThreadedExecutor()
+    executor = make_executor()
     stopping = threading.Event()
 
     def on_signal(signum, frame):

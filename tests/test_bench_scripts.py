@@ -58,3 +58,36 @@ def test_bf16_training_benchmark_runs_two_real_trainings(tmp_path):
     assert (tmp_path / "runs" / "bf16_curves.png").stat().st_size > 10_000
     for run in ("fp32", "bf16"):  # two real runs, each with its own checkpoint and log
         assert (tmp_path / "runs" / run / "last.pt").exists()
+
+
+def test_iou_thresholds_agrees_with_the_metric_at_one_half(tmp_path):
+    import importlib.util
+
+    from oebevseg_core.engine.evaluate import evaluate_checkpoints
+    from oebevseg_core.synth.config import SynthConfig
+    from oebevseg_core.synth.generate import generate
+
+    spec = importlib.util.spec_from_file_location("iou_thresholds",
+                                                  ROOT / "bench" / "iou_thresholds.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    import torch
+
+    p = torch.tensor([0.1, 0.4, 0.35, 0.8])
+    assert mod.roc_auc(p, torch.tensor([False, True, False, True])) == 1.0
+    assert mod.roc_auc(p, torch.tensor([False, False, True, True])) == 0.75
+
+    world = generate(SynthConfig(scenes=2, samples_per_scene=2, seed=6, image_width=480,
+                                 image_height=270, val_fraction=0.5, workers=1),
+                     tmp_path / "nuscenes", progress=False)
+    ckpt = ROOT / "models" / "demo_cl.pt"
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "iou_thresholds.py"),
+                          "--checkpoint", str(ckpt), "--dataroot", str(world), "--frames", "0"],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    lines = {ln.split(":")[0].strip(): ln.split(":")[1].strip() for ln in out.stdout.splitlines()
+             if ":" in ln}
+    counts = evaluate_checkpoints([ckpt], str(world), "v1.0-mini", "val", progress=False)
+    want = counts[str(ckpt)].to_dict()["iou"]["unfiltered"]["all"]
+    assert float(lines["IoU at p > 0.5"]) == round(want, 3)
+    assert 0.5 < float(lines["ROC AUC"]) <= 1.0
