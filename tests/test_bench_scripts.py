@@ -91,3 +91,15 @@ def test_iou_thresholds_agrees_with_the_metric_at_one_half(tmp_path):
     want = counts[str(ckpt)].to_dict()["iou"]["unfiltered"]["all"]
     assert float(lines["IoU at p > 0.5"]) == round(want, 3)
     assert 0.5 < float(lines["ROC AUC"]) <= 1.0
+
+
+def test_forward_benchmark_times_every_stage():
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_forward.py"), "--rounds",
+                          "1", "--threads", "1"], capture_output=True, text=True, timeout=300,
+                         cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    stages = {ln.split()[0]: float(ln.split()[1]) for ln in out.stdout.splitlines()[1:]}
+    for name in ("encoder", "lifting", "ebc", "pv_enhance", "decoder", "encoder.stem"):
+        assert stages[name] > 0, out.stdout
+    total = float(out.stdout.split("forward ")[1].split()[0])
+    assert sum(v for k, v in stages.items() if "." not in k) <= total * 1.01

@@ -1,0 +1,73 @@
+"""A checkpoint's inference forward, stage by stage: the time of each top-level module (and
+of the encoder's parts) from forward hooks, on random six-camera inputs of the checkpoint's
+size, in ``torch.inference_mode`` as the node runs it.
+
+    python bench/bench_forward.py [--checkpoint models/demo_cl.pt] [--threads 2] [--bf16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", type=Path, default=ROOT / "models" / "demo_cl.pt")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--rounds", type=int, default=8, help="forwards timed (after 2 warm-ups)")
+    args = ap.parse_args()
+    import torch
+
+    from oebevseg_core.checkpoint import CheckpointError, load_checkpoint
+    from oebevseg_core.engine.batch import autocast_context
+    from tests.core.test_models import inputs
+
+    if args.threads < 1 or args.rounds < 1:
+        ap.error("--threads and --rounds must be >= 1")
+    torch.set_num_threads(args.threads)
+    try:
+        model, _ = load_checkpoint(args.checkpoint)
+    except CheckpointError as e:
+        ap.error(str(e))
+    model.eval()
+    x = inputs(model.cfg)
+    spent: dict[str, float] = defaultdict(float)
+    started: dict[str, float] = {}
+
+    def hook(name: str, mod) -> None:
+        mod.register_forward_pre_hook(lambda m, i: started.__setitem__(name, time.perf_counter()))
+        mod.register_forward_hook(
+            lambda m, i, o: spent.__setitem__(name, spent[name] + time.perf_counter()
+                                              - started[name]))
+
+    for name, mod in model.named_children():
+        hook(name, mod)
+    for name, mod in model.encoder.named_children():
+        hook(f"encoder.{name}", mod)
+    with torch.inference_mode(), autocast_context(torch.device("cpu"), args.bf16):
+        for _ in range(2):
+            model(*x)
+        spent.clear()
+        t0 = time.perf_counter()
+        for _ in range(args.rounds):
+            model(*x)
+        total = (time.perf_counter() - t0) / args.rounds
+    print(f"{args.checkpoint.name} ({model.cfg.modality}, {model.cfg.image_hw[0]}x"
+          f"{model.cfg.image_hw[1]}), {torch.get_num_threads()} threads, "
+          f"{'bf16' if args.bf16 else 'float32'}: forward {1000 * total:.1f} ms "
+          f"(mean of {args.rounds})")
+    for name, t in sorted(spent.items(), key=lambda kv: -kv[1]):
+        print(f"  {name:24s} {1000 * t / args.rounds:7.1f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
