@@ -30,7 +30,11 @@ def save_checkpoint(path: str | Path, model: OEBevSeg, **extra) -> Path:
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"
                     ) -> tuple[OEBevSeg, dict]:
     """Rebuild the model from the checkpoint alone. Returns (model, the rest of the payload)."""
+    if str(path) == "":
+        raise CheckpointError("checkpoint path is empty")
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a directory, not a checkpoint file")
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:

@@ -126,6 +126,10 @@ def test_config_round_trip_and_checkpoint_weights_only(tmp_path):
 def test_bad_checkpoints_are_named(tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "nope.pt")
+    with pytest.raises(CheckpointError, match="checkpoint path is empty"):
+        load_checkpoint("")
+    with pytest.raises(CheckpointError, match="is a directory, not a checkpoint file"):
+        load_checkpoint(tmp_path)
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="bad.pt cannot be read"):
