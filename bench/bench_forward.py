@@ -70,4 +70,8 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:  # read-only: nothing to clean up
+        print(f"{Path(__file__).name}: interrupted", file=sys.stderr)
+        sys.exit(130)

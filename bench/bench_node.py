@@ -15,6 +15,7 @@ With ``--minutes M`` the bag loops for M minutes (a soak) and the node's residen
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import statistics
@@ -75,6 +76,10 @@ def main() -> None:
     p.add_argument("--model-process", choices=("true", "false"), default="true",
                    help="the node's model_process (false: the model in a thread of the node)")
     args = p.parse_args()
+    if not (math.isfinite(args.rate) and args.rate > 0):
+        p.error(f"--rate must be a positive speed factor, got {args.rate}")
+    if not (math.isfinite(args.minutes) and args.minutes >= 0):
+        p.error(f"--minutes must be >= 0, got {args.minutes}")
     env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                FASTRTPS_DEFAULT_PROFILES_FILE=str(ROOT / "config" / "fastdds_large_data.xml"))

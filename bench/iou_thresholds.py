@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -19,8 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from oebevseg_core.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
 from oebevseg_core.engine.batch import run_batch  # noqa: E402
-from oebevseg_core.engine.config import TrainConfig  # noqa: E402
-from oebevseg_core.engine.evaluate import eval_loader  # noqa: E402
+from oebevseg_core.engine.evaluate import eval_config, eval_loader  # noqa: E402
 
 THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5)
 
@@ -42,9 +40,11 @@ def main() -> int:
     ap.add_argument("--split", default="val")
     ap.add_argument("--frames", type=int, default=24, help="keyframes scored (0: all)")
     args = ap.parse_args()
+    if args.frames < 0:
+        ap.error(f"--frames must be >= 0 (0: all), got {args.frames}")
     try:
-        model, _ = load_checkpoint(args.checkpoint)
-        cfg = replace(TrainConfig(), dataroot=args.dataroot, version=args.version)
+        model, extra = load_checkpoint(args.checkpoint)
+        cfg = eval_config(extra, args.dataroot, args.version)  # what `oebevseg eval` reads
         loader = eval_loader(model.eval(), cfg, args.split)
     except (CheckpointError, OSError, ValueError, KeyError) as e:
         ap.error(str(e))
@@ -59,6 +59,8 @@ def main() -> int:
             if args.frames and len(probs) >= args.frames:
                 break
     p, t = torch.cat(probs), torch.cat(truth)
+    if not t.any():
+        ap.error(f"the {len(probs)} keyframes scored have no vehicle cells: nothing to rank")
     print(f"{args.checkpoint}, {len(probs)} keyframes of {args.split}; vehicle cells "
           f"{100 * t.float().mean():.2f} %")
     for th in THRESHOLDS:
@@ -75,4 +77,8 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt:  # read-only: nothing to clean up
+        print(f"{Path(__file__).name}: interrupted", file=sys.stderr)
+        sys.exit(130)

@@ -1,5 +1,5 @@
-"""Keep a long-running process's resident memory from creeping up (the node and its model
-process): glibc's malloc moves its mmap threshold up to 32 MiB after the first large buffer
+"""Keep a long-running process's resident memory from creeping up (the node's own process):
+glibc's malloc moves its mmap threshold up to 32 MiB after the first large buffer
 is freed, so from then on every camera frame, sweep and prepared input (0.3-8 MB each, a few
 a second) comes from the heap, whose freed pieces are reused only in part and seldom handed
 back. A fixed threshold keeps large buffers in mmap'ed memory that goes back to the system

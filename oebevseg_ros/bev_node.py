@@ -324,8 +324,9 @@ def make_executor():
     """rclpy's EventsExecutor (C++, in Jazzy's rclpy as ``rclpy.experimental``) where it
     exists, else the SingleThreadedExecutor; ``OEBEVSEG_EXECUTOR=single`` picks the latter.
     The Python executor rebuilds its wait set in Python on every spin: with the node's 14
-    subscriptions and their event handlers that took about 40 % of a core at 1x replay (py-spy,
-    docs/benchmarks.md), on cores the model needs."""
+    subscriptions and their event handlers, half of the node's Python samples were in the
+    executor thread during a 1.5x replay (py-spy, docs/benchmarks.md), on cores the model
+    needs."""
     from rclpy.executors import SingleThreadedExecutor
 
     if os.environ.get("OEBEVSEG_EXECUTOR", "events") != "single":

@@ -37,6 +37,16 @@ def evaluate_model(model: OEBevSeg, loader, device: torch.device, bf16: bool = F
     return counts
 
 
+def eval_config(extra: dict, dataroot: str, version: str, rasterization: str = "center"
+                ) -> TrainConfig:
+    """What evaluating a checkpoint reads: ``dataroot``/``version``, and the sweeps its run
+    trained with (``extra``: the checkpoint's payload beside the model)."""
+    train = extra.get("train_config", {})
+    return replace(TrainConfig(), dataroot=dataroot, version=version,
+                   rasterization=rasterization, lidar_sweeps=train.get("lidar_sweeps", 1),
+                   radar_sweeps=train.get("radar_sweeps", 3))
+
+
 def eval_loader(model: OEBevSeg, cfg: TrainConfig, split: str, batch_size: int = 1,
                 workers: int = 0, nusc=None) -> DataLoader:
     """Keyframes of ``split`` in order, without augmentation, prepared as the model needs."""
@@ -60,11 +70,7 @@ def evaluate_checkpoints(checkpoints: list[Path], dataroot: str, version: str, s
     results = {}
     for path in checkpoints:
         model, extra = load_checkpoint(path, map_location=dev)
-        train = extra.get("train_config", {})
-        cfg = replace(TrainConfig(), dataroot=dataroot, version=version,
-                      rasterization=rasterization,
-                      lidar_sweeps=train.get("lidar_sweeps", 1),
-                      radar_sweeps=train.get("radar_sweeps", 3))
+        cfg = eval_config(extra, dataroot, version, rasterization)
         loader = eval_loader(model, cfg, split, batch_size, workers, nusc=nusc)
         if len(loader.dataset) == 0:
             raise ValueError(f"split {split!r} of {dataroot} has no keyframes")
@@ -81,5 +87,5 @@ def results_json(results: dict[str, IoUCounts], rasterization: str, **context) -
                       indent=1)
 
 
-__all__ = ["evaluate_model", "eval_loader", "evaluate_checkpoints", "format_iou_table",
-           "results_json"]
+__all__ = ["evaluate_model", "eval_config", "eval_loader", "evaluate_checkpoints",
+           "format_iou_table", "results_json"]
