@@ -4,6 +4,8 @@ node, and ``predict`` on top of it for SensorFrames."""
 from __future__ import annotations
 
 import contextlib
+import functools
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,10 +41,42 @@ class BatchResult:
     metrics: IoUCounts | None  # this batch's IoU counts (None without targets)
 
 
+# CPU flags of native bf16 matrix arithmetic; without one, oneDNN emulates bf16 and autocast
+# is slower than float32 (a 2-core AMD EPYC with AVX2 only: 23-25 s per training step of the
+# tiny camera-only model at batch 2, against 4.4 s in float32).
+BF16_CPU_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_flags() -> frozenset[str] | None:
+    """This CPU's flags from /proc/cpuinfo, or None where it cannot be read (not Linux)."""
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return frozenset(line.partition(":")[2].split())
+    except OSError:
+        pass
+    return None
+
+
+def slow_bf16_reason(device: torch.device, flags: frozenset[str] | None) -> str | None:
+    """Why bf16 autocast on ``device`` would be slower than float32, or None (CUDA, a CPU
+    with AMX or AVX512-BF16, or flags unknown)."""
+    if device.type != "cpu" or flags is None or flags & BF16_CPU_FLAGS:
+        return None
+    return ("bf16 autocast on this CPU (no amx_bf16 or avx512_bf16 in /proc/cpuinfo) is "
+            "emulated and several times slower than float32; leave bf16 off here")
+
+
 def autocast_context(device: torch.device, bf16: bool):
-    """bf16 autocast on CUDA or CPU when asked, nothing otherwise."""
+    """bf16 autocast on CUDA or CPU when asked, nothing otherwise. On a CPU without native
+    bf16 it still does what was asked, after one warning per process."""
     if not bf16:
         return contextlib.nullcontext()
+    reason = slow_bf16_reason(device, cpu_flags())
+    if reason:
+        warnings.warn(reason, RuntimeWarning, stacklevel=2)
     return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
 
 
