@@ -120,7 +120,8 @@ def main() -> int:
     p.add_argument("--minutes", type=float, default=30.0, help="training budget per row")
     p.add_argument("--repeat-seed", type=int, default=None,
                    help="train the first row again with this seed (seed noise)")
-    p.add_argument("--preset", default="tiny")
+    p.add_argument("--preset", default="cpu",
+                   help="model preset (cpu: tiny's widths, a shallow encoder, 224x480)")
     p.add_argument("--image-size", default="224x480")
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--lr", type=float, default=1e-3)

@@ -62,6 +62,22 @@ def test_tiny_is_the_paper_structure_with_small_widths():
     assert feats.shape == (1, tiny.feat_channels, 56, 100)  # the paper's stride-8 map
 
 
+def test_cpu_preset_is_tiny_with_a_shallow_encoder_at_224x480():
+    """The CPU-training preset changes the encoder's depth and the input only; its 224x480
+    images still give stride-8 features, and it trains (a gradient on every parameter)."""
+    cpu, tiny = preset("cpu"), preset("tiny")
+    changed = {"image_hw", "stage_blocks", "layers_per_block"}
+    for name in set(ModelConfig.__dataclass_fields__) - changed:
+        assert getattr(cpu, name) == getattr(tiny, name), name
+    assert cpu.image_hw == (224, 480) and cpu.stage_blocks == (1, 1, 2)
+    enc_params = [sum(p.numel() for p in VoVNetEncoder(c).parameters()) for c in (cpu, tiny)]
+    assert enc_params[0] < enc_params[1] / 2
+    with torch.no_grad():
+        feats = VoVNetEncoder(cpu).eval()(torch.rand(1, 3, *cpu.image_hw))
+    assert feats.shape == (1, cpu.feat_channels, 28, 60)
+    check_forward_backward(preset("cpu", image_hw=(64, 112)))
+
+
 @pytest.mark.parametrize("row,modality", list(itertools.product(ROWS, MODALITIES)))
 def test_tiny_every_ablation_and_modality(row, modality):
     """Small images (the BEV side, where the switches act, keeps its 200 x 200 grid; the
