@@ -7,6 +7,10 @@ import math
 import sys
 from pathlib import Path
 
+# models.config.PRESETS, spelled out so that building the parser imports no torch
+# (tests/core/test_cli.py checks that the two agree).
+SUMMARY_PRESETS = ("cpu", "paper", "tiny")
+
 DEMO_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "demo_cl.pt"
 
 
@@ -252,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_render)
 
     m = sub.add_parser("model-summary", help="parameter count of every paper Table II row")
-    m.add_argument("--preset", default="paper", choices=("paper", "tiny"))
+    m.add_argument("--preset", default="paper", choices=SUMMARY_PRESETS)
     m.add_argument("--modality", default="c", choices=("c", "cr", "cl"))
     m.add_argument("--json", action="store_true", help="a JSON list instead of a table")
     m.set_defaults(func=_cmd_summary)

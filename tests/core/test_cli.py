@@ -71,10 +71,17 @@ def test_check_and_render_on_the_synthetic_world(synth_root, tmp_path):
     assert img.shape[0] > 100 and img.shape[1] > 2 * img.shape[0] and img.std() > 10
 
 
+def test_model_summary_takes_every_preset():
+    from oebevseg_core.cli import SUMMARY_PRESETS
+    from oebevseg_core.models.config import PRESETS
+
+    assert SUMMARY_PRESETS == tuple(sorted(PRESETS))
+
+
 def test_model_summary_json_lists_every_table_ii_row():
     import json
 
-    out = run("model-summary", "--preset", "tiny", "--json")
+    out = run("model-summary", "--preset", "cpu", "--json")
     assert out.returncode == 0, out.stderr
     rows = json.loads(out.stdout)
     assert [r["row"] for r in rows] == ["baseline", "normal", "normal+bev", "surround",
