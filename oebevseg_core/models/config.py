@@ -115,8 +115,9 @@ def cpu() -> ModelConfig:
     blocks of 3 layers instead of V2-99's 1, 3, 9 of 5) at 224x480, the input of the paper's
     Table IV. Everything after the encoder is tiny's. Trained from scratch on a small world,
     V2-99's depth at tiny's widths barely learns camera features in half an hour of 2 cores
-    (camera-only held-out IoU 0.021 after 132 steps, 0.012 after 400); this encoder reached
-    0.107 after 150 steps of the same recipe (docs/training.md)."""
+    (camera-only held-out IoU 0.021 after 132 steps, 0.012 after 400 of a 30-minute row);
+    this encoder reached 0.107 after 150 steps and 0.26 in the same 30-minute row, two seeds
+    (docs/training.md)."""
     return replace(tiny(), image_hw=(224, 480), stage_blocks=(1, 1, 2), layers_per_block=3)
 
 
