@@ -25,9 +25,10 @@ from msg_adapters.topics import GRID_OUT
 
 START_TIMEOUT_S = 120.0
 QUIET_S = 5.0  # after the replay: grids stop coming for this long -> the node is done
-REPLAY_DELAY_S = 3.0  # replay's wait before its first message, for DDS discovery: best-effort
-# samples sent before the node's subscriptions are matched are lost (with 1 s, the first
-# keyframe's cameras were, once in a full demo run)
+# Replay holds its first message until bev_node's subscriptions are matched (best-effort
+# samples sent before are lost to it: with a fixed 1 s delay the first keyframe's cameras were,
+# once in a full demo run; discovery took over 2 s on a loaded 2-core host), then this long.
+REPLAY_DELAY_S = 0.5
 
 
 class LiveRunError(RuntimeError):
@@ -109,7 +110,7 @@ class _Session:
                  + ", ".join(b.name for b in bags))
         self.replay = subprocess.Popen(
             [sys.executable, "-m", "oebevseg_core.cli", "replay", *map(str, bags), "--rate",
-             str(rate), "--delay", str(REPLAY_DELAY_S)],
+             str(rate), "--delay", str(REPLAY_DELAY_S), "--wait-for-node", "bev_node"],
             env=self.env, stdout=self.logs["replay"][1], stderr=subprocess.STDOUT)
         while self.replay.poll() is None:
             bar.n = self.recorder.counts[GRID_OUT]

@@ -68,17 +68,27 @@ def _qos(topic: str, msgtype: str):
 
 def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = False,
            start_s: float = 0.0, delay_s: float = 0.5, topics: list[str] | None = None,
-           log=print, linger_s: float = 0.5) -> ReplayStats:
+           log=print, linger_s: float = 0.5, wait_for_node: str | None = None,
+           wait_timeout_s: float = 30.0) -> ReplayStats:
     """Publish ``bags`` one after the other until the last ends (or forever with ``loop``);
     Ctrl-C and SIGTERM stop cleanly with the summary. Every bag is opened (and its chunk
-    CRCs checked) before anything is published; ``start_s`` applies to each."""
+    CRCs checked) before anything is published; ``start_s`` applies to each.
+
+    ``wait_for_node`` (a node name, with or without its namespace) holds the first message
+    until that node is in the graph and each of its subscriptions to a topic we publish is
+    matched (at most ``wait_timeout_s``, then TimeoutError); ``delay_s`` follows. Sensor
+    topics are best effort, so whatever goes out before a subscriber matches is lost to it,
+    and Fast DDS discovery can take seconds on a loaded machine."""
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
     for name, v, ok in (("rate", rate, rate > 0), ("start", start_s, start_s >= 0),
-                        ("delay", delay_s, delay_s >= 0)):
+                        ("delay", delay_s, delay_s >= 0),
+                        ("wait-timeout", wait_timeout_s, wait_timeout_s > 0)):
         if not (math.isfinite(v) and ok):
             raise ValueError(f"--{name} {v} is out of range")
+    if wait_for_node is not None and not wait_for_node.rpartition("/")[2]:
+        raise ValueError(f"--wait-for-node {wait_for_node!r} names no node")
     bags = [Path(b) for b in ([bags] if isinstance(bags, (str, Path)) else bags)]
     if not bags:
         raise ValueError("name at least one bag")
@@ -129,6 +139,11 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
         if stats.skipped_topics:
             log(f"replay: skipping {sorted(set(stats.skipped_topics))}: their message "
                 "types are not installed in this Python environment", file=sys.stderr)
+        if wait_for_node is not None:
+            t0 = time.monotonic()
+            matched = wait_for_subscriptions(node, wait_for_node, pubs, wait_timeout_s)
+            log(f"replay: {wait_for_node}'s subscriptions to {len(matched)} topics matched "
+                f"after {time.monotonic() - t0:.1f} s", file=sys.stderr)
         time.sleep(delay_s)  # let DDS discovery match subscribers first
         while rclpy.ok():
             for bag, reader, conns in zip(bags, readers, wanted):
@@ -161,6 +176,35 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
         if rclpy.ok():
             rclpy.shutdown()
     return stats
+
+
+def wait_for_subscriptions(node, target: str, pubs: dict, timeout_s: float,
+                           poll_s: float = 0.05) -> list[str]:
+    """Wait until node ``target`` ("name" or "/ns/name") is discovered and every topic it
+    subscribes to among ``pubs`` ((topic, type) -> publisher) has a matched subscriber; return
+    those topics. TimeoutError names what is still missing."""
+    ns, _, name = target.rpartition("/")
+    ns = ns or "/"
+    deadline = time.monotonic() + timeout_s
+    while True:
+        ours, waiting = [], []
+        present = (name, ns) in node.get_node_names_and_namespaces()
+        if present:
+            wanted = {t for t, _ in node.get_subscriber_names_and_types_by_node(name, ns)}
+            ours = sorted(k[0] for k in pubs if k[0] in wanted)
+            waiting = [k[0] for k in pubs if k[0] in wanted and
+                       pubs[k].get_subscription_count() == 0]
+            if ours and not waiting:
+                return ours
+        if time.monotonic() >= deadline:
+            if not present:
+                why = "it is not in the ROS graph (check its name and ROS_DOMAIN_ID)"
+            elif not ours:
+                why = "it subscribes to none of the topics these bags have"
+            else:
+                why = f"not matched yet: {', '.join(sorted(waiting))}"
+            raise TimeoutError(f"waited {timeout_s:g} s for node {target!r}: {why}")
+        time.sleep(poll_s)
 
 
 def _raise_interrupt(signum, frame) -> None:

@@ -105,7 +105,8 @@ def main() -> None:
         try:
             listener.wait_for("/diagnostics", timeout=120, proc=node)
             cmd = [sys.executable, "-m", "oebevseg_core.cli", "replay", str(bag), "--delay",
-                   "2.0", "--rate", str(args.rate)] + (["--loop"] if args.minutes else [])
+                   "0.5", "--wait-for-node", "bev_node", "--rate", str(args.rate)] + \
+                (["--loop"] if args.minutes else [])
             t0 = time.monotonic()
             replay = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE,
                                       stderr=subprocess.PIPE, text=True)

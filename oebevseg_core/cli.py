@@ -115,7 +115,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from bags.replay import replay
 
     stats = replay([Path(b) for b in args.bag], rate=args.rate, loop=args.loop, start_s=args.start,
-                   delay_s=args.delay)
+                   delay_s=args.delay, wait_for_node=args.wait_for_node,
+                   wait_timeout_s=args.wait_timeout)
     print(stats.summary())
     return 0
 
@@ -281,6 +282,11 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--start", type=_float_in(0.0), default=0.0, help="seconds into the bag")
     y.add_argument("--delay", type=_float_in(0.0), default=0.5,
                    help="seconds to wait for subscribers before the first message")
+    y.add_argument("--wait-for-node", metavar="NAME",
+                   help="first wait until this node (e.g. bev_node) is discovered and its "
+                        "subscriptions to the bags' topics are matched")
+    y.add_argument("--wait-timeout", type=_float_in(0.0, lo_open=True), default=30.0,
+                   help="seconds --wait-for-node may take before replay gives up")
     y.set_defaults(func=_cmd_replay)
 
     d = sub.add_parser("demo", help="the main job: synthetic world -> bags -> bev_node (live) -> "

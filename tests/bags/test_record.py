@@ -35,7 +35,7 @@ def raw_messages(bag: Path, topic: str) -> list[bytes]:
 
 
 def started(proc):
-    time.sleep(1.0)  # it subscribes when replay's publishers appear (replay waits 3 s for that)
+    time.sleep(1.0)  # it subscribes when replay's publishers appear (replay waits for that)
     assert proc.poll() is None, proc.communicate()
 
 
@@ -48,7 +48,8 @@ def test_record_takes_two_bags_replayed_back_to_back(bags_dir, tmp_path, ros_env
                            text=True)
     try:
         started(rec)
-        res = subprocess.run(cli("replay", *bags, "--rate", "4", "--delay", "3.0"),
+        res = subprocess.run(cli("replay", *bags, "--rate", "4", "--delay", "0.5",
+                                 "--wait-for-node", "oebevseg_record"),
                              env=ros_env, capture_output=True, text=True, timeout=120)
         assert res.returncode == 0, res.stderr
         assert not out.exists()  # staged until it is finished

@@ -72,9 +72,10 @@ def test_replay_reaches_a_subscriber_in_another_process(bags_dir, ros_env):
         node.create_subscription(rclpy_lookup(msgtype), topic, cb_for(topic),
                                  QoSProfile(depth=50, reliability=rel))
     exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
-    # 4 s of discovery before the first message: with 2 s, a busy machine once matched /odom
-    # 0.6 s late and the first 59 messages went to nobody.
-    proc = subprocess.Popen([exe, "replay", str(bag), "--rate", str(RATE), "--delay", "4.0"],
+    # Replay waits for this node's subscriptions: with a fixed 2 s delay a busy machine once
+    # matched /odom 0.6 s late and the first 59 messages went to nobody.
+    proc = subprocess.Popen([exe, "replay", str(bag), "--rate", str(RATE), "--delay", "0.5",
+                             "--wait-for-node", "/replay_test_listener"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=ros_env)
     try:
@@ -95,6 +96,7 @@ def test_replay_reaches_a_subscriber_in_another_process(bags_dir, ros_env):
         rclpy.shutdown()
     assert proc.returncode == 0, err
     assert "skipping ['/tf', '/tf_static']" in err  # one clear warning, not one per message
+    assert f"subscriptions to {len(stamps)} topics matched after" in err, err
     assert "published" in out and "lateness" in out
     for topic, want in stamps.items():
         assert got[topic] == want, f"{topic}: {len(got[topic])} of {len(want)} in order"
@@ -102,6 +104,22 @@ def test_replay_reaches_a_subscriber_in_another_process(bags_dir, ros_env):
     gaps = [b - a for a, b in zip(gt, gt[1:])]
     for g in gaps:
         assert abs(g - 0.5 / RATE) < GAP_TOLERANCE_S, gaps
+
+
+def test_wait_for_node_gives_up_with_a_reason(bags_dir, ros_env):
+    exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
+    bag = str(bags_dir / "scene-0002")
+    for name, why in (("nobody_here", "'nobody_here': it is not in the ROS graph"),
+                      ("", "names no node"), ("/ns/", "names no node")):
+        t0 = time.monotonic()
+        res = subprocess.run([exe, "replay", bag, "--wait-for-node", name, "--wait-timeout",
+                              "1"], capture_output=True, text=True, env=ros_env, timeout=60)
+        assert res.returncode == 2 and why in res.stderr, (name, res.stderr)
+        assert "published 0" not in res.stdout and "Traceback" not in res.stderr
+        assert time.monotonic() - t0 < 30, name
+    res = subprocess.run([exe, "replay", bag, "--wait-timeout", "0"], capture_output=True,
+                         text=True, env=ros_env, timeout=60)
+    assert res.returncode == 2 and "argument --wait-timeout" in res.stderr, res.stderr
 
 
 def test_replay_refuses_a_non_bag(tmp_path, ros_env):

@@ -55,8 +55,8 @@ def start_node(params: Path, env, *extra) -> subprocess.Popen:
 
 def replay(bag, env, *args, timeout=120):
     return subprocess.run([sys.executable, "-m", "oebevseg_core.cli", "replay", str(bag),
-                           "--delay", "2.0", *args], env=env, capture_output=True, text=True,
-                          timeout=timeout)
+                           "--delay", "0.5", "--wait-for-node", "bev_node", *args], env=env,
+                          capture_output=True, text=True, timeout=timeout)
 
 
 TOPICS = {"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
@@ -191,7 +191,8 @@ def test_loop_replay_keeps_publishing_after_the_time_jump(live, ros_env):
     proc, listener, bag, result = live
     before = len(listener.messages("/bev/vehicle_grid"))
     p = subprocess.Popen([sys.executable, "-m", "oebevseg_core.cli", "replay", str(bag),
-                          "--loop", "--rate", "0.5", "--delay", "0.5"], env=ros_env,
+                          "--loop", "--rate", "0.5", "--delay", "0.5",
+                          "--wait-for-node", "bev_node"], env=ros_env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         listener.wait_for("/bev/vehicle_grid", n=before + 5, timeout=60, proc=proc)
