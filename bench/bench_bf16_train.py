@@ -54,6 +54,9 @@ def main() -> int:
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--out", default="out/bench_bf16")
+    p.add_argument("--train-args", default="",
+                   help="more `oebevseg train` arguments for both runs, e.g. "
+                        "'--bev-range 24 --bev-resolution 1'")
     args = p.parse_args()
     if args.steps < 5:
         p.error("--steps must be at least 5 (the first steps are warm-up)")

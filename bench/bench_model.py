@@ -3,7 +3,8 @@ the tiny preset for every Table II row (with the EBC + CIOE cost against the bas
 
     .venv/bin/python bench/bench_model.py [--skip-network] [--paper] [--bf16] [--small]
 
---small runs every part at small sizes (a smoke run for the test suite, not figures).
+--small runs every part at small sizes (a smoke run for the test suite, not figures): the
+tiny network at 128x224 on a 48x48 grid.
 """
 
 from __future__ import annotations
@@ -142,10 +143,18 @@ def bench_network(name: str, rounds: int, **overrides) -> None:
         print(f"  {row:<26} {med[row] * 1e3:9.1f} ms   x{med[row] / base:4.2f} of its baseline")
 
 
-def bench_autocast(name: str, rounds: int) -> None:
-    """The full model of preset ``name`` in float32 and under bfloat16 autocast (this CPU has
-    AMX), interleaved, with the largest difference in the segmentation logits."""
-    cfg = preset(name)
+def small_overrides() -> dict:
+    """--small: every part of the tiny network at a small input and grid (a smoke run: bf16
+    is emulated, and slow, on CPUs without AMX or AVX512-BF16)."""
+    from oebevseg_core.grid import BevGrid
+
+    return dict(image_hw=(128, 224), grid=BevGrid(-24.0, 24.0, -24.0, 24.0, resolution=1.0))
+
+
+def bench_autocast(name: str, rounds: int, **overrides) -> None:
+    """The full model of preset ``name`` (with config ``overrides``) in float32 and under
+    bfloat16 autocast, interleaved, with the largest difference in the segmentation logits."""
+    cfg = preset(name, **overrides)
     torch.manual_seed(0)
     model = OEBevSeg(cfg).eval()
     x = network_inputs(cfg)
@@ -159,7 +168,8 @@ def bench_autocast(name: str, rounds: int) -> None:
     diff = (run(False)()["seg"] - run(True)()["seg"].float()).abs().max().item()
     med = interleaved_medians({"float32": run(False), "bf16 autocast": run(True)},
                               rounds=rounds)
-    print(f"full model, preset {name}, 6 cameras, batch 1, eval (medians of {rounds}, "
+    extra = f" with {overrides}" if overrides else ""
+    print(f"full model, preset {name}{extra}, 6 cameras, batch 1, eval (medians of {rounds}, "
           f"interleaved): float32 {med['float32'] * 1e3:.1f} ms, bf16 autocast "
           f"{med['bf16 autocast'] * 1e3:.1f} ms ({med['float32'] / med['bf16 autocast']:.2f}x);"
           f" largest |seg logit difference| {diff:.3f}")
@@ -224,10 +234,11 @@ def main() -> None:
     args = p.parse_args()
     bench_scan(SMALL_SCAN_SIZE if args.small else SCAN_SIZE, rounds=1 if args.small else 5)
     if not args.skip_network:
-        bench_network("tiny", rounds=1 if args.small else 11)
-        bench_breakdown("tiny", rounds=1 if args.small else 9)
+        small = small_overrides() if args.small else {}
+        bench_network("tiny", rounds=1 if args.small else 11, **small)
+        bench_breakdown("tiny", rounds=1 if args.small else 9, **small)
         if args.bf16 or args.small:
-            bench_autocast("tiny", rounds=1 if args.small else 5)
+            bench_autocast("tiny", rounds=1 if args.small else 5, **small)
         if args.paper:
             bench_network("paper", rounds=1)
             if args.bf16:

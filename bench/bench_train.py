@@ -42,7 +42,7 @@ def train_args(args, row: str, seed: int, steps: int, out: Path) -> list[str]:
                   "--cache-frames", "true", "--seed", str(seed), "--val-every",
                   str(max(steps // 6, 1)), "--log-every", "5", "--checkpoint-every", "50",
                   "--quiet", "--out", str(out)] + (["--bf16", "true"] if args.bf16 else []) \
-        + shlex.split(getattr(args, "train_args", ""))  # bench_bf16_train has none
+        + shlex.split(args.train_args)
 
 
 def seconds_per_step(args, row: str, out: Path) -> float:

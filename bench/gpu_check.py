@@ -1,6 +1,7 @@
 """One short device check: paper-preset latency (fp32, bf16), a training step at batch 8 with
 its peak memory, and selective_scan (ours vs mamba_ssm's kernel when it installs) at the EBC
-size. On a machine without CUDA it runs the same steps at small sizes, so it is tested here.
+size. On a machine without CUDA it runs the same steps at small sizes (the tiny network at
+128x224 on a 48x48 grid), so it is tested here.
 
     .venv/bin/python bench/gpu_check.py            # CUDA if present, else the small CPU run
     .venv/bin/python bench/gpu_check.py --small    # force the small sizes
@@ -16,7 +17,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_model import network_inputs  # noqa: E402
+from bench_model import network_inputs, small_overrides  # noqa: E402
 from common import timed as common_timed  # noqa: E402
 
 from oebevseg_core.models import OEBevSeg, preset  # noqa: E402
@@ -103,7 +104,7 @@ def main(argv=None) -> int:
     device = torch.device("cuda" if cuda else "cpu")
     small = args.small or not cuda
     name = "tiny" if small else "paper"
-    cfg = preset(name)
+    cfg = preset(name, **(small_overrides() if small else {}))
     print(f"device {device} ({torch.cuda.get_device_name() if cuda else 'cpu'}), preset {name}")
     for dtype in (torch.float32, torch.bfloat16):
         print(f"forward latency {name} {cfg.image_hw[0]}x{cfg.image_hw[1]} x6 cameras, "

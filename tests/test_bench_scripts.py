@@ -50,7 +50,8 @@ def test_bf16_training_benchmark_runs_two_real_trainings(tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_bf16_train.py"),
                           "--dataroot", str(world), "--steps", "5", "--image-size", "64x112",
                           "--batch-size", "1", "--val-samples", "1", "--out",
-                          str(tmp_path / "runs")],
+                          str(tmp_path / "runs"),  # a 48x48 grid: bf16 is emulated on AVX2
+                          "--train-args", "--bev-range 24 --bev-resolution 1"],
                          capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     for needle in ("loss fp32", "loss bf16", "seconds per step", "held-out IoU"):

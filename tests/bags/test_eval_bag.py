@@ -18,12 +18,12 @@ from msg_adapters.common import stamp_to_ns
 from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
 from msg_adapters.topics import GRID_OUT, GT_TOPIC, HEATMAP_OUT, image_topic
 from oebevseg_core.checkpoint import save_checkpoint
-from oebevseg_core.cli import main
 from oebevseg_core.data import NuScenesBevDataset
 from oebevseg_core.engine.batch import predict
 from oebevseg_core.engine.evaluate import evaluate_checkpoints
 from oebevseg_core.models import preset
 from oebevseg_core.models.oebevseg import OEBevSeg
+from tests.clitools import run_main
 
 DEMO = Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt"
 SCENES = ("scene-0001", "scene-0002")
@@ -140,9 +140,8 @@ def copy_bag(src: Path, dst: Path, keep) -> Path:
 
 
 def run_cli(capsys, *args):
-    code = main(["eval-bag", "--quiet", "--device", "cpu", *map(str, args)])
-    out, err = capsys.readouterr()
-    return code, out, err
+    res = run_main(capsys, "eval-bag", "--quiet", "--device", "cpu", *args)
+    return res.returncode, res.stdout, res.stderr
 
 
 def test_a_missing_camera_leaves_that_keyframe_unscored_with_the_reason(bags_dir, tmp_path,

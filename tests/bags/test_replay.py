@@ -23,18 +23,28 @@ RATE = 2.0
 GAP_TOLERANCE_S = 0.06
 
 
-@pytest.fixture(params=["profile-everywhere", "replay-default"])
-def ros_env(request, monkeypatch):
-    """An isolated DDS domain on loopback. Either both processes use the large-data profile,
-    or only replay does (its default) and this subscriber keeps Fast DDS's defaults."""
+def _isolated_env(monkeypatch, profile_everywhere: bool) -> dict:
     monkeypatch.setenv("ROS_DOMAIN_ID", str(40 + os.getpid() % 150))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     monkeypatch.delenv("FASTDDS_BUILTIN_TRANSPORTS", raising=False)
-    if request.param == "profile-everywhere":
+    if profile_everywhere:
         monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", str(LARGE_DATA_PROFILE))
     else:
         monkeypatch.delenv("FASTRTPS_DEFAULT_PROFILES_FILE", raising=False)
     return dict(os.environ)
+
+
+@pytest.fixture(params=["profile-everywhere", "replay-default"])
+def ros_env(request, monkeypatch):
+    """An isolated DDS domain on loopback. Either both processes use the large-data profile,
+    or only replay does (its default) and this subscriber keeps Fast DDS's defaults."""
+    return _isolated_env(monkeypatch, request.param == "profile-everywhere")
+
+
+@pytest.fixture
+def one_env(monkeypatch):
+    """For what fails before anything is published: one transport set-up is enough."""
+    return _isolated_env(monkeypatch, True)
 
 
 def recorded(bag: Path):
@@ -106,37 +116,37 @@ def test_replay_reaches_a_subscriber_in_another_process(bags_dir, ros_env):
         assert abs(g - 0.5 / RATE) < GAP_TOLERANCE_S, gaps
 
 
-def test_wait_for_node_gives_up_with_a_reason(bags_dir, ros_env):
+def test_wait_for_node_gives_up_with_a_reason(bags_dir, one_env):
     exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
     bag = str(bags_dir / "scene-0002")
     for name, why in (("nobody_here", "'nobody_here': it is not in the ROS graph"),
                       ("", "names no node"), ("/ns/", "names no node")):
         t0 = time.monotonic()
         res = subprocess.run([exe, "replay", bag, "--wait-for-node", name, "--wait-timeout",
-                              "1"], capture_output=True, text=True, env=ros_env, timeout=60)
+                              "1"], capture_output=True, text=True, env=one_env, timeout=60)
         assert res.returncode == 2 and why in res.stderr, (name, res.stderr)
         assert "published 0" not in res.stdout and "Traceback" not in res.stderr
         assert time.monotonic() - t0 < 30, name
     res = subprocess.run([exe, "replay", bag, "--wait-timeout", "0"], capture_output=True,
-                         text=True, env=ros_env, timeout=60)
+                         text=True, env=one_env, timeout=60)
     assert res.returncode == 2 and "argument --wait-timeout" in res.stderr, res.stderr
 
 
-def test_replay_refuses_a_non_bag(tmp_path, ros_env):
+def test_replay_refuses_a_non_bag(tmp_path, one_env):
     exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
     out = subprocess.run([exe, "replay", str(tmp_path)], capture_output=True, text=True,
-                         env=ros_env, timeout=60)
+                         env=one_env, timeout=60)
     assert out.returncode == 2 and "not a rosbag2 directory" in out.stderr
 
 
 @pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
-def test_signal_stops_a_looping_replay_cleanly(bags_dir, ros_env, signame):
+def test_signal_stops_a_looping_replay_cleanly(bags_dir, one_env, signame):
     import signal
 
     exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
     proc = subprocess.Popen([exe, "replay", str(bags_dir / "scene-0002"), "--loop",
                              "--delay", "0.1"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=ros_env)
+                            stderr=subprocess.PIPE, text=True, env=one_env)
     per_pass = sum(len(v) for v in recorded(bags_dir / "scene-0002")[0].values())
     time.sleep(7.0)  # start-up (slower on a loaded machine), then several passes of the 1 s bag
     assert proc.poll() is None
@@ -166,20 +176,20 @@ def _damaged_copies(src: Path, tmp: Path) -> dict[str, tuple[Path, str]]:
     return out
 
 
-def test_replay_gives_one_line_on_a_damaged_bag(bags_dir, tmp_path, ros_env):
+def test_replay_gives_one_line_on_a_damaged_bag(bags_dir, tmp_path, one_env):
     exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
     for name, (bag, message) in _damaged_copies(bags_dir / "scene-0002", tmp_path).items():
         out = subprocess.run([exe, "replay", str(bag), "--delay", "0"], capture_output=True,
-                             text=True, env=ros_env, timeout=60)
+                             text=True, env=one_env, timeout=60)
         assert out.returncode == 2, (name, out.stderr)
         assert message in out.stderr and str(bag) in out.stderr, (name, out.stderr)
         assert "Traceback" not in out.stderr, (name, out.stderr)
     past = subprocess.run([exe, "replay", str(bags_dir / "scene-0002"), "--start", "1000"],
-                          capture_output=True, text=True, env=ros_env, timeout=60)
+                          capture_output=True, text=True, env=one_env, timeout=60)
     assert past.returncode == 2 and "past the end" in past.stderr, past.stderr
     for bad in (["--rate", "nan"], ["--rate", "0"], ["--delay", "-1"], ["--start", "inf"]):
         res = subprocess.run([exe, "replay", str(bags_dir / "scene-0002"), *bad],
-                             capture_output=True, text=True, env=ros_env, timeout=60)
+                             capture_output=True, text=True, env=one_env, timeout=60)
         assert res.returncode == 2 and f"argument {bad[0]}" in res.stderr, (bad, res.stderr)
 
 

@@ -9,6 +9,7 @@ import cv2
 import pytest
 
 from oebevseg_core.cli import main
+from tests.clitools import run_main
 
 EXE = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
 
@@ -25,7 +26,10 @@ def test_help_lists_only_working_subcommands():
         assert cmd in out.stdout
 
 
-def test_bad_arguments_get_a_clear_error(tmp_path):
+def test_bad_arguments_get_a_clear_error(tmp_path, capsys):
+    def run(*args):
+        return run_main(capsys, *args)
+
     for bad in (("--rate", "0"), ("--rate", "nan"), ("--scenes", "0"),
                 ("--samples-per-scene", "1"), ("--image-size", "big")):
         out = run("demo", "--out", str(tmp_path / "d"), *bad)
@@ -51,11 +55,11 @@ def test_bad_arguments_get_a_clear_error(tmp_path):
     assert out.returncode == 2 and "does not exist" in out.stderr
 
 
-def test_render_sample_refuses_paths_it_cannot_write(synth_root, tmp_path):
+def test_render_sample_refuses_paths_it_cannot_write(synth_root, tmp_path, capsys):
     for target, message in ((tmp_path, "must be a .png file name"),
                             (tmp_path / "x.jpg", "must be a .png file name"),
                             (Path("/proc/x.png"), "No such file or directory")):
-        out = run("render-sample", "--dataroot", str(synth_root), "--out", str(target))
+        out = run_main(capsys, "render-sample", "--dataroot", synth_root, "--out", target)
         assert out.returncode == 2 and message in out.stderr, out.stderr
         assert "wrote" not in out.stdout and "Traceback" not in out.stderr
 

@@ -112,8 +112,10 @@ def test_paper_every_ablation_builds(modality):
 
 @pytest.mark.parametrize("modality", ["c", "cr"])
 def test_bf16_autocast_forward_and_backward(modality):
-    """Mixed dtypes meet in lifting, the scan and PV enhance: none may trip on them."""
-    cfg = preset("tiny", modality=modality)
+    """Mixed dtypes meet in lifting, the scan and PV enhance: none may trip on them (a small
+    grid and input: bf16 is emulated, hence slow, on CPUs without AMX or AVX512-BF16)."""
+    cfg = preset("tiny", modality=modality, image_hw=(64, 112),
+                 grid=BevGrid(-24.0, 24.0, -24.0, 24.0, resolution=1.0))
     torch.manual_seed(0)
     model = OEBevSeg(cfg)
     with torch.autocast("cpu", dtype=torch.bfloat16):

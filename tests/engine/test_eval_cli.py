@@ -14,6 +14,7 @@ from oebevseg_core.engine.batch import predict
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.data import open_split
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
+from tests.clitools import run_main
 from tests.engine.conftest import WORLD
 
 CLI = [sys.executable, "-m", "oebevseg_core.cli"]
@@ -57,7 +58,7 @@ def test_eval_simplebev_rasterisation_is_named_in_the_table(train_world, trained
     assert "SimpleBEV (fillPoly)" in res.stdout
 
 
-def test_eval_and_train_refuse_bad_arguments(train_world, trained_run, tmp_path):
+def test_eval_and_train_refuse_bad_arguments(train_world, trained_run, tmp_path, capsys):
     base = ["--dataroot", str(train_world), "--version", WORLD.version]
     cases = [
         (["eval", "--checkpoint", str(trained_run / "last.pt"), *base, "--split", "nope"],
@@ -72,7 +73,7 @@ def test_eval_and_train_refuse_bad_arguments(train_world, trained_run, tmp_path)
         (["train", "--out", str(trained_run), *base], "already holds a run"),
     ]
     for args, message in cases:
-        res = subprocess.run(CLI + args, capture_output=True, text=True)
+        res = run_main(capsys, *args)
         assert res.returncode == 2, (args, res.stdout, res.stderr)
         assert message in res.stderr and "Traceback" not in res.stderr, (args, res.stderr)
 

@@ -18,6 +18,7 @@ from oebevseg_core.checkpoint import CheckpointError, load_checkpoint
 from oebevseg_core.engine.batch import predict, run_batch, to_device
 from oebevseg_core.engine.runlog import read_log
 from oebevseg_core.engine.trainer import Trainer, one_cycle
+from tests.clitools import run_main
 from tests.engine.conftest import MODEL_ARGS, SMALL_MODEL
 
 CLI = [sys.executable, "-m", "oebevseg_core.cli"]
@@ -158,7 +159,7 @@ def test_ddp_two_ranks_equal_one_process_with_the_same_global_batch(train_cfg, t
         assert d[k] == pytest.approx(s[k], rel=1e-4)
 
 
-def test_bad_checkpoints_give_one_clear_line(train_cfg, tmp_path):
+def test_bad_checkpoints_give_one_clear_line(train_cfg, tmp_path, capsys):
     run = tmp_path / "run"
     subprocess.run(_train_cli(train_cfg, run, 2), check=True, capture_output=True)
     last = run / "last.pt"
@@ -174,18 +175,15 @@ def test_bad_checkpoints_give_one_clear_line(train_cfg, tmp_path):
         (["--resume", str(run / "best.pt")], "holds no training state"),
     ]
     for extra, message in cases:
-        res = subprocess.run(_train_cli(train_cfg, tmp_path / "again", 4, extra),
-                             capture_output=True, text=True)
+        res = run_main(capsys, *_train_cli(train_cfg, tmp_path / "again", 4, extra)[3:])
         assert res.returncode == 2, (extra, res.stderr)
         assert message in res.stderr and "Traceback" not in res.stderr, res.stderr
-    other = subprocess.run(_train_cli(train_cfg, tmp_path / "again", 4,
-                                      ["--resume", str(last), "--modality", "c"]),
-                           capture_output=True, text=True)
+    other = run_main(capsys, *_train_cli(train_cfg, tmp_path / "again", 4,
+                                         ["--resume", str(last), "--modality", "c"])[3:])
     assert other.returncode == 2 and "model modality: 'cl' != 'c'" in other.stderr
     # Evaluation names the foreign file too.
-    res = subprocess.run(CLI + ["eval", "--checkpoint", str(foreign), "--dataroot",
-                                train_cfg.dataroot, "--version", train_cfg.version],
-                         capture_output=True, text=True)
+    res = run_main(capsys, "eval", "--checkpoint", foreign, "--dataroot", train_cfg.dataroot,
+                   "--version", train_cfg.version)
     assert res.returncode == 2 and "foreign.pt has no model_config" in res.stderr
 
 
