@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import re
 import signal
 import statistics
 import sys
@@ -87,8 +88,10 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
                         ("wait-timeout", wait_timeout_s, wait_timeout_s > 0)):
         if not (math.isfinite(v) and ok):
             raise ValueError(f"--{name} {v} is out of range")
-    if wait_for_node is not None and not wait_for_node.rpartition("/")[2]:
-        raise ValueError(f"--wait-for-node {wait_for_node!r} names no node")
+    if wait_for_node is not None and not re.fullmatch(
+            r"/?([A-Za-z_][A-Za-z0-9_]*/)*[A-Za-z_][A-Za-z0-9_]*", wait_for_node):
+        raise ValueError(f"--wait-for-node {wait_for_node!r} is not a node name (name or "
+                         "/namespace/name: letters, digits and _)")
     bags = [Path(b) for b in ([bags] if isinstance(bags, (str, Path)) else bags)]
     if not bags:
         raise ValueError("name at least one bag")

@@ -120,7 +120,8 @@ def test_wait_for_node_gives_up_with_a_reason(bags_dir, one_env):
     exe = shutil.which("oebevseg") or str(Path(sys.executable).parent / "oebevseg")
     bag = str(bags_dir / "scene-0002")
     for name, why in (("nobody_here", "'nobody_here': it is not in the ROS graph"),
-                      ("", "names no node"), ("/ns/", "names no node")):
+                      ("", "is not a node name"), ("/ns/", "is not a node name"),
+                      (".", "is not a node name")):
         t0 = time.monotonic()
         res = subprocess.run([exe, "replay", bag, "--wait-for-node", name, "--wait-timeout",
                               "1"], capture_output=True, text=True, env=one_env, timeout=60)
