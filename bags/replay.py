@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import re
 import signal
 import statistics
 import sys
@@ -88,10 +87,8 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
                         ("wait-timeout", wait_timeout_s, wait_timeout_s > 0)):
         if not (math.isfinite(v) and ok):
             raise ValueError(f"--{name} {v} is out of range")
-    if wait_for_node is not None and not re.fullmatch(
-            r"/?([A-Za-z_][A-Za-z0-9_]*/)*[A-Za-z_][A-Za-z0-9_]*", wait_for_node):
-        raise ValueError(f"--wait-for-node {wait_for_node!r} is not a node name (name or "
-                         "/namespace/name: letters, digits and _)")
+    if wait_for_node is not None:
+        node_namespace_and_name(wait_for_node)  # a bad name fails before anything starts
     bags = [Path(b) for b in ([bags] if isinstance(bags, (str, Path)) else bags)]
     if not bags:
         raise ValueError("name at least one bag")
@@ -181,22 +178,39 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
     return stats
 
 
+def node_namespace_and_name(target: str) -> tuple[str, str]:
+    """("/ns", "name") of "name", "ns/name" or "/ns/name" (relative to "/", where replay's own
+    node lives), checked by rclpy's validators; ValueError says what is wrong."""
+    from rclpy.exceptions import InvalidNamespaceException, InvalidNodeNameException
+    from rclpy.validate_namespace import validate_namespace
+    from rclpy.validate_node_name import validate_node_name
+
+    ns, _, name = target.rpartition("/")
+    ns = ns if ns.startswith("/") else "/" + ns
+    try:
+        validate_node_name(name)
+        validate_namespace(ns)
+    except (InvalidNodeNameException, InvalidNamespaceException) as e:
+        reason = str(e).splitlines()[0].rstrip(":")
+        raise ValueError(f"--wait-for-node {target!r} is not a node name ({reason})") from None
+    return ns, name
+
+
 def wait_for_subscriptions(node, target: str, pubs: dict, timeout_s: float,
                            poll_s: float = 0.05) -> list[str]:
     """Wait until node ``target`` ("name" or "/ns/name") is discovered and every topic it
     subscribes to among ``pubs`` ((topic, type) -> publisher) has a matched subscriber; return
     those topics. TimeoutError names what is still missing."""
-    ns, _, name = target.rpartition("/")
-    ns = ns or "/"
+    ns, name = node_namespace_and_name(target)
     deadline = time.monotonic() + timeout_s
     while True:
         ours, waiting = [], []
         present = (name, ns) in node.get_node_names_and_namespaces()
         if present:
             wanted = {t for t, _ in node.get_subscriber_names_and_types_by_node(name, ns)}
-            ours = sorted(k[0] for k in pubs if k[0] in wanted)
-            waiting = [k[0] for k in pubs if k[0] in wanted and
-                       pubs[k].get_subscription_count() == 0]
+            keys = [k for k in pubs if k[0] in wanted]
+            ours = sorted(k[0] for k in keys)
+            waiting = [k[0] for k in keys if pubs[k].get_subscription_count() == 0]
             if ours and not waiting:
                 return ours
         if time.monotonic() >= deadline:

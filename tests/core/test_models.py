@@ -12,6 +12,7 @@ from oebevseg_core.models.config import MODALITIES, TABLE_II_ROWS, ModelConfig
 from oebevseg_core.models.losses import OEBevSegLoss, balanced_mse
 from oebevseg_core.models.vovnet import VoVNetEncoder
 from oebevseg_core.synth.rig import build_rig
+from tests.engine.conftest import SMALL_GRID
 
 ROWS = [r[1:] for r in TABLE_II_ROWS]
 
@@ -114,8 +115,7 @@ def test_paper_every_ablation_builds(modality):
 def test_bf16_autocast_forward_and_backward(modality):
     """Mixed dtypes meet in lifting, the scan and PV enhance: none may trip on them (a small
     grid and input: bf16 is emulated, hence slow, on CPUs without AMX or AVX512-BF16)."""
-    cfg = preset("tiny", modality=modality, image_hw=(64, 112),
-                 grid=BevGrid(-24.0, 24.0, -24.0, 24.0, resolution=1.0))
+    cfg = preset("tiny", modality=modality, image_hw=(64, 112), grid=SMALL_GRID)
     torch.manual_seed(0)
     model = OEBevSeg(cfg)
     with torch.autocast("cpu", dtype=torch.bfloat16):
