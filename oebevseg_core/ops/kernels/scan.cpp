@@ -1,5 +1,5 @@
-// Mamba's selective scan for EBC, fused: one pass over the sequence per block of 16
-// channels, the state (n x 16) kept in cache, every per-step quantity computed in registers.
+// Mamba's selective scan for EBC, fused: one pass over the sequence per block of W
+// channels (vec.h), the state (n x W) kept in cache, every per-step quantity computed in registers.
 //
 //   dt_t = softplus(delta_t + bias)   (softplus and bias optional)
 //   h_t  = exp(dt_t A) h_{t-1} + dt_t u_t B_t      y_t = C_t . h_t + D u_t     (per channel)

@@ -14,9 +14,17 @@
 
 namespace {
 
-constexpr int W = 16;  // channels per block
-// W floats as one value: the compiler maps it to one AVX-512 register, two AVX2 ones, or
-// whatever the CPU has (GCC/Clang vector extensions).
+// Channels per block: one vector register of the CPU the library is built for (-march=native).
+// W floats are one value (GCC/Clang vector extensions). A value wider than the registers is
+// legal but GCC 12 lowers its comparisons and selects lane by lane: with W = 16 on an
+// AVX2-only CPU the scan's exp ran scalar and the forward took 4-5x as long.
+#if defined(__AVX512F__)
+constexpr int W = 16;
+#elif defined(__AVX__)
+constexpr int W = 8;
+#else
+constexpr int W = 4;  // SSE, NEON
+#endif
 typedef float vf __attribute__((vector_size(W * sizeof(float))));
 typedef int32_t vi __attribute__((vector_size(W * sizeof(int32_t))));
 
@@ -70,14 +78,14 @@ inline vf vabs(vf x) { return x < 0.0f ? -x : x; }
 inline vf vsoftplus(vf x) { return (x > 0.0f ? x : vf{}) + vlog1p01(vexp(-vabs(x))); }
 inline vf vsigmoid(vf x) { return 1.0f / (1.0f + vexp(-x)); }
 
-// The sum of the lanes, as a tree of rotations (a plain loop would add them one by one: float
-// addition is not associative, so the compiler keeps the order).
+// The sum of the lanes, as a tree (halves added pairwise; a plain loop would add them one by
+// one: float addition is not associative, so the compiler keeps the order).
 inline float hsum(vf v) {
-    v += __builtin_shufflevector(v, v, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7);
-    v += __builtin_shufflevector(v, v, 4, 5, 6, 7, 0, 1, 2, 3, 12, 13, 14, 15, 8, 9, 10, 11);
-    v += __builtin_shufflevector(v, v, 2, 3, 0, 1, 6, 7, 4, 5, 10, 11, 8, 9, 14, 15, 12, 13);
-    v += __builtin_shufflevector(v, v, 1, 0, 3, 2, 5, 4, 7, 6, 9, 8, 11, 10, 13, 12, 15, 14);
-    return v[0];
+    float a[W];
+    std::memcpy(a, &v, sizeof v);
+    for (int half = W / 2; half > 0; half /= 2)
+        for (int i = 0; i < half; ++i) a[i] += a[i + half];
+    return a[0];
 }
 
 // W lanes of a (.., d) row starting at channel j0, zero past the last channel. (Whole blocks
