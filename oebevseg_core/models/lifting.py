@@ -94,8 +94,8 @@ def mean_over_cameras(seen: torch.Tensor, width: int, dtype: torch.dtype,
 
 
 class BilinearLifting(nn.Module):
-    """(B, S, C, Hf, Wf) camera features -> (B, C * Z, Y, X) height-folded BEV features, in
-    channels-last memory.
+    """(B, S, C, Hf, Wf) camera features -> (B, C * Z, Y, X) height-folded BEV features
+    (contiguous; the model makes the fused BEV channels-last in one pass).
 
     Every voxel centre of the grid is projected into every camera; features are sampled
     bilinearly, zeroed outside the image or behind the camera, and averaged over the cameras
@@ -127,8 +127,6 @@ class BilinearLifting(nn.Module):
                 return F.grid_sample(feats[bi, i, None].to(acc), grid, mode="bilinear",
                                      padding_mode="zeros", align_corners=False)[0, :, :, 0]
             out.append(mean_over_cameras(seen, c, acc, sample))  # (C, Z*Y*X)
-        # (B, C, Z*Y*X) is (B, C*Z, Y, X) with channel c * Z + z, a view; the one copy makes
-        # it channels-last, the layout EBC's tokens and the compressor's conv want.
+        # (B, C, Z*Y*X) is (B, C*Z, Y, X) with channel c * Z + z, a view.
         ny, nx = self.grid.shape
-        bev = torch.stack(out).view(b, -1, ny, nx)
-        return bev.contiguous(memory_format=torch.channels_last)
+        return torch.stack(out).view(b, -1, ny, nx)

@@ -15,6 +15,21 @@ from oebevseg_core.models.lifting import BilinearLifting
 from oebevseg_core.models.vovnet import VoVNetEncoder
 
 
+def fuse_channels_last(parts: list[torch.Tensor]) -> torch.Tensor:
+    """Concatenate (B, Ci, Y, X) maps along channels into one channels-last tensor in one
+    pass, in the first part's dtype (``torch.cat`` then ``.contiguous(channels_last)`` reads
+    and writes the whole BEV twice: 2 x 22 MB on the demo grid)."""
+    first = parts[0]
+    b, _, ny, nx = first.shape
+    out = torch.empty(b, sum(p.shape[1] for p in parts), ny, nx, dtype=first.dtype,
+                      device=first.device, memory_format=torch.channels_last)
+    c0 = 0
+    for p in parts:
+        out[:, c0:c0 + p.shape[1]].copy_(p)
+        c0 += p.shape[1]
+    return out
+
+
 class OEBevSeg(nn.Module):
     """The whole network; every switch of paper Table II and the modality are in ``cfg``.
 
@@ -59,13 +74,14 @@ class OEBevSeg(nn.Module):
         feats = self.encoder(images.flatten(0, 1))
         feats = feats.view(b, s, *feats.shape[1:])  # (B, S, C, H/8, W/8)
         bev = self.lifting(feats, pix_T_cams, ego_T_cams, (h, w))  # (B, C*Z, Y, X)
+        parts = [bev]
         if cfg.point_channels:
             if points_bev is None or points_bev.shape[1] != cfg.point_channels:
                 got = None if points_bev is None else tuple(points_bev.shape)
                 raise ValueError(f"modality {cfg.modality!r} needs points_bev with "
                                  f"{cfg.point_channels} channels, got {got}")
-            bev = torch.cat([bev, points_bev.to(bev.dtype)], dim=1)
-        bev = bev.contiguous(memory_format=torch.channels_last)  # EBC and compressor prefer it
+            parts.append(points_bev)
+        bev = fuse_channels_last(parts)  # EBC and the compressor want channels-last
         if self.ebc is not None:
             bev = self.ebc(bev)
         x = self.decoder(self.compressor(bev))
