@@ -22,7 +22,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 CLI = [sys.executable, "-m", "oebevseg_core.cli"]
+
+from oebevseg_core.models.config import PRESETS  # noqa: E402
 
 # Row name -> model flags (the full model unless the row says otherwise).
 ROWS = {
@@ -120,7 +123,7 @@ def main() -> int:
     p.add_argument("--minutes", type=float, default=30.0, help="training budget per row")
     p.add_argument("--repeat-seed", type=int, default=None,
                    help="train the first row again with this seed (seed noise)")
-    p.add_argument("--preset", default="cpu",
+    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
                    help="model preset (cpu: tiny's widths, a shallow encoder, 224x480)")
     p.add_argument("--image-size", default="224x480")
     p.add_argument("--batch-size", type=int, default=2)
@@ -131,6 +134,8 @@ def main() -> int:
                         "'--schedule constant --aug-zoom 0 --aug-crop false'")
     p.add_argument("--out", default="out/bench_train")
     args = p.parse_args()
+    if not args.minutes > 0:
+        p.error(f"--minutes must be > 0, got {args.minutes}")
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
         p.error(f"--out {out} is not empty; its runs would be refused (choose another)")
@@ -140,7 +145,11 @@ def main() -> int:
     runs = []
     for row, seed in plan:
         d = out / f"{row}_seed{seed}"
-        r = run_row(args, row, seed, d) | {"dir": str(d)}
+        try:
+            r = run_row(args, row, seed, d) | {"dir": str(d)}
+        except subprocess.CalledProcessError as e:  # its own error is printed above
+            p.exit(1, f"bench_train.py: row {row} seed {seed} stopped: `oebevseg {e.cmd[3]}`"
+                      f" exited {e.returncode}\n")
         runs.append(r)
         (out / "results.json").write_text(json.dumps(runs, indent=1))
         print(table(runs), flush=True)

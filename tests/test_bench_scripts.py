@@ -104,3 +104,20 @@ def test_forward_benchmark_times_every_stage():
         assert stages[name] > 0, out.stdout
     total = float(out.stdout.split("forward ")[1].split()[0])
     assert sum(v for k, v in stages.items() if "." not in k) <= total * 1.01
+
+
+def test_training_benchmark_refuses_bad_arguments_in_one_line(tmp_path):
+    def run(*argv):
+        return subprocess.run([sys.executable, str(ROOT / "bench" / "bench_train.py"), *argv],
+                              capture_output=True, text=True, timeout=120, cwd=ROOT)
+
+    bad = run("--dataroot", str(tmp_path), "--preset", "bogus")
+    assert bad.returncode == 2 and "invalid choice: 'bogus'" in bad.stderr, bad.stderr
+    bad = run("--dataroot", str(tmp_path), "--minutes", "nan")
+    assert bad.returncode == 2 and "--minutes must be > 0, got nan" in bad.stderr, bad.stderr
+    # A row whose training fails: the trainer's own line, then which row stopped, no traceback.
+    bad = run("--dataroot", str(tmp_path / "missing"), "--minutes", "1", "--out",
+              str(tmp_path / "runs"))
+    assert bad.returncode == 1, bad.stderr
+    assert "does not exist" in bad.stderr and "row c seed 0 stopped" in bad.stderr, bad.stderr
+    assert "Traceback" not in bad.stderr
