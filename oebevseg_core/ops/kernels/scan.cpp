@@ -1,5 +1,5 @@
-// Mamba's selective scan for EBC, fused: one pass over the sequence per block of W
-// channels (vec.h), the state (n x W) kept in cache, every per-step quantity computed in registers.
+// Mamba's selective scan for EBC, fused: one pass over the sequence per block of W channels
+// (vec.h), the state (n x W) kept in cache, every per-step quantity computed in registers.
 //
 //   dt_t = softplus(delta_t + bias)   (softplus and bias optional)
 //   h_t  = exp(dt_t A) h_{t-1} + dt_t u_t B_t      y_t = C_t . h_t + D u_t     (per channel)
@@ -244,5 +244,8 @@ void oebevseg_scan_bwd(const float* u, const float* delta, const float* bias, co
 
 // The library's interface version, checked by the loader.
 int oebevseg_scan_abi() { return 5; }
+
+// Floats per block (vec.h's W), which the tests check against the CPU's vector registers.
+int oebevseg_vector_width() { return W; }
 
 }  // extern "C"
