@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -142,6 +143,7 @@ def main() -> int:
     plan = [(row, 0) for row in args.rows]
     if args.repeat_seed is not None:
         plan.append((args.rows[0], args.repeat_seed))
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops like Ctrl-C
     runs = []
     for row, seed in plan:
         d = out / f"{row}_seed{seed}"
@@ -150,6 +152,9 @@ def main() -> int:
         except subprocess.CalledProcessError as e:  # its own error is printed above
             p.exit(1, f"bench_train.py: row {row} seed {seed} stopped: `oebevseg {e.cmd[3]}`"
                       f" exited {e.returncode}\n")
+        except KeyboardInterrupt:  # Ctrl-C, or SIGTERM below; subprocess.run ends the child
+            done = f"; the finished rows are in {out / 'results.json'}" if runs else ""
+            p.exit(130, f"bench_train.py: interrupted in row {row} seed {seed}{done}\n")
         runs.append(r)
         (out / "results.json").write_text(json.dumps(runs, indent=1))
         print(table(runs), flush=True)
