@@ -10,6 +10,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -224,10 +225,9 @@ def test_a_compiler_that_exits_0_without_output_leaves_no_library(tmp_path, monk
 @needs_library
 def test_a_block_is_one_vector_register_of_this_cpu():
     """Wider blocks than the registers compile, but GCC lowers their compares lane by lane
-    (the scan ran 4x slower on an AVX2-only CPU with 16-float blocks)."""
-    flags = next((ln.split(":", 1)[1].split() for ln in open("/proc/cpuinfo")
-                  if ln.startswith("flags")), [])
-    if not flags:
-        pytest.skip("no x86 flags in /proc/cpuinfo")
+    (the scan ran 4x slower on an AVX2-only CPU with 16-float blocks). A CPU without x86
+    flags (NEON) gets 4-float blocks."""
+    flags = next((ln.split(":", 1)[1].split() for ln in
+                  Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("flags")), [])
     expected = 16 if "avx512f" in flags else 8 if "avx" in flags else 4
     assert cpu_kernels.library().oebevseg_vector_width() == expected
