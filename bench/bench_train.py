@@ -138,6 +138,8 @@ def main() -> int:
     if not args.minutes > 0:
         p.error(f"--minutes must be > 0, got {args.minutes}")
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        p.error(f"--out {out} is a file, not a folder")
     if out.exists() and any(out.iterdir()):
         p.error(f"--out {out} is not empty; its runs would be refused (choose another)")
     plan = [(row, 0) for row in args.rows]

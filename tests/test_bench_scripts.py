@@ -115,6 +115,10 @@ def test_training_benchmark_refuses_bad_arguments_in_one_line(tmp_path):
     assert bad.returncode == 2 and "invalid choice: 'bogus'" in bad.stderr, bad.stderr
     bad = run("--dataroot", str(tmp_path), "--minutes", "nan")
     assert bad.returncode == 2 and "--minutes must be > 0, got nan" in bad.stderr, bad.stderr
+    (tmp_path / "a_file").write_text("mine")
+    bad = run("--dataroot", str(tmp_path), "--out", str(tmp_path / "a_file"))
+    assert bad.returncode == 2 and "is a file, not a folder" in bad.stderr, bad.stderr
+    assert (tmp_path / "a_file").read_text() == "mine"
     # A row whose training fails: the trainer's own line, then which row stopped, no traceback.
     bad = run("--dataroot", str(tmp_path / "missing"), "--minutes", "1", "--out",
               str(tmp_path / "runs"))
