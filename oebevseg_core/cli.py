@@ -3,61 +3,23 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
+
+from oebevseg_core.argtypes import (
+    file_path,
+    float_in,
+    image_size,
+    int_at_least,
+    non_negative_int,
+    positive_int,
+)
 
 # models.config.PRESETS, spelled out so that building the parser imports no torch
 # (tests/core/test_cli.py checks that the two agree).
 SUMMARY_PRESETS = ("cpu", "paper", "tiny")
 
 DEMO_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "demo_cl.pt"
-
-
-def _image_size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"image size must look like 1600x900, got {text!r}") from None
-    return w, h
-
-
-def _int_at_least(lo: int):
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"must be >= {lo}, got {v}")
-        return v
-    return parse
-
-
-_positive_int, _non_negative_int = _int_at_least(1), _int_at_least(0)
-
-
-def _file_path(text: str) -> str:
-    """A path for a file to write: not empty, not '.' or a directory."""
-    if text.strip() in ("", ".") or Path(text).is_dir():
-        raise argparse.ArgumentTypeError(f"needs a file path, got {text!r}")
-    return text
-
-
-def _float_in(lo: float, hi: float = math.inf, lo_open: bool = False):
-    """A finite float in [lo, hi] ((lo, hi] with ``lo_open``), checked at parse time."""
-    def parse(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not math.isfinite(v) or v < lo or (lo_open and v == lo) or v > hi:
-            side = "(" if lo_open else "["
-            raise argparse.ArgumentTypeError(f"must be a finite number in {side}{lo}, {hi}], "
-                                             f"got {text!r}")
-        return v
-    return parse
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
@@ -222,19 +184,19 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("synth", help="write a synthetic world in the nuScenes format")
     s.add_argument("--out", required=True, help="dataroot to create")
-    s.add_argument("--scenes", type=_positive_int, default=4)
-    s.add_argument("--samples-per-scene", type=_int_at_least(2), default=10,
+    s.add_argument("--scenes", type=positive_int, default=4)
+    s.add_argument("--samples-per-scene", type=int_at_least(2), default=10,
                    help="keyframes per scene")
-    s.add_argument("--seed", type=_non_negative_int, default=0)
-    s.add_argument("--image-size", type=_image_size, default=(1600, 900), metavar="WxH")
+    s.add_argument("--seed", type=non_negative_int, default=0)
+    s.add_argument("--image-size", type=image_size, default=(1600, 900), metavar="WxH")
     s.add_argument("--version", default="v1.0-mini")
-    s.add_argument("--val-fraction", type=_float_in(0.0, 0.99), default=0.25)
-    s.add_argument("--vehicles-per-lane", type=_non_negative_int, default=6)
-    s.add_argument("--parked-per-side", type=_non_negative_int, default=5)
-    s.add_argument("--pedestrians", type=_non_negative_int, default=10)
+    s.add_argument("--val-fraction", type=float_in(0.0, 0.99), default=0.25)
+    s.add_argument("--vehicles-per-lane", type=non_negative_int, default=6)
+    s.add_argument("--parked-per-side", type=non_negative_int, default=5)
+    s.add_argument("--pedestrians", type=non_negative_int, default=10)
     s.add_argument("--masks", action="store_true",
                    help="also write instance-id PNGs under synth_debug/")
-    s.add_argument("--workers", type=_non_negative_int, default=0,
+    s.add_argument("--workers", type=non_negative_int, default=0,
                    help="processes (0: one per core)")
     s.add_argument("--force", action="store_true", help="replace an existing output")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -244,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
                                              "verify every table link and sensor file")
     c.add_argument("--dataroot", required=True)
     c.add_argument("--version", default="v1.0-mini")
-    c.add_argument("--samples", type=_non_negative_int, default=2,
+    c.add_argument("--samples", type=non_negative_int, default=2,
                    help="samples to push through the training loader")
     c.set_defaults(func=_cmd_check)
 
@@ -252,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--dataroot", required=True)
     r.add_argument("--version", default="v1.0-mini")
     r.add_argument("--split", default="train")
-    r.add_argument("--index", type=_non_negative_int, default=0)
+    r.add_argument("--index", type=non_negative_int, default=0)
     r.add_argument("--out", required=True, help="PNG path")
     r.set_defaults(func=_cmd_render)
 
@@ -267,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--version", default="v1.0-mini")
     v.add_argument("--out", required=True, help="directory for the bags")
     v.add_argument("--scenes", nargs="+", default=None, help="scene names (default: all)")
-    v.add_argument("--workers", type=_non_negative_int, default=0,
+    v.add_argument("--workers", type=non_negative_int, default=0,
                    help="processes (0: one per core)")
     v.add_argument("--force", action="store_true", help="replace existing bags")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -276,16 +238,16 @@ def build_parser() -> argparse.ArgumentParser:
     y = sub.add_parser("replay", help="publish bags' topics at their recorded timing (several "
                                       "play back to back)")
     y.add_argument("bag", nargs="+")
-    y.add_argument("--rate", type=_float_in(0.0, lo_open=True), default=1.0,
+    y.add_argument("--rate", type=float_in(0.0, lo_open=True), default=1.0,
                    help="speed factor")
     y.add_argument("--loop", action="store_true")
-    y.add_argument("--start", type=_float_in(0.0), default=0.0, help="seconds into the bag")
-    y.add_argument("--delay", type=_float_in(0.0), default=0.5,
+    y.add_argument("--start", type=float_in(0.0), default=0.0, help="seconds into the bag")
+    y.add_argument("--delay", type=float_in(0.0), default=0.5,
                    help="seconds to wait for subscribers before the first message")
     y.add_argument("--wait-for-node", metavar="NAME",
                    help="first wait until this node (e.g. bev_node) is discovered and its "
                         "subscriptions to the bags' topics are matched")
-    y.add_argument("--wait-timeout", type=_float_in(0.0, lo_open=True), default=30.0,
+    y.add_argument("--wait-timeout", type=float_in(0.0, lo_open=True), default=30.0,
                    help="seconds --wait-for-node may take before replay gives up")
     y.set_defaults(func=_cmd_replay)
 
@@ -294,15 +256,15 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="out/demo", help="directory for everything it writes")
     d.add_argument("--checkpoint", default=str(DEMO_CHECKPOINT),
                    help="default: the committed demo checkpoint")
-    d.add_argument("--scenes", type=_positive_int, default=4)
-    d.add_argument("--samples-per-scene", type=_int_at_least(2), default=10)
-    d.add_argument("--seed", type=_non_negative_int, default=0,
+    d.add_argument("--scenes", type=positive_int, default=4)
+    d.add_argument("--samples-per-scene", type=int_at_least(2), default=10)
+    d.add_argument("--seed", type=non_negative_int, default=0,
                    help="world seed (the demo checkpoint trained on 101)")
-    d.add_argument("--image-size", type=_image_size, default=(1600, 900), help="WxH")
-    d.add_argument("--rate", type=_float_in(0.0, 100.0, lo_open=True), default=0.5,
+    d.add_argument("--image-size", type=image_size, default=(1600, 900), help="WxH")
+    d.add_argument("--rate", type=float_in(0.0, 100.0, lo_open=True), default=0.5,
                    help="replay speed factor (0.5: keyframes at 1 Hz)")
-    d.add_argument("--pictures", type=_non_negative_int, default=4)
-    d.add_argument("--ros-domain-id", type=_int_at_least(0), default=None,
+    d.add_argument("--pictures", type=non_negative_int, default=4)
+    d.add_argument("--ros-domain-id", type=int_at_least(0), default=None,
                    help="ROS_DOMAIN_ID for its processes (default: one of its own)")
     d.add_argument("--quiet", action="store_true", help="no progress bars")
     d.set_defaults(func=_cmd_demo)
@@ -312,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("topic", nargs="+", help="/name, or /name:pkg/msg/Type to insist on a "
                                               "type")
     rec.add_argument("--out", required=True, help="output rosbag2 directory (MCAP)")
-    rec.add_argument("--duration", type=_float_in(0.0, lo_open=True), default=None,
+    rec.add_argument("--duration", type=float_in(0.0, lo_open=True), default=None,
                      help="stop after this many seconds (default: at Ctrl-C / SIGTERM)")
     rec.add_argument("--force", action="store_true", help="replace a bag at --out")
     rec.set_defaults(func=_cmd_record)
@@ -337,10 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--rasterization", default="center", choices=("center", "simplebev"),
                    help="ground truth by cell centre (ours) or fillPoly (SimpleBEV, the paper)")
     e.add_argument("--device", default="auto")
-    e.add_argument("--batch-size", type=_positive_int, default=1)
-    e.add_argument("--workers", type=_non_negative_int, default=0)
+    e.add_argument("--batch-size", type=positive_int, default=1)
+    e.add_argument("--workers", type=non_negative_int, default=0)
     e.add_argument("--bf16", action="store_true", help="bf16 autocast")
-    e.add_argument("--json", type=_file_path, default=None,
+    e.add_argument("--json", type=file_path, default=None,
                    help="also write the table as JSON here")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_eval)
@@ -354,14 +316,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rig", nargs="+", default=None,
                    help="rig calibration per bag (default: <bag>.rig.yaml beside each)")
     b.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
-    b.add_argument("--workers", type=_non_negative_int, default=None,
+    b.add_argument("--workers", type=non_negative_int, default=None,
                    help="decoding threads, which run while the model does (0: decode in the "
                         "main thread; default: 2 on a GPU or with spare cores, else 0)")
-    b.add_argument("--slop-ms", type=_float_in(0.0), default=60.0,
+    b.add_argument("--slop-ms", type=float_in(0.0), default=60.0,
                    help="sync window around each LIDAR_TOP keyframe")
     b.add_argument("--bf16", action="store_true", help="bf16 autocast")
     b.add_argument("--force", action="store_true", help="replace an existing output bag")
-    b.add_argument("--json", type=_file_path, default=None,
+    b.add_argument("--json", type=file_path, default=None,
                    help="also write the table as JSON here")
     b.add_argument("--quiet", action="store_true")
     b.set_defaults(func=_cmd_eval_bag)
@@ -372,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     z.add_argument("--dataroot", required=True)
     z.add_argument("--version", default="v1.0-trainval")
     z.add_argument("--split", default="val")
-    z.add_argument("--samples", type=_positive_int, default=4)
+    z.add_argument("--samples", type=positive_int, default=4)
     z.add_argument("--out", required=True, help="directory for the PNGs")
     z.add_argument("--device", default="auto")
     z.set_defaults(func=_cmd_visualize)
