@@ -75,7 +75,11 @@ def main() -> None:
                         "measures how many a second the node can take)")
     p.add_argument("--model-process", choices=("true", "false"), default="true",
                    help="the node's model_process (false: the model in a thread of the node)")
+    p.add_argument("--model-workers", type=int, default=1,
+                   help="the node's model_workers (model processes side by side)")
     args = p.parse_args()
+    if not 1 <= args.model_workers <= 16:
+        p.error(f"--model-workers must be in [1, 16], got {args.model_workers}")
     if not (math.isfinite(args.rate) and args.rate > 0):
         p.error(f"--rate must be a positive speed factor, got {args.rate}")
     if not (math.isfinite(args.minutes) and args.minutes >= 0):
@@ -97,7 +101,8 @@ def main() -> None:
                                  "-p", f"rig_calibration:={bag}.rig.yaml",
                                  "-p", f"torch_threads:={args.torch_threads}",
                                  "-p", f"bf16:={str(args.bf16).lower()}",
-                                 "-p", f"model_process:={args.model_process}"], env=env,
+                                 "-p", f"model_process:={args.model_process}",
+                                 "-p", f"model_workers:={args.model_workers}"], env=env,
                                 stderr=subprocess.PIPE, text=True)
         listener = Listener({"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
                              "/bev_node/pipeline_latency_ms": "std_msgs/msg/Float64",
@@ -145,7 +150,7 @@ def main() -> None:
             node.communicate(timeout=20)
         keyframes = args.scenes * args.samples_per_scene
         print(f"bev_node (torch_threads {args.torch_threads}, bf16 {args.bf16}, model_process "
-              f"{args.model_process}), "
+              f"{args.model_process}, model_workers {args.model_workers}), "
               f"{args.checkpoint.name}, six {w}x{h} JPEG cameras + LiDAR, replay at "
               f"{args.rate:g}x on the same {os.cpu_count()} cores; {out.strip()}")
         span = arrivals[-1] - arrivals[0] if len(arrivals) > 1 else float("nan")

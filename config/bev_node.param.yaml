@@ -25,5 +25,6 @@
     frame_id: base_link
     threshold: 0.0                           # [0, 1], settable: cells below it publish 0
     bf16: false
-    torch_threads: 0                         # [0, 256]; 0: one per core (model process)
+    torch_threads: 0                         # [0, 256]; 0: cores // model processes
     model_process: true                      # the model in a child process (its own GIL)
+    model_workers: 0                         # [0, 16]; 0: 2 on a CPU of 2+ cores, 1 on a GPU

@@ -84,6 +84,8 @@ class LiveOutput:
     latency_ms: float  # reference message received -> prediction ready
     report: FrameReport
     masked: tuple[str, ...] = ()
+    model_started_ns: int = 0  # by the pipeline's clock
+    model_ms: float = 0.0
 
 
 @dataclass
@@ -360,6 +362,14 @@ class LivePipeline:
         return _Prepared(pending, ref_stamp, inputs, report, t0, prepared_ns=done)
 
     def infer(self, built: _Prepared) -> LiveOutput:
+        """Run the model on a prepared frame and count the output as published."""
+        out = self.run_model(built)
+        self.record(built, out)
+        return out
+
+    def run_model(self, built: _Prepared) -> LiveOutput:
+        """The model on a prepared frame, nothing counted yet (``record`` or ``count_superseded``
+        does that once the caller knows whether the output goes out)."""
         from oebevseg_core.engine.batch import predict_prepared
 
         t0 = self.clock()
@@ -372,20 +382,29 @@ class LivePipeline:
             pred.vehicle_prob = np.where(pred.vehicle_prob >= self.cfg.threshold,
                                          pred.vehicle_prob, 0.0).astype(np.float32)
         done = self.clock()
-        out = LiveOutput(pred, built.stamp_ns, (done - built.started_ns) / 1e6,
-                         (done - built.pending.received_ns) / 1e6, built.report,
-                         built.pending.masked)
+        return LiveOutput(pred, built.stamp_ns, (done - built.started_ns) / 1e6,
+                          (done - built.pending.received_ns) / 1e6, built.report,
+                          built.pending.masked, model_started_ns=t0,
+                          model_ms=(done - t0) / 1e6)
+
+    def record(self, built: _Prepared, out: LiveOutput) -> None:
+        """Count ``out`` as published: its latency, its parts and its frame's warnings."""
         with self._lock:
             self.published += 1
             self.latency_ms.append(out.latency_ms)
             self.processing_ms.append(out.processing_ms)
-            self.infer_ms.append((done - t0) / 1e6)
+            self.infer_ms.append(out.model_ms)
             self.sync_wait_ms.append((built.pending.decided_ns - built.pending.received_ns) / 1e6)
-            self.model_wait_ms.append((t0 - built.prepared_ns) / 1e6)
+            self.model_wait_ms.append((out.model_started_ns - built.prepared_ns) / 1e6)
             self.motion.update(built.report.poses)
             if built.report.nonfinite_points:
                 self._error(self.topics.lidar or "points", "non-finite points dropped")
-        return out
+
+    def count_superseded(self) -> None:
+        """A prepared frame replaced by a newer one before the model took it, or an output
+        that finished after a newer set's was published: dropped (the newest set wins)."""
+        with self._lock:
+            self.superseded += 1
 
     # -- health ----------------------------------------------------------------------------
 

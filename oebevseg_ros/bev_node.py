@@ -14,9 +14,8 @@ import os
 import signal
 import sys
 import threading
-import time
 
-from oebevseg_ros.params import PARAMS, RANGES, STATIC, check_value
+from oebevseg_ros.params import PARAMS, RANGES, STATIC, check_value, model_layout
 
 SENSOR_DEPTH = 32  # reader history per sensor subscription (bounded: 32 messages)
 
@@ -44,6 +43,7 @@ def _make_node_class():
         probability_to_occupancy,
     )
     from msg_adapters.live import LiveConfig, LivePipeline, LiveTopics
+    from msg_adapters.runner import LiveRunner
     from oebevseg_core.types import CAMERA_ORDER
 
     class BevNode(Node):
@@ -69,19 +69,17 @@ def _make_node_class():
             self.add_on_set_parameters_callback(self._on_set)
             self._make_publishers(values)
             self._make_subscriptions(values)
-            self._stopping = threading.Event()
-            self._slot, self._slot_ready = None, threading.Condition()
-            loops = ((self._prepare_loop, "bev_prepare"), (self._infer_loop, "bev_infer"))
-            self._workers = [threading.Thread(target=fn, name=name, daemon=True)
-                             for fn, name in loops]
-            for w in self._workers:
-                w.start()
+            workers = len(self.model_process.processes) if self.model_process else 1
+            self.runner = LiveRunner(self.pipeline, self._publish, workers,
+                                     warn=self.get_logger().warning)
+            self.runner.start()
             self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
             m = self.pipeline.model_cfg
             self.get_logger().info(
                 f"bev_node: {values['checkpoint']} (modality {m.modality}, input "
                 f"{m.image_hw[0]}x{m.image_hw[1]}) on {values['device']}"
-                f"{' in a model process' if self.model_process else ''}; reference "
+                f"{' in ' + self.model_process.describe() if self.model_process else ''}; "
+                f"reference "
                 f"{self.pipeline.cfg.reference}; publishing {values['grid_topic']}")
 
         def _get(self, name: str):
@@ -96,25 +94,23 @@ def _make_node_class():
             from oebevseg_core.checkpoint import load_checkpoint
             from oebevseg_core.engine.distributed import resolve_device
             from oebevseg_core.rig_yaml import load_rig
-            # A model process has its own GIL, so all cores help it (bench/bench_node.py:
-            # 1.55-1.68 Hz with 2 threads, 1.34-1.39 Hz with 1, on this 2-core CPU); in a
-            # thread of the node, one core is left to decoding and callbacks.
-            cores = os.cpu_count() or 2
-            threads = v["torch_threads"] or (cores if v["model_process"] else max(1, cores - 1))
-            torch.set_num_threads(threads)
             try:
                 device = resolve_device(v["device"])
+                workers, threads = model_layout(v["model_workers"], v["torch_threads"],
+                                                v["model_process"], device.type,
+                                                os.cpu_count() or 2)
             except ValueError as e:
                 raise StartupError(str(e)) from None
+            torch.set_num_threads(threads)
             rig = load_rig(v["rig_calibration"])  # its errors are quick: before the model
             self.model_process = None
             if v["model_process"]:
                 # The child loads the checkpoint and sends its configs; this process needs no
                 # model of its own.
-                from oebevseg_core.engine.model_process import ModelProcess, ModelProcessError
+                from oebevseg_core.engine.model_process import ModelPool, ModelProcessError
                 try:
-                    self.model_process = ModelProcess(v["checkpoint"], str(device), threads,
-                                                      v["bf16"])
+                    self.model_process = ModelPool(v["checkpoint"], str(device), threads,
+                                                   v["bf16"], workers)
                 except ModelProcessError as e:
                     raise StartupError(str(e)) from None
                 model, train = self.model_process.model_config, self.model_process.train_config
@@ -240,45 +236,6 @@ def _make_node_class():
 
         # -- running -----------------------------------------------------------------------
 
-        def _prepare_loop(self) -> None:
-            """Frames are decoded and prepared here while the model runs on the previous one;
-            the newest prepared frame waits in a one-slot hand-off (newest wins again)."""
-            last_log = 0.0
-            while not self._stopping.is_set():
-                pending = self.pipeline.next_set(0.2)
-                if pending is None:
-                    continue
-                built = self.pipeline.prepare(pending)
-                if built is None:
-                    now = time.monotonic()
-                    if now - last_log > 5.0:
-                        last_log = now
-                        self.get_logger().warning(
-                            f"skipped a frame: {self.pipeline.recent_errors[-1]}")
-                    continue
-                with self._slot_ready:
-                    if self._slot is not None:
-                        self.pipeline.superseded += 1
-                    self._slot = built
-                    self._slot_ready.notify()
-
-        def _infer_loop(self) -> None:
-            while not self._stopping.is_set():
-                with self._slot_ready:
-                    if self._slot is None:
-                        self._slot_ready.wait(0.2)
-                    built, self._slot = self._slot, None
-                if built is None:
-                    continue
-                try:
-                    out = self.pipeline.infer(built)
-                    if not self._stopping.is_set():
-                        self._publish(out)
-                except Exception as e:  # noqa: BLE001 - e.g. a stamp no Time can carry
-                    self.pipeline.count_error("output", f"{type(e).__name__}: {e}")
-                    self.get_logger().warning(f"could not publish a frame: {e}",
-                                              throttle_duration_sec=5.0)
-
         def _publish(self, out) -> None:
             L, g = rclpy_lookup, self.pipeline.model_cfg.grid
             info = GridInfo(g.xmin, g.ymin, g.resolution, g.nx, g.ny)
@@ -297,8 +254,7 @@ def _make_node_class():
             L = rclpy_lookup
             level, message, values = self.pipeline.diagnostics()
             mp = self.model_process
-            values["model process"] = "off (in a thread)" if mp is None else \
-                f"pid {mp.pid}, {mp.threads} threads, restarts {mp.restarts}"
+            values["model process"] = "off (in a thread)" if mp is None else mp.describe()
             status = L("diagnostic_msgs/msg/DiagnosticStatus")(
                 level=bytes([level]), name="oebevseg: bev_node", message=message,
                 hardware_id="", values=[L("diagnostic_msgs/msg/KeyValue")(key=k, value=v)
@@ -308,12 +264,7 @@ def _make_node_class():
             self.diag_pub.publish(arr)
 
         def shutdown(self) -> None:
-            self._stopping.set()
-            self.pipeline.stop()
-            with self._slot_ready:
-                self._slot_ready.notify_all()
-            for w in self._workers:
-                w.join(timeout=4.0)
+            self.runner.stop()
             if self.model_process is not None:
                 self.model_process.close()
 

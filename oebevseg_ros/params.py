@@ -8,12 +8,13 @@ from dataclasses import dataclass
 RANGES = {  # name -> (min, max) for the numeric parameters
     "slop_ms": (0.0, 1000.0), "max_delay_ms": (0.0, 5000.0), "queue_size": (1, 1000),
     "stale_timeout_s": (0.05, 3600.0), "threshold": (0.0, 1.0), "torch_threads": (0, 256),
+    "model_workers": (0, 16),
 }
 TRANSPORTS = ("compressed", "raw")
 STATIC = ("checkpoint", "rig_calibration", "device", "image_transport", "camera_topic",
           "camera_info_topic", "lidar_topic", "radar_topic", "odom_topic", "reference",
           "grid_topic", "heatmap_topic", "frame_id", "bf16", "queue_size", "camera_offsets_ms",
-          "max_delay_ms", "torch_threads", "model_process")
+          "max_delay_ms", "torch_threads", "model_process", "model_workers")
 
 
 @dataclass(frozen=True)
@@ -49,11 +50,33 @@ PARAMS = (
     Param("frame_id", "base_link", "frame of the outputs"),
     Param("threshold", 0.0, "probabilities below it are published as 0 (0: all)"),
     Param("bf16", False, "bf16 autocast for inference"),
-    Param("torch_threads", 0, "intra-op threads for inference (0: one per core in the model "
-                              "process; one per core but one without it)"),
+    Param("torch_threads", 0, "intra-op threads for inference (0: cores // model processes "
+                              "with model_process; one per core but one without it)"),
     Param("model_process", True, "run the model in a child process, whose GIL the executor and "
                                  "decoding threads do not share (false: in a thread of the node)"),
+    Param("model_workers", 0, "model processes side by side, each on a frame of its own (0: "
+                              "2 on a CPU of 2 or more cores, else 1; more than 1 needs "
+                              "model_process)"),
 )
+
+
+def model_layout(model_workers: int, torch_threads: int, model_process: bool, device_type: str,
+                 cores: int) -> tuple[int, int]:
+    """(model processes, torch threads in each) for these parameters; ValueError for a
+    combination that cannot run.
+
+    On a CPU the default is two processes of cores // 2 threads: one forward's threads wait
+    for each other whenever the other work on the cores deschedules one, and two frames side
+    by side keep the cores busy meanwhile (bench/bench_node.py on 2 cores: 20 of 20 keyframes,
+    p95 0.94-0.97 s, against 18 of 20 and 1.35-1.40 s with one process of two threads). On a
+    GPU one process runs the frames one after another."""
+    if not model_process:
+        if model_workers > 1:
+            raise ValueError(f"model_workers {model_workers} needs model_process true "
+                             "(threads of one process share its GIL)")
+        return 1, torch_threads or max(1, cores - 1)
+    workers = model_workers or (2 if device_type == "cpu" and cores >= 2 else 1)
+    return workers, torch_threads or max(1, cores // workers)
 
 
 def check_value(name: str, value) -> str | None:

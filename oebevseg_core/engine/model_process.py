@@ -16,8 +16,10 @@ decides when to stop) and ends when the pipe closes, so it never outlives the no
 from __future__ import annotations
 
 import multiprocessing as mp
+import queue
 import signal
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -162,3 +164,58 @@ class ModelProcess:
             if proc.is_alive():
                 proc.kill()
                 proc.join(5.0)
+
+
+class ModelPool:
+    """``workers`` model processes behind one ``predict`` that any thread may call: each call
+    takes a free process (waiting while all are busy). On a small CPU shared with other work,
+    two single-threaded processes side by side keep the cores busier than one two-threaded
+    process, whose threads wait for each other whenever one is descheduled."""
+
+    def __init__(self, checkpoint: str | Path, device: str = "cpu", threads: int = 0,
+                 bf16: bool = False, workers: int = 1) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        # They start side by side: each imports torch and reads the checkpoint.
+        with ThreadPoolExecutor(workers) as ex:
+            futures = [ex.submit(ModelProcess, checkpoint, device, threads, bf16)
+                       for _ in range(workers)]
+        started = [f.result() for f in futures if f.exception() is None]
+        failed = [f.exception() for f in futures if f.exception() is not None]
+        if failed:
+            for p in started:
+                p.close()
+            raise failed[0]
+        self.processes = started
+        self._free: queue.SimpleQueue = queue.SimpleQueue()
+        for p in started:
+            self._free.put(p)
+        first = started[0]
+        self.threads, self.model_config, self.train_config = (
+            first.threads, first.model_config, first.train_config)
+
+    @property
+    def pids(self) -> list[int | None]:
+        return [p.pid for p in self.processes]
+
+    @property
+    def restarts(self) -> int:
+        return sum(p.restarts for p in self.processes)
+
+    def describe(self) -> str:
+        n = len(self.processes)
+        return (f"{n} process{'es' if n > 1 else ''} (pid {', '.join(map(str, self.pids))}), "
+                f"{self.threads} thread{'s' if self.threads != 1 else ''} each, restarts "
+                f"{self.restarts}")
+
+    def predict(self, prepared: list[dict[str, np.ndarray]], stamps_ns: list[int]
+                ) -> list[BevPrediction]:
+        proc = self._free.get()
+        try:
+            return proc.predict(prepared, stamps_ns)
+        finally:
+            self._free.put(proc)
+
+    def close(self) -> None:
+        for p in self.processes:
+            p.close()

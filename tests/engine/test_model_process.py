@@ -109,3 +109,53 @@ def test_the_child_sends_the_configs_so_the_parent_needs_no_model(checkpoint, fr
         mp.close()
     with pytest.raises(ValueError, match="needs a predictor"):
         LivePipeline(model.cfg, None, LiveTopics(images={}, infos={}), LiveConfig(reference="x"))
+
+
+def test_a_pool_runs_frames_side_by_side_and_gives_the_same_predictions(checkpoint, frames):
+    """Two threads calling one pool of two processes run at once (each on its own process),
+    and each gets what the model gives in this process."""
+    import threading
+
+    from oebevseg_core.engine.model_process import ModelPool
+
+    model, _ = load_checkpoint(checkpoint)
+    model.eval()
+    want = predict_prepared(model, frames, [1, 2])
+    pool = ModelPool(checkpoint, threads=1, workers=2)
+    got, used = {}, set()
+    try:
+        assert len(set(pool.pids)) == 2 and pool.threads == 1
+        assert pool.describe().startswith("2 processes (pid ")
+
+        def run(i):
+            got[i] = pool.predict([frames[i]], [i + 1])[0]
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+        for t in threads:
+            t.start()
+        while any(t.is_alive() for t in threads):  # both busy at some moment: none free
+            if pool._free.empty():
+                used.add("both")
+            time.sleep(0.001)
+        pids = pool.pids
+    finally:
+        pool.close()
+    assert used == {"both"}
+    for i, w in enumerate(want):
+        assert got[i].stamp_ns == w.stamp_ns
+        np.testing.assert_allclose(got[i].vehicle_prob, w.vehicle_prob, atol=1e-6)
+    assert not [p for p in pids if Path(f"/proc/{p}").exists()]
+
+
+def test_a_pool_that_cannot_start_one_process_leaves_none(tmp_path):
+    import multiprocessing
+
+    from oebevseg_core.engine.model_process import ModelPool
+
+    bad = tmp_path / "foreign.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ModelProcessError, match="foreign.pt"):
+        ModelPool(bad, workers=2)
+    assert not [p for p in multiprocessing.active_children() if p.name == "oebevseg-model"]
+    with pytest.raises(ValueError, match="workers"):
+        ModelPool(bad, workers=0)

@@ -15,6 +15,7 @@ import yaml
 from bags.eval_bag import evaluate_bags, rig_path_for
 from msg_adapters.common import rclpy_lookup, stamp_to_ns
 from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
+from oebevseg_ros.params import model_layout
 from tests.rostools import Listener
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -209,10 +210,12 @@ def test_loop_replay_keeps_publishing_after_the_time_jump(live, ros_env):
 
 def test_sigterm_exits_zero_quickly_without_a_traceback_or_a_child_left(live):
     proc, listener = live[0], live[1]
-    assert values_of(listener.messages("/diagnostics")[-1])["model process"].startswith("pid ")
+    workers = model_layout(0, 0, True, "cpu", os.cpu_count() or 2)[0]  # the default
+    described = values_of(listener.messages("/diagnostics")[-1])["model process"]
+    assert described.startswith(f"{workers} process"), described
     children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True,
                               text=True).stdout.split()
-    assert children  # the model process
+    assert len(children) >= workers  # the model processes (and the resource tracker)
     t0 = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=10)
@@ -236,6 +239,10 @@ def test_bad_start_up_is_one_line_and_a_non_zero_exit(bags_dir, ros_env, tmp_pat
         (dict(checkpoint=str(DEMO), rig_calibration=str(rig), device="cuda:3"), "cuda"),
         (dict(checkpoint=str(DEMO), rig_calibration=str(rig), slop_ms=-3.0), "slop_ms"),
         (dict(checkpoint=str(DEMO), rig_calibration=""), "rig_calibration"),
+        (dict(checkpoint=str(DEMO), rig_calibration=str(rig), model_workers=2,
+              model_process=False), "model_workers 2 needs model_process true"),
+        (dict(checkpoint=str(DEMO), rig_calibration=str(rig), model_workers=17),
+         "model_workers"),
     ]
     for values, expect in cases:
         proc = start_node(params_file(tmp_path, **values), ros_env)
