@@ -85,7 +85,7 @@ def plot_curves(runs: list[dict], out_png: Path) -> None:
         log = [json.loads(x) for x in (Path(r["dir"]) / "log.jsonl").read_text().splitlines()]
         tr = [x for x in log if x["kind"] == "train"]
         va = [x for x in log if x["kind"] == "val"]
-        name = f"{r['row']} seed {r['seed']}"
+        name = r.get("label") or f"{r['row']} seed {r['seed']}"
         last = {x["step"]: x for x in tr}  # a resumed run logs some steps twice: keep the last
         steps = sorted(last)
         a.plot(steps, [last[k]["ce"] for k in steps], label=name, lw=1)
