@@ -75,11 +75,12 @@ def main() -> None:
                         "measures how many a second the node can take)")
     p.add_argument("--model-process", choices=("true", "false"), default="true",
                    help="the node's model_process (false: the model in a thread of the node)")
-    p.add_argument("--model-workers", type=int, default=1,
-                   help="the node's model_workers (model processes side by side)")
+    p.add_argument("--model-workers", type=int, default=0,
+                   help="the node's model_workers (model processes side by side; 0: the "
+                        "node's default, 2 on a CPU)")
     args = p.parse_args()
-    if not 1 <= args.model_workers <= 16:
-        p.error(f"--model-workers must be in [1, 16], got {args.model_workers}")
+    if not 0 <= args.model_workers <= 16:
+        p.error(f"--model-workers must be in [0, 16], got {args.model_workers}")
     if not (math.isfinite(args.rate) and args.rate > 0):
         p.error(f"--rate must be a positive speed factor, got {args.rate}")
     if not (math.isfinite(args.minutes) and args.minutes >= 0):
