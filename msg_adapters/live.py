@@ -2,10 +2,11 @@
 diagnostics, all testable without a graph. ``oebevseg_ros.bev_node`` only wires it to rclpy.
 
 Callbacks (any thread) call ``on_message`` / ``on_camera_info`` / ``on_odom``; they never
-wait for the model. The inference thread loops on ``next_set`` and ``process``. When inputs
-come faster than inference, the newest complete set replaces the one waiting (counted as
-"superseded"); every queue is bounded (sync queues, sweep history, pose buffer, latency and
-error rings).
+wait for the model. ``msg_adapters.runner`` loops on ``next_set`` and ``prepare`` in one
+thread and on ``run_model`` and ``record`` in the inference threads (``process`` does all of it
+in the caller's thread). When inputs come faster than inference, the newest complete set
+replaces the one waiting (counted as "superseded"); every queue is bounded (sync queues, sweep
+history, pose buffer, latency and error rings).
 """
 
 from __future__ import annotations

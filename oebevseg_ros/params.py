@@ -68,7 +68,8 @@ def model_layout(model_workers: int, torch_threads: int, model_process: bool, de
     On a CPU the default is two processes of cores // 2 threads: one forward's threads wait
     for each other whenever the other work on the cores deschedules one, and two frames side
     by side keep the cores busy meanwhile (bench/bench_node.py on 2 cores: 20 of 20 keyframes,
-    p95 0.94-0.97 s, against 18 of 20 and 1.35-1.40 s with one process of two threads). On a
+    p95 0.94-0.97 s in two short runs and 1.24 s over a 30-minute soak, against 18 of 20 and
+    1.35-1.40 s with one process of two threads; docs/benchmarks.md). On a
     GPU one process runs the frames one after another."""
     if not model_process:
         if model_workers > 1:
