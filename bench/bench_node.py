@@ -107,6 +107,7 @@ def main() -> None:
                                 stderr=subprocess.PIPE, text=True)
         listener = Listener({"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
                              "/bev_node/pipeline_latency_ms": "std_msgs/msg/Float64",
+                             "/bev_node/processing_time_ms": "std_msgs/msg/Float64",
                              "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
         try:
             listener.wait_for("/diagnostics", timeout=120, proc=node)
@@ -142,7 +143,11 @@ def main() -> None:
             wall = time.monotonic() - t0 - 2.0  # replay's discovery delay
             grids = listener.messages("/bev/vehicle_grid")
             arrivals = list(listener.arrivals["/bev/vehicle_grid"])
-            lat = sorted(m.data for m in listener.messages("/bev_node/pipeline_latency_ms"))
+            lat_msgs = listener.messages("/bev_node/pipeline_latency_ms")
+            lat_at = [t - t0 for t in listener.arrivals["/bev_node/pipeline_latency_ms"]]
+            lat = sorted(m.data for m in lat_msgs)
+            proc = ([t - t0 for t in listener.arrivals["/bev_node/processing_time_ms"]],
+                    listener.messages("/bev_node/processing_time_ms"))
             diag = {kv.key: kv.value for kv in
                     listener.messages("/diagnostics")[-1].status[0].values}
         finally:
@@ -178,6 +183,14 @@ def main() -> None:
                   f"{warm[0][1]:.0f} MiB after warm-up, {rss[-1][1]:.0f} MiB at the end "
                   f"({100 * (rss[-1][1] / warm[0][1] - 1):+.1f} % after warm-up, max "
                   f"{max(r[1] for r in rss):.0f} MiB)")
+            for what, (at_s, msgs) in (("pipeline latency", (lat_at, lat_msgs)),
+                                       ("processing (frame + model)", proc)):
+                windows: dict[int, list[float]] = {}
+                for at, m in zip(at_s, msgs):
+                    windows.setdefault(int(at // 300), []).append(m.data)
+                print(f"  {what} by 5-minute window, p50 / p95 ms (grids): " + ", ".join(
+                    f"{5 * k}-{5 * k + 5} min {statistics.median(v):.0f} / "
+                    f"{percentile(v, 95):.0f} ({len(v)})" for k, v in sorted(windows.items())))
             marks = [r for r in rss if int(r[0]) // 300 != int(r[0] - 10) // 300]
             print("  every 5 min, node + model process: " + ", ".join(
                 f"{t / 60:.0f} min {own:.0f} + {kids:.0f} MiB" for t, _, own, kids in marks))

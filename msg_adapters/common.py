@@ -3,12 +3,13 @@
 Outgoing messages are built by a ``lookup`` callable that returns the message class for a
 ROS type name such as ``"sensor_msgs/msg/PointCloud2"``: ``rclpy_lookup`` in the node and a
 rosbags type store's ``types.__getitem__`` in the bag tools. Every field is given as a
-keyword (rosbags' classes have no defaults) and arrays as numpy arrays (which rclpy accepts
-and rosbags requires).
+keyword (rosbags' classes have no defaults); byte arrays go through ``byte_field``, which
+gives rosbags the numpy array it requires and rclpy an ``array.array``.
 """
 
 from __future__ import annotations
 
+import array
 import struct
 from collections.abc import Callable
 from typing import Any
@@ -49,6 +50,20 @@ def make_time(lookup: Lookup, stamp_ns: int):
 
 def make_header(lookup: Lookup, stamp_ns: int, frame_id: str):
     return lookup("std_msgs/msg/Header")(stamp=make_time(lookup, stamp_ns), frame_id=frame_id)
+
+
+def byte_field(cls, values: np.ndarray, typecode: str = "B"):
+    """A ``uint8[]`` (typecode ``"B"``) or ``int8[]`` (``"b"``) field's value for message class
+    ``cls``: the contiguous numpy array for rosbags' classes, an ``array.array`` for rclpy's.
+    rclpy's classes store these fields as ``array.array`` and, given a numpy array, copy it
+    one element at a time: 13.5 ms for a 200 x 200 float32 heatmap image and 6.8 ms for a
+    200 x 200 OccupancyGrid here, against 0.05 ms from a buffer (docs/benchmarks.md)."""
+    v = np.ascontiguousarray(values).reshape(-1)
+    if not hasattr(cls, "get_fields_and_field_types"):  # rclpy's generated classes have it
+        return v
+    out = array.array(typecode)
+    out.frombytes(v.view(np.uint8).data)
+    return out
 
 
 def as_bytes(data) -> memoryview:

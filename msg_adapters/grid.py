@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from msg_adapters.common import Lookup, make_header, make_time
+from msg_adapters.common import Lookup, byte_field, make_header, make_time
 from msg_adapters.errors import MessageError
 from msg_adapters.image import array_to_image, image_to_array
 
@@ -70,9 +70,9 @@ def occupancy_grid(lookup: Lookup, values: np.ndarray, info: GridInfo, stamp_ns:
     meta = lookup("nav_msgs/msg/MapMetaData")(
         map_load_time=make_time(lookup, stamp_ns), resolution=float(info.resolution),
         width=int(info.width), height=int(info.height), origin=pose)
-    return lookup("nav_msgs/msg/OccupancyGrid")(
-        header=make_header(lookup, stamp_ns, frame_id), info=meta,
-        data=np.ascontiguousarray(v).reshape(-1))
+    cls = lookup("nav_msgs/msg/OccupancyGrid")
+    return cls(header=make_header(lookup, stamp_ns, frame_id), info=meta,
+               data=byte_field(cls, v, "b"))
 
 
 def _check_info(info: GridInfo) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from msg_adapters.common import Lookup, as_bytes, make_header
+from msg_adapters.common import Lookup, as_bytes, byte_field, make_header
 from msg_adapters.errors import MessageError
 from oebevseg_core.images import decode_rgb
 
@@ -81,13 +81,14 @@ def array_to_image(lookup: Lookup, arr: np.ndarray, encoding: str, stamp_ns: int
         a = np.clip(np.rint(a), 0, 255)  # out-of-range values saturate, never wrap
     a = np.ascontiguousarray(a, dtype=np.dtype(dtype).newbyteorder("<"))
     h, w = a.shape[:2]
-    return lookup("sensor_msgs/msg/Image")(
-        header=make_header(lookup, stamp_ns, frame_id), height=h, width=w, encoding=encoding,
-        is_bigendian=0, step=w * ch * a.dtype.itemsize, data=a.reshape(-1).view(np.uint8))
+    cls = lookup("sensor_msgs/msg/Image")
+    return cls(header=make_header(lookup, stamp_ns, frame_id), height=h, width=w,
+               encoding=encoding, is_bigendian=0, step=w * ch * a.dtype.itemsize,
+               data=byte_field(cls, a.reshape(-1).view(np.uint8)))
 
 
 def make_compressed_image(lookup: Lookup, data: bytes, fmt: str, stamp_ns: int, frame_id: str):
     """CompressedImage carrying ``data`` as-is (e.g. the nuScenes JPEG bytes)."""
-    return lookup("sensor_msgs/msg/CompressedImage")(
-        header=make_header(lookup, stamp_ns, frame_id), format=fmt,
-        data=np.frombuffer(data, dtype=np.uint8))
+    cls = lookup("sensor_msgs/msg/CompressedImage")
+    return cls(header=make_header(lookup, stamp_ns, frame_id), format=fmt,
+               data=byte_field(cls, np.frombuffer(data, dtype=np.uint8)))

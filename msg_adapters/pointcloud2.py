@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from msg_adapters.common import Lookup, as_bytes, make_header
+from msg_adapters.common import Lookup, as_bytes, byte_field, make_header
 from msg_adapters.errors import MessageError
 
 # sensor_msgs/PointField datatypes
@@ -129,7 +129,7 @@ def array_to_pointcloud2(lookup: Lookup, points: np.ndarray, stamp_ns: int, fram
     n, step = len(points), points.dtype.itemsize
     if payload.size != n * step:
         raise MessageError(f"payload of {payload.size} bytes does not hold {n} points of {step}")
-    return lookup("sensor_msgs/msg/PointCloud2")(
-        header=make_header(lookup, stamp_ns, frame_id), height=1, width=n,
-        fields=fields_for(points.dtype, lookup), is_bigendian=False, point_step=step,
-        row_step=n * step, data=payload, is_dense=is_dense)
+    cls = lookup("sensor_msgs/msg/PointCloud2")
+    return cls(header=make_header(lookup, stamp_ns, frame_id), height=1, width=n,
+               fields=fields_for(points.dtype, lookup), is_bigendian=False, point_step=step,
+               row_step=n * step, data=byte_field(cls, payload), is_dense=is_dense)

@@ -236,6 +236,29 @@ def test_same_bytes_in_both_worlds():
     np.testing.assert_array_equal(pointcloud2_to_array(rb2)["y"], pts["y"])
 
 
+
+def test_byte_fields_are_what_each_world_stores():
+    """rclpy gets array.array (its classes would copy a numpy array element by element),
+    rosbags numpy; the bytes are the same, and rclpy serialises the grid's int8 exactly."""
+    import array
+
+    from tests.msg_adapters.conftest import rosbags_lookup
+
+    values = np.random.default_rng(2).random((6, 9)).astype(np.float32)
+    values[0, :3] = [0.0, 0.5, 1.0]
+    info = GridInfo(-1.0, -2.0, 0.5, 9, 6)
+    occ = probability_to_occupancy(values)
+    occ[1, 1] = -1  # unknown
+    for lk in (rclpy_lookup, rosbags_lookup):
+        img, grid = bev_to_image32(lk, values, 7), occupancy_grid(lk, occ, info, 7)
+        want = array.array if lk is rclpy_lookup else np.ndarray
+        assert isinstance(img.data, want) and isinstance(grid.data, want)
+        assert bytes(img.data) == values.tobytes() and bytes(grid.data) == occ.tobytes()
+    back = deserialize_message(serialize_message(occupancy_grid(rclpy_lookup, occ, info, 7)),
+                               rclpy_lookup("nav_msgs/msg/OccupancyGrid"))
+    np.testing.assert_array_equal(occupancy_to_array(back)[0], occ)
+
+
 # -- edge cases found by trying the adapters as a hostile sender would (issue: hardening) --
 
 def test_overlapping_or_vector_xyz_fields_are_refused(lookup):
