@@ -61,6 +61,32 @@ def children(pid: int) -> list[int]:
     return [int(k) for k in kids.split()]
 
 
+def forward_alone_ms(checkpoint: Path, rounds: int = 3) -> float:
+    """Median wall time of a one-thread forward of ``checkpoint`` in this process, nothing
+    else running: how fast the host is now (it has varied by 40 % within an hour here)."""
+    import torch
+
+    from oebevseg_core.checkpoint import load_checkpoint
+    from tests.core.test_models import inputs
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model, _ = load_checkpoint(checkpoint)
+        model.eval()
+        x = inputs(model.cfg)
+        times = []
+        with torch.inference_mode():
+            model(*x)
+            for _ in range(rounds):
+                t0 = time.perf_counter()
+                model(*x)
+                times.append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    return 1000 * statistics.median(times)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--minutes", type=float, default=0.0, help="soak: loop the bag this long")
@@ -97,6 +123,7 @@ def main() -> None:
                         progress=False)
         convert(root, "v1.0-mini", tmp / "bags", workers=1, progress=False)
         bag = tmp / "bags" / "scene-0001"
+        alone_before = forward_alone_ms(args.checkpoint)
         node = subprocess.Popen([sys.executable, "-m", "oebevseg_ros.bev_node", "--ros-args",
                                  "-p", f"checkpoint:={args.checkpoint}",
                                  "-p", f"rig_calibration:={bag}.rig.yaml",
@@ -154,6 +181,7 @@ def main() -> None:
             listener.close()
             node.send_signal(signal.SIGTERM)
             node.communicate(timeout=20)
+        alone_after = forward_alone_ms(args.checkpoint)
         keyframes = args.scenes * args.samples_per_scene
         print(f"bev_node (torch_threads {args.torch_threads}, bf16 {args.bf16}, model_process "
               f"{args.model_process}, model_workers {args.model_workers}), "
@@ -175,6 +203,8 @@ def main() -> None:
             if k.startswith(("sync drops", "sets superseded", "errors", "sync time jumps",
                              "processing", "latency:")):
                 print(f"  {k}: {v}")
+        print(f"  host speed: a one-thread forward alone took {alone_before:.0f} ms before the "
+              f"run and {alone_after:.0f} ms after (median of 3)")
         print(f"  CPU time over the replay (s, of {wall * os.cpu_count():.0f} core-seconds): "
               + ", ".join(f"{k} {v:.1f}" for k, v in cpu.items()))
         if rss:

@@ -125,3 +125,15 @@ def test_training_benchmark_refuses_bad_arguments_in_one_line(tmp_path):
     assert bad.returncode == 1, bad.stderr
     assert "does not exist" in bad.stderr and "row c seed 0 stopped" in bad.stderr, bad.stderr
     assert "Traceback" not in bad.stderr
+
+
+def test_frame_transport_benchmark_checks_what_the_child_got():
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_frame_transport.py"),
+                          "--rounds", "2", "--image-size", "32x48"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert "frame (32x48 images" in lines[0]
+    for name in ("pipe", "shared memory"):
+        row = next(line for line in lines if line.strip().startswith(name + ":"))
+        assert float(row.split("wall")[1].split("ms")[0]) > 0, row

@@ -8,9 +8,10 @@ forward took 0.5 s alone and 11.6 s beside one busy Python thread (5 ms switch i
 2.3 s with the node's 0.5 ms; in the node, 1.3-1.6 s instead of 0.5 s. A child process has a
 GIL of its own.
 
-Prepared frames (``prepare_frame``'s arrays) go over a pipe and the predictions come back
-(about 8 MB and 0.5 MB a frame at 224x480: a few ms). The child ignores SIGINT (its parent
-decides when to stop) and ends when the pipe closes, so it never outlives the node.
+Prepared frames (``prepare_frame``'s arrays, about 9 MB a frame at 224x480 with LiDAR) go
+through a shared-memory block (``shared_arrays``) with only their layout on the pipe; the
+predictions (0.6 MB) come back over the pipe. The child ignores SIGINT (its parent decides
+when to stop) and ends when the pipe closes, so it never outlives the node.
 """
 
 from __future__ import annotations
@@ -19,11 +20,13 @@ import multiprocessing as mp
 import queue
 import signal
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from oebevseg_core.engine.shared_arrays import ArrayBlock, BlockReader, NoSharedMemory
 from oebevseg_core.types import BevPrediction
 
 
@@ -51,6 +54,14 @@ def _serve(conn, checkpoint: str, device: str, threads: int, bf16: bool) -> None
     # the checkpoint a second time).
     conn.send(("ready", (torch.get_num_threads(), model.cfg.to_dict(),
                          dict(extra.get("train_config") or {}))))
+    reader = BlockReader()
+    try:
+        _serve_frames(conn, model, reader, predict_prepared, bf16)
+    finally:
+        reader.close()
+
+
+def _serve_frames(conn, model, reader: BlockReader, predict_prepared, bf16: bool) -> None:
     while True:
         try:
             job = conn.recv()
@@ -58,10 +69,12 @@ def _serve(conn, checkpoint: str, device: str, threads: int, bf16: bool) -> None
             return  # the parent is gone or closed the pipe
         if job is None:
             return
-        inputs, stamps = job
+        block, layout, stamps = job  # block None: the arrays themselves came in ``layout``
         t0 = time.perf_counter()
         try:
+            inputs = layout if block is None else reader.read(block, layout)
             preds = predict_prepared(model, inputs, stamps, bf16=bf16)
+            del inputs
         except Exception as e:  # noqa: BLE001 - a frame the model cannot take
             preds, error = None, f"{type(e).__name__}: {e}"
         if preds is None:
@@ -93,6 +106,8 @@ class ModelProcess:
         self.train_config: dict = {}  # its training config (empty if it has none)
         self.last_model_s = float("nan")  # the child's own time for the last call
         self._proc = self._conn = None
+        self._block = ArrayBlock()  # the frames' way in; ours, unlinked by close()
+        self.shared_memory = True  # False once no block could be had: the pipe carries them
         self._start()
 
     def _start(self) -> None:
@@ -133,8 +148,9 @@ class ModelProcess:
             self.restarts += 1
             self.close()
             self._start()
+        job = (*self._frame_in(prepared), [int(s) for s in stamps_ns])
         try:
-            self._conn.send((prepared, [int(s) for s in stamps_ns]))
+            self._conn.send(job)
             kind, value, *rest = self._conn.recv()
         except (EOFError, OSError) as e:
             self._proc.join(1.0)
@@ -149,10 +165,24 @@ class ModelProcess:
         return [BevPrediction(vehicle_prob=p, center=c, offset=o, stamp_ns=s)
                 for p, c, o, s in value]
 
+    def _frame_in(self, prepared: list[dict[str, np.ndarray]]) -> tuple:
+        """(block name, layout) of the frame written to shared memory, or (None, the arrays)
+        to pickle them down the pipe where no block can be had (said once)."""
+        if not self.shared_memory:
+            return None, prepared
+        try:
+            return self._block.write(prepared)
+        except NoSharedMemory as e:
+            self.shared_memory = False
+            warnings.warn(f"model process: {e}; frames go through the pipe instead",
+                          RuntimeWarning, stacklevel=2)
+            return None, prepared
+
     def close(self) -> None:
         """Ask the child to stop and wait for it (then kill it)."""
         proc, conn = self._proc, self._conn
         self._proc = self._conn = None
+        self._block.close()
         if conn is not None:
             try:
                 conn.send(None)

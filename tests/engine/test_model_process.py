@@ -3,6 +3,7 @@
 import os
 import signal
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +51,30 @@ def test_predictions_equal_the_in_process_ones(checkpoint, frames):
         np.testing.assert_allclose(g.center, w.center, atol=1e-6)
         np.testing.assert_allclose(g.offset, w.offset, atol=1e-6)
 
+
+def test_without_room_for_shared_memory_frames_go_through_the_pipe(checkpoint, frames,
+                                                                   monkeypatch):
+    """A container's small /dev/shm: one warning, then the old way, and the same answers."""
+    from oebevseg_core.engine import shared_arrays
+
+    model, _ = load_checkpoint(checkpoint)
+    model.eval()
+    torch.set_num_threads(1)
+    want = predict_prepared(model, frames, [1, 2])
+    monkeypatch.setattr(shared_arrays, "_free_bytes", lambda path=None: 1 << 20)
+    mp = ModelProcess(checkpoint, threads=1)
+    try:
+        with pytest.warns(RuntimeWarning, match="MiB free.*through the pipe"):
+            got = mp.predict(frames, [1, 2])
+        assert not mp.shared_memory and mp._block.name is None
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # said once: a second warning would raise here
+            again = mp.predict(frames, [1, 2])
+    finally:
+        mp.close()
+    for g, a, w in zip(got, again, want):
+        np.testing.assert_allclose(g.vehicle_prob, w.vehicle_prob, atol=1e-6)
+        np.testing.assert_allclose(a.vehicle_prob, w.vehicle_prob, atol=1e-6)
 
 def test_a_child_that_dies_mid_frame_is_an_error_and_the_next_frame_starts_another(
         checkpoint, frames):
