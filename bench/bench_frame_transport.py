@@ -22,6 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from oebevseg_core.argtypes import image_size, positive_int  # noqa: E402
 from oebevseg_core.engine.shared_arrays import ArrayBlock, BlockReader  # noqa: E402
 
 
@@ -36,12 +37,13 @@ def _child(conn) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rounds", type=int, default=20)
-    ap.add_argument("--image-size", default="224x480", help="HxW of the model's input")
+    ap.add_argument("--rounds", type=positive_int, default=20)
+    ap.add_argument("--image-size", type=image_size, default="224x480",
+                    help="HxW of the model's input")
     args = ap.parse_args()
-    if args.rounds < 1:
-        ap.error("--rounds must be >= 1")
-    h, w = (int(v) for v in args.image_size.split("x"))
+    h, w = args.image_size
+    if h < 1 or w < 1:
+        ap.error(f"--image-size must be positive, got {h}x{w}")
     rng = np.random.default_rng(0)
     frame = [{"images": rng.random((6, 3, h, w), dtype=np.float32),
               "pix_T_cams": rng.random((6, 3, 3), dtype=np.float32),
@@ -70,7 +72,7 @@ def main() -> None:
         conn.send(None)
         proc.join(10)
         block.close()
-    print(f"one {mb:.1f} MB frame ({args.image_size} images + LiDAR grid) to a child and back, "
+    print(f"one {mb:.1f} MB frame ({h}x{w} images + LiDAR grid) to a child and back, "
           f"medians of {args.rounds}, interleaved:")
     for name, t in times.items():
         print(f"  {name:>13}: wall {1000 * statistics.median(a for a, _ in t):6.1f} ms, sender "
