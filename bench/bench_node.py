@@ -28,6 +28,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from common import timed  # noqa: E402
+
 from bags.convert import convert  # noqa: E402
 from msg_adapters.live import percentile  # noqa: E402
 from oebevseg_core.synth.config import SynthConfig  # noqa: E402
@@ -63,7 +65,7 @@ def children(pid: int) -> list[int]:
 
 def forward_alone_ms(checkpoint: Path, rounds: int = 3) -> float:
     """Median wall time of a one-thread forward of ``checkpoint`` in this process, nothing
-    else running: how fast the host is now (it has varied by 40 % within an hour here)."""
+    else running: how fast the host is now (it varied by 40-80 % within an hour here)."""
     import torch
 
     from oebevseg_core.checkpoint import load_checkpoint
@@ -75,16 +77,10 @@ def forward_alone_ms(checkpoint: Path, rounds: int = 3) -> float:
         model, _ = load_checkpoint(checkpoint)
         model.eval()
         x = inputs(model.cfg)
-        times = []
         with torch.inference_mode():
-            model(*x)
-            for _ in range(rounds):
-                t0 = time.perf_counter()
-                model(*x)
-                times.append(time.perf_counter() - t0)
+            return 1000 * timed(lambda: model(*x), repeat=rounds)
     finally:
         torch.set_num_threads(threads)
-    return 1000 * statistics.median(times)
 
 
 def main() -> None:
