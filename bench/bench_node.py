@@ -107,6 +107,12 @@ def main() -> None:
         p.error(f"--rate must be a positive speed factor, got {args.rate}")
     if not (math.isfinite(args.minutes) and args.minutes >= 0):
         p.error(f"--minutes must be >= 0, got {args.minutes}")
+    from oebevseg_core.checkpoint import CheckpointError
+
+    try:  # also checks the checkpoint before a world is made for it
+        alone_before = forward_alone_ms(args.checkpoint)
+    except CheckpointError as e:
+        p.error(str(e))
     env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                FASTRTPS_DEFAULT_PROFILES_FILE=str(ROOT / "config" / "fastdds_large_data.xml"))
@@ -119,7 +125,6 @@ def main() -> None:
                         progress=False)
         convert(root, "v1.0-mini", tmp / "bags", workers=1, progress=False)
         bag = tmp / "bags" / "scene-0001"
-        alone_before = forward_alone_ms(args.checkpoint)
         node = subprocess.Popen([sys.executable, "-m", "oebevseg_ros.bev_node", "--ros-args",
                                  "-p", f"checkpoint:={args.checkpoint}",
                                  "-p", f"rig_calibration:={bag}.rig.yaml",
