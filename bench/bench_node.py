@@ -137,6 +137,7 @@ def main() -> None:
                              "/bev_node/pipeline_latency_ms": "std_msgs/msg/Float64",
                              "/bev_node/processing_time_ms": "std_msgs/msg/Float64",
                              "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+        replay = None
         try:
             listener.wait_for("/diagnostics", timeout=120, proc=node)
             cmd = [sys.executable, "-m", "oebevseg_core.cli", "replay", str(bag), "--delay",
@@ -179,6 +180,9 @@ def main() -> None:
             diag = {kv.key: kv.value for kv in
                     listener.messages("/diagnostics")[-1].status[0].values}
         finally:
+            if replay is not None and replay.poll() is None:  # interrupted while it ran
+                replay.send_signal(signal.SIGINT)
+                replay.communicate(timeout=20)
             listener.close()
             node.send_signal(signal.SIGTERM)
             node.communicate(timeout=20)
@@ -227,5 +231,13 @@ def main() -> None:
                 f"{t / 60:.0f} min {own:.0f} + {kids:.0f} MiB" for t, _, own, kids in marks))
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 if __name__ == "__main__":
-    main()
+    signal.signal(signal.SIGTERM, _interrupt)  # the same clean-up as Ctrl-C
+    try:
+        main()
+    except KeyboardInterrupt:  # the node was sent SIGTERM and the world removed on the way out
+        sys.exit("bench_node.py: interrupted")
