@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import signal
 import statistics
 import sys
 import time
@@ -27,12 +28,18 @@ from oebevseg_core.engine.shared_arrays import ArrayBlock, BlockReader  # noqa: 
 
 
 def _child(conn) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when to stop
     reader = BlockReader()
-    while (job := conn.recv()) is not None:
-        block, arrays = job
-        items = arrays if block is None else reader.read(block, arrays)
-        conn.send(float(sum(a.sum(dtype=np.float64) for item in items for a in item.values())))
-    reader.close()
+    try:
+        while (job := conn.recv()) is not None:
+            block, arrays = job
+            items = arrays if block is None else reader.read(block, arrays)
+            conn.send(float(sum(a.sum(dtype=np.float64) for item in items
+                                for a in item.values())))
+    except (EOFError, OSError):
+        pass  # the parent went away, perhaps in the middle of a frame
+    finally:
+        reader.close()
 
 
 def main() -> None:
@@ -80,4 +87,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:  # the child was told to stop and the block unlinked on the way out
+        sys.exit("bench_frame_transport.py: interrupted")
