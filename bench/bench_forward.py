@@ -1,8 +1,10 @@
 """A checkpoint's inference forward, stage by stage: the time of each top-level module (and
 of the encoder's parts) from forward hooks, on random six-camera inputs of the checkpoint's
-size, in ``torch.inference_mode`` as the node runs it.
+size, in ``torch.inference_mode`` as the node runs it. ``--preset`` times a network of that
+preset at its own input size with random weights instead (what a checkpoint of it would cost).
 
     python bench/bench_forward.py [--checkpoint models/demo_cl.pt] [--threads 2] [--bf16]
+    python bench/bench_forward.py --preset cpu --modality cl [--image-size 224x480]
 """
 
 from __future__ import annotations
@@ -21,6 +23,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", type=Path, default=ROOT / "models" / "demo_cl.pt")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--preset", default=None,
+                    help="a preset with random weights instead of the checkpoint")
+    ap.add_argument("--modality", default="cl", choices=("c", "cr", "cl"),
+                    help="with --preset")
+    ap.add_argument("--image-size", default=None, metavar="HxW", help="with --preset")
     ap.add_argument("--bf16", action="store_true")
     ap.add_argument("--rounds", type=int, default=8, help="forwards timed (after 2 warm-ups)")
     args = ap.parse_args()
@@ -28,15 +35,29 @@ def main() -> int:
 
     from oebevseg_core.checkpoint import CheckpointError, load_checkpoint
     from oebevseg_core.engine.batch import autocast_context
+    from oebevseg_core.engine.cli_args import hw_size
+    from oebevseg_core.models.config import PRESETS, preset
+    from oebevseg_core.models.oebevseg import OEBevSeg
     from tests.core.test_models import inputs
 
     if args.threads < 1 or args.rounds < 1:
         ap.error("--threads and --rounds must be >= 1")
     torch.set_num_threads(args.threads)
-    try:
-        model, _ = load_checkpoint(args.checkpoint)
-    except CheckpointError as e:
-        ap.error(str(e))
+    if args.preset is not None:
+        if args.preset not in PRESETS:
+            ap.error(f"--preset {args.preset!r}: choose from {sorted(PRESETS)}")
+        try:
+            size = {} if args.image_size is None else {"image_hw": hw_size(args.image_size)}
+        except argparse.ArgumentTypeError as e:
+            ap.error(f"--image-size: {e}")
+        model = OEBevSeg(preset(args.preset, modality=args.modality, **size))
+        label = f"preset {args.preset}, random weights"
+    else:
+        try:
+            model, _ = load_checkpoint(args.checkpoint)
+        except CheckpointError as e:
+            ap.error(str(e))
+        label = args.checkpoint.name
     model.eval()
     x = inputs(model.cfg)
     spent: dict[str, float] = defaultdict(float)
@@ -60,7 +81,7 @@ def main() -> int:
         for _ in range(args.rounds):
             model(*x)
         total = (time.perf_counter() - t0) / args.rounds
-    print(f"{args.checkpoint.name} ({model.cfg.modality}, {model.cfg.image_hw[0]}x"
+    print(f"{label} ({model.cfg.modality}, {model.cfg.image_hw[0]}x"
           f"{model.cfg.image_hw[1]}), {torch.get_num_threads()} threads, "
           f"{'bf16' if args.bf16 else 'float32'}: forward {1000 * total:.1f} ms "
           f"(mean of {args.rounds})")

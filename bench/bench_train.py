@@ -5,7 +5,8 @@ and draw the learning curves into one PNG.
 Each row is a real `oebevseg train` run (the trainer's own data pipeline, schedule and
 checkpoints) followed by `oebevseg eval` of its last checkpoint. The step count of each row
 is set from a short calibration run so that the one-cycle schedule ends near the budget;
-``--max-minutes`` stops a row that runs slower than calibrated.
+``--max-minutes`` stops a row that runs slower than calibrated. ``--steps N`` gives every row
+N steps instead, for comparing rows step for step on a host whose speed changes.
 
     python bench/bench_train.py --dataroot out/bench_world/nuscenes --minutes 30 \
         --rows c cr cl baseline --repeat-seed 1 --out out/bench_train
@@ -59,11 +60,14 @@ def seconds_per_step(args, row: str, out: Path) -> float:
 
 
 def run_row(args, row: str, seed: int, out: Path) -> dict:
-    cal = seconds_per_step(args, row, out / "calibration")
-    steps = max(int(args.minutes * 60 / cal * 0.97), 10)
+    if args.steps is None:
+        cal = seconds_per_step(args, row, out / "calibration")
+        steps = max(int(args.minutes * 60 / cal * 0.97), 10)
+        limit = ["--max-minutes", str(args.minutes * 1.15)]
+    else:  # a fixed step count: rows compare step for step, whatever the host's speed
+        cal, steps, limit = None, args.steps, []
     t0 = time.monotonic()
-    subprocess.run(train_args(args, row, seed, steps, out) + [
-        "--max-minutes", str(args.minutes * 1.15)], check=True, cwd=ROOT)
+    subprocess.run(train_args(args, row, seed, steps, out) + limit, check=True, cwd=ROOT)
     wall = time.monotonic() - t0
     iou_json = out / "iou.json"
     subprocess.run(CLI + ["eval", "--checkpoint", str(out / "last.pt"), "--dataroot",
@@ -122,6 +126,10 @@ def main() -> int:
     p.add_argument("--rows", nargs="+", default=["c", "cr", "cl", "baseline"],
                    choices=sorted(ROWS))
     p.add_argument("--minutes", type=float, default=30.0, help="training budget per row")
+    p.add_argument("--steps", type=int, default=None,
+                   help="train every row this many steps instead of calibrating steps to "
+                        "--minutes (which a host whose speed changes makes unequal)")
+    p.add_argument("--seed", type=int, default=0, help="the rows' training seed")
     p.add_argument("--repeat-seed", type=int, default=None,
                    help="train the first row again with this seed (seed noise)")
     p.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
@@ -137,12 +145,14 @@ def main() -> int:
     args = p.parse_args()
     if not args.minutes > 0:
         p.error(f"--minutes must be > 0, got {args.minutes}")
+    if args.steps is not None and args.steps < 1:
+        p.error(f"--steps must be >= 1, got {args.steps}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         p.error(f"--out {out} is a file, not a folder")
     if out.exists() and any(out.iterdir()):
         p.error(f"--out {out} is not empty; its runs would be refused (choose another)")
-    plan = [(row, 0) for row in args.rows]
+    plan = [(row, args.seed) for row in args.rows]
     if args.repeat_seed is not None:
         plan.append((args.rows[0], args.repeat_seed))
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops like Ctrl-C

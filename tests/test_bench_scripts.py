@@ -4,6 +4,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -94,16 +96,35 @@ def test_iou_thresholds_agrees_with_the_metric_at_one_half(tmp_path):
     assert 0.5 < float(lines["ROC AUC"]) <= 1.0
 
 
-def test_forward_benchmark_times_every_stage():
-    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_forward.py"), "--rounds",
-                          "1", "--threads", "1"], capture_output=True, text=True, timeout=300,
-                         cwd=ROOT)
+def run_forward_benchmark(*argv):
+    return subprocess.run([sys.executable, str(ROOT / "bench" / "bench_forward.py"), "--rounds",
+                           "1", "--threads", "1", *argv], capture_output=True, text=True,
+                          timeout=300, cwd=ROOT)
+
+
+@pytest.mark.parametrize("argv", [(), ("--preset", "cpu", "--modality", "c")],
+                         ids=["demo checkpoint", "cpu preset"])
+def test_forward_benchmark_times_every_stage(argv):
+    out = run_forward_benchmark(*argv)
     assert out.returncode == 0, out.stderr
+    head = out.stdout.splitlines()[0]
+    assert head.startswith("preset cpu, random weights (c, 224x480)" if argv else
+                           "demo_cl.pt (cl, 224x480)"), head
     stages = {ln.split()[0]: float(ln.split()[1]) for ln in out.stdout.splitlines()[1:]}
     for name in ("encoder", "lifting", "ebc", "pv_enhance", "decoder", "encoder.stem"):
         assert stages[name] > 0, out.stdout
     total = float(out.stdout.split("forward ")[1].split()[0])
     assert sum(v for k, v in stages.items() if "." not in k) <= total * 1.01
+
+
+@pytest.mark.parametrize("argv, message", [
+    (("--preset", "bogus"), "--preset 'bogus': choose from ['cpu', 'paper', 'tiny']"),
+    (("--preset", "cpu", "--image-size", "100x7"), "--image-size: size '100x7'"),
+])
+def test_forward_benchmark_refuses_bad_arguments_in_one_line(argv, message):
+    out = run_forward_benchmark(*argv)
+    assert out.returncode == 2 and message in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
 
 
 def test_training_benchmark_refuses_bad_arguments_in_one_line(tmp_path):
@@ -125,6 +146,13 @@ def test_training_benchmark_refuses_bad_arguments_in_one_line(tmp_path):
     assert bad.returncode == 1, bad.stderr
     assert "does not exist" in bad.stderr and "row c seed 0 stopped" in bad.stderr, bad.stderr
     assert "Traceback" not in bad.stderr
+    bad = run("--dataroot", str(tmp_path), "--steps", "0")
+    assert bad.returncode == 2 and "--steps must be >= 1, got 0" in bad.stderr, bad.stderr
+    # Fixed steps: no calibration run, the rows' seed is the one asked for.
+    bad = run("--dataroot", str(tmp_path / "missing"), "--steps", "3", "--seed", "2", "--rows",
+              "baseline", "--out", str(tmp_path / "fixed"))
+    assert bad.returncode == 1 and "row baseline seed 2 stopped" in bad.stderr, bad.stderr
+    assert not (tmp_path / "fixed" / "baseline_seed2" / "calibration").exists()
 
 
 def test_frame_transport_benchmark_checks_what_the_child_got():
