@@ -176,7 +176,9 @@ class Trainer:
         self.model = (DistributedDataParallel(self.trainable,
                                               device_ids=[dev] if dev.type == "cuda" else None)
                       if self.ctx.active else self.trainable)
-        self.log = RunLog(self.out_dir, enabled=self.ctx.main, tensorboard=tensorboard)
+        # Opened in fit(), once the data has opened: a bad dataroot leaves nothing in --out.
+        self._tensorboard = tensorboard
+        self.log = RunLog(self.out_dir, enabled=False)
 
     # -- checkpoints ---------------------------------------------------------------------
 
@@ -245,6 +247,7 @@ class Trainer:
         if ctx.main:
             val_loader = eval_loader(self.trainable.net, cfg, cfg.val_split,
                                      nusc=train.dataset.nusc)
+        self.log = RunLog(self.out_dir, enabled=ctx.main, tensorboard=self._tensorboard)
         if cfg.cache_frames:
             train.fill_cache(progress=self.progress_bar)
         sampler = EpochSampler(train, ctx.world, ctx.rank, shuffle=True, seed=cfg.seed)

@@ -187,6 +187,16 @@ def test_bad_checkpoints_give_one_clear_line(train_cfg, tmp_path, capsys):
     assert res.returncode == 2 and "foreign.pt has no model_config" in res.stderr
 
 
+def test_a_missing_dataroot_is_one_line_and_leaves_nothing_in_out(train_cfg, tmp_path, capsys):
+    argv = _train_cli(train_cfg, tmp_path / "run", 2)[3:]
+    argv[argv.index("--dataroot") + 1] = str(tmp_path / "typo")
+    for _ in range(2):  # the retry is refused for the same reason, not for a half-made run
+        res = run_main(capsys, *argv)
+        assert res.returncode == 2 and "typo does not exist" in res.stderr, res.stderr
+        assert "Traceback" not in res.stderr
+        assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
+
+
 def test_a_checkpoint_from_before_a_field_existed_resumes_with_its_default(trained_run):
     """Checkpoints written before ``schedule`` existed ran the one-cycle schedule."""
     from oebevseg_core.engine.config import TrainConfig
