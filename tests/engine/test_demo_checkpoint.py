@@ -20,9 +20,10 @@ def test_demo_checkpoint_is_small_loads_with_weights_only_and_records_its_run():
     assert DEMO.stat().st_size < 25 * 2**20
     model, extra = load_checkpoint(DEMO)
     assert model.cfg.modality == "cl" and model.cfg.image_hw == (224, 480)
+    assert model.cfg.stage_blocks == (1, 1, 2)  # the `cpu` preset's shallow encoder
     assert "optimizer" not in extra  # weights and configs only
     t = extra["train_config"]
-    assert t["seed"] == 0 and t["steps"] == 900 and extra["val"]["frames"] == 32
+    assert t["seed"] == 0 and t["steps"] == 1100 and extra["val"]["frames"] == 32
     assert extra["val"]["iou_unfiltered"] >= 0.40
 
 
