@@ -292,7 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.set_defaults(func=_cmd_train)
 
     e = sub.add_parser("eval", help="IoU over a split (both protocols, distance zones)")
-    e.add_argument("--checkpoint", nargs="+", required=True, help="one or more checkpoints")
+    e.add_argument("--checkpoint", nargs="+", action="extend", required=True,
+                   help="one or more checkpoints (--checkpoint A B, or the flag repeated)")
     e.add_argument("--dataroot", required=True)
     e.add_argument("--version", default="v1.0-trainval")
     e.add_argument("--split", default="val")

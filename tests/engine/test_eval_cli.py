@@ -90,3 +90,12 @@ def test_visualize_writes_one_png_per_sample(train_world, trained_run, tmp_path)
     img = cv2.imread(str(pngs[0]))
     assert img is not None and img.shape[0] > 400 and img.shape[1] >= 1200
     assert np.unique(img.reshape(-1, 3), axis=0).shape[0] > 50  # a real picture
+
+
+def test_eval_takes_the_checkpoint_flag_repeated_as_well_as_a_list():
+    from oebevseg_core.cli import build_parser
+
+    base = ["eval", "--dataroot", "d"]
+    repeated = build_parser().parse_args(base + ["--checkpoint", "a.pt", "--checkpoint", "b.pt"])
+    listed = build_parser().parse_args(base + ["--checkpoint", "a.pt", "b.pt"])
+    assert repeated.checkpoint == listed.checkpoint == ["a.pt", "b.pt"]
