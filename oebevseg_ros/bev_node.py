@@ -115,7 +115,11 @@ def _make_node_class():
                     raise StartupError(str(e)) from None
                 model, train = self.model_process.model_config, self.model_process.train_config
             else:
+                from oebevseg_core.engine.batch import warm_up
+
                 model, extra = load_checkpoint(v["checkpoint"], map_location=device)
+                model.eval()
+                warm_up(model, v["bf16"])  # the first real frame then runs at speed
                 train = extra.get("train_config", {})
             try:
                 return self._make_live_pipeline(v, model, rig, train)

@@ -124,6 +124,26 @@ def predict_prepared(model: OEBevSeg, prepared: list[dict[str, np.ndarray]],
                           stamp_ns=int(s)) for i, s in enumerate(stamps_ns)]
 
 
+def warm_up(model: OEBevSeg, bf16: bool = False) -> float:
+    """One forward of a blank frame on the synthetic rig at the model's input size, so that
+    the first real frame does not pay the first call's one-off costs (oneDNN choosing and
+    building its kernels, the allocator growing its pools). Returns its seconds."""
+    import time
+
+    from oebevseg_core.synth.rig import build_rig
+
+    cfg = model.cfg
+    (h, w), cams = cfg.image_hw, build_rig(cfg.image_hw[1], cfg.image_hw[0])[:6]
+    frame = {"images": np.full((len(cams), 3, h, w), 0.5, dtype=np.float32),
+             "pix_T_cams": np.stack([m.intrinsic for m in cams]).astype(np.float32),
+             "ego_T_cams": np.stack([m.ego_T_sensor for m in cams]).astype(np.float32)}
+    if cfg.point_channels:
+        frame["points_bev"] = np.zeros((cfg.point_channels, *cfg.grid.shape), np.float32)
+    t0 = time.perf_counter()
+    predict_prepared(model, [frame], [0], bf16=bf16)
+    return time.perf_counter() - t0
+
+
 def predict(model: OEBevSeg, frames: list[SensorFrame], bf16: bool = False
             ) -> list[BevPrediction]:
     """SensorFrames -> BevPredictions through the one preprocessing path and ``run_batch``."""

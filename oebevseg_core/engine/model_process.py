@@ -40,20 +40,21 @@ def _serve(conn, checkpoint: str, device: str, threads: int, bf16: bool) -> None
         import torch
 
         from oebevseg_core.checkpoint import load_checkpoint
-        from oebevseg_core.engine.batch import predict_prepared
+        from oebevseg_core.engine.batch import predict_prepared, warm_up
         from oebevseg_core.engine.distributed import resolve_device
 
         if threads:
             torch.set_num_threads(threads)
         model, extra = load_checkpoint(checkpoint, map_location=resolve_device(device))
         model.eval()
+        warm_s = warm_up(model, bf16)  # before "ready": the first real frame runs at speed
     except Exception as e:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(("error", f"{type(e).__name__}: {e}"))
         return
     # The configs go to the parent, which then needs no copy of the model (and does not read
     # the checkpoint a second time).
     conn.send(("ready", (torch.get_num_threads(), model.cfg.to_dict(),
-                         dict(extra.get("train_config") or {}))))
+                         dict(extra.get("train_config") or {}), warm_s)))
     reader = BlockReader()
     try:
         _serve_frames(conn, model, reader, predict_prepared, bf16)
@@ -105,6 +106,7 @@ class ModelProcess:
         self.model_config = None  # the checkpoint's ModelConfig, from the child
         self.train_config: dict = {}  # its training config (empty if it has none)
         self.last_model_s = float("nan")  # the child's own time for the last call
+        self.warm_up_s = float("nan")  # its warm-up forward at start-up (engine.batch.warm_up)
         self._proc = self._conn = None
         self._block = ArrayBlock()  # the frames' way in; ours, unlinked by close()
         self.shared_memory = True  # False once no block could be had: the pipe carries them
@@ -134,7 +136,7 @@ class ModelProcess:
                                     f"{self.args[0]}: {value}")
         from oebevseg_core.models.config import ModelConfig
 
-        threads, cfg, train = value
+        threads, cfg, train, self.warm_up_s = value
         self.threads, self.model_config, self.train_config = (
             threads, ModelConfig.from_dict(cfg), train)
 
@@ -235,8 +237,8 @@ class ModelPool:
     def describe(self) -> str:
         n = len(self.processes)
         return (f"{n} process{'es' if n > 1 else ''} (pid {', '.join(map(str, self.pids))}), "
-                f"{self.threads} thread{'s' if self.threads != 1 else ''} each, restarts "
-                f"{self.restarts}")
+                f"{self.threads} thread{'s' if self.threads != 1 else ''} each, warm-up "
+                f"{max(p.warm_up_s for p in self.processes):.2f} s, restarts {self.restarts}")
 
     def predict(self, prepared: list[dict[str, np.ndarray]], stamps_ns: list[int]
                 ) -> list[BevPrediction]:

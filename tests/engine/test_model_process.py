@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from oebevseg_core.checkpoint import load_checkpoint, save_checkpoint
-from oebevseg_core.engine.batch import predict_prepared
+from oebevseg_core.engine.batch import predict_prepared, warm_up
 from oebevseg_core.engine.model_process import ModelProcess, ModelProcessError
 from oebevseg_core.models import preset
 from oebevseg_core.models.oebevseg import OEBevSeg
@@ -42,7 +42,7 @@ def test_predictions_equal_the_in_process_ones(checkpoint, frames):
     mp = ModelProcess(checkpoint, threads=1)
     try:
         got = mp.predict(frames, [1, 2])
-        assert mp.threads == 1 and mp.last_model_s > 0
+        assert mp.threads == 1 and mp.last_model_s > 0 and mp.warm_up_s > 0
     finally:
         mp.close()
     for g, w in zip(got, want):
@@ -50,6 +50,22 @@ def test_predictions_equal_the_in_process_ones(checkpoint, frames):
         np.testing.assert_allclose(g.vehicle_prob, w.vehicle_prob, atol=1e-6)
         np.testing.assert_allclose(g.center, w.center, atol=1e-6)
         np.testing.assert_allclose(g.offset, w.offset, atol=1e-6)
+
+
+@pytest.mark.parametrize("modality", ["c", "cr", "cl"])
+def test_warm_up_runs_each_modality_and_changes_no_answer(modality, nusc, synth_root):
+    """The start-up forward on a blank frame of the synthetic rig leaves the model as it was."""
+    from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset
+
+    torch.manual_seed(0)
+    model = OEBevSeg(preset("tiny", modality=modality, image_hw=(64, 112))).eval()
+    ds = NuScenesBevDataset(synth_root, "v1.0-mini", "train", nusc=nusc)
+    frame = [prepare_frame(ds[0].frame, model.cfg)]
+    before = predict_prepared(model, frame, [1])[0]
+    assert warm_up(model) > 0
+    after = predict_prepared(model, frame, [1])[0]
+    np.testing.assert_array_equal(after.vehicle_prob, before.vehicle_prob)
+    np.testing.assert_array_equal(after.offset, before.offset)
 
 
 def test_without_room_for_shared_memory_frames_go_through_the_pipe(checkpoint, frames,
