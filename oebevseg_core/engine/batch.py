@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import time
 import warnings
 from dataclasses import dataclass
 
@@ -128,12 +129,11 @@ def warm_up(model: OEBevSeg, bf16: bool = False) -> float:
     """One forward of a blank frame on the synthetic rig at the model's input size, so that
     the first real frame does not pay the first call's one-off costs (oneDNN choosing and
     building its kernels, the allocator growing its pools). Returns its seconds."""
-    import time
-
     from oebevseg_core.synth.rig import build_rig
 
     cfg = model.cfg
-    (h, w), cams = cfg.image_hw, build_rig(cfg.image_hw[1], cfg.image_hw[0])[:6]
+    h, w = cfg.image_hw
+    cams = build_rig(w, h)[:6]
     frame = {"images": np.full((len(cams), 3, h, w), 0.5, dtype=np.float32),
              "pix_T_cams": np.stack([m.intrinsic for m in cams]).astype(np.float32),
              "ego_T_cams": np.stack([m.ego_T_sensor for m in cams]).astype(np.float32)}
