@@ -17,7 +17,7 @@ from oebevseg_core.argtypes import (
 
 # models.config.PRESETS, spelled out so that building the parser imports no torch
 # (tests/core/test_cli.py checks that the two agree).
-SUMMARY_PRESETS = ("cpu", "paper", "tiny")
+SUMMARY_PRESETS = ("cpu", "lite", "paper", "tiny")
 
 DEMO_CHECKPOINT = Path(__file__).resolve().parents[1] / "models" / "demo_cl.pt"
 

@@ -121,7 +121,18 @@ def cpu() -> ModelConfig:
     return replace(tiny(), image_hw=(224, 480), stage_blocks=(1, 1, 2), layers_per_block=3)
 
 
-PRESETS = {"paper": paper, "tiny": tiny, "cpu": cpu}
+def lite() -> ModelConfig:
+    """The ``cpu`` preset cut for bev_node on a 2-core CPU, where each of its two model
+    processes runs a one-thread forward: 8 lifted channels per height bin instead of 16 (the
+    fused BEV has 72 channels with LiDAR, not 136), 16 BEV channels instead of 32 (half the
+    width of every 3x3 conv on the 200 x 200 grid) and the EBC on 5x5 patches (1,600 tokens
+    instead of 10,000). Everything else, the input (224x480) and the encoder included, is the
+    ``cpu`` preset's. A one-thread camera + LiDAR forward with random weights took 265-283 ms
+    against the ``cpu`` preset's 598-613 ms (docs/benchmarks.md)."""
+    return replace(cpu(), feat_channels=8, bev_channels=16, ebc_patch=5)
+
+
+PRESETS = {"paper": paper, "tiny": tiny, "cpu": cpu, "lite": lite}
 
 
 def preset(name: str, **overrides) -> ModelConfig:

@@ -79,6 +79,20 @@ def test_cpu_preset_is_tiny_with_a_shallow_encoder_at_224x480():
     check_forward_backward(preset("cpu", image_hw=(64, 112)))
 
 
+def test_lite_preset_is_cpu_with_narrower_bev_and_coarser_scan_tokens():
+    """The node's preset changes three widths of the BEV side only (the encoder and its input
+    are the cpu preset's), and it trains."""
+    lite, cpu = preset("lite", modality="cl"), preset("cpu", modality="cl")
+    changed = {"feat_channels", "bev_channels", "ebc_patch"}
+    for name in set(ModelConfig.__dataclass_fields__) - changed:
+        assert getattr(lite, name) == getattr(cpu, name), name
+    assert (lite.feat_channels, lite.bev_channels, lite.ebc_patch) == (8, 16, 5)
+    assert lite.fused_channels == 8 * 8 + 8 and cpu.fused_channels == 16 * 8 + 8
+    ebc = OEBevSeg(lite).ebc
+    assert ebc.patch == 5 and ebc.orders.shape[-1] == 40 * 40  # tokens of a 200 x 200 grid
+    check_forward_backward(preset("lite", modality="cl", image_hw=(64, 112)))
+
+
 @pytest.mark.parametrize("row,modality", list(itertools.product(ROWS, MODALITIES)))
 def test_tiny_every_ablation_and_modality(row, modality):
     """Small images (the BEV side, where the switches act, keeps its 200 x 200 grid; the
