@@ -78,9 +78,15 @@ def _make_node_class():
             self.get_logger().info(
                 f"bev_node: {values['checkpoint']} (modality {m.modality}, input "
                 f"{m.image_hw[0]}x{m.image_hw[1]}) on {values['device']}"
-                f"{' in ' + self.model_process.describe() if self.model_process else ''}; "
+                f" in {self._model_where()}; "
                 f"reference "
                 f"{self.pipeline.cfg.reference}; publishing {values['grid_topic']}")
+
+        def _model_where(self) -> str:
+            """Where the model runs, for the start-up log and /diagnostics."""
+            if self.model_process is not None:
+                return self.model_process.describe()
+            return f"a thread of the node (no model process), warm-up {self.warm_up_s:.2f} s"
 
         def _get(self, name: str):
             v = self.get_parameter(name).value
@@ -119,7 +125,7 @@ def _make_node_class():
 
                 model, extra = load_checkpoint(v["checkpoint"], map_location=device)
                 model.eval()
-                warm_up(model, v["bf16"])  # the first real frame then runs at speed
+                self.warm_up_s = warm_up(model, v["bf16"])  # the first frame then runs at speed
                 train = extra.get("train_config", {})
             try:
                 return self._make_live_pipeline(v, model, rig, train)
@@ -257,8 +263,7 @@ def _make_node_class():
         def _publish_diagnostics(self) -> None:
             L = rclpy_lookup
             level, message, values = self.pipeline.diagnostics()
-            mp = self.model_process
-            values["model process"] = "off (in a thread)" if mp is None else mp.describe()
+            values["model process"] = self._model_where()
             status = L("diagnostic_msgs/msg/DiagnosticStatus")(
                 level=bytes([level]), name="oebevseg: bev_node", message=message,
                 hardware_id="", values=[L("diagnostic_msgs/msg/KeyValue")(key=k, value=v)

@@ -47,9 +47,14 @@ def _serve(conn, checkpoint: str, device: str, threads: int, bf16: bool) -> None
             torch.set_num_threads(threads)
         model, extra = load_checkpoint(checkpoint, map_location=resolve_device(device))
         model.eval()
-        warm_s = warm_up(model, bf16)  # before "ready": the first real frame runs at speed
     except Exception as e:  # noqa: BLE001 - reported to the parent, which raises it
-        conn.send(("error", f"{type(e).__name__}: {e}"))
+        conn.send(("error", f"could not load {checkpoint}: {type(e).__name__}: {e}"))
+        return
+    try:
+        warm_s = warm_up(model, bf16)  # before "ready": the first real frame runs at speed
+    except Exception as e:  # noqa: BLE001 - as above
+        conn.send(("error", f"loaded {checkpoint}, but its warm-up forward failed: "
+                            f"{type(e).__name__}: {e}"))
         return
     # The configs go to the parent, which then needs no copy of the model (and does not read
     # the checkpoint a second time).
@@ -132,8 +137,7 @@ class ModelProcess:
                                     ) from None
         if kind != "ready":
             self.close()
-            raise ModelProcessError(f"the model process could not load "
-                                    f"{self.args[0]}: {value}")
+            raise ModelProcessError(f"the model process {value}")
         from oebevseg_core.models.config import ModelConfig
 
         threads, cfg, train, self.warm_up_s = value
