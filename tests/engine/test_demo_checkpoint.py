@@ -21,6 +21,8 @@ def test_demo_checkpoint_is_small_loads_with_weights_only_and_records_its_run():
     model, extra = load_checkpoint(DEMO)
     assert model.cfg.modality == "cl" and model.cfg.image_hw == (224, 480)
     assert model.cfg.stage_blocks == (1, 1, 2)  # the `cpu` preset's shallow encoder
+    # and the `lite` preset's BEV side (the node's two one-thread forwards fit two cores)
+    assert (model.cfg.feat_channels, model.cfg.bev_channels, model.cfg.ebc_patch) == (8, 16, 5)
     assert "optimizer" not in extra  # weights and configs only
     t = extra["train_config"]
     assert t["seed"] == 0 and t["steps"] == 1100 and extra["val"]["frames"] == 32
@@ -41,5 +43,6 @@ def test_demo_checkpoint_segments_an_unseen_world(synth_root):
             assert np.isfinite(pred.vehicle_prob).all() and np.isfinite(pred.offset).all()
             counts.update(predicted_cells(pred.vehicle_prob), s.target.vehicle,
                           s.target.visibility)
-    # Measured 0.57-0.59 per split when committed; an untrained model gives about 0.02.
+    # Measured 0.61 per split when committed (the `cpu` checkpoint before it: 0.57-0.58);
+    # an untrained model gives about 0.02.
     assert counts.iou()["unfiltered"]["all"] > 0.35, counts.iou()
