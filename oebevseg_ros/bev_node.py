@@ -110,6 +110,7 @@ def _make_node_class():
             torch.set_num_threads(threads)
             rig = load_rig(v["rig_calibration"])  # its errors are quick: before the model
             self.model_process = None
+            self.warm_up_s = float("nan")  # the in-thread path's (a model process keeps its own)
             if v["model_process"]:
                 # The child loads the checkpoint and sends its configs; this process needs no
                 # model of its own.

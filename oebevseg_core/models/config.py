@@ -127,8 +127,8 @@ def lite() -> ModelConfig:
     fused BEV has 72 channels with LiDAR, not 136), 16 BEV channels instead of 32 (half the
     width of every 3x3 conv on the 200 x 200 grid) and the EBC on 5x5 patches (1,600 tokens
     instead of 10,000). Everything else, the input (224x480) and the encoder included, is the
-    ``cpu`` preset's. A one-thread camera + LiDAR forward with random weights took 265-283 ms
-    against the ``cpu`` preset's 598-613 ms (docs/benchmarks.md)."""
+    ``cpu`` preset's. A one-thread camera + LiDAR forward with random weights took 265-283 ms,
+    the ``cpu``-preset checkpoint's 610 ms (bench/bench_forward.py, docs/benchmarks.md)."""
     return replace(cpu(), feat_channels=8, bev_channels=16, ebc_patch=5)
 
 
