@@ -9,7 +9,8 @@ PACKAGE = "oebevseg_ros"
 setup(
     name=PACKAGE,
     version="0.1.0",
-    packages=find_packages(include=["oebevseg_core*", "msg_adapters*", "oebevseg_ros*", "bags*"]),
+    packages=find_packages(include=["oebevseg_core*", "msg_adapters*", "live_runtime*", "bags*",
+                                    "oebevseg_ros*"]),
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
@@ -26,7 +27,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "oebevseg = oebevseg_core.cli:main",
+            "oebevseg = oebevseg_ros.cli:main",
             "bev_node = oebevseg_ros.bev_node:main",
         ],
     },

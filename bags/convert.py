@@ -22,15 +22,15 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from bags import scene_messages as sm
 from bags.crc import add_chunk_crcs
 from bags.typestore import TYPESTORE
-from msg_adapters.topics import GT_TOPIC, ODOM_TOPIC, image_topic, info_topic
+from live_runtime.topics import GT_TOPIC, ODOM_TOPIC, image_topic, info_topic
 from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset, load_nuscenes
 from oebevseg_core.data.targets import make_target
 from oebevseg_core.geometry import make_transform
 from oebevseg_core.grid import BevGrid
-from oebevseg_core.interrupt import signals_raise, worker_signals
 from oebevseg_core.rig_yaml import write_rig_yaml
-from oebevseg_core.safety import RefusedPath
 from oebevseg_core.types import CAMERA_ORDER, LIDAR_CHANNEL, CameraModel, CameraRig
+from oebevseg_core.util.interrupt import signals_raise, worker_signals
+from oebevseg_core.util.safety import RefusedPath
 
 T_IMAGE = "sensor_msgs/msg/CompressedImage"
 T_INFO = "sensor_msgs/msg/CameraInfo"

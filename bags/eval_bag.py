@@ -1,11 +1,11 @@
 """`oebevseg eval-bag`: score converted bags offline, through the node's own path, and write
 the predictions as a bag.
 
-Per bag: its /gt/vehicle_grid stamps are the keyframes. Every message goes through what the
-node runs: the shared approximate-time sync with LIDAR_TOP as the reference, SweepHistory for
-earlier LiDAR/radar sweeps, a PoseBuffer filled from /odom, and FrameBuilder. Each keyframe's
-frame is decoded and prepared in a thread pool while the model (main thread) runs on the
-previous one, then scored with the one metric against the bag's ground truth. OUT (rosbag2
+Per bag: its /gt/vehicle_grid stamps are the keyframes. Every other message goes into the
+node's own loop (``live_runtime.loop.LiveLoop``: the approximate-time sync with LIDAR_TOP as
+the reference, the sweep history, the ego poses from /odom, the frame builder). Each
+keyframe's frame is decoded and prepared in a thread pool while the model (main thread) runs
+on the previous one, then scored with the one metric against the bag's ground truth. OUT (rosbag2
 MCAP: /bev/vehicle_grid, /bev/center_heatmap, /gt/vehicle_grid copied, all at the keyframe
 stamp) is written under a temporary name and renamed when complete.
 """
@@ -28,9 +28,18 @@ from bags.reading import BagError, checked_messages, open_bag
 from bags.scene_messages import GT_SCALE
 from bags.staged import StagedBag
 from bags.typestore import TYPESTORE, lookup
-from msg_adapters.common import LazyMessage, cdr_header_stamp, header_stamp_ns, odometry_pose
+from live_runtime.loop import DecidedSet, LiveLoop
+from live_runtime.records import LiveConfig
+from live_runtime.topics import (
+    GRID_OUT,
+    GT_TOPIC,
+    HEATMAP_OUT,
+    LIDAR_TOPIC,
+    LiveTopics,
+    radar_topic,
+)
+from msg_adapters.common import LazyMessage, message_stamp_ns
 from msg_adapters.errors import MessageError
-from msg_adapters.frame import FrameBuilder, SweepHistory
 from msg_adapters.grid import (
     GridInfo,
     bev_to_image32,
@@ -38,27 +47,13 @@ from msg_adapters.grid import (
     occupancy_to_array,
     probability_to_occupancy,
 )
-from msg_adapters.sync import ApproximateTimeSync
-from msg_adapters.topics import (
-    GRID_OUT,
-    GT_TOPIC,
-    HEATMAP_OUT,
-    LIDAR_TOPIC,
-    ODOM_TOPIC,
-    image_topic,
-    info_topic,
-    radar_topic,
-)
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
 from oebevseg_core.grid import BevGrid
-from oebevseg_core.poses import PoseBuffer
-from oebevseg_core.preprocess import prepare_frame
 from oebevseg_core.rig_yaml import load_rig
-from oebevseg_core.safety import RefusedPath, check_output_path
-from oebevseg_core.types import CAMERA_ORDER, BevPrediction
+from oebevseg_core.types import BevPrediction
+from oebevseg_core.util.safety import RefusedPath, check_output_path
 
 T_IMAGE32 = "sensor_msgs/msg/Image"
-MODALITY_NAMES = {"c": "camera-only", "cr": "camera + radar", "cl": "camera + LiDAR"}
 
 
 @dataclass(frozen=True)
@@ -150,43 +145,40 @@ class _Keyframe:
     bag: str
     stamp_ns: int
     gt_raw: bytes
-    future: Future
+    future: Future  # of its PreparedFrame
 
 
 class BagEvaluator:
     """One checkpoint's model over bags; ``run`` scores them and writes the output bag."""
 
-    def __init__(self, model, lidar_sweeps: int = 1, radar_sweeps: int = 3,
-                 slop_ns: int = 60_000_000, workers: int = 2, bf16: bool = False,
+    def __init__(self, model, slop_ns: int = 60_000_000, workers: int = 2, bf16: bool = False,
                  keep_predictions: bool = False, progress: bool = True) -> None:
-        if model.training:
-            model.eval()
-        self.model, self.cfg = model, model.cfg
-        self.lidar_sweeps, self.radar_sweeps = lidar_sweeps, radar_sweeps
+        from live_runtime.loop import in_thread_predictor
+
         if workers < 0:
             raise ValueError(f"workers must be >= 0, got {workers}")
-        self.slop_ns, self.workers, self.bf16 = slop_ns, workers, bf16
+        self.model, self.cfg = model, model.cfg
+        self.predictor = in_thread_predictor(model, bf16)
+        self.slop_ns, self.workers = slop_ns, workers
         self.keep_predictions, self.progress = keep_predictions, progress
 
-    # -- inputs ----------------------------------------------------------------------------
-
-    def _sync_topics(self) -> list[str]:
-        topics = [image_topic(c) for c in CAMERA_ORDER] + [LIDAR_TOPIC]
-        if self.cfg.modality == "cr":
-            topics += [radar_topic(ch) for ch in self._radar_channels]
-        return topics
-
-    def _check_topics(self, bag: Path, present: set[str]) -> None:
-        if GT_TOPIC not in present:
-            raise BagError(f"bag {bag} has no {GT_TOPIC} (ground truth); eval-bag scores bags "
-                           "written by `oebevseg convert`")
-        missing = [t for t in [image_topic(c) for c in CAMERA_ORDER] + [LIDAR_TOPIC]
-                   if t not in present]
+    def loop_for(self, bag: Path, rig, present: set[str]) -> LiveLoop:
+        """The live loop for a bag with topics ``present`` on ``rig``: the converter's topic
+        names, the radars the rig calibrates and the bag holds, /odom if it has one. The
+        sync keeps more per topic than the node does: a bag is read far faster than real
+        time, so more messages are open at once."""
+        topics = LiveTopics.of(radar_channels=[ch for ch in rig.ego_T_radars
+                                               if radar_topic(ch) in present])
+        if topics.odom not in present:
+            topics.odom = None
+        missing = [t for t in list(topics.images.values()) + [LIDAR_TOPIC] if t not in present]
         if missing:
             raise BagError(f"bag {bag} lacks topics {missing}")
-        if self.cfg.modality == "cr" and not self._radar_channels:
-            raise BagError(f"the checkpoint is a {MODALITY_NAMES['cr']} model but bag {bag} "
+        if self.cfg.modality.uses_radar and not topics.radars:
+            raise BagError(f"the checkpoint is a {self.cfg.modality.label} model but bag {bag} "
                            "has no radar topics (/RADAR_*) its rig calibrates")
+        cfg = LiveConfig(reference=LIDAR_TOPIC, slop_ns=self.slop_ns, queue_size=100)
+        return LiveLoop(self.cfg, rig, topics, cfg, self.predictor)
 
     # -- the run ---------------------------------------------------------------------------
 
@@ -194,7 +186,7 @@ class BagEvaluator:
             rigs: list[Path] | None = None) -> BagEvalResult:
         from tqdm import tqdm
 
-        from oebevseg_core.interrupt import signals_raise
+        from oebevseg_core.util.interrupt import signals_raise
 
         t0 = time.perf_counter()
         result = BagEvalResult(IoUCounts(self.cfg.grid),
@@ -206,7 +198,11 @@ class BagEvaluator:
                 output = _Output(out, force)
                 for i, bag in enumerate(bags):
                     rig = rigs[i] if rigs else rig_path_for(bag)
-                    self._one_bag(Path(bag), Path(rig), pool, output, result, tqdm)
+                    bar = tqdm(desc=f"eval-bag {Path(bag).name}", unit="keyframe",
+                               disable=not self.progress, leave=False)
+                    with contextlib.closing(bar):
+                        _BagRun(self, Path(bag), load_rig(Path(rig)), pool, output, result,
+                                bar).run()
                 output.commit()
             except BaseException:
                 if output is not None:
@@ -215,130 +211,100 @@ class BagEvaluator:
         result.seconds = time.perf_counter() - t0
         return result
 
-    def _one_bag(self, bag: Path, rig_path: Path, pool, output, result, tqdm) -> None:
-        rig = load_rig(rig_path)
-        # No separate CRC pass: rosbags checks each chunk's CRC as it reads it (convert writes
-        # them), and a damaged chunk met half-way abandons the output like any other error.
-        reader = open_bag(bag, verify=False)
-        with contextlib.closing(reader):
-            conns = {c.topic: c for c in reader.connections}
-            self._radar_channels = [ch for ch in rig.ego_T_radars if radar_topic(ch) in conns]
-            self._check_topics(bag, set(conns))
-            builder = FrameBuilder(rig, self.cfg.modality, image_hw=self.cfg.image_hw)
-            gt: dict[int, bytes] = {}  # keyframe stamp -> its /gt/vehicle_grid, as read
-            sync_topics = self._sync_topics()
-            sync = ApproximateTimeSync(sync_topics, queue_size=100, slop_ns=self.slop_ns,
-                                       reference=LIDAR_TOPIC)
-            cam_of = {image_topic(c): c for c in CAMERA_ORDER}
-            info_cam = {info_topic(c): c for c in CAMERA_ORDER}
-            point_topics = {LIDAR_TOPIC} | {radar_topic(ch) for ch in self._radar_channels}
-            # Sets are submitted a few sweeps after their reference (the window must close):
-            # keep enough that a set's earlier sweeps are still there.
-            history = SweepHistory(max(self.lidar_sweeps, self.radar_sweeps) + 32)
-            poses = PoseBuffer(capacity=1_000_000) if ODOM_TOPIC in conns else None
-            infos: dict[str, object] = {}
-            seen: dict[str, list[int]] = {t: [] for t in sync_topics}
-            pending: deque = deque()  # synced sets waiting for the odometry up to their stamps
-            inflight: deque[_Keyframe] = deque()
-            done_stamps: set[int] = set()
-            wanted = [conns[t] for t in sync_topics + list(info_cam) + [GT_TOPIC]
-                      + ([ODOM_TOPIC] if poses is not None else []) if t in conns]
-            bar = tqdm(desc=f"eval-bag {bag.name}", unit="keyframe", disable=not self.progress,
-                       leave=False)
-
-            def submit(synced) -> None:
-                if synced.stamp_ns not in gt or synced.stamp_ns in done_stamps:
-                    return  # a sweep between keyframes: nothing to score it against
-                done_stamps.add(synced.stamp_ns)
-                job = self._job(builder, synced, {c: m.load() for c, m in infos.items()},
-                                history, poses, cam_of)
-                inflight.append(_Keyframe(str(bag), synced.stamp_ns, gt[synced.stamp_ns],
-                                          pool.submit(job)))
-                while len(inflight) > max(self.workers, 0):
-                    self._finish(inflight.popleft(), output, result, bar)
-
-            for conn, t, raw in checked_messages(reader, bag, connections=wanted):
-                while pending and max(pending[0].stamps_ns.values()) < t:
-                    submit(pending.popleft())
-                topic = conn.topic
-                lazy = LazyMessage(raw, functools.partial(TYPESTORE.deserialize_cdr,
-                                                          typename=conn.msgtype))
-                stamp = cdr_header_stamp(raw)
-                if stamp is None:
-                    stamp = header_stamp_ns(lazy.load())
-                if topic == ODOM_TOPIC:
-                    poses.add_deferred(stamp, functools.partial(odometry_pose, lazy))
-                    continue
-                if topic == GT_TOPIC:  # read before any set it scores is submitted
-                    gt[stamp] = raw
-                    continue
-                if topic in info_cam:
-                    infos[info_cam[topic]] = lazy
-                    continue
-                if topic in point_topics:
-                    history.add(topic, lazy, stamp)
-                try:
-                    sets = sync.add(topic, lazy, stamp_ns=stamp)
-                except MessageError:
-                    continue
-                seen[topic].append(stamp)
-                pending.extend(sets)
-            pending.extend(sync.flush())
-            while pending:
-                submit(pending.popleft())
-            while inflight:
-                self._finish(inflight.popleft(), output, result, bar)
-            bar.close()
-            if not gt:
-                raise BagError(f"bag {bag}: {GT_TOPIC} has no messages")
-            for stamp in sorted(set(gt) - done_stamps):
-                result.unscored.append(Unscored(str(bag), stamp,
-                                                self._why_unsynced(stamp, seen, sync_topics)))
-            result.unscored.sort(key=lambda u: (u.bag, u.stamp_ns))
-
-    def _job(self, builder, synced, infos, history, poses, cam_of):
-        """The frame's work for a decoding thread, its messages deserialised here."""
-        def sweeps(topic: str, n: int) -> list:
-            return [m.load() for m in history.sweeps(topic, synced.messages[topic], n,
-                                                     synced.stamps_ns[topic])]
-        images = {cam_of[t]: m.load() for t, m in synced.messages.items() if t in cam_of}
-        lidar = sweeps(LIDAR_TOPIC, self.lidar_sweeps) if self.cfg.modality == "cl" else None
-        radars = {ch: sweeps(radar_topic(ch), self.radar_sweeps)
-                  for ch in self._radar_channels if radar_topic(ch) in synced.messages}
-        model_cfg, stamp = self.cfg, synced.stamp_ns
-
-        def job():
-            frame, report = builder.build(stamp, images, infos, lidar=lidar, radars=radars,
-                                          poses=poses)
-            return prepare_frame(frame, model_cfg), report
-        return job
-
-    def _finish(self, kf: _Keyframe, output: _Output, result: BagEvalResult, bar) -> None:
-        from oebevseg_core.engine.batch import predict_prepared
-
-        bar.update()
+    def score(self, kf: _Keyframe, output: _Output, result: BagEvalResult) -> None:
+        """Predict a keyframe's prepared frame, score it and write it out."""
         try:
-            prepared, report = kf.future.result()
+            prepared = kf.future.result()
             vehicle, visibility = ground_truth(TYPESTORE.deserialize_cdr(kf.gt_raw, T_GRID),
                                                self.cfg.grid, Path(kf.bag))
         except MessageError as e:
             result.unscored.append(Unscored(kf.bag, kf.stamp_ns, str(e)))
             return
-        pred = predict_prepared(self.model, [prepared], [kf.stamp_ns], bf16=self.bf16)[0]
+        pred = self.predictor([prepared.inputs], [kf.stamp_ns])[0]
         result.counts.update(predicted_cells(pred.vehicle_prob), vehicle, visibility)
-        result.motion.update(report.poses)
+        result.motion.update(prepared.report.poses)
         result.scored.append((kf.bag, kf.stamp_ns))
         if result.predictions is not None:
             result.predictions[(kf.bag, kf.stamp_ns)] = pred
         output.write_prediction(pred, self.cfg.grid, kf.gt_raw)
 
-    def _why_unsynced(self, stamp: int, seen: dict[str, list[int]], topics: list[str]) -> str:
+
+class _BagRun:
+    """One bag through the live loop: messages in log order, the keyframes' sets submitted
+    once the odometry up to their stamps has been read, at most ``workers`` in flight."""
+
+    def __init__(self, ev: BagEvaluator, bag: Path, rig, pool, output, result, bar) -> None:
+        self.ev, self.bag, self.rig, self.pool = ev, bag, rig, pool
+        self.output, self.result, self.bar = output, result, bar
+        self.gt: dict[int, bytes] = {}  # keyframe stamp -> its /gt/vehicle_grid, as read
+        self.submitted: set[int] = set()
+        self.inflight: deque[_Keyframe] = deque()
+
+    def run(self) -> None:
+        # No separate CRC pass: rosbags checks each chunk's CRC as it reads it (convert writes
+        # them), and a damaged chunk met half-way abandons the output like any other error.
+        reader = open_bag(self.bag, verify=False)
+        with contextlib.closing(reader):
+            conns = {c.topic: c for c in reader.connections}
+            if GT_TOPIC not in conns:
+                raise BagError(f"bag {self.bag} has no {GT_TOPIC} (ground truth); eval-bag "
+                               "scores bags written by `oebevseg convert`")
+            loop = self.ev.loop_for(self.bag, self.rig, set(conns))
+            topics = loop.topics
+            wanted = [conns[t] for t in set(loop.sync_topics()) | set(topics.infos.values())
+                      | {GT_TOPIC} | ({topics.odom} if topics.odom else set())]
+            seen: dict[str, list[int]] = {t: [] for t in loop.sync_topics()}
+            waiting: deque[DecidedSet] = deque()  # sets waiting for the odometry to catch up
+            for conn, t, raw in checked_messages(reader, self.bag, connections=wanted):
+                while waiting and max(waiting[0].synced.stamps_ns.values()) < t:
+                    self.submit(loop, waiting.popleft())
+                lazy = LazyMessage(raw, functools.partial(TYPESTORE.deserialize_cdr,
+                                                          typename=conn.msgtype))
+                try:
+                    stamp = message_stamp_ns(lazy)
+                    if conn.topic == GT_TOPIC:  # read before any set it scores is submitted
+                        self.gt[stamp] = raw
+                        continue
+                    waiting.extend(loop.feed(conn.topic, lazy, stamp))
+                except MessageError:
+                    continue
+                if conn.topic in seen:
+                    seen[conn.topic].append(stamp)
+            waiting.extend(loop.flush())
+            while waiting:
+                self.submit(loop, waiting.popleft())
+            while self.inflight:
+                self._finish_one()
+        if not self.gt:
+            raise BagError(f"bag {self.bag}: {GT_TOPIC} has no messages")
+        for stamp in sorted(set(self.gt) - self.submitted):
+            self.result.unscored.append(Unscored(str(self.bag), stamp,
+                                                 self._why_unsynced(stamp, seen)))
+        self.result.unscored.sort(key=lambda u: (u.bag, u.stamp_ns))
+
+    def submit(self, loop: LiveLoop, decided: DecidedSet) -> None:
+        stamp = decided.stamp_ns
+        if stamp not in self.gt or stamp in self.submitted:
+            return  # a sweep between keyframes: nothing to score it against
+        self.submitted.add(stamp)
+        self.inflight.append(_Keyframe(str(self.bag), stamp, self.gt[stamp],
+                                       self.pool.submit(functools.partial(loop.prepare,
+                                                                          decided))))
+        while len(self.inflight) > self.ev.workers:
+            self._finish_one()
+
+    def _finish_one(self) -> None:
+        self.bar.update()
+        self.ev.score(self.inflight.popleft(), self.output, self.result)
+
+    def _why_unsynced(self, stamp: int, seen: dict[str, list[int]]) -> str:
+        slop = self.ev.slop_ns
         if stamp not in seen[LIDAR_TOPIC]:
             return f"no {LIDAR_TOPIC} sweep at the ground-truth stamp"
-        far = [t for t in topics if t != LIDAR_TOPIC and
-               not any(abs(s - stamp) <= self.slop_ns for s in seen[t])]
+        far = [t for t in seen if t != LIDAR_TOPIC and
+               not any(abs(s - stamp) <= slop for s in seen[t])]
         if far:
-            return (f"no message within {self.slop_ns / 1e6:g} ms on "
+            return (f"no message within {slop / 1e6:g} ms on "
                     f"{', '.join(far)} (missing camera or sensor)")
         return "the sync policy could not match it"
 
@@ -346,8 +312,8 @@ class BagEvaluator:
 def auto_workers(device) -> int:
     """Decoding threads by default: 2 when the model leaves CPU cores free (it runs on a GPU,
     or torch uses fewer threads than there are cores), else 0 (decode in the main thread:
-    on a 2-core CPU that torch's two threads keep busy, threads only add contention;
-    bench/bench_eval_bag.py measures both)."""
+    where torch's threads keep every core busy, decoding threads only add contention;
+    bench/bench_eval_bag.py compares both)."""
     import torch
 
     if getattr(device, "type", str(device)) != "cpu":
@@ -361,8 +327,8 @@ def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Pat
                   keep_predictions: bool = False, progress: bool = True
                   ) -> tuple[BagEvalResult, dict]:
     """Score ``bags`` with ``checkpoint``; returns (result, the checkpoint's extra payload)."""
-    from oebevseg_core.checkpoint import load_checkpoint
-    from oebevseg_core.engine.distributed import resolve_device
+    from oebevseg_core.engine.checkpoint import load_checkpoint
+    from oebevseg_core.engine.device import resolve_device
 
     if not bags:
         raise ValueError("name at least one bag")
@@ -379,11 +345,8 @@ def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Pat
         raise ValueError(f"--rig names {len(rigs)} files for {len(bags)} bags")
     dev = resolve_device(device)
     model, extra = load_checkpoint(checkpoint, map_location=dev)
-    train = extra.get("train_config", {})
     workers = auto_workers(dev) if workers is None else workers
-    ev = BagEvaluator(model, lidar_sweeps=train.get("lidar_sweeps", 1),
-                      radar_sweeps=train.get("radar_sweeps", 3), slop_ns=int(slop_ms * 1e6),
-                      workers=workers, bf16=bf16, keep_predictions=keep_predictions,
-                      progress=progress)
+    ev = BagEvaluator(model, slop_ns=int(slop_ms * 1e6), workers=workers, bf16=bf16,
+                      keep_predictions=keep_predictions, progress=progress)
     return ev.run(bags, out, force=force,
                   rigs=[Path(r) for r in rigs] if rigs else None), extra

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from bags.convert import check_bag_target, finish_bag, remove_stale_partials
 from bags.typestore import TYPESTORE
-from oebevseg_core.safety import check_output_path
+from oebevseg_core.util.safety import check_output_path
 
 
 class StagedBag:

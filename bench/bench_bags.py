@@ -14,9 +14,9 @@ import time
 from pathlib import Path
 
 from bags.convert import convert
-from bags.replay import replay
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import generate
+from oebevseg_ros.replay import replay
 
 
 def main() -> None:

@@ -1,4 +1,4 @@
-"""float32 against bf16 autocast in training (issue 14): the same `oebevseg train` run twice,
+"""float32 against bf16 autocast in training: the same `oebevseg train` run twice,
 same seed, data and steps, once in each precision; prints seconds per step, the loss curves
 side by side and the held-out IoU at the end, and draws both curves into one PNG.
 
@@ -17,8 +17,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_train import ROOT, plot_curves, train_args  # noqa: E402
+from bench_train import ROOT, plot_curves, train_args
 
 
 def _log(run_dir: Path) -> tuple[dict[int, dict], list[dict]]:
@@ -50,7 +49,7 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--val-samples", type=int, default=0, help="0: the whole val split")
     p.add_argument("--preset", default="tiny")
-    p.add_argument("--image-size", default="224x480")
+    p.add_argument("--image-size", default="480x224", help="WxH")
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--out", default="out/bench_bf16")

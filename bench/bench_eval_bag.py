@@ -21,9 +21,9 @@ import torch
 
 from bags.convert import convert
 from bags.eval_bag import BagEvaluator
-from oebevseg_core.checkpoint import load_checkpoint
 from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset
 from oebevseg_core.engine.batch import predict_prepared
+from oebevseg_core.engine.checkpoint import load_checkpoint
 from oebevseg_core.preprocess import prepare_frame
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import generate
@@ -42,7 +42,7 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--rounds", type=int, default=3)
     args = p.parse_args()
-    model, extra = load_checkpoint(args.checkpoint)
+    model, _ = load_checkpoint(args.checkpoint)
     model.eval()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -57,7 +57,7 @@ def main() -> None:
         convert(root, "v1.0-mini", bags_dir, workers=1, progress=False)
         bags = sorted(b for b in bags_dir.iterdir() if (b / "metadata.yaml").is_file())
         ds = NuScenesBevDataset(root, "v1.0-mini", None, use_radar=model.cfg.modality == "cr",
-                                use_lidar=model.cfg.modality == "cl",
+                                use_lidar=model.cfg.modality.uses_lidar,
                                 image_hw=model.cfg.image_hw)
         frames = [ds.frame_and_boxes(s["token"])[0] for s in ds.nusc.sample]
         prepared = [prepare_frame(f, model.cfg) for f in frames]
@@ -71,9 +71,7 @@ def main() -> None:
             def run():
                 out = tmp / f"out{workers}"
                 shutil.rmtree(out, ignore_errors=True)
-                ev = BagEvaluator(model, workers=workers, progress=False,
-                                  lidar_sweeps=extra.get("train_config", {}).get(
-                                      "lidar_sweeps", 1))
+                ev = BagEvaluator(model, workers=workers, progress=False)
                 res = ev.run(bags, out)
                 assert len(res.scored) == n, res.summary()
             return run

@@ -4,7 +4,7 @@ size, in ``torch.inference_mode`` as the node runs it. ``--preset`` times a netw
 preset at its own input size with random weights instead (what a checkpoint of it would cost).
 
     python bench/bench_forward.py [--checkpoint models/demo_cl.pt] [--threads 2] [--bf16]
-    python bench/bench_forward.py --preset cpu --modality cl [--image-size 224x480]
+    python bench/bench_forward.py --preset cpu --modality cl [--image-size 480x224]
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ from collections import defaultdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def main() -> int:
@@ -27,18 +26,18 @@ def main() -> int:
                     help="a preset with random weights instead of the checkpoint")
     ap.add_argument("--modality", default="cl", choices=("c", "cr", "cl"),
                     help="with --preset")
-    ap.add_argument("--image-size", default=None, metavar="HxW", help="with --preset")
+    ap.add_argument("--image-size", default=None, metavar="WxH", help="with --preset")
     ap.add_argument("--bf16", action="store_true")
     ap.add_argument("--rounds", type=int, default=8, help="forwards timed (after 2 warm-ups)")
     args = ap.parse_args()
     import torch
 
-    from oebevseg_core.checkpoint import CheckpointError, load_checkpoint
     from oebevseg_core.engine.batch import autocast_context
-    from oebevseg_core.engine.cli_args import hw_size
+    from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
+    from oebevseg_core.engine.examples import random_inputs as inputs
     from oebevseg_core.models.config import PRESETS, preset
     from oebevseg_core.models.oebevseg import OEBevSeg
-    from tests.core.test_models import inputs
+    from oebevseg_ros.cli.train_args import model_image_size
 
     if args.threads < 1 or args.rounds < 1:
         ap.error("--threads and --rounds must be >= 1")
@@ -47,7 +46,8 @@ def main() -> int:
         if args.preset not in PRESETS:
             ap.error(f"--preset {args.preset!r}: choose from {sorted(PRESETS)}")
         try:
-            size = {} if args.image_size is None else {"image_hw": hw_size(args.image_size)}
+            size = {} if args.image_size is None else {
+                "image_hw": model_image_size(args.image_size)[::-1]}
         except argparse.ArgumentTypeError as e:
             ap.error(f"--image-size: {e}")
         model = OEBevSeg(preset(args.preset, modality=args.modality, **size))

@@ -1,7 +1,7 @@
 """A prepared frame to a child process and an answer back: through the pipe (pickled) against
 through a shared-memory block (``engine.shared_arrays``), interleaved.
 
-    .venv/bin/python bench/bench_frame_transport.py [--rounds 20] [--image-size 224x480]
+    .venv/bin/python bench/bench_frame_transport.py [--rounds 20] [--image-size 480x224]
 
 The frame is what ``prepare_frame`` gives the demo checkpoint: six float32 images and the
 LiDAR grid (8 x 200 x 200). The child touches every byte it gets (a sum), as the model would,
@@ -20,11 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from live_runtime.shared_arrays import ArrayBlock, BlockReader
+from oebevseg_core.util.argtypes import image_size, positive_int
 
-from oebevseg_core.argtypes import image_size, positive_int  # noqa: E402
-from oebevseg_core.engine.shared_arrays import ArrayBlock, BlockReader  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _child(conn) -> None:
@@ -45,10 +44,10 @@ def _child(conn) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=positive_int, default=20)
-    ap.add_argument("--image-size", type=image_size, default="224x480",
-                    help="HxW of the model's input")
+    ap.add_argument("--image-size", type=image_size, default="480x224",
+                    help="WxH of the model's input")
     args = ap.parse_args()
-    h, w = args.image_size
+    w, h = args.image_size
     if h < 1 or w < 1:
         ap.error(f"--image-size must be positive, got {h}x{w}")
     rng = np.random.default_rng(0)

@@ -11,21 +11,16 @@ from __future__ import annotations
 
 import argparse
 import functools
-import sys
-from pathlib import Path
 
-import numpy as np
 import torch
+from common import interleaved_medians, peak_extra_mib
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import interleaved_medians, peak_extra_mib  # noqa: E402
+from oebevseg_core.engine.examples import random_inputs
+from oebevseg_core.models import OEBevSeg, preset
+from oebevseg_core.models.config import TABLE_II_ROWS
+from oebevseg_core.ops import cpu_kernels, selective_scan, selective_scan_ref
 
-from oebevseg_core.models import OEBevSeg, preset  # noqa: E402
-from oebevseg_core.models.config import TABLE_II_ROWS  # noqa: E402
-from oebevseg_core.ops import cpu_kernels, selective_scan, selective_scan_ref  # noqa: E402
-from oebevseg_core.synth.rig import build_rig  # noqa: E402
-
-SCAN_SIZE = dict(b=1, d=256, l=10000, n=16)  # the EBC-sized scan of the model issue
+SCAN_SIZE = dict(b=1, d=256, l=10000, n=16)  # the EBC-sized scan (tiny preset)
 SMALL_SCAN_SIZE = dict(b=1, d=32, l=1000, n=16)
 
 
@@ -101,16 +96,7 @@ def bench_scan(size: dict, rounds: int) -> None:
 
 
 def network_inputs(cfg, batch: int = 1):
-    h, w = cfg.image_hw
-    rig = build_rig(w, h)[:6]
-    K = torch.tensor(np.stack([m.intrinsic for m in rig])).float()[None].repeat(batch, 1, 1, 1)
-    E = torch.tensor(np.stack([m.ego_T_sensor for m in rig])).float()[None].repeat(batch, 1, 1,
-                                                                                  1)
-    g = torch.Generator().manual_seed(0)
-    pts = None
-    if cfg.point_channels:
-        pts = (torch.rand(batch, cfg.point_channels, *cfg.grid.shape, generator=g) > 0.99).float()
-    return torch.rand(batch, 6, 3, h, w, generator=g), K, E, pts
+    return random_inputs(cfg, batch=batch, point_density=0.01)
 
 
 def bench_network(name: str, rounds: int, **overrides) -> None:

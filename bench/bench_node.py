@@ -25,16 +25,15 @@ import tempfile
 import time
 from pathlib import Path
 
+from common import timed
+
+from bags.convert import convert
+from live_runtime.pipeline import percentile
+from oebevseg_core.synth.config import SynthConfig
+from oebevseg_core.synth.generate import generate
+from oebevseg_ros.listener import Listener
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from common import timed  # noqa: E402
-
-from bags.convert import convert  # noqa: E402
-from msg_adapters.live import percentile  # noqa: E402
-from oebevseg_core.synth.config import SynthConfig  # noqa: E402
-from oebevseg_core.synth.generate import generate  # noqa: E402
-from tests.rostools import Listener  # noqa: E402
 
 
 def rss_mib(pid: int) -> float:
@@ -68,8 +67,8 @@ def forward_alone_ms(checkpoint: Path, rounds: int = 3) -> float:
     else running: how fast the host is now (it varied by 40-80 % within an hour here)."""
     import torch
 
-    from oebevseg_core.checkpoint import load_checkpoint
-    from tests.core.test_models import inputs
+    from oebevseg_core.engine.checkpoint import load_checkpoint
+    from oebevseg_core.engine.examples import random_inputs as inputs
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -107,7 +106,7 @@ def main() -> None:
         p.error(f"--rate must be a positive speed factor, got {args.rate}")
     if not (math.isfinite(args.minutes) and args.minutes >= 0):
         p.error(f"--minutes must be >= 0, got {args.minutes}")
-    from oebevseg_core.checkpoint import CheckpointError
+    from oebevseg_core.engine.checkpoint import CheckpointError
 
     try:  # also checks the checkpoint before a world is made for it
         alone_before = forward_alone_ms(args.checkpoint)
@@ -140,7 +139,7 @@ def main() -> None:
         replay = None
         try:
             listener.wait_for("/diagnostics", timeout=120, proc=node)
-            cmd = [sys.executable, "-m", "oebevseg_core.cli", "replay", str(bag), "--delay",
+            cmd = [sys.executable, "-m", "oebevseg_ros.cli", "replay", str(bag), "--delay",
                    "0.5", "--wait-for-node", "bev_node", "--rate", str(args.rate)] + \
                 (["--loop"] if args.minutes else [])
             t0 = time.monotonic()

@@ -1,4 +1,4 @@
-"""ApproximateTimeSync.add throughput at queue sizes 10, 1k and 100k (issue: hardening).
+"""ApproximateTimeSync.add throughput at queue sizes 10, 1k and 100k.
 
 Two topics, in-order stamps, one partner per set; and the worst case for the queue, every
 message of one topic arriving in reverse order. Prints adds per second.
@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 from types import SimpleNamespace
 
-from msg_adapters.sync import ApproximateTimeSync
+from live_runtime.sync import ApproximateTimeSync
 
 MS = 1_000_000
 

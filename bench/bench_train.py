@@ -1,5 +1,5 @@
-"""The synthetic training benchmark (issue: training and evaluation): train each row for a
-fixed wall-time budget on this machine, evaluate it on held-out scenes, print the IoU tables
+"""The synthetic training benchmark: train each row for a fixed wall-time budget (or a fixed
+number of steps), evaluate it on held-out scenes, print the IoU tables
 and draw the learning curves into one PNG.
 
 Each row is a real `oebevseg train` run (the trainer's own data pipeline, schedule and
@@ -23,19 +23,18 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-CLI = [sys.executable, "-m", "oebevseg_core.cli"]
+from oebevseg_core.models.config import PRESETS
 
-from oebevseg_core.models.config import PRESETS  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
 
 # Row name -> model flags (the full model unless the row says otherwise).
 ROWS = {
     "c": ["--modality", "c"],
     "cr": ["--modality", "cr"],
     "cl": ["--modality", "cl"],
-    "baseline": ["--modality", "c", "--ebc", "none", "--cioe-bev", "false",
-                 "--cioe-pv", "false"],
+    "baseline": ["--modality", "c", "--ebc", "none", "--no-cioe-bev",
+                 "--no-cioe-pv"],
 }
 
 
@@ -44,9 +43,9 @@ def train_args(args, row: str, seed: int, steps: int, out: Path) -> list[str]:
                   *ROWS[row], "--dataroot", args.dataroot, "--version", args.version,
                   "--steps", str(steps), "--batch-size", str(args.batch_size),
                   "--accumulate", "1", "--lr", str(args.lr), "--workers", "0",
-                  "--cache-frames", "true", "--seed", str(seed), "--val-every",
+                  "--cache-frames", "--seed", str(seed), "--val-every",
                   str(max(steps // 6, 1)), "--log-every", "5", "--checkpoint-every", "50",
-                  "--quiet", "--out", str(out)] + (["--bf16", "true"] if args.bf16 else []) \
+                  "--quiet", "--out", str(out)] + (["--bf16"] if args.bf16 else []) \
         + shlex.split(args.train_args)
 
 
@@ -134,13 +133,13 @@ def main() -> int:
                    help="train the first row again with this seed (seed noise)")
     p.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
                    help="model preset (cpu: tiny's widths, a shallow encoder, 224x480)")
-    p.add_argument("--image-size", default="224x480")
+    p.add_argument("--image-size", default="480x224", help="WxH")
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--bf16", action="store_true")
     p.add_argument("--train-args", default="",
                    help="more `oebevseg train` flags for every row, e.g. "
-                        "'--schedule constant --aug-zoom 0 --aug-crop false'")
+                        "'--schedule constant --aug-zoom 0 --no-aug-crop'")
     p.add_argument("--out", default="out/bench_train")
     args = p.parse_args()
     if not args.minutes > 0:

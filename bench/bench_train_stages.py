@@ -1,7 +1,7 @@
 """Where a training step's time goes, stage by stage: the baseline row against the full model.
 
     .venv/bin/python bench/bench_train_stages.py [--presets tiny paper] [--rounds 3]
-        [--image-size 448x800] [--bf16]
+        [--image-size 800x448] [--bf16]
 
 One training step = zero_grad + forward + loss + backward + clip 5 + AdamW step, batch 1, six
 cameras, random inputs and targets. Forward time per top-level module comes from forward
@@ -26,7 +26,6 @@ from collections import defaultdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 STAGES = ("encoder", "lifting", "ebc", "compressor", "decoder", "center_block", "center_head",
           "pv_enhance", "bev_enhance", "seg_head", "offset_head")
@@ -46,9 +45,9 @@ def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool) -
     import torch
 
     from oebevseg_core.engine.batch import autocast_context
+    from oebevseg_core.engine.examples import random_inputs as inputs
     from oebevseg_core.models import OEBevSeg, preset
     from oebevseg_core.models.losses import OEBevSegLoss
-    from tests.core.test_models import inputs
 
     torch.manual_seed(0)
     cfg = preset(preset_name, image_hw=image_hw, modality="c", **ROWS[row])
@@ -120,11 +119,11 @@ def main() -> None:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--presets", nargs="+", default=["tiny", "paper"])
     p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--image-size", default="448x800", help="HxW")
+    p.add_argument("--image-size", default="800x448", help="WxH")
     p.add_argument("--bf16", action="store_true")
     p.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
-    h, w = (int(v) for v in args.image_size.lower().split("x"))
+    w, h = (int(v) for v in args.image_size.lower().split("x"))
     if args.child:
         print(json.dumps(measure(args.child[0], args.child[1], (h, w), args.bf16)))
         return

@@ -12,17 +12,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from pathlib import Path
 
 import torch
+from bench_model import network_inputs, small_overrides
+from common import timed as common_timed
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_model import network_inputs, small_overrides  # noqa: E402
-from common import timed as common_timed  # noqa: E402
-
-from oebevseg_core.models import OEBevSeg, preset  # noqa: E402
-from oebevseg_core.models.losses import OEBevSegLoss  # noqa: E402
-from oebevseg_core.ops import selective_scan  # noqa: E402
+from oebevseg_core.models import OEBevSeg, preset
+from oebevseg_core.models.losses import OEBevSegLoss
+from oebevseg_core.ops import selective_scan
 
 
 def timed(fn, device, repeat=3):

@@ -14,11 +14,9 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from oebevseg_core.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
-from oebevseg_core.engine.batch import run_batch  # noqa: E402
-from oebevseg_core.engine.evaluate import eval_config, eval_loader  # noqa: E402
+from oebevseg_core.engine.batch import run_batch
+from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
+from oebevseg_core.engine.evaluate import eval_config, eval_loader
 
 THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5)
 
@@ -43,8 +41,8 @@ def main() -> int:
     if args.frames < 0:
         ap.error(f"--frames must be >= 0 (0: all), got {args.frames}")
     try:
-        model, extra = load_checkpoint(args.checkpoint)
-        cfg = eval_config(extra, args.dataroot, args.version)  # what `oebevseg eval` reads
+        model, _ = load_checkpoint(args.checkpoint)
+        cfg = eval_config(args.dataroot, args.version)  # what `oebevseg eval` reads
         loader = eval_loader(model.eval(), cfg, args.split)
     except (CheckpointError, OSError, ValueError, KeyError) as e:
         ap.error(str(e))

@@ -56,8 +56,7 @@ def byte_field(cls, values: np.ndarray, typecode: str = "B"):
     """A ``uint8[]`` (typecode ``"B"``) or ``int8[]`` (``"b"``) field's value for message class
     ``cls``: the contiguous numpy array for rosbags' classes, an ``array.array`` for rclpy's.
     rclpy's classes store these fields as ``array.array`` and, given a numpy array, copy it
-    one element at a time: 13.5 ms for a 200 x 200 float32 heatmap image and 6.8 ms for a
-    200 x 200 OccupancyGrid here, against 0.05 ms from a buffer (docs/benchmarks.md)."""
+    one element at a time, hundreds of times slower than from a buffer."""
     v = np.ascontiguousarray(values).reshape(-1)
     if not hasattr(cls, "get_fields_and_field_types"):  # rclpy's generated classes have it
         return v
@@ -117,3 +116,17 @@ def odometry_pose(msg) -> tuple[tuple[float, float, float], tuple[float, float, 
 def header_stamp_ns(msg) -> int | None:
     header = getattr(msg, "header", None)
     return None if header is None else stamp_to_ns(header.stamp)
+
+
+def message_stamp_ns(msg) -> int:
+    """The header stamp (ns) of a message or a LazyMessage, read from the serialised bytes
+    where it can be (no deserialising); MessageError when there is none to read."""
+    stamp = cdr_header_stamp(msg.raw) if isinstance(msg, LazyMessage) else None
+    if stamp is None:
+        try:
+            stamp = header_stamp_ns(loaded(msg))
+        except Exception as e:  # noqa: BLE001 - whatever the deserialiser raises
+            raise MessageError(f"cannot deserialise: {e}") from None
+    if stamp is None:
+        raise MessageError("no header")
+    return stamp

@@ -11,7 +11,7 @@ import torch
 from oebevseg_core.geometry import crop_intrinsics, scale_intrinsics
 from oebevseg_core.images import REDUCTIONS, decode_rgb
 from oebevseg_core.models.config import ModelConfig
-from oebevseg_core.models.rasterize import rasterize_lidar, rasterize_radar
+from oebevseg_core.rasterize import rasterize_lidar, rasterize_radar
 from oebevseg_core.types import SensorFrame
 
 
@@ -85,9 +85,9 @@ def prepare_frame(frame: SensorFrame, cfg: ModelConfig, aug: ResizeCrop = Resize
     K = crop_intrinsics(scale_intrinsics(frame.intrinsics, sx, sy), x0, y0)
     out = {"images": images, "pix_T_cams": K.astype(np.float32),
            "ego_T_cams": frame.ego_T_cams.astype(np.float32)}
-    if cfg.modality == "cr":
+    if cfg.modality.uses_radar:
         out["points_bev"] = rasterize_radar(cfg.grid, frame.radar)
-    elif cfg.modality == "cl":
+    elif cfg.modality.uses_lidar:
         out["points_bev"] = rasterize_lidar(cfg.grid, frame.lidar)
     return out
 

@@ -1,63 +1,106 @@
-"""bev_node's parameters: each declared once with its type, range and description, mirrored
-in config/bev_node.param.yaml, and checked the same way at start-up and on `ros2 param set`."""
+"""bev_node's parameters: one table, one row per parameter. The row drives the declaration
+(type, range, read-only, description), the check at start-up and on `ros2 param set`, the
+YAML mirror in config/bev_node.param.yaml and the README's parameter table
+(``python -m oebevseg_ros.params yaml|markdown`` writes either; tests hold both to it)."""
 
 from __future__ import annotations
 
+import math
+import sys
 from dataclasses import dataclass
 
-RANGES = {  # name -> (min, max) for the numeric parameters
-    "slop_ms": (0.0, 1000.0), "max_delay_ms": (0.0, 5000.0), "queue_size": (1, 1000),
-    "stale_timeout_s": (0.05, 3600.0), "threshold": (0.0, 1.0), "torch_threads": (0, 256),
-    "model_workers": (0, 16),
-}
+from oebevseg_core.types import CAMERA_ORDER
+
 TRANSPORTS = ("compressed", "raw")
-STATIC = ("checkpoint", "rig_calibration", "device", "image_transport", "camera_topic",
-          "camera_info_topic", "lidar_topic", "radar_topic", "odom_topic", "reference",
-          "grid_topic", "heatmap_topic", "frame_id", "bf16", "queue_size", "camera_offsets_ms",
-          "max_delay_ms", "torch_threads", "model_process", "model_workers")
 
 
 @dataclass(frozen=True)
 class Param:
     name: str
-    default: object
+    default: object  # its type is the parameter's: str, float, int, bool or a list of floats
     description: str
+    range: tuple[float, float] | None = None  # inclusive, for numbers and each list element
+    read_only: bool = True  # fixed at start-up; False: `ros2 param set` may change it
+    choices: tuple[str, ...] = ()
+    required: bool = False  # a non-empty string is needed
+    length: int | None = None  # for lists
+    example: object = None  # what the YAML mirror shows where the default is empty
+
+    @property
+    def kind(self) -> str:
+        return {bool: "bool", int: "int", float: "double", str: "string",
+                list: "double[]"}[type(self.default)]
+
+    def problem(self, value) -> str | None:
+        """Why ``value`` is not acceptable for this parameter, or None."""
+        if self.range is not None:
+            values = list(value) if self.length else [value]
+            lo, hi = self.range
+            if any(isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v)
+                   or not lo <= v <= hi for v in values) or \
+                    (self.length and len(values) != self.length):
+                what = f"{self.length} values in" if self.length else "in"
+                return f"{self.name} must be {what} [{_num(lo)}, {_num(hi)}], got {value!r}"
+        if self.choices and value not in self.choices:
+            return f"{self.name} must be one of {self.choices}, got {value!r}"
+        if self.required and not value:
+            return f"parameter {self.name} is required (a file path)"
+        return None
+
+
+def _num(v: float) -> str:
+    return f"{v:g}"
 
 
 PARAMS = (
-    Param("checkpoint", "", "checkpoint written by `oebevseg train` (required)"),
-    Param("rig_calibration", "", "rig YAML written by `oebevseg convert` (required)"),
+    Param("checkpoint", "", "checkpoint written by `oebevseg train`", required=True,
+          example="models/demo_cl.pt"),
+    Param("rig_calibration", "", "rig YAML written by `oebevseg convert` (<bag>.rig.yaml)",
+          required=True),
     Param("device", "cpu", "cpu, cuda or cuda:N; an unavailable device is an error"),
-    Param("image_transport", "compressed", "compressed (CompressedImage) or raw (Image)"),
+    Param("image_transport", "compressed", "compressed (CompressedImage) or raw (Image)",
+          choices=TRANSPORTS),
     Param("camera_topic", "/{camera}/image_rect_compressed", "image topic, {camera} = channel"),
     Param("camera_info_topic", "/{camera}/camera_info", "camera_info topic, {camera} = channel"),
     Param("lidar_topic", "/LIDAR_TOP", "PointCloud2 of the LiDAR (camera + LiDAR models)"),
-    Param("radar_topic", "/{radar}", "PointCloud2 per radar, {radar} = channel (cr models)"),
+    Param("radar_topic", "/{radar}", "PointCloud2 per rig radar, {radar} = channel (camera + "
+                                     "radar models)"),
     Param("odom_topic", "/odom", "nav_msgs/Odometry for motion compensation; '' for none"),
     Param("reference", "auto", "topic anchoring each set; auto: the LiDAR topic if the model or "
                                "the rig has one, else CAM_FRONT's image topic"),
-    Param("slop_ms", 60.0, "sync window around the reference stamp"),
-    Param("max_delay_ms", 0.0, "how far out of order messages may arrive"),
-    Param("camera_offsets_ms", [0.0] * 6, "per-camera trigger offsets (six values, "
-                                           "CAMERA_ORDER), subtracted from their stamps "
-                                           "before matching"),
-    Param("queue_size", 10, "messages kept per synchronised topic"),
-    Param("stale_timeout_s", 1.0, "a topic silent this long is stale (diagnostics WARN)"),
-    Param("degraded_mode", False, "keep running without stale cameras (masked out)"),
+    Param("slop_ms", 60.0, "sync window around the reference stamp", range=(0.0, 1000.0),
+          read_only=False),
+    Param("max_delay_ms", 0.0, "how far out of order messages may arrive", range=(0.0, 5000.0)),
+    Param("camera_offsets_ms", [0.0] * len(CAMERA_ORDER),
+          "per-camera trigger offsets in camera order, subtracted from their stamps before "
+          "matching", range=(-1000.0, 1000.0), length=len(CAMERA_ORDER)),
+    Param("queue_size", 10, "messages kept per synchronised topic", range=(1, 1000)),
+    Param("stale_timeout_s", 1.0, "a topic silent this long is stale (diagnostics WARN)",
+          range=(0.05, 3600.0), read_only=False),
+    Param("degraded_mode", False, "keep running without stale cameras (masked out)",
+          read_only=False),
     Param("grid_topic", "/bev/vehicle_grid", "OccupancyGrid output"),
     Param("heatmap_topic", "/bev/center_heatmap", "32FC1 center heatmap output"),
-    Param("publish_heatmap", True, "publish the center heatmap"),
+    Param("publish_heatmap", True, "publish the center heatmap", read_only=False),
     Param("frame_id", "base_link", "frame of the outputs"),
-    Param("threshold", 0.0, "probabilities below it are published as 0 (0: all)"),
+    Param("threshold", 0.0, "probabilities below it are published as 0 (0: all)",
+          range=(0.0, 1.0), read_only=False),
     Param("bf16", False, "bf16 autocast for inference"),
     Param("torch_threads", 0, "intra-op threads for inference (0: cores // model processes "
-                              "with model_process; one per core but one without it)"),
+                              "with model_process; one per core but one without it)",
+          range=(0, 256)),
     Param("model_process", True, "run the model in a child process, whose GIL the executor and "
                                  "decoding threads do not share (false: in a thread of the node)"),
     Param("model_workers", 0, "model processes side by side, each on a frame of its own (0: "
                               "2 on a CPU of 2 or more cores, else 1; more than 1 needs "
-                              "model_process)"),
+                              "model_process)", range=(0, 16)),
 )
+BY_NAME = {p.name: p for p in PARAMS}
+
+
+def check_values(values: dict) -> str | None:
+    """The first problem with a full set of parameter values, or None."""
+    return next((m for p in PARAMS if (m := p.problem(values[p.name]))), None)
 
 
 def model_layout(model_workers: int, torch_threads: int, model_process: bool, device_type: str,
@@ -67,9 +110,7 @@ def model_layout(model_workers: int, torch_threads: int, model_process: bool, de
 
     On a CPU the default is two processes of cores // 2 threads: one forward's threads wait
     for each other whenever the other work on the cores deschedules one, and two frames side
-    by side keep the cores busy meanwhile (bench/bench_node.py on 2 cores: 20 of 20 keyframes,
-    p95 0.94-0.97 s in two short runs and 1.24 s over a 30-minute soak, against 18 of 20 and
-    1.35-1.40 s with one process of two threads; docs/benchmarks.md). On a
+    by side keep the cores busy meanwhile (bench/bench_node.py compares the layouts). On a
     GPU one process runs the frames one after another."""
     if not model_process:
         if model_workers > 1:
@@ -80,19 +121,47 @@ def model_layout(model_workers: int, torch_threads: int, model_process: bool, de
     return workers, torch_threads or max(1, cores // workers)
 
 
-def check_value(name: str, value) -> str | None:
-    """Why ``value`` is not acceptable for parameter ``name``, or None."""
-    if name in RANGES:
-        lo, hi = RANGES[name]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or \
-                not (lo <= value <= hi) or value != value:
-            return f"{name} must be in [{lo}, {hi}], got {value!r}"
-    if name == "image_transport" and value not in TRANSPORTS:
-        return f"image_transport must be one of {TRANSPORTS}, got {value!r}"
-    if name == "camera_offsets_ms" and (len(value) != 6 or not all(
-            abs(v) <= 1000.0 for v in value)):
-        return f"camera_offsets_ms needs 6 values in [-1000, 1000] ms (CAMERA_ORDER), got " \
-               f"{list(value)}"
-    if name in ("checkpoint", "rig_calibration") and not value:
-        return f"parameter {name} is required (a file path)"
-    return None
+def _yaml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, list):
+        return "[" + ", ".join(_yaml_value(x) for x in v) + "]"
+    if isinstance(v, str):
+        return '""' if v == "" else v
+    return repr(v)
+
+
+def param_yaml() -> str:
+    """config/bev_node.param.yaml: every parameter with its default (or example)."""
+    lines = ["# bev_node parameters, one per row of oebevseg_ros/params.py (written by",
+             "# `python -m oebevseg_ros.params yaml`). `ros2 param describe /bev_node <name>`",
+             "# shows each one's type, range and description; the settable ones can be changed",
+             "# with `ros2 param set`.", "/**:", "  ros__parameters:"]
+    for p in PARAMS:
+        value = p.example if p.example is not None and not p.default else p.default
+        note = ["required"] if p.required else []
+        note += [f"[{_num(p.range[0])}, {_num(p.range[1])}]"] if p.range else []
+        note += [] if p.read_only else ["settable"]
+        entry = f"    {p.name}: {_yaml_value(value)}"
+        lines.append(f"{entry:<43} # {', '.join(note)}" if note else entry)
+    return "\n".join(lines) + "\n"
+
+
+def param_markdown() -> str:
+    """The README's parameter table."""
+    rows = ["| parameter | type | default | range | settable | description |",
+            "| --- | --- | --- | --- | --- | --- |"]
+    for p in PARAMS:
+        default = "(required)" if p.required else f"`{_yaml_value(p.default)}`"
+        rng = f"[{_num(p.range[0])}, {_num(p.range[1])}]" if p.range else \
+            ", ".join(p.choices)
+        rows.append(f"| `{p.name}` | {p.kind} | {default} | {rng} | "
+                    f"{'' if p.read_only else 'yes'} | {p.description} |")
+    return "\n".join(rows) + "\n"
+
+
+if __name__ == "__main__":
+    which = sys.argv[1:] or ["yaml"]
+    if which[0] not in ("yaml", "markdown"):
+        sys.exit("usage: python -m oebevseg_ros.params yaml|markdown")
+    sys.stdout.write(param_yaml() if which[0] == "yaml" else param_markdown())

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import subprocess
 
-from oebevseg_core.cli import main
+from oebevseg_ros.cli import main
 
 
 def run_main(capsys, *argv) -> subprocess.CompletedProcess:

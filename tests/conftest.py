@@ -8,6 +8,7 @@ import pytest
 
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import generate
+from tests.lookup_fixture import lookup  # noqa: F401 - a fixture for every package's tests
 
 SMALL = SynthConfig(scenes=2, samples_per_scene=3, seed=3, image_width=480, image_height=270,
                     write_masks=True, val_fraction=0.5, workers=1)

@@ -31,7 +31,7 @@ def test_model_benchmark_runs_at_small_sizes():
 
 def test_training_stage_benchmark_runs_at_small_sizes():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_train_stages.py"),
-                          "--presets", "tiny", "--rounds", "1", "--image-size", "64x112"],
+                          "--presets", "tiny", "--rounds", "1", "--image-size", "112x64"],
                          capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     for needle in ("tiny preset", "encoder", "ebc", "pv_enhance", "other (between)",
@@ -50,7 +50,7 @@ def test_bf16_training_benchmark_runs_two_real_trainings(tmp_path):
                                  image_height=270, val_fraction=0.5, workers=1),
                      tmp_path / "nuscenes", progress=False)
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_bf16_train.py"),
-                          "--dataroot", str(world), "--steps", "5", "--image-size", "64x112",
+                          "--dataroot", str(world), "--steps", "5", "--image-size", "112x64",
                           "--batch-size", "1", "--val-samples", "1", "--out",
                           str(tmp_path / "runs"),  # a 48x48 grid: bf16 is emulated on AVX2
                           "--train-args", "--bev-range 24 --bev-resolution 1"],
@@ -157,7 +157,7 @@ def test_training_benchmark_refuses_bad_arguments_in_one_line(tmp_path):
 
 def test_frame_transport_benchmark_checks_what_the_child_got():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_frame_transport.py"),
-                          "--rounds", "2", "--image-size", "32x48"],
+                          "--rounds", "2", "--image-size", "48x32"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()

@@ -56,7 +56,7 @@ def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
     prefix in the ament index, run lib/<pkg>/bev_node; it must publish."""
     import os
 
-    from tests.rostools import Listener
+    from oebevseg_ros.listener import Listener
 
     dump = subprocess.run(["bash", "-c", f"source {install}/setup.bash && env -0"],
                           capture_output=True, text=True, check=True).stdout

@@ -55,6 +55,26 @@ class BevSample:
     boxes: list[EgoBox] = field(default_factory=list)
 
 
+def dataset_version(dataroot: str | Path, version: str | None = None) -> str:
+    """``version``, or where it is None the one version (a ``v1.0-*`` table directory) that
+    ``dataroot`` holds; DatasetError naming the choices where there are several or none."""
+    if str(dataroot).strip() == "":
+        raise DatasetError("the nuScenes dataroot is empty; name its directory")
+    if version is not None:
+        return version
+    root = Path(dataroot)
+    if not root.is_dir():
+        raise DatasetError(f"nuScenes dataroot {root} does not exist or is not a directory")
+    found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0")
+                   and (p / "sample.json").is_file())
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise DatasetError(f"nuScenes dataroot {root} holds no version (no v1.0-*/sample.json)")
+    raise DatasetError(f"nuScenes dataroot {root} holds versions {', '.join(found)}: name one "
+                       "with --version")
+
+
 def load_nuscenes(dataroot: str | Path, version: str, verbose: bool = False):
     """Load the devkit's NuScenes, turning its asserts and JSON errors into DatasetError."""
     from nuscenes.nuscenes import NuScenes

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset
-from oebevseg_core.files import write_png
+from oebevseg_core.util.files import write_png
 from oebevseg_core.viz import cameras_picture, target_picture
 
 

@@ -76,7 +76,7 @@ def footprint_mask(grid: BevGrid, box: EgoBox, rasterization: str = "center") ->
 
 def make_target(grid: BevGrid, boxes: list[EgoBox], center_sigma_cells: float = 3.0,
                 rasterization: str = "center") -> BevTarget:
-    """Rasterise vehicle boxes onto the grid (ARCHITECTURE.md order: [Y, X], origin xmin, ymin).
+    """Rasterise vehicle boxes onto the grid (grid order: [Y, X], origin xmin, ymin).
 
     A cell belongs to a box when its centre lies in the box footprint (boundary included), or
     with ``rasterization="simplebev"`` when fillPoly touches it.

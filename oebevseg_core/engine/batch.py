@@ -43,8 +43,7 @@ class BatchResult:
 
 
 # CPU flags of native bf16 matrix arithmetic; without one, oneDNN emulates bf16 and autocast
-# is slower than float32 (a 2-core AMD EPYC with AVX2 only: 23-25 s per training step of the
-# tiny camera-only model at batch 2, against 4.4 s in float32).
+# is several times slower than float32.
 BF16_CPU_FLAGS = frozenset({"amx_bf16", "avx512_bf16"})
 
 
@@ -126,21 +125,13 @@ def predict_prepared(model: OEBevSeg, prepared: list[dict[str, np.ndarray]],
 
 
 def warm_up(model: OEBevSeg, bf16: bool = False) -> float:
-    """One forward of a blank frame on the synthetic rig at the model's input size, so that
-    the first real frame does not pay the first call's one-off costs (oneDNN choosing and
-    building its kernels, the allocator growing its pools). Returns its seconds."""
-    from oebevseg_core.synth.rig import build_rig
+    """One forward of a blank frame on the nominal rig at the model's input size, so that the
+    first real frame does not pay the first call's one-off costs (oneDNN choosing and building
+    its kernels, the allocator growing its pools). Returns its seconds."""
+    from oebevseg_core.engine.examples import blank_frame
 
-    cfg = model.cfg
-    h, w = cfg.image_hw
-    cams = build_rig(w, h)[:6]
-    frame = {"images": np.full((len(cams), 3, h, w), 0.5, dtype=np.float32),
-             "pix_T_cams": np.stack([m.intrinsic for m in cams]).astype(np.float32),
-             "ego_T_cams": np.stack([m.ego_T_sensor for m in cams]).astype(np.float32)}
-    if cfg.point_channels:
-        frame["points_bev"] = np.zeros((cfg.point_channels, *cfg.grid.shape), np.float32)
     t0 = time.perf_counter()
-    predict_prepared(model, [frame], [0], bf16=bf16)
+    predict_prepared(model, [blank_frame(model.cfg)], [0], bf16=bf16)
     return time.perf_counter() - t0
 
 

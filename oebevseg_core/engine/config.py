@@ -8,6 +8,9 @@ from dataclasses import asdict, dataclass, fields
 from oebevseg_core.data.targets import RASTERIZATIONS
 
 SCHEDULES = ("onecycle", "constant")
+# Fields that older checkpoints kept in the train config; they shape the model's input and
+# live in ModelConfig now (``oebevseg_core.engine.checkpoint`` moves them on load).
+MOVED_TO_MODEL_CONFIG = ("lidar_sweeps", "radar_sweeps")
 
 
 @dataclass(frozen=True)
@@ -35,8 +38,6 @@ class TrainConfig:
     aug_zoom: float = 0.2  # resize jitter: zoom drawn from [1, 1 + aug_zoom]
     aug_crop: bool = True  # crop window placed at random instead of evaluation's place
     cache_frames: bool = False  # decode each keyframe once and keep it in memory
-    lidar_sweeps: int = 1
-    radar_sweeps: int = 3
     val_every: int = 500  # steps between validations (0: only at the end)
     val_samples: int = 0  # keyframes validated (0: the whole split)
     log_every: int = 10
@@ -44,8 +45,7 @@ class TrainConfig:
     max_minutes: float = 0.0  # stop (with a checkpoint) after this wall time; 0: no limit
 
     def __post_init__(self) -> None:
-        positive = ("steps", "batch_size", "accumulate", "log_every", "checkpoint_every",
-                    "lidar_sweeps", "radar_sweeps")
+        positive = ("steps", "batch_size", "accumulate", "log_every", "checkpoint_every")
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -77,6 +77,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
+        d = {k: v for k, v in d.items() if k not in MOVED_TO_MODEL_CONFIG}
         unknown = set(d) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"TrainConfig: unknown keys {sorted(unknown)}")
@@ -84,9 +85,10 @@ class TrainConfig:
 
 
 # Fields that may differ between a run and the checkpoint it resumes: where it runs and for
-# how long, not what it learns.
+# how long, not what it learns (more steps extend a run; a one-cycle schedule then stretches
+# its annealing over the new length).
 RESUMABLE_FIELDS = frozenset({"dataroot", "workers", "val_every", "val_samples", "log_every",
-                              "checkpoint_every", "max_minutes", "cache_frames"})
+                              "checkpoint_every", "max_minutes", "cache_frames", "steps"})
 
 
 def config_mismatch(a: dict, b: dict, ignore: frozenset = frozenset()) -> list[str]:

@@ -32,8 +32,8 @@ def open_split(cfg: TrainConfig, model_cfg: ModelConfig, split: str, nusc=None,
     as eval-bag and the node do."""
     return NuScenesBevDataset(
         cfg.dataroot, cfg.version, split, grid=model_cfg.grid,
-        use_lidar=model_cfg.modality == "cl", use_radar=model_cfg.modality == "cr",
-        lidar_sweeps=cfg.lidar_sweeps, radar_sweeps=cfg.radar_sweeps,
+        use_lidar=model_cfg.modality.uses_lidar, use_radar=model_cfg.modality.uses_radar,
+        lidar_sweeps=model_cfg.lidar_sweeps, radar_sweeps=model_cfg.radar_sweeps,
         rasterization=cfg.rasterization, image_hw=model_cfg.image_hw,
         zoom_max=1.0 + cfg.aug_zoom if augment else 1.0, nusc=nusc)
 

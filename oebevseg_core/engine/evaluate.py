@@ -37,14 +37,11 @@ def evaluate_model(model: OEBevSeg, loader, device: torch.device, bf16: bool = F
     return counts
 
 
-def eval_config(extra: dict, dataroot: str, version: str, rasterization: str = "center"
-                ) -> TrainConfig:
-    """What evaluating a checkpoint reads: ``dataroot``/``version``, and the sweeps its run
-    trained with (``extra``: the checkpoint's payload beside the model)."""
-    train = extra.get("train_config", {})
+def eval_config(dataroot: str, version: str, rasterization: str = "center") -> TrainConfig:
+    """What evaluating a checkpoint reads: ``dataroot``/``version`` and the ground truth's
+    rasterisation (what the input needs, the sweeps included, is in the model's config)."""
     return replace(TrainConfig(), dataroot=dataroot, version=version,
-                   rasterization=rasterization, lidar_sweeps=train.get("lidar_sweeps", 1),
-                   radar_sweeps=train.get("radar_sweeps", 3))
+                   rasterization=rasterization)
 
 
 def eval_loader(model: OEBevSeg, cfg: TrainConfig, split: str, batch_size: int = 1,
@@ -61,16 +58,16 @@ def evaluate_checkpoints(checkpoints: list[Path], dataroot: str, version: str, s
                          batch_size: int = 1, workers: int = 0, bf16: bool = False,
                          progress: bool = True) -> dict[str, IoUCounts]:
     """IoU counts of each checkpoint over ``split``; the devkit is loaded once."""
-    from oebevseg_core.checkpoint import load_checkpoint
     from oebevseg_core.data.nuscenes_dataset import load_nuscenes
-    from oebevseg_core.engine.distributed import resolve_device
+    from oebevseg_core.engine.checkpoint import load_checkpoint
+    from oebevseg_core.engine.device import resolve_device
 
     dev = resolve_device(device)
     nusc = load_nuscenes(dataroot, version)
     results = {}
     for path in checkpoints:
-        model, extra = load_checkpoint(path, map_location=dev)
-        cfg = eval_config(extra, dataroot, version, rasterization)
+        model, _ = load_checkpoint(path, map_location=dev)
+        cfg = eval_config(dataroot, version, rasterization)
         loader = eval_loader(model, cfg, split, batch_size, workers, nusc=nusc)
         if len(loader.dataset) == 0:
             raise ValueError(f"split {split!r} of {dataroot} has no keyframes")

@@ -3,7 +3,7 @@
 A prediction is a vehicle cell when sigmoid(logit) > 0.5 (equivalently logit > 0). Two
 protocols: ``unfiltered`` (every vehicle counts) and ``filtered`` (cells of vehicles of
 visibility level 1, 0-40 % visible, are ignored in prediction and ground truth alike, as
-SimpleBEV does). Zones are ARCHITECTURE.md's Chebyshev rings (``BevGrid.zone_index``) plus
+SimpleBEV does). Zones are the grid's Chebyshev rings (``BevGrid.zone_index``) plus
 ``all``. Used by training's validation, `oebevseg eval`, `eval-bag` and the demo.
 """
 

@@ -46,12 +46,12 @@ def prediction_sheet(images: np.ndarray, vehicle_prob: np.ndarray, center: np.nd
 
 def visualize(checkpoint: Path, dataroot: str, version: str, split: str, out_dir: Path,
               samples: int = 4, device: str = "auto") -> list[Path]:
-    from oebevseg_core.checkpoint import load_checkpoint
     from oebevseg_core.engine.batch import predict
+    from oebevseg_core.engine.checkpoint import load_checkpoint
     from oebevseg_core.engine.config import TrainConfig
     from oebevseg_core.engine.data import open_split
-    from oebevseg_core.engine.distributed import resolve_device
-    from oebevseg_core.files import write_png
+    from oebevseg_core.engine.device import resolve_device
+    from oebevseg_core.util.files import write_png
 
     model, _ = load_checkpoint(checkpoint, map_location=resolve_device(device))
     model.eval()

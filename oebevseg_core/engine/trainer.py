@@ -24,17 +24,17 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
-from oebevseg_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from oebevseg_core.engine import distributed
 from oebevseg_core.engine.batch import run_batch, to_device
+from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from oebevseg_core.engine.config import RESUMABLE_FIELDS, TrainConfig, config_mismatch
 from oebevseg_core.engine.data import BevTrainingData, EpochSampler, make_loader, open_split
 from oebevseg_core.engine.evaluate import eval_loader, evaluate_model
 from oebevseg_core.engine.runlog import RunLog
-from oebevseg_core.interrupt import Interrupted
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.losses import OEBevSegLoss
 from oebevseg_core.models.oebevseg import OEBevSeg
+from oebevseg_core.util.interrupt import Interrupted
 
 LAST, BEST = "last.pt", "best.pt"
 

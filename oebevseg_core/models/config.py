@@ -3,12 +3,36 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
+from enum import StrEnum
 
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.types import RADAR_FEATURES
 
 EBC_MODES = ("none", "normal", "surround")
-MODALITIES = ("c", "cr", "cl")
+
+
+class Modality(StrEnum):
+    """Which sensors feed the model (paper Table V). Its value is the short name the command
+    line and checkpoints use."""
+
+    CAMERA = "c"
+    CAMERA_RADAR = "cr"
+    CAMERA_LIDAR = "cl"
+
+    @property
+    def uses_lidar(self) -> bool:
+        return self is Modality.CAMERA_LIDAR
+
+    @property
+    def uses_radar(self) -> bool:
+        return self is Modality.CAMERA_RADAR
+
+    @property
+    def label(self) -> str:
+        return {"c": "camera-only", "cr": "camera + radar", "cl": "camera + LiDAR"}[self.value]
+
+
+MODALITIES = tuple(m.value for m in Modality)
 
 
 @dataclass(frozen=True)
@@ -29,7 +53,7 @@ class ModelConfig:
     bev_channels: int = 128
     decoder_channels: tuple[int, int, int] = (64, 128, 256)  # ResNet-18 layer1-3
     # Ablation switches (paper Table II) and the fusion modality (Table V).
-    modality: str = "c"  # c | cr (camera + radar) | cl (camera + LiDAR)
+    modality: Modality = Modality.CAMERA
     ebc: str = "surround"  # none | normal (forward branch) | surround (all three branches)
     cioe_bev: bool = True
     cioe_pv: bool = True
@@ -44,11 +68,19 @@ class ModelConfig:
     pv_heads: int = 8
     pv_anchors: int = 4  # heights of the pillar each BEV query projects into the cameras
     pv_points: int = 2  # sampling points per anchor, per head
+    # Point sweeps stacked into one frame's BEV input (the keyframe's and the ones before it).
+    lidar_sweeps: int = 1
+    radar_sweeps: int = 3
 
     def __post_init__(self) -> None:
-        if self.modality not in MODALITIES:
+        try:
+            object.__setattr__(self, "modality", Modality(self.modality))
+        except ValueError:
             raise ValueError(f"ModelConfig.modality must be one of {MODALITIES}, "
-                             f"got {self.modality!r}")
+                             f"got {self.modality!r}") from None
+        for name in ("lidar_sweeps", "radar_sweeps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.ebc not in EBC_MODES:
             raise ValueError(f"ModelConfig.ebc must be one of {EBC_MODES}, got {self.ebc!r}")
         ny, nx = self.grid.shape
@@ -63,9 +95,9 @@ class ModelConfig:
     @property
     def point_channels(self) -> int:
         """BEV channels contributed by radar or LiDAR rasterisation."""
-        if self.modality == "cr":
+        if self.modality.uses_radar:
             return len(RADAR_FEATURES) * self.grid.z_bins
-        if self.modality == "cl":
+        if self.modality.uses_lidar:
             return self.grid.z_bins
         return 0
 
@@ -77,6 +109,7 @@ class ModelConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["grid"] = self.grid.to_dict()
+        d["modality"] = self.modality.value  # plain data: checkpoints load with weights_only
         return d
 
     @classmethod
@@ -101,9 +134,7 @@ def tiny() -> ModelConfig:
     """The paper's network with small widths: the same 448x800 input, V2-99 depth (1, 3, 9 OSA
     blocks of 5 layers), grid and stride-8 features (56x100), so the same preprocessing feeds
     both presets and every shape the paper's model sees is exercised. Only channel widths,
-    EBC's expansion and state size and PV enhance's heads and points are smaller. A 6-camera
-    forward takes 0.33-0.48 s camera-only, up to 0.63 s with radar, on a 2-core CPU
-    (docs/benchmarks.md)."""
+    EBC's expansion and state size and PV enhance's heads and points are smaller."""
     return ModelConfig(
         stem_channels=(16, 16, 24), stage_conv=(16, 24, 32), stage_out=(32, 48, 64),
         neck_channels=64, feat_channels=16, bev_channels=32, decoder_channels=(16, 32, 64),
@@ -114,10 +145,8 @@ def cpu() -> ModelConfig:
     """Sized to train on a few CPU cores: tiny's widths with a shallow encoder (1, 1, 2 OSA
     blocks of 3 layers instead of V2-99's 1, 3, 9 of 5) at 224x480, the input of the paper's
     Table IV. Everything after the encoder is tiny's. Trained from scratch on a small world,
-    V2-99's depth at tiny's widths barely learns camera features in half an hour of 2 cores
-    (camera-only held-out IoU 0.021 after 132 steps, 0.012 after 400 of a 30-minute row);
-    this encoder reached 0.107 after 150 steps and 0.26 in the same 30-minute row, two seeds
-    (docs/training.md)."""
+    V2-99's depth at tiny's widths barely learns camera features in half an hour of a few
+    cores; this encoder does (docs/training.md)."""
     return replace(tiny(), image_hw=(224, 480), stage_blocks=(1, 1, 2), layers_per_block=3)
 
 
@@ -127,8 +156,8 @@ def lite() -> ModelConfig:
     fused BEV has 72 channels with LiDAR, not 136), 16 BEV channels instead of 32 (half the
     width of every 3x3 conv on the 200 x 200 grid) and the EBC on 5x5 patches (1,600 tokens
     instead of 10,000). Everything else, the input (224x480) and the encoder included, is the
-    ``cpu`` preset's. A one-thread camera + LiDAR forward with random weights took 265-283 ms,
-    the ``cpu``-preset checkpoint's 610 ms (bench/bench_forward.py, docs/benchmarks.md)."""
+    ``cpu`` preset's; its one-thread forward is about half the ``cpu`` preset's
+    (bench/bench_forward.py)."""
     return replace(cpu(), feat_channels=8, bev_channels=16, ebc_patch=5)
 
 

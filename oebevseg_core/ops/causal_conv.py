@@ -1,8 +1,8 @@
 """EBC's causal depthwise conv1d along the tokens, followed by SiLU.
 
-On CPU with the C++ kernels built (``cpu_kernels``), one pass per block of 16 channels
-forward and one backward: PyTorch's depthwise conv backward measured 47 ms of the tiny EBC's
-270 ms forward + backward (its forward 1.7 ms). Elsewhere, conv2d on the token-major layout.
+On CPU with the C++ kernels built (``cpu_kernels``), one pass per block of channels forward
+and one backward, in place of PyTorch's depthwise conv backward, which is slow on CPU.
+Elsewhere, conv2d on the token-major layout.
 """
 
 from __future__ import annotations

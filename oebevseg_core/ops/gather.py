@@ -28,8 +28,7 @@ def _gathered(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 def gather_sum(x: torch.Tensor, index: torch.Tensor, adjoint: torch.Tensor) -> torch.Tensor:
     """sum over rows r of x.index_select(1, index[r]), for x (B, N, D) and index (R, M), whose
     backward is the same op with ``adjoint`` (R', N) instead of autograd's zero-filled
-    index_add_ scatter (index_add_ and its zero fill measured 21 ms of the tiny EBC's 0.27 s
-    forward + backward). ``adjoint`` must be index's transpose as a 0/1 matrix: every (r, m)
+    index_add_ scatter. ``adjoint`` must be index's transpose as a 0/1 matrix: every (r, m)
     of index pointing at n appears once as adjoint[r', n] = m (EBC's orders are
     permutations, so it is a gather too). The EBC tests hold the gradients to autograd's."""
     return _GatherSum.apply(x, index, adjoint)

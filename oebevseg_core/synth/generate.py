@@ -12,11 +12,11 @@ from pathlib import Path
 from tqdm import tqdm
 
 from oebevseg_core.data.nuscenes_dataset import SPLITS_FILE, TABLES
-from oebevseg_core.safety import check_replaceable
+from oebevseg_core.rig import build_rig
 from oebevseg_core.synth.config import SynthConfig
-from oebevseg_core.synth.rig import build_rig
 from oebevseg_core.synth.scene_writer import generate_scene
 from oebevseg_core.synth.tables import static_tables
+from oebevseg_core.util.safety import check_replaceable
 
 MARKER = "synth_config.json"  # written last into every synthetic dataroot
 

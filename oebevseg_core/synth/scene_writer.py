@@ -15,10 +15,10 @@ from oebevseg_core.geometry import (
     transform_points,
     yaw_to_quat,
 )
+from oebevseg_core.rig import SensorMount, build_rig
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.files import write_lidar_bin, write_radar_pcd
 from oebevseg_core.synth.render import render_camera
-from oebevseg_core.synth.rig import SensorMount, build_rig
 from oebevseg_core.synth.sensors import lidar_sweep, radar_sweep
 from oebevseg_core.synth.tables import token, visibility_level
 from oebevseg_core.synth.world import (
@@ -101,6 +101,58 @@ def write_map(world: SceneWorld, path: Path) -> None:
     cv2.imwrite(str(path), mask)
 
 
+def _scene_rows(cfg: SynthConfig, index: int, world, out: Path, rows: dict
+                ) -> tuple[str, list[int], list[str]]:
+    """The scene's log, map (written), samples and scene rows; (logfile, keyframe times,
+    sample tokens)."""
+    seed = cfg.seed
+    logfile = f"n{index + 1:03d}-2018-08-01-12-00-00+0000"
+    log_tok = token(seed, "log", index)
+    location = f"synthetic-town-{index + 1:04d}"
+    rows["log"].append({"token": log_tok, "logfile": logfile, "vehicle": "n000",
+                        "date_captured": "2018-08-01", "location": location})
+    map_tok = token(seed, "map", index)
+    (out / "maps").mkdir(exist_ok=True)
+    write_map(world, out / "maps" / f"{map_tok}.png")
+    rows["map"].append({"token": map_tok, "log_tokens": [log_tok], "category": "semantic_prior",
+                        "filename": f"maps/{map_tok}.png"})
+    n = cfg.samples_per_scene
+    key_times = [world.t0_us + k * KEYFRAME_US for k in range(n)]
+    sample_tok = [token(seed, "sample", index, k) for k in range(n)]
+    scene_tok = token(seed, "scene", index)
+    for k in range(n):
+        rows["sample"].append({"token": sample_tok[k], "timestamp": key_times[k],
+                               "prev": sample_tok[k - 1] if k else "",
+                               "next": sample_tok[k + 1] if k < n - 1 else "",
+                               "scene_token": scene_tok})
+    rows["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": n,
+                          "first_sample_token": sample_tok[0], "last_sample_token": sample_tok[-1],
+                          "name": world.name, "description": world.description()})
+    return logfile, key_times, sample_tok
+
+
+def _write_sample(cfg: SynthConfig, world, m, t: int, path: Path, rng, mask: Path | None):
+    """Render or simulate sensor ``m`` at ``t`` and write its file: a camera's render (and its
+    instance-id mask where ``mask`` is given), or the LiDAR / radar points."""
+    if m.modality == "camera":
+        r = render_camera(world, t, m.ego_T_sensor, m.intrinsic, cfg.image_width,
+                          cfg.image_height, rng)
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(r.rgb, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+        path.write_bytes(buf.tobytes())
+        if mask is not None:
+            cv2.imwrite(str(mask), (r.ids + 1).astype(np.uint16))
+        return r
+    if m.modality == "lidar":
+        pts = lidar_sweep(world, t, m.ego_T_sensor, cfg.lidar_beams, cfg.lidar_azimuth_steps,
+                          rng)
+        write_lidar_bin(path, pts)
+        return pts
+    pts = radar_sweep(world, t, m.ego_T_sensor, rng)
+    write_radar_pcd(path, pts)
+    return pts
+
+
 def generate_scene(cfg: SynthConfig, index: int, out: Path, static: dict) -> dict[str, list]:
     """Write every file of scene ``index`` under ``out`` and return its table rows."""
     seed = cfg.seed
@@ -114,30 +166,8 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, static: dict) -> dic
     rows: dict[str, list] = {k: [] for k in ("log", "scene", "sample", "sample_data", "ego_pose",
                                              "calibrated_sensor", "sample_annotation",
                                              "instance", "map")}
-    logfile = f"n{index + 1:03d}-2018-08-01-12-00-00+0000"
-    log_tok = token(seed, "log", index)
-    location = f"synthetic-town-{index + 1:04d}"
-    rows["log"].append({"token": log_tok, "logfile": logfile, "vehicle": "n000",
-                        "date_captured": "2018-08-01", "location": location})
-    map_tok = token(seed, "map", index)
-    (out / "maps").mkdir(exist_ok=True)
-    write_map(world, out / "maps" / f"{map_tok}.png")
-    rows["map"].append({"token": map_tok, "log_tokens": [log_tok], "category": "semantic_prior",
-                        "filename": f"maps/{map_tok}.png"})
-
+    logfile, key_times, sample_tok = _scene_rows(cfg, index, world, out, rows)
     n = cfg.samples_per_scene
-    key_times = [world.t0_us + k * KEYFRAME_US for k in range(n)]
-    sample_tok = [token(seed, "sample", index, k) for k in range(n)]
-    scene_tok = token(seed, "scene", index)
-    for k in range(n):
-        rows["sample"].append({"token": sample_tok[k], "timestamp": key_times[k],
-                               "prev": sample_tok[k - 1] if k else "",
-                               "next": sample_tok[k + 1] if k < n - 1 else "",
-                               "scene_token": scene_tok})
-    rows["scene"].append({"token": scene_tok, "log_token": log_tok, "nbr_samples": n,
-                          "first_sample_token": sample_tok[0], "last_sample_token": sample_tok[-1],
-                          "name": world.name, "description": world.description()})
-
     # Per-camera visibility counts at each keyframe, and keyframe point clouds for counts.
     n_act = len(world.actors)
     visible = np.zeros((n, n_act), dtype=np.int64)
@@ -165,29 +195,16 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, static: dict) -> dic
             fname = f"{folder}/{m.channel}/{logfile}__{m.channel}__{t}.{_ext(m)}"
             path = out / fname
             path.parent.mkdir(parents=True, exist_ok=True)
+            mask = debug / f"{sd_tok[j]}.png" if cfg.write_masks else None
+            got = _write_sample(cfg, world, m, t, path, rng, mask)
             height = width = 0
             if m.modality == "camera":
-                r = render_camera(world, t, m.ego_T_sensor, m.intrinsic, cfg.image_width,
-                                  cfg.image_height, rng)
-                ok, buf = cv2.imencode(".jpg", cv2.cvtColor(r.rgb, cv2.COLOR_RGB2BGR),
-                                       [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
-                path.write_bytes(buf.tobytes())
-                visible[k] += r.visible
-                unoccluded[k] += r.unoccluded
+                visible[k] += got.visible
+                unoccluded[k] += got.unoccluded
                 height, width = cfg.image_height, cfg.image_width
-                if cfg.write_masks:
-                    cv2.imwrite(str(debug / f"{sd_tok[j]}.png"), (r.ids + 1).astype(np.uint16))
-            elif m.modality == "lidar":
-                pts = lidar_sweep(world, t, m.ego_T_sensor, cfg.lidar_beams,
-                                  cfg.lidar_azimuth_steps, rng)
-                write_lidar_bin(path, pts)
-                if is_key:
-                    key_points["lidar"][k].append((t, m, pts[:, :3]))
-            else:
-                pts = radar_sweep(world, t, m.ego_T_sensor, rng)
-                write_radar_pcd(path, pts)
-                if is_key:  # counted as stored: float32
-                    key_points["radar"][k].append((t, m, pts[:, :3].astype(np.float32)))
+            elif is_key:  # radar counted as stored: float32
+                key_points[m.modality][k].append((t, m, got[:, :3].astype(np.float32)
+                                                  if m.modality == "radar" else got[:, :3]))
             rows["ego_pose"].append(_ego_pose(world, t, sd_tok[j]))
             rows["sample_data"].append({
                 "token": sd_tok[j], "sample_token": sample_tok[k], "ego_pose_token": sd_tok[j],

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from oebevseg_core.geometry import box_corners
+from oebevseg_core.rig import LIDAR_ELEVATION_DEG, RADAR_FOV_DEG, RADAR_RANGE_M
 from oebevseg_core.synth.raycast import box_azimuth_span, ray_box, ray_ground
 from oebevseg_core.synth.render import road_T_sensor
-from oebevseg_core.synth.rig import LIDAR_ELEVATION_DEG, RADAR_FOV_DEG, RADAR_RANGE_M
 from oebevseg_core.synth.world import KIND_VEHICLE, SceneWorld
 
 LIDAR_RANGE_M = 70.0

@@ -176,33 +176,39 @@ def _look(rng: np.random.Generator) -> Look:
     )
 
 
-def make_scene(index: int, seed: int, samples: int, vehicles_per_lane: int, parked_per_side: int,
-               pedestrians: int) -> SceneWorld:
-    """Draw one scene from ``seed``; actors cover the ego's whole drive plus 80 m margins."""
-    rng = np.random.default_rng([seed, index])
-    duration = (samples - 1) * 0.5
-    ego_speed = float(rng.choice([0.0, rng.uniform(3, 12), rng.uniform(3, 12)]))
-    ego_y = -LANE_WIDTH / 2
-    x_lo, x_hi = -90.0, ego_speed * duration + 90.0
+class _ActorList:
+    """Actors as they are drawn, one ``add`` each; ``actors()`` packs them."""
 
-    kind, cat, xy0, speed, yaw, size, color, refl, annotated, parked = ([] for _ in range(10))
+    FIELDS = ("kind", "category", "xy0", "speed", "yaw", "size", "color", "reflectivity",
+              "annotated", "parked")
 
-    def add(k, c, x, y, v, h, s, col, r, ann, park=False):
-        kind.append(k), cat.append(c), xy0.append((x, y)), speed.append(v), yaw.append(h)
-        size.append(s), color.append(col), refl.append(r), annotated.append(ann)
-        parked.append(park)
+    def __init__(self) -> None:
+        self.rows: list[tuple] = []
 
-    def car_color():
-        base = rng.choice([(0.8, 0.8, 0.82), (0.1, 0.1, 0.12), (0.6, 0.05, 0.05),
-                           (0.1, 0.2, 0.6), (0.5, 0.5, 0.52), (0.85, 0.75, 0.2)])
-        return np.clip(base + rng.uniform(-0.06, 0.06, 3), 0, 1)
+    def add(self, k, c, x, y, v, h, s, col, r, ann, park=False) -> None:
+        self.rows.append((k, c, (x, y), v, h, s, col, r, ann, park))
 
-    # Moving traffic: four lanes, each with one speed so nobody collides.
+    def actors(self) -> Actors:
+        cols = dict(zip(self.FIELDS, zip(*self.rows)))
+        dtypes = {"kind": np.int64, "annotated": bool, "parked": bool}
+        return Actors(**{k: list(v) if k == "category" else
+                         np.asarray(v, dtype=dtypes.get(k, np.float64))
+                         for k, v in cols.items()})
+
+
+def _car_color(rng) -> np.ndarray:
+    base = rng.choice([(0.8, 0.8, 0.82), (0.1, 0.1, 0.12), (0.6, 0.05, 0.05),
+                       (0.1, 0.2, 0.6), (0.5, 0.5, 0.52), (0.85, 0.75, 0.2)])
+    return np.clip(base + rng.uniform(-0.06, 0.06, 3), 0, 1)
+
+
+def _traffic(rng, acts: _ActorList, x_lo, x_hi, ego_speed, duration, per_lane) -> None:
+    """Moving traffic: four lanes, each with one speed so nobody collides."""
     lanes = [(-0.5, 0.0), (-1.5, 0.0), (0.5, np.pi), (1.5, np.pi)]
     for li, (lane, heading) in enumerate(lanes):
         y = lane * LANE_WIDTH
         v = ego_speed if li == 0 else float(rng.uniform(0, 14) * (rng.random() > 0.15))
-        drawn = [_vehicle(rng) for _ in range(vehicles_per_lane)]
+        drawn = [_vehicle(rng) for _ in range(per_lane)]
         xs = _row_positions(rng, x_lo, x_hi, [s[1] for _, s in drawn], 4.0)
         for (name, s), x in zip(drawn, xs):
             if li == 0 and abs(x) < s[1] / 2 + 6.0:
@@ -210,36 +216,43 @@ def make_scene(index: int, seed: int, samples: int, vehicles_per_lane: int, park
             if name == "vehicle.bus.bendy" and li == 0:
                 name, s = "vehicle.car", np.array(VEHICLE_CATEGORIES[0][2])
             x0 = x - (v * duration / 2 if heading == 0 else -v * duration / 2)
-            add(KIND_VEHICLE, name, x0, y + rng.uniform(-0.3, 0.3), v,
-                heading + rng.normal(0, 0.01),
-                s, car_color(), rng.uniform(0.4, 0.8), True)
-    # Parked cars at both kerbs.
+            acts.add(KIND_VEHICLE, name, x0, y + rng.uniform(-0.3, 0.3), v,
+                     heading + rng.normal(0, 0.01), s, _car_color(rng), rng.uniform(0.4, 0.8),
+                     True)
+
+
+def _kerbside(rng, acts: _ActorList, x_lo, x_hi, parked_per_side, pedestrians) -> None:
+    """Parked cars at both kerbs, pedestrians walking slowly on the sidewalks, and a
+    construction zone of cones and barriers at the road edge."""
     for side in (-1, 1):
         drawn = [_vehicle(rng) for _ in range(parked_per_side)]
         drawn = [(n, s) for n, s in drawn if "bus" not in n and "trailer" not in n]
         for (name, s), x in zip(drawn, _row_positions(rng, x_lo, x_hi, [s[1] for _, s in drawn],
                                                       3.0)):
-            add(KIND_VEHICLE, name, x, side * PARKING_Y, 0.0, rng.choice([0.0, np.pi]), s,
-                car_color(), rng.uniform(0.4, 0.8), True, park=True)
-    # Pedestrians on the sidewalks, walking slowly.
+            acts.add(KIND_VEHICLE, name, x, side * PARKING_Y, 0.0, rng.choice([0.0, np.pi]), s,
+                     _car_color(rng), rng.uniform(0.4, 0.8), True, park=True)
     for _ in range(pedestrians):
         side = rng.choice([-1, 1])
-        add(KIND_PEDESTRIAN, "human.pedestrian.adult", rng.uniform(x_lo, x_hi),
-            side * rng.uniform(*SIDEWALK), rng.uniform(0, 1.5), rng.choice([0.0, np.pi]),
-            np.asarray(DISTRACTOR_SIZES["human.pedestrian.adult"]) * rng.uniform(0.9, 1.1, 3),
-            rng.uniform(0.1, 0.9, 3), 0.5, True)
-    # A construction zone with cones and barriers at the road edge.
+        acts.add(KIND_PEDESTRIAN, "human.pedestrian.adult", rng.uniform(x_lo, x_hi),
+                 side * rng.uniform(*SIDEWALK), rng.uniform(0, 1.5), rng.choice([0.0, np.pi]),
+                 np.asarray(DISTRACTOR_SIZES["human.pedestrian.adult"])
+                 * rng.uniform(0.9, 1.1, 3), rng.uniform(0.1, 0.9, 3), 0.5, True)
     zx = rng.uniform(x_lo + 40, x_hi - 40)
     side = rng.choice([-1, 1])
     for i in range(int(rng.integers(3, 8))):
-        add(KIND_CONE, "movable_object.trafficcone", zx + 3.0 * i, side * (ROAD_HALF_WIDTH - 0.6),
-            0.0, 0.0, np.asarray(DISTRACTOR_SIZES["movable_object.trafficcone"]),
-            np.array([1.0, 0.45, 0.05]), 0.9, True)
+        acts.add(KIND_CONE, "movable_object.trafficcone", zx + 3.0 * i,
+                 side * (ROAD_HALF_WIDTH - 0.6), 0.0, 0.0,
+                 np.asarray(DISTRACTOR_SIZES["movable_object.trafficcone"]),
+                 np.array([1.0, 0.45, 0.05]), 0.9, True)
     for i in range(int(rng.integers(1, 4))):
-        add(KIND_BARRIER, "movable_object.barrier", zx + 2.6 * i, side * (ROAD_HALF_WIDTH + 1.2),
-            0.0, 0.0, np.asarray(DISTRACTOR_SIZES["movable_object.barrier"]),
-            np.array([0.9, 0.9, 0.9]), 0.8, True)
-    # Buildings from ~20 m on both sides, with gaps and an optional cross street.
+        acts.add(KIND_BARRIER, "movable_object.barrier", zx + 2.6 * i,
+                 side * (ROAD_HALF_WIDTH + 1.2), 0.0, 0.0,
+                 np.asarray(DISTRACTOR_SIZES["movable_object.barrier"]),
+                 np.array([0.9, 0.9, 0.9]), 0.8, True)
+
+
+def _buildings(rng, acts: _ActorList, x_lo, x_hi) -> float | None:
+    """Buildings from ~20 m on both sides, with gaps and an optional cross street (its x)."""
     cross = float(rng.uniform(10, max(11.0, x_hi - 60))) if rng.random() < 0.5 else None
     for side in (-1, 1):
         x = x_lo - 20
@@ -250,30 +263,45 @@ def make_scene(index: int, seed: int, samples: int, vehicles_per_lane: int, park
             if cross is None or abs(cx - cross) > length / 2 + ROAD_HALF_WIDTH + 3:
                 depth = rng.uniform(8, 20)
                 y = side * (BUILDING_START + rng.uniform(0, 6) + depth / 2)
-                wall = np.clip(rng.choice([(0.7, 0.65, 0.55), (0.55, 0.3, 0.25), (0.8, 0.8, 0.78),
-                                           (0.4, 0.42, 0.45)]) + rng.uniform(-0.08, 0.08, 3), 0, 1)
-                add(KIND_BUILDING, "", cx, y, 0.0, 0.0, np.array([depth, length,
-                                                                   rng.uniform(6, 30)]),
-                    wall, 0.3, False)
+                wall = np.clip(rng.choice([(0.7, 0.65, 0.55), (0.55, 0.3, 0.25),
+                                           (0.8, 0.8, 0.78), (0.4, 0.42, 0.45)])
+                               + rng.uniform(-0.08, 0.08, 3), 0, 1)
+                acts.add(KIND_BUILDING, "", cx, y, 0.0, 0.0,
+                         np.array([depth, length, rng.uniform(6, 30)]), wall, 0.3, False)
             x += gap + length
+    return cross
 
+
+def _global_T_road(rng, actors: Actors) -> np.ndarray:
+    """The street at a random heading, placed so that its whole area (the map) has positive
+    global coordinates, as the devkit's MapMask puts the map origin at global (0, 0)."""
     road_yaw = rng.uniform(-np.pi, np.pi)
     T = np.eye(4)
     T[:3, :3] = [[np.cos(road_yaw), -np.sin(road_yaw), 0], [np.sin(road_yaw), np.cos(road_yaw), 0],
                  [0, 0, 1]]
-    actors = Actors(
-        kind=np.asarray(kind, dtype=np.int64), category=cat, xy0=np.asarray(xy0, dtype=np.float64),
-        speed=np.asarray(speed, dtype=np.float64), yaw=np.asarray(yaw, dtype=np.float64),
-        size=np.asarray(size, dtype=np.float64), color=np.asarray(color, dtype=np.float64),
-        reflectivity=np.asarray(refl, dtype=np.float64),
-        annotated=np.asarray(annotated, dtype=bool), parked=np.asarray(parked, dtype=bool))
-    # Place the street so that its whole area (the map) has positive global coordinates, as
-    # the devkit's MapMask puts the map origin at global (0, 0).
     ext = actors.xy0[:, 0].min() - MAP_MARGIN_M, actors.xy0[:, 0].max() + MAP_MARGIN_M
     corners = np.array([[x, y] for x in ext for y in (-MAP_MARGIN_M, MAP_MARGIN_M)])
     rotated = corners @ T[:2, :2].T
     T[:2, 3] = -rotated.min(axis=0) + 10.0 + rng.uniform(0, 20, 2)
+    return T
+
+
+def make_scene(index: int, seed: int, samples: int, vehicles_per_lane: int, parked_per_side: int,
+               pedestrians: int) -> SceneWorld:
+    """Draw one scene from ``seed``; actors cover the ego's whole drive plus 80 m margins.
+    The draws happen in a fixed order, so a scene depends only on (seed, index)."""
+    rng = np.random.default_rng([seed, index])
+    duration = (samples - 1) * 0.5
+    ego_speed = float(rng.choice([0.0, rng.uniform(3, 12), rng.uniform(3, 12)]))
+    x_lo, x_hi = -90.0, ego_speed * duration + 90.0
+    acts = _ActorList()
+    _traffic(rng, acts, x_lo, x_hi, ego_speed, duration, vehicles_per_lane)
+    _kerbside(rng, acts, x_lo, x_hi, parked_per_side, pedestrians)
+    cross = _buildings(rng, acts, x_lo, x_hi)
+    actors = acts.actors()
+    T = _global_T_road(rng, actors)
     return SceneWorld(
         index=index, name=f"scene-{index + 1:04d}", global_T_road=T,
         t0_us=1_533_000_000_000_000 + index * 3_600_000_000 + int(rng.integers(0, 10**6)),
-        ego_speed=ego_speed, ego_y=ego_y, cross_street_x=cross, actors=actors, look=_look(rng))
+        ego_speed=ego_speed, ego_y=-LANE_WIDTH / 2, cross_street_x=cross, actors=actors,
+        look=_look(rng))

@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 from bags.convert import convert, remove_stale_partials
-from oebevseg_core.safety import RefusedPath
+from oebevseg_core.util.safety import RefusedPath
 from tests.core.test_force_safety import intact, precious
 
 
@@ -42,7 +42,7 @@ def test_an_interrupted_convert_ends_in_one_line_and_leaves_nothing(synth_root, 
     import time
 
     out = tmp_path / "bags"
-    proc = subprocess.Popen([sys.executable, "-m", "oebevseg_core.cli", "convert", "--dataroot",
+    proc = subprocess.Popen([sys.executable, "-m", "oebevseg_ros.cli", "convert", "--dataroot",
                              str(synth_root), "--out", str(out), "--workers", "2", "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t0 = time.monotonic()
@@ -98,7 +98,7 @@ def test_a_full_disk_is_one_line_and_leaves_nothing(synth_root, tmp_path):
         resource.setrlimit(resource.RLIMIT_FSIZE, (2_000_000, 2_000_000))
 
     out = tmp_path / "bags"
-    res = subprocess.run([sys.executable, "-m", "oebevseg_core.cli", "convert", "--dataroot",
+    res = subprocess.run([sys.executable, "-m", "oebevseg_ros.cli", "convert", "--dataroot",
                           str(synth_root), "--out", str(out), "--workers", "2", "--quiet"],
                          capture_output=True, text=True, preexec_fn=small_files, timeout=300)
     assert res.returncode == 2 and "File too large" in res.stderr, res.stderr

@@ -14,12 +14,12 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from bags.eval_bag import evaluate_bags, rig_path_for
 from bags.typestore import TYPESTORE
+from live_runtime.topics import GRID_OUT, GT_TOPIC, HEATMAP_OUT, image_topic
 from msg_adapters.common import stamp_to_ns
 from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
-from msg_adapters.topics import GRID_OUT, GT_TOPIC, HEATMAP_OUT, image_topic
-from oebevseg_core.checkpoint import save_checkpoint
 from oebevseg_core.data import NuScenesBevDataset
 from oebevseg_core.engine.batch import predict
+from oebevseg_core.engine.checkpoint import save_checkpoint
 from oebevseg_core.engine.evaluate import evaluate_checkpoints
 from oebevseg_core.models import preset
 from oebevseg_core.models.oebevseg import OEBevSeg
@@ -51,7 +51,7 @@ def test_same_iou_and_predictions_as_eval_on_the_dataset(demo_eval_bag, synth_ro
     for p in ("filtered", "unfiltered"):
         for z, v in ev.iou()[p].items():
             assert result.counts.iou()[p][z] == pytest.approx(v, abs=1e-6, nan_ok=True)
-    from oebevseg_core.checkpoint import load_checkpoint
+    from oebevseg_core.engine.checkpoint import load_checkpoint
 
     model, _ = load_checkpoint(DEMO)
     model.eval()

@@ -1,14 +1,21 @@
 """timm ese_vovnet99b weight mapping, model config round trip, checkpoints."""
 
 import re
+from pathlib import Path
 
 import pytest
 import torch
 
-from oebevseg_core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from oebevseg_core.engine.checkpoint import (
+    FORMAT,
+    CheckpointError,
+    load_checkpoint,
+    read_configs,
+    save_checkpoint,
+)
 from oebevseg_core.models import OEBevSeg, preset
 from oebevseg_core.models.backbone_weights import load_timm_vovnet, map_timm_key
-from oebevseg_core.models.config import ModelConfig
+from oebevseg_core.models.config import Modality, ModelConfig
 from oebevseg_core.models.summary import PAPER_PARAMS_M, table_ii
 from oebevseg_core.models.vovnet import VoVNetEncoder
 
@@ -149,3 +156,40 @@ def test_paper_table_ii_parameter_counts():
     for a, b in zip(names, names[1:]):
         ours, paper = rows[b] - rows[a], PAPER_PARAMS_M[b] - PAPER_PARAMS_M[a]
         assert abs(ours - paper) < 0.05, f"{a} -> {b}: ours +{ours:.3f}M, paper +{paper:.3f}M"
+
+
+def test_checkpoints_from_before_the_sweeps_moved_into_the_model_config_load(tmp_path):
+    """Older checkpoints kept the sweep counts in the train config and the modality as a
+    string; they load with both in the model config."""
+
+    net = OEBevSeg(preset("tiny", modality="cr", image_hw=(64, 112)))
+    model_cfg = net.cfg.to_dict()
+    del model_cfg["lidar_sweeps"], model_cfg["radar_sweeps"]
+    old = {"format": FORMAT, "model_config": model_cfg, "state_dict": net.state_dict(),
+           "train_config": {"steps": 3, "lidar_sweeps": 2, "radar_sweeps": 5}}
+    torch.save(old, tmp_path / "old.pt")
+    model, extra = load_checkpoint(tmp_path / "old.pt")
+    assert (model.cfg.lidar_sweeps, model.cfg.radar_sweeps) == (2, 5)
+    assert model.cfg.modality is Modality.CAMERA_RADAR and model.cfg.modality.uses_radar
+    assert extra["train_config"] == {"steps": 3}
+    cfg, _ = read_configs(tmp_path / "old.pt")
+    assert cfg == model.cfg
+
+
+def test_the_committed_demo_checkpoint_loads_with_its_sweeps_in_the_model_config():
+    path = Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt"
+    raw = torch.load(path, weights_only=True, mmap=True)
+    model, extra = load_checkpoint(path)
+    assert model.cfg.lidar_sweeps == raw["model_config"].get(
+        "lidar_sweeps", raw["train_config"].get("lidar_sweeps", 1))
+    assert "lidar_sweeps" not in extra["train_config"]
+    assert model.cfg.modality.uses_lidar and not model.cfg.modality.uses_radar
+
+
+def test_a_modality_is_one_typed_value():
+    cfg = preset("tiny", modality="cl")
+    assert cfg.modality is Modality.CAMERA_LIDAR and cfg.modality.label == "camera + LiDAR"
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    assert cfg.to_dict()["modality"] == "cl" and type(cfg.to_dict()["modality"]) is str
+    with pytest.raises(ValueError, match="modality must be one of"):
+        preset("tiny", modality="lidar")

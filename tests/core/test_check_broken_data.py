@@ -1,5 +1,4 @@
-"""Broken data never passes as fine: check-dataset, the loader and convert name the file
-(issue: hardening, broken data that passes as OK)."""
+"""Broken data never passes as fine: check-dataset, the loader and convert name the file."""
 
 from __future__ import annotations
 
@@ -16,7 +15,7 @@ import pytest
 from oebevseg_core.data.check import check_dataset
 from oebevseg_core.data.nuscenes_dataset import DatasetError, NuScenesBevDataset
 
-CLI = [sys.executable, "-m", "oebevseg_core.cli"]
+CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
 
 
 def first(root: Path, modality: str) -> Path:

@@ -1,5 +1,5 @@
-"""Convention oracles (issue: tests that catch convention bugs): expectations from the devkit
-and from files read here, never from the code under test."""
+"""Convention oracles: expectations from the devkit and from files read here, never from
+the code under test."""
 
 import cv2
 import numpy as np

@@ -5,7 +5,7 @@ import stat
 
 import pytest
 
-from oebevseg_core.files import write_bytes_atomic
+from oebevseg_core.util.files import write_bytes_atomic
 
 
 def test_an_atomic_file_gets_the_mode_a_plain_file_would(tmp_path):
@@ -25,7 +25,7 @@ def test_a_failed_write_leaves_neither_file_nor_temporary(tmp_path):
         pass
 
     with pytest.raises(Boom):
-        from oebevseg_core.files import atomic_output
+        from oebevseg_core.util.files import atomic_output
 
         with atomic_output(target) as f:
             f.write(b"half")

@@ -1,4 +1,4 @@
-"""`--force` only ever replaces what this project wrote (issue: hardening, data loss)."""
+"""`--force` only ever replaces what this project wrote."""
 
 from __future__ import annotations
 
@@ -8,11 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from oebevseg_core.safety import RefusedPath, check_output_path
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import MARKER, generate
+from oebevseg_core.util.safety import RefusedPath, check_output_path
 
-CLI = [sys.executable, "-m", "oebevseg_core.cli"]
+CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
 ROOT = Path(__file__).resolve().parents[2]
 
 

@@ -27,7 +27,7 @@ def test_metric_cell_round_trip():
 
 
 def test_vehicle_at_known_xy_lands_in_its_cell():
-    """ARCHITECTURE.md: row r is y = ymin + (r + 0.5) res, column c is x = xmin + (c + 0.5) res."""
+    """Row r is y = ymin + (r + 0.5) res, column c is x = xmin + (c + 0.5) res."""
     g = BevGrid()
     x, y = 10.25, -5.25  # a cell centre: col (10.25 + 50) / 0.5 - 0.5 = 120, row 89
     t = make_target(g, [EgoBox(center=(x, y, 0.8), size=(1.9, 4.5, 1.6), yaw=0.0,

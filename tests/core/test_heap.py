@@ -19,7 +19,7 @@ PROBE = textwrap.dedent("""
     libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
     libc.free.argtypes = [ctypes.c_void_p]
     if sys.argv[1] == "fixed":
-        from oebevseg_core.heap import fix_mmap_threshold
+        from oebevseg_core.util.heap import fix_mmap_threshold
         assert fix_mmap_threshold()
     libc.free(libc.malloc(4 << 20))  # glibc raises its threshold past 4 MiB here
     before = libc.mallinfo2().hblks

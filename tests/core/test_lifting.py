@@ -8,7 +8,7 @@ import torch.nn.functional as F
 from oebevseg_core.geometry import invert_rigid, project_points, scale_intrinsics, transform_points
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.models.lifting import BilinearLifting, feature_projections, project_to_features
-from oebevseg_core.synth.rig import build_rig
+from oebevseg_core.rig import build_rig
 from oebevseg_core.types import CAMERA_ORDER
 
 IMG_HW = (224, 400)

@@ -6,33 +6,23 @@ import numpy as np
 import pytest
 import torch
 
+from oebevseg_core.engine.examples import random_inputs, rig_arrays
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.models import OEBevSeg, preset
 from oebevseg_core.models.config import MODALITIES, TABLE_II_ROWS, ModelConfig
 from oebevseg_core.models.losses import OEBevSegLoss, balanced_mse
 from oebevseg_core.models.vovnet import VoVNetEncoder
-from oebevseg_core.synth.rig import build_rig
 from tests.engine.conftest import SMALL_GRID
 
 ROWS = [r[1:] for r in TABLE_II_ROWS]
 
 
 def rig_tensors(cfg: ModelConfig, cams=6):
-    h, w = cfg.image_hw
-    rig = build_rig(w, h)[:6]
-    K = torch.tensor(np.stack([m.intrinsic for m in rig])).float()[None, :cams]
-    E = torch.tensor(np.stack([m.ego_T_sensor for m in rig])).float()[None, :cams]
-    return K, E
+    return tuple(torch.from_numpy(a)[None] for a in rig_arrays(cfg, cams))
 
 
 def inputs(cfg: ModelConfig, seed=0, cams=6):
-    g = torch.Generator().manual_seed(seed)
-    h, w = cfg.image_hw
-    K, E = rig_tensors(cfg, cams)
-    pts = None
-    if cfg.point_channels:
-        pts = (torch.rand(1, cfg.point_channels, *cfg.grid.shape, generator=g) > 0.98).float()
-    return torch.rand(1, cams, 3, h, w, generator=g), K, E, pts
+    return random_inputs(cfg, seed=seed, cams=cams)
 
 
 def check_forward_backward(cfg: ModelConfig):
@@ -145,9 +135,9 @@ def test_bf16_autocast_predicts_what_float32_does(synth_root, nusc):
     decided alike)."""
     from pathlib import Path
 
-    from oebevseg_core.checkpoint import load_checkpoint
     from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset
     from oebevseg_core.engine.batch import predict_prepared
+    from oebevseg_core.engine.checkpoint import load_checkpoint
     from oebevseg_core.preprocess import prepare_frame
 
     model, _ = load_checkpoint(Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt")

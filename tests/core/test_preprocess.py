@@ -5,9 +5,9 @@ import numpy as np
 from oebevseg_core.geometry import invert_rigid, project_points, transform_points
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.models import preset
-from oebevseg_core.models.rasterize import rasterize_lidar, rasterize_radar
 from oebevseg_core.preprocess import collate, prepare_frame, resize_crop_plan
-from oebevseg_core.synth.rig import build_rig
+from oebevseg_core.rasterize import rasterize_lidar, rasterize_radar
+from oebevseg_core.rig import build_rig
 from oebevseg_core.types import RADAR_COLUMNS, SensorFrame
 
 

@@ -1,4 +1,4 @@
-"""Bi-Surround Scan orders over the 2x2-patch grid (ARCHITECTURE.md seam)."""
+"""Bi-Surround Scan orders over the 2x2-patch grid (docs/architecture.md seam)."""
 
 import numpy as np
 import pytest

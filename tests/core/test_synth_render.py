@@ -2,8 +2,8 @@
 
 import numpy as np
 
+from oebevseg_core.rig import build_rig
 from oebevseg_core.synth.render import render_camera
-from oebevseg_core.synth.rig import build_rig
 from oebevseg_core.synth.sensors import lidar_sweep
 from oebevseg_core.synth.tables import visibility_level
 from oebevseg_core.synth.world import KIND_VEHICLE, make_scene

@@ -18,7 +18,7 @@ WORLD = SynthConfig(scenes=2, samples_per_scene=4, seed=11, image_width=480, ima
                     val_fraction=0.5, workers=1)
 SMALL_GRID = BevGrid(xmin=-24, xmax=24, ymin=-24, ymax=24, resolution=1.0)
 # Model flags for the CLI that build SMALL_MODEL.
-MODEL_ARGS = ["--preset", "tiny", "--modality", "cl", "--image-size", "64x112",
+MODEL_ARGS = ["--preset", "tiny", "--modality", "cl", "--image-size", "112x64",
               "--bev-range", "24", "--bev-resolution", "1.0"]
 SMALL_MODEL = preset("tiny", modality="cl", image_hw=(64, 112), grid=SMALL_GRID)
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from oebevseg_core.checkpoint import load_checkpoint
 from oebevseg_core.engine.batch import predict
+from oebevseg_core.engine.checkpoint import load_checkpoint
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.data import open_split
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells

@@ -9,15 +9,15 @@ import sys
 import cv2
 import numpy as np
 
-from oebevseg_core.checkpoint import load_checkpoint
 from oebevseg_core.engine.batch import predict
+from oebevseg_core.engine.checkpoint import load_checkpoint
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.data import open_split
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
 from tests.clitools import run_main
 from tests.engine.conftest import WORLD
 
-CLI = [sys.executable, "-m", "oebevseg_core.cli"]
+CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
 
 
 def test_eval_prints_the_table_and_writes_json(train_world, trained_run, tmp_path):
@@ -93,7 +93,7 @@ def test_visualize_writes_one_png_per_sample(train_world, trained_run, tmp_path)
 
 
 def test_eval_takes_the_checkpoint_flag_repeated_as_well_as_a_list():
-    from oebevseg_core.cli import build_parser
+    from oebevseg_ros.cli import build_parser
 
     base = ["eval", "--dataroot", "d"]
     repeated = build_parser().parse_args(base + ["--checkpoint", "a.pt", "--checkpoint", "b.pt"])

@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 import torch
 
-from oebevseg_core.checkpoint import CheckpointError, load_checkpoint
 from oebevseg_core.engine.batch import predict, run_batch, to_device
+from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
 from oebevseg_core.engine.runlog import read_log
 from oebevseg_core.engine.trainer import Trainer, one_cycle
 from tests.clitools import run_main
 from tests.engine.conftest import MODEL_ARGS, SMALL_MODEL
 
-CLI = [sys.executable, "-m", "oebevseg_core.cli"]
+CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
 
 
 def losses(run_dir, key="total"):
@@ -142,7 +142,7 @@ def test_ddp_two_ranks_equal_one_process_with_the_same_global_batch(train_cfg, t
                    capture_output=True, env=env)
     ddp = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
-           "--master_port", str(29500 + os.getpid() % 1000), "-m", "oebevseg_core.cli",
+           "--master_port", str(29500 + os.getpid() % 1000), "-m", "oebevseg_ros.cli",
            *_train_cli(train_cfg, ddp, 3)[3:]]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -171,7 +171,7 @@ def test_bad_checkpoints_give_one_clear_line(train_cfg, tmp_path, capsys):
         (["--resume", str(truncated)], "truncated.pt cannot be read"),
         (["--resume", str(foreign)], "foreign.pt has no model_config"),
         (["--resume", str(tmp_path / "missing.pt")], "missing.pt does not exist"),
-        (["--resume", str(last), "--lr", "2e-3"], "train lr: 0.001 != 0.002"),
+        (["--resume", str(last), "--lr", "2e-3"], "cannot change: --lr (the run has 0.001)"),
         (["--resume", str(run / "best.pt")], "holds no training state"),
     ]
     for extra, message in cases:
@@ -180,7 +180,13 @@ def test_bad_checkpoints_give_one_clear_line(train_cfg, tmp_path, capsys):
         assert message in res.stderr and "Traceback" not in res.stderr, res.stderr
     other = run_main(capsys, *_train_cli(train_cfg, tmp_path / "again", 4,
                                          ["--resume", str(last), "--modality", "c"])[3:])
-    assert other.returncode == 2 and "model modality: 'cl' != 'c'" in other.stderr
+    assert other.returncode == 2 and "model modality (the run has 'cl')" in other.stderr
+    # --resume alone continues the run where it is, with the configs it carries; more steps
+    # extend it.
+    more = run_main(capsys, "train", "--resume", str(last), "--steps", "3", "--quiet")
+    assert more.returncode == 0, more.stderr
+    assert "trained 3 steps" in more.stdout and str(run) in more.stdout
+    assert max(losses(run)) == 3
     # Evaluation names the foreign file too.
     res = run_main(capsys, "eval", "--checkpoint", foreign, "--dataroot", train_cfg.dataroot,
                    "--version", train_cfg.version)

@@ -31,7 +31,7 @@ from msg_adapters.pointcloud2 import (
     pointcloud2_to_array,
     xyz,
 )
-from tests.msg_adapters.conftest import TYPESTORE
+from tests.lookup_fixture import TYPESTORE
 
 RGB = np.random.default_rng(0).integers(0, 255, (24, 40, 3), dtype=np.uint8)
 # Smooth colours for JPEG (random noise is what JPEG loses most).
@@ -221,7 +221,7 @@ def test_bev_image32_round_trip(lookup):
 
 def test_same_bytes_in_both_worlds():
     """A rosbags-serialised message deserialised by rclpy reads back identically."""
-    from tests.msg_adapters.conftest import rosbags_lookup
+    from tests.lookup_fixture import rosbags_lookup
 
     pts = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
     pts["y"] = [1, 2, 3]
@@ -242,7 +242,7 @@ def test_byte_fields_are_what_each_world_stores():
     rosbags numpy; the bytes are the same, and rclpy serialises the grid's int8 exactly."""
     import array
 
-    from tests.msg_adapters.conftest import rosbags_lookup
+    from tests.lookup_fixture import rosbags_lookup
 
     values = np.random.default_rng(2).random((6, 9)).astype(np.float32)
     values[0, :3] = [0.0, 0.5, 1.0]
@@ -259,7 +259,7 @@ def test_byte_fields_are_what_each_world_stores():
     np.testing.assert_array_equal(occupancy_to_array(back)[0], occ)
 
 
-# -- edge cases found by trying the adapters as a hostile sender would (issue: hardening) --
+# -- edge cases found by trying the adapters as a hostile sender would --
 
 def test_overlapping_or_vector_xyz_fields_are_refused(lookup):
     overlap = [("x", 0, FLOAT32, 1), ("y", 2, FLOAT32, 1), ("z", 8, FLOAT32, 1)]

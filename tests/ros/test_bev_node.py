@@ -15,8 +15,8 @@ import yaml
 from bags.eval_bag import evaluate_bags, rig_path_for
 from msg_adapters.common import rclpy_lookup, stamp_to_ns
 from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
+from oebevseg_ros.listener import Listener
 from oebevseg_ros.params import model_layout
-from tests.rostools import Listener
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "models" / "demo_cl.pt"
@@ -55,7 +55,7 @@ def start_node(params: Path, env, *extra) -> subprocess.Popen:
 
 
 def replay(bag, env, *args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "oebevseg_core.cli", "replay", str(bag),
+    return subprocess.run([sys.executable, "-m", "oebevseg_ros.cli", "replay", str(bag),
                            "--delay", "0.5", "--wait-for-node", "bev_node", *args], env=env,
                           capture_output=True, text=True, timeout=timeout)
 
@@ -149,7 +149,7 @@ def test_garbage_on_every_input_is_counted_and_the_node_keeps_running(live):
     proc, listener, _, _ = live
     L = rclpy_lookup
     stamp = 1_900_000_000 * 10**9  # a jump forwards: a fresh start for the sync
-    good = (ROOT / "docs" / "synthetic_sample.png").read_bytes()
+    good = (ROOT / "docs" / "demo_picture.png").read_bytes()
     sent = []
     for cam in CAMERA_ORDER:
         data = good[:500] if cam == "CAM_BACK" else b"\xff\xd8garbage\xff\xd9"
@@ -191,7 +191,7 @@ def test_garbage_on_every_input_is_counted_and_the_node_keeps_running(live):
 def test_loop_replay_keeps_publishing_after_the_time_jump(live, ros_env):
     proc, listener, bag, result = live
     before = len(listener.messages("/bev/vehicle_grid"))
-    p = subprocess.Popen([sys.executable, "-m", "oebevseg_core.cli", "replay", str(bag),
+    p = subprocess.Popen([sys.executable, "-m", "oebevseg_ros.cli", "replay", str(bag),
                           "--loop", "--rate", "0.5", "--delay", "0.5",
                           "--wait-for-node", "bev_node"], env=ros_env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

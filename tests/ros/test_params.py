@@ -1,24 +1,61 @@
-"""bev_node's parameters without a graph: the YAML mirrors the declarations, and the model
-layout (processes x threads) follows the documented rules."""
+"""bev_node's parameters without a graph: the YAML and the README mirror the one table, each
+row's checks refuse what they should, and the model layout (processes x threads) follows the
+documented rules."""
 
 from pathlib import Path
 
 import pytest
 import yaml
 
-from oebevseg_ros.params import PARAMS, RANGES, check_value, model_layout
+from oebevseg_ros.params import (
+    BY_NAME,
+    PARAMS,
+    check_values,
+    model_layout,
+    param_markdown,
+    param_yaml,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_the_yaml_has_every_parameter_with_its_default():
-    doc = yaml.safe_load((ROOT / "config" / "bev_node.param.yaml").read_text())
-    values = doc["/**"]["ros__parameters"]
+def test_the_yaml_is_the_table_written_out():
+    text = (ROOT / "config" / "bev_node.param.yaml").read_text()
+    assert text == param_yaml(), "regenerate: python -m oebevseg_ros.params yaml"
+    values = yaml.safe_load(text)["/**"]["ros__parameters"]
     assert list(values) == [p.name for p in PARAMS]
     for p in PARAMS:
-        if p.name != "checkpoint":  # the YAML points at the demo checkpoint
+        if p.example is None:
             assert values[p.name] == p.default, p.name
-        assert check_value(p.name, values[p.name]) is None or p.name == "rig_calibration"
+        assert type(values[p.name]) is type(p.default), p.name
+
+
+def test_the_readme_parameter_table_is_the_table_written_out():
+    readme = (ROOT / "README.md").read_text()
+    assert param_markdown() in readme, "regenerate: python -m oebevseg_ros.params markdown"
+    for p in PARAMS:
+        assert f"| `{p.name}` |" in readme
+
+
+def test_the_defaults_pass_their_own_checks_but_the_required_ones():
+    values = {p.name: p.default for p in PARAMS}
+    assert check_values(values) == "parameter checkpoint is required (a file path)"
+    values |= {"checkpoint": "c.pt", "rig_calibration": "r.yaml"}
+    assert check_values(values) is None
+
+
+@pytest.mark.parametrize("name, value, message", [
+    ("slop_ms", -1.0, "slop_ms must be in [0, 1000], got -1.0"),
+    ("slop_ms", float("nan"), "slop_ms must be in"),
+    ("queue_size", True, "queue_size must be in"),
+    ("threshold", "0.5", "threshold must be in"),
+    ("camera_offsets_ms", [0.0] * 5, "camera_offsets_ms must be 6 values in [-1000, 1000]"),
+    ("camera_offsets_ms", [0.0] * 5 + [2000.0], "camera_offsets_ms must be 6 values"),
+    ("image_transport", "theora", "image_transport must be one of ('compressed', 'raw')"),
+    ("rig_calibration", "", "parameter rig_calibration is required"),
+])
+def test_each_row_refuses_what_it_should(name, value, message):
+    assert message in BY_NAME[name].problem(value)
 
 
 @pytest.mark.parametrize("args, want", [
@@ -38,5 +75,5 @@ def test_model_layout(args, want):
 def test_several_model_processes_need_the_model_process():
     with pytest.raises(ValueError, match="model_workers 2 needs model_process true"):
         model_layout(2, 0, False, "cpu", 2)
-    assert RANGES["model_workers"] == (0, 16)
-    assert "model_workers" in check_value("model_workers", 17)
+    assert BY_NAME["model_workers"].range == (0, 16)
+    assert "model_workers" in BY_NAME["model_workers"].problem(17)

@@ -17,7 +17,7 @@ namespace {
 // Channels per block: one vector register of the CPU the library is built for (-march=native).
 // W floats are one value (GCC/Clang vector extensions). A value wider than the registers is
 // legal but GCC 12 lowers its comparisons and selects lane by lane: with W = 16 on an
-// AVX2-only CPU the scan's exp ran scalar and the scan took 4x as long.
+// AVX2-only CPU the scan's exp would run scalar.
 #if defined(__AVX512F__)
 constexpr int W = 16;
 #elif defined(__AVX__)

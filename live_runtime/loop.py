@@ -1,0 +1,193 @@
+"""The one live loop: messages in time order -> synchronised sets -> frames -> predictions.
+
+``LiveLoop`` owns the approximate-time sync, the sweep history, the ego-pose buffer and the
+frame builder for one model and one rig; nothing else wires them. The node feeds it from its
+callbacks (``live_runtime.pipeline`` adds threads, newest-wins and diagnostics around it) and
+eval-bag from the bag reader, so a bag scored offline and replayed live takes the same path.
+No threads and no locks here: callers serialise ``feed``.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from live_runtime.frame import FrameBuilder, FrameReport, SweepHistory
+from live_runtime.records import DecidedSet, LiveConfig, PreparedFrame
+from live_runtime.sync import ApproximateTimeSync, SyncedSet
+from live_runtime.topics import LiveTopics
+from msg_adapters.common import LazyMessage, loaded, message_stamp_ns, odometry_pose
+from msg_adapters.errors import MessageError
+from oebevseg_core.models.config import ModelConfig
+from oebevseg_core.poses import PoseBuffer
+from oebevseg_core.preprocess import prepare_frame
+from oebevseg_core.types import BevPrediction, CameraRig
+
+# (prepared frames, their stamps) -> predictions: the model in this thread
+# (``in_thread_predictor``) or in model processes (``live_runtime.model_process.ModelPool``).
+Predictor = Callable[[list[dict], list[int]], list[BevPrediction]]
+# Odometry this far behind the newest pose is a jump back in time (a bag loop): start afresh.
+POSE_JUMP_BACK_NS = 2_000_000_000
+# Sweeps kept beyond what a frame stacks: a set is decided a few sweeps after its reference.
+HISTORY_MARGIN = 32
+
+
+def in_thread_predictor(model, bf16: bool = False) -> Predictor:
+    """``predict_prepared`` on ``model`` (in eval mode) in the calling thread."""
+    from oebevseg_core.engine.batch import predict_prepared
+
+    model.eval()
+    return functools.partial(predict_prepared, model, bf16=bf16)
+
+
+class LiveLoop:
+    """Sync, sweeps, poses and frames for one model (its ``ModelConfig``) on one rig."""
+
+    def __init__(self, model_cfg: ModelConfig, rig: CameraRig, topics: LiveTopics,
+                 cfg: LiveConfig, predictor: Predictor) -> None:
+        self.model_cfg, self.rig, self.topics, self.cfg = model_cfg, rig, topics, cfg
+        self.predictor = predictor
+        modality = model_cfg.modality
+        self.builder = FrameBuilder(rig, modality, image_hw=model_cfg.image_hw)
+        self._cam_of = {t: c for c, t in topics.images.items()}
+        self._info_cam = {t: c for c, t in topics.infos.items()}
+        self.sweep_counts: dict[str, int] = {}  # point topic -> sweeps a frame stacks
+        if modality.uses_lidar and topics.lidar:
+            self.sweep_counts[topics.lidar] = model_cfg.lidar_sweeps
+        if modality.uses_radar:
+            self.sweep_counts |= {t: model_cfg.radar_sweeps for t in topics.radars.values()}
+        self.history = SweepHistory(max(model_cfg.lidar_sweeps, model_cfg.radar_sweeps)
+                                    + HISTORY_MARGIN)
+        self.poses = PoseBuffer(capacity=cfg.pose_capacity) if topics.odom else None
+        self.infos: dict[str, object] = {}  # camera -> its newest camera_info
+        self.masked: tuple[str, ...] = ()
+        self.sync = self._make_sync()
+        self._jumps = 0
+
+    # -- what is synchronised --------------------------------------------------------------
+
+    def sync_topics(self, masked: Sequence[str] = ()) -> list[str]:
+        """The topics each set takes one message of: the cameras not ``masked``, the LiDAR
+        for a LiDAR model or when it is the reference, the radars for a radar model."""
+        topics = [t for c, t in self.topics.images.items() if c not in masked]
+        modality = self.model_cfg.modality
+        if self.topics.lidar and (modality.uses_lidar or self.cfg.reference == self.topics.lidar):
+            topics.append(self.topics.lidar)
+        if modality.uses_radar:
+            topics += list(self.topics.radars.values())
+        return topics
+
+    def _make_sync(self) -> ApproximateTimeSync:
+        topics = self.sync_topics(self.masked)
+        return ApproximateTimeSync(
+            topics, queue_size=self.cfg.queue_size, slop_ns=self.cfg.slop_ns,
+            offsets_ns={t: v for t, v in self.cfg.offsets_ns.items() if t in topics},
+            max_delay_ns=self.cfg.max_delay_ns, reference=self.cfg.reference)
+
+    def set_masked(self, masked: tuple[str, ...]) -> None:
+        """Leave these cameras out of the sets decided from now on (degraded mode)."""
+        if masked != self.masked:
+            self.masked = masked
+            self.sync = self._make_sync()
+            self._jumps = 0
+
+    def set_slop(self, slop_ns: int) -> None:
+        """A new sync window, in effect for the sets decided from now on."""
+        self.cfg.slop_ns = self.sync.slop_ns = int(slop_ns)
+
+    # -- messages in -----------------------------------------------------------------------
+
+    def feed(self, topic: str, msg, stamp_ns: int | None = None) -> list[DecidedSet]:
+        """One message (typed, or a LazyMessage kept serialised until a frame uses it) of any
+        input topic; returns the sets it decided. Raises MessageError for a message that
+        cannot be used (no header, an unusable pose, one the sync refuses)."""
+        if topic in self._info_cam:
+            self.infos[self._info_cam[topic]] = msg
+            return []
+        stamp = message_stamp_ns(msg) if stamp_ns is None else stamp_ns
+        if topic == self.topics.odom:
+            self._add_pose(stamp, msg)
+            return []
+        if topic in self.sweep_counts:
+            self.history.add(topic, msg, stamp)
+        if topic not in self.sync.topics:
+            return []  # a masked camera, or a point topic only the history keeps
+        sets = self.sync.add(topic, msg, stamp_ns=stamp)
+        if self.sync.jumps != self._jumps:  # a bag loop or a reset: start afresh
+            self._jumps = self.sync.jumps
+            self.history.clear()
+            if topic in self.sweep_counts:
+                self.history.add(topic, msg, stamp)
+            if self.poses is not None:
+                self.poses.clear()
+        return self._decided(sets)
+
+    def _add_pose(self, stamp: int, msg) -> None:
+        if self.poses is None:
+            return
+        span = self.poses.span_ns
+        if span and stamp < span[1] - POSE_JUMP_BACK_NS:
+            self.poses.clear()
+        if isinstance(msg, LazyMessage):  # deserialised only if a frame looks it up
+            self.poses.add_deferred(stamp, functools.partial(odometry_pose, msg))
+            return
+        try:
+            self.poses.add(stamp, *odometry_pose(msg))
+        except (ValueError, AttributeError) as e:
+            raise MessageError(f"bad pose: {e}") from None
+
+    def advance_to(self, stamp_ns: int) -> list[DecidedSet]:
+        """Decide the sets whose window has closed by ``stamp_ns`` although no message came."""
+        return self._decided(self.sync.advance_to(stamp_ns))
+
+    def flush(self) -> list[DecidedSet]:
+        """Decide every set still open (the end of a bag)."""
+        return self._decided(self.sync.flush())
+
+    def _decided(self, sets: list[SyncedSet]) -> list[DecidedSet]:
+        """Each set with its sweeps, taken now: by the time its frame is built, newer sweeps
+        may have pushed its earlier ones out of the bounded history."""
+        return [DecidedSet(s, {t: self.history.sweeps(t, s.messages[t], n, s.stamps_ns[t])
+                               for t, n in self.sweep_counts.items() if t in s.messages},
+                           dict(self.infos), self.masked) for s in sets]
+
+    # -- frames and predictions ------------------------------------------------------------
+
+    def prepare(self, decided: DecidedSet) -> PreparedFrame:
+        """The set's SensorFrame, decoded and preprocessed for the model (safe to run in
+        another thread while messages are fed). Raises what a bad message raises, the
+        camera's name first where one is to blame."""
+        synced = decided.synced
+        stamp = synced.stamps_ns[self.cfg.reference]
+        images = {self._cam_of[t]: loaded(m) for t, m in synced.messages.items()
+                  if t in self._cam_of}
+        sweeps = {t: [loaded(m) for m in ms] for t, ms in decided.sweeps.items()}
+        lidar = sweeps.get(self.topics.lidar) if self.model_cfg.modality.uses_lidar else None
+        radars = {ch: sweeps[t] for ch, t in self.topics.radars.items() if t in sweeps} \
+            if self.model_cfg.modality.uses_radar else None
+        infos = {c: loaded(m) for c, m in decided.infos.items()}
+        frame, report = self.builder.build(stamp, images, infos, lidar=lidar, radars=radars,
+                                           poses=self.poses, masked=decided.masked)
+        return PreparedFrame(decided, stamp, prepare_frame(frame, self.model_cfg), report)
+
+    def predict(self, frames: list[PreparedFrame]) -> list[BevPrediction]:
+        return self.predictor([f.inputs for f in frames], [f.stamp_ns for f in frames])
+
+    def blame(self, error: Exception) -> str:
+        """The input topic a ``prepare`` error names (its camera's image topic), else
+        "frame"."""
+        return next((t for c, t in self.topics.images.items() if str(error).startswith(c)),
+                    "frame")
+
+
+def threshold(prob: np.ndarray, below: float) -> np.ndarray:
+    """Probabilities under ``below`` set to 0 (``below`` 0: unchanged)."""
+    if below <= 0:
+        return prob
+    return np.where(prob >= below, prob, 0.0).astype(np.float32)
+
+
+__all__ = ["DecidedSet", "FrameReport", "LiveLoop", "PreparedFrame", "Predictor",
+           "in_thread_predictor", "threshold"]

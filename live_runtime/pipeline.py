@@ -1,0 +1,300 @@
+"""The node's side of the live loop, without ROS: thread-safe inputs, the newest complete
+set out, predictions and diagnostics, all testable without a graph. ``oebevseg_ros.bev_node``
+only wires it to rclpy.
+
+Callbacks (any thread) call ``on_message`` / ``on_camera_info`` / ``on_odom``; they never
+wait for the model. ``live_runtime.runner`` loops on ``next_set`` and ``prepare`` in one
+thread and on ``run_model`` and ``record`` in the inference threads (``process`` does all of it
+in the caller's thread). When inputs come faster than inference, the newest complete set
+replaces the one waiting (counted as "superseded"); every queue is bounded (sync queues, sweep
+history, pose buffer, latency and error rings). What turns messages into frames and
+predictions is ``live_runtime.loop.LiveLoop``, the same loop eval-bag runs.
+"""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import threading
+import time
+from collections import Counter, deque
+
+from live_runtime.loop import LiveLoop, in_thread_predictor, threshold
+from live_runtime.records import (
+    DecidedSet,
+    LiveConfig,
+    LiveOutput,
+    PreparedFrame,
+    _Rate,
+    percentile,
+)
+from live_runtime.topics import LiveTopics
+from msg_adapters.common import message_stamp_ns
+from msg_adapters.errors import MessageError
+from oebevseg_core.models.config import ModelConfig
+from oebevseg_core.types import CAMERA_ORDER, CameraRig
+
+log = logging.getLogger(__name__)
+
+OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
+
+__all__ = ["LiveConfig", "LiveOutput", "LivePipeline", "LiveTopics", "percentile"]
+
+
+class LivePipeline:
+    """Sync, frames and inference for one checkpoint; thread-safe where the node needs it."""
+
+    def __init__(self, model, rig: CameraRig, topics: LiveTopics, cfg: LiveConfig,
+                 clock=time.monotonic_ns, predictor=None) -> None:
+        """``predictor(prepared, stamps) -> predictions`` runs the model elsewhere (the node's
+        ``ModelProcess``), and then ``model`` may be only its ModelConfig; by default the
+        model runs in the calling thread."""
+        if isinstance(model, ModelConfig):
+            if predictor is None:
+                raise ValueError("LivePipeline: a ModelConfig without a model needs a predictor")
+            model_cfg, model = model, None
+        else:
+            model_cfg = model.cfg
+            predictor = predictor or in_thread_predictor(model, cfg.bf16)
+        self.model, self.model_cfg, self.topics, self.cfg, self.clock = (
+            model, model_cfg, topics, cfg, clock)
+        self.loop = LiveLoop(model_cfg, rig, topics, cfg, predictor)
+        self.modality = model_cfg.modality
+        self.rates = _Rate()
+        self.errors: Counter = Counter()  # (topic or "frame", reason) -> count
+        self.recent_errors: deque = deque(maxlen=20)
+        self.superseded = 0
+        self.published = 0
+        self.latency_ms: deque = deque(maxlen=200)
+        self.processing_ms: deque = deque(maxlen=200)
+        self.prepare_ms: deque = deque(maxlen=200)
+        self.infer_ms: deque = deque(maxlen=200)
+        # Where the latency goes: reference arrival -> set decided (the sync window), and a
+        # prepared frame's wait for the model to finish the one before.
+        self.sync_wait_ms: deque = deque(maxlen=200)
+        self.model_wait_ms: deque = deque(maxlen=200)
+        self.motion: Counter = Counter()
+        self._lock = threading.Lock()
+        self._ready = threading.Condition(self._lock)
+        self._pending: DecidedSet | None = None
+        self._received: dict[int, int] = {}  # reference stamp -> arrival (bounded below)
+        self._clock_offset: int | None = None  # arrival - stamp of the newest message
+        self._stopped = False
+
+    @property
+    def sync(self):
+        return self.loop.sync
+
+    @property
+    def poses(self):
+        return self.loop.poses
+
+    @property
+    def infos(self) -> dict:
+        return self.loop.infos
+
+    def sync_topics(self, masked: tuple[str, ...] = ()) -> list[str]:
+        return self.loop.sync_topics(masked)
+
+    # -- inputs (callback threads) ----------------------------------------------------------
+
+    def on_message(self, topic: str, msg) -> None:
+        """An image, LiDAR or radar message (or a LazyMessage holding one serialised: the
+        node subscribes raw, so the sweeps no frame uses are never deserialised)."""
+        now = self.clock()
+        with self._lock:
+            self.rates.add(topic, now)
+            try:
+                stamp = message_stamp_ns(msg)
+                if topic == self.cfg.reference:
+                    self._received[stamp] = now
+                    if len(self._received) > 4 * self.cfg.queue_size + 16:
+                        for old in sorted(self._received)[:len(self._received) // 2]:
+                            del self._received[old]
+                sets = self.loop.feed(topic, msg, stamp)
+            except MessageError as e:
+                self._error(topic, str(e))
+                return
+            newest = self.loop.sync.newest_ns
+            if self._clock_offset is None or newest is None or stamp >= newest:
+                self._clock_offset = now - stamp
+            self._offer(sets, now)
+
+    def _offer(self, sets: list[DecidedSet], now: int) -> None:
+        """The newest of ``sets`` replaces what waits for inference (lock held)."""
+        if not sets:
+            return
+        if self._pending is not None:
+            self.superseded += 1
+        self.superseded += len(sets) - 1
+        newest = sets[-1]
+        newest.received_ns = self._received.get(newest.stamp_ns, now)
+        newest.decided_ns = now
+        self._pending = newest
+        self._ready.notify()
+
+    def tick(self) -> None:
+        """Decide sets whose window has closed by the clock although no message came since
+        (the end of a burst or a bag); the inference thread calls it while it waits."""
+        with self._lock:
+            if self._clock_offset is None:
+                return
+            now = self.clock()
+            self._offer(self.loop.advance_to(now - self._clock_offset - self.cfg.tick_grace_ns),
+                        now)
+
+    def on_camera_info(self, camera: str, msg) -> None:
+        with self._lock:
+            self.loop.feed(self.topics.infos[camera], msg)
+
+    def on_odom(self, msg) -> None:
+        if self.topics.odom is None:
+            return
+        with self._lock:
+            try:
+                self.loop.feed(self.topics.odom, msg)
+            except MessageError as e:
+                self._error(self.topics.odom, str(e))
+
+    def set_slop(self, slop_ns: int) -> None:
+        """A new sync window, in effect for the sets decided from now on."""
+        with self._lock:
+            self.loop.set_slop(slop_ns)
+
+    def count_error(self, topic: str, reason: str) -> None:
+        """Count a problem met outside the pipeline (the node's publishing)."""
+        with self._lock:
+            self._error(topic, reason)
+
+    def _error(self, topic: str, reason: str) -> None:
+        """Count (lock held); the node logs ``recent_errors`` at a limited rate."""
+        short = reason.split(":")[0] if len(reason) > 60 else reason
+        self.errors[(topic, short)] += 1
+        self.recent_errors.append(f"{topic}: {reason}")
+
+    # -- inference (its own thread) --------------------------------------------------------
+
+    def next_set(self, timeout_s: float = 0.2) -> DecidedSet | None:
+        self.tick()
+        with self._ready:
+            if self._pending is None and not self._stopped:
+                self._ready.wait(timeout_s)
+            p, self._pending = self._pending, None
+            return p
+
+    def stop(self) -> None:
+        with self._ready:
+            self._stopped = True
+            self._ready.notify_all()
+
+    def process(self, pending: DecidedSet) -> LiveOutput | None:
+        """Build the frame and predict; a bad message is counted and None returned."""
+        built = self.prepare(pending)
+        return None if built is None else self.infer(built)
+
+    def prepare(self, pending: DecidedSet) -> PreparedFrame | None:
+        """The frame of a set, decoded and preprocessed for the model (the part of the work
+        that can run beside inference); a bad message is counted and None returned."""
+        t0 = self.clock()
+        try:
+            built = self.loop.prepare(pending)
+        except Exception as e:  # noqa: BLE001 - a bad message must never stop the node
+            with self._lock:
+                self._error(self.loop.blame(e), str(e))
+            return None
+        built.started_ns, built.prepared_ns = t0, self.clock()
+        with self._lock:
+            self.prepare_ms.append((built.prepared_ns - t0) / 1e6)
+        return built
+
+    def infer(self, built: PreparedFrame) -> LiveOutput:
+        """Run the model on a prepared frame and count the output as published."""
+        out = self.run_model(built)
+        self.record(built, out)
+        return out
+
+    def run_model(self, built: PreparedFrame) -> LiveOutput:
+        """The model on a prepared frame, nothing counted yet (``record`` or ``count_superseded``
+        does that once the caller knows whether the output goes out)."""
+        t0 = self.clock()
+        pred = self.loop.predict([built])[0]
+        pred.vehicle_prob = threshold(pred.vehicle_prob, self.cfg.threshold)
+        done = self.clock()
+        return LiveOutput(pred, built.stamp_ns, (done - built.started_ns) / 1e6,
+                          (done - built.decided.received_ns) / 1e6, built.report,
+                          built.decided.masked, model_started_ns=t0,
+                          model_ms=(done - t0) / 1e6)
+
+    def record(self, built: PreparedFrame, out: LiveOutput) -> None:
+        """Count ``out`` as published: its latency, its parts and its frame's warnings."""
+        with self._lock:
+            self.published += 1
+            self.latency_ms.append(out.latency_ms)
+            self.processing_ms.append(out.processing_ms)
+            self.infer_ms.append(out.model_ms)
+            self.sync_wait_ms.append((built.decided.decided_ns - built.decided.received_ns) / 1e6)
+            self.model_wait_ms.append((out.model_started_ns - built.prepared_ns) / 1e6)
+            self.motion.update(built.report.poses)
+            if built.report.nonfinite_points:
+                self._error(self.topics.lidar or "points", "non-finite points dropped")
+
+    def count_superseded(self) -> None:
+        """A prepared frame replaced by a newer one before the model took it, or an output
+        that finished after a newer set's was published: dropped (the newest set wins)."""
+        with self._lock:
+            self.superseded += 1
+
+    # -- health ----------------------------------------------------------------------------
+
+    def check_stale(self) -> list[str]:
+        """Topics silent for longer than the stale timeout (never-seen ones included); with
+        degraded mode, stale cameras are masked out of the sync and the frames."""
+        now = self.clock()
+        with self._lock:
+            stale = []
+            for t in self.sync_topics():
+                last = self.rates.last(t)
+                if last is None or now - last > self.cfg.stale_timeout_ns:
+                    stale.append(t)
+            if self.cfg.degraded_mode:
+                masked = tuple(c for c in CAMERA_ORDER if self.topics.images[c] in stale)
+                if len(masked) == len(CAMERA_ORDER):
+                    masked = ()  # nothing left to run on
+                self.loop.set_masked(masked)
+            return stale
+
+    def diagnostics(self) -> tuple[int, str, dict[str, str]]:
+        """(level, message, key -> value) for /diagnostics."""
+        stale = self.check_stale()
+        now = self.clock()
+        with self._lock:
+            values = {f"rate {t} (Hz)": f"{self.rates.hz(t, now):.2f}"
+                      for t in self.sync_topics()}
+            for (t, reason), n in sorted(self.sync.drop_counts.items()):
+                values[f"sync drops {t}: {reason}"] = str(n)
+            values["sets superseded (newest wins)"] = str(self.superseded)
+            values["sync time jumps"] = str(self.sync.jumps)
+            for (t, reason), n in sorted(self.errors.items()):
+                values[f"errors {t}: {reason}"] = str(n)
+            values["frames published"] = str(self.published)
+            if self.latency_ms:
+                lat = sorted(self.latency_ms)
+                values["latency p50 (ms)"] = f"{statistics.median(lat):.1f}"
+                values["latency p95 (ms)"] = f"{percentile(lat, 95):.1f}"
+                values["processing p50 (ms)"] = f"{statistics.median(self.processing_ms):.1f}"
+                values["processing: frame p50 (ms)"] = f"{statistics.median(self.prepare_ms):.1f}"
+                values["processing: model p50 (ms)"] = f"{statistics.median(self.infer_ms):.1f}"
+                values["latency: sync window p50 (ms)"] = \
+                    f"{statistics.median(self.sync_wait_ms):.1f}"
+                values["latency: frame waits for the model p50 (ms)"] = \
+                    f"{statistics.median(self.model_wait_ms):.1f}"
+            for kind, n in sorted(self.motion.items()):
+                values[f"motion compensation: {kind}"] = str(n)
+            values["stale topics"] = ", ".join(stale) or "none"
+            values["masked cameras"] = ", ".join(self.loop.masked) or "none"
+            errors = sum(self.errors.values())
+        if stale:
+            return WARN, f"stale: {', '.join(stale)}", values
+        if errors:
+            return WARN, f"{errors} bad messages so far", values
+        return OK, "running", values

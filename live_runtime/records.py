@@ -1,0 +1,101 @@
+"""The live loop's records: its configuration, a decided set, a prepared frame, an output;
+and the small counters the node's diagnostics use (arrival rates, nearest-rank
+percentiles)."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+from live_runtime.frame import FrameReport
+from live_runtime.sync import SyncedSet
+from oebevseg_core.types import BevPrediction
+
+
+def percentile(values, q: float) -> float:
+    """Nearest-rank percentile (``q`` in (0, 100]): the smallest value with at least q % of the
+    values at or below it."""
+    v = sorted(values)
+    return v[max(0, min(len(v), math.ceil(q / 100 * len(v))) - 1)]
+
+
+@dataclass
+class LiveConfig:
+    reference: str  # the topic whose messages anchor the sets
+    slop_ns: int = 60_000_000
+    max_delay_ns: int = 0
+    queue_size: int = 10
+    offsets_ns: dict[str, int] = field(default_factory=dict)
+    stale_timeout_ns: int = 1_000_000_000
+    degraded_mode: bool = False
+    threshold: float = 0.0  # probabilities below it are published as 0
+    bf16: bool = False
+    pose_capacity: int = 4000  # ego poses kept (odometry at 50-160 Hz: half a minute or more)
+    # How long after a window closes by the clock ``tick`` may decide it. The clock runs ahead
+    # of the messages when the executor falls behind (they wait in the DDS reader) or a bag
+    # replays slower than real time; without this margin the last set of a burst was decided
+    # before its late cameras were taken (seen in the demo: a keyframe lost as "no partner").
+    tick_grace_ns: int = 300_000_000
+
+
+@dataclass
+class LiveOutput:
+    prediction: BevPrediction
+    stamp_ns: int  # the reference message's stamp
+    processing_ms: float  # frame building + inference
+    latency_ms: float  # reference message received -> prediction ready
+    report: FrameReport
+    masked: tuple[str, ...] = ()
+    model_started_ns: int = 0  # by the pipeline's clock
+    model_ms: float = 0.0
+
+
+@dataclass
+class DecidedSet:
+    """A set the sync decided, with what its frame needs that may change before it is built."""
+
+    synced: SyncedSet
+    sweeps: dict[str, list]  # point topic -> the set's message and its earlier sweeps
+    infos: dict[str, object]  # camera -> its camera_info when the set was decided
+    masked: tuple[str, ...] = ()  # cameras left out (degraded mode)
+    received_ns: int = 0  # when the reference message arrived (the node's clock)
+    decided_ns: int = 0  # when the sync decided the set
+
+    @property
+    def stamp_ns(self) -> int:
+        return self.synced.stamp_ns
+
+
+@dataclass
+class PreparedFrame:
+    """A decided set's frame, decoded and preprocessed for the model."""
+
+    decided: DecidedSet
+    stamp_ns: int  # the reference message's stamp: the frame's and its outputs'
+    inputs: dict  # prepare_frame's arrays
+    report: FrameReport
+    started_ns: int = 0  # when its preparation began (the node's clock)
+    prepared_ns: int = 0  # when it was ready for the model
+
+
+class _Rate:
+    """Arrivals per topic over a sliding window, bounded."""
+
+    def __init__(self, window_ns: int = 2_000_000_000, keep: int = 256) -> None:
+        self.window_ns, self.keep = window_ns, keep
+        self.times: dict[str, deque] = {}
+
+    def add(self, topic: str, now: int) -> None:
+        self.times.setdefault(topic, deque(maxlen=self.keep)).append(now)
+
+    def hz(self, topic: str, now: int) -> float:
+        q = self.times.get(topic)
+        if not q:
+            return 0.0
+        recent = [t for t in q if now - t <= self.window_ns]
+        return len(recent) / (self.window_ns / 1e9)
+
+    def last(self, topic: str) -> int | None:
+        q = self.times.get(topic)
+        return q[-1] if q else None

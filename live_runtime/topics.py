@@ -1,0 +1,56 @@
+"""Topic names: the ones the converter writes and the node and eval-bag consume by default
+(docs/architecture.md's topic table), and ``LiveTopics``, the input topics by role."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+from oebevseg_core.types import CAMERA_ORDER, RADAR_CHANNELS
+
+GT_TOPIC = "/gt/vehicle_grid"
+ODOM_TOPIC = "/odom"
+LIDAR_TOPIC = "/LIDAR_TOP"
+GRID_OUT = "/bev/vehicle_grid"
+HEATMAP_OUT = "/bev/center_heatmap"
+IMAGE_TOPIC = "/{camera}/image_rect_compressed"
+INFO_TOPIC = "/{camera}/camera_info"
+RADAR_TOPIC = "/{radar}"
+
+
+def image_topic(cam: str) -> str:
+    return IMAGE_TOPIC.format(camera=cam)
+
+
+def info_topic(cam: str) -> str:
+    return INFO_TOPIC.format(camera=cam)
+
+
+def radar_topic(channel: str) -> str:
+    return RADAR_TOPIC.format(radar=channel)
+
+
+RADAR_TOPICS = tuple(radar_topic(ch) for ch in RADAR_CHANNELS)
+
+
+@dataclass
+class LiveTopics:
+    """Input topic names by role."""
+
+    images: dict[str, str]  # camera -> image topic
+    infos: dict[str, str]  # camera -> camera_info topic
+    lidar: str | None = None
+    radars: dict[str, str] = field(default_factory=dict)  # channel -> topic
+    odom: str | None = None
+
+    @classmethod
+    def of(cls, camera: str = IMAGE_TOPIC, camera_info: str = INFO_TOPIC,
+           lidar: str | None = LIDAR_TOPIC, radar: str = RADAR_TOPIC,
+           radar_channels: Iterable[str] = (), odom: str | None = ODOM_TOPIC) -> LiveTopics:
+        """From name patterns (``{camera}``, ``{radar}`` stand for the channel); the defaults
+        are the converter's names."""
+        return cls(images={c: camera.format(camera=c) for c in CAMERA_ORDER},
+                   infos={c: camera_info.format(camera=c) for c in CAMERA_ORDER},
+                   lidar=lidar or None, radars={ch: radar.format(radar=ch)
+                                                for ch in radar_channels},
+                   odom=odom or None)

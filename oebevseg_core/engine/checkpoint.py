@@ -1,0 +1,89 @@
+"""Checkpoints that carry their config, load with ``weights_only=True`` and are never half
+written (temporary file, fsync, atomic rename)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from oebevseg_core.engine.config import MOVED_TO_MODEL_CONFIG
+from oebevseg_core.models.config import ModelConfig
+from oebevseg_core.models.oebevseg import OEBevSeg
+from oebevseg_core.util.files import atomic_output
+
+FORMAT = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file."""
+
+
+def save_checkpoint(path: str | Path, model: OEBevSeg, **extra) -> Path:
+    """Write ``model`` (config + weights) and plain-data ``extra`` atomically to ``path``."""
+    payload = {"format": FORMAT, "model_config": model.cfg.to_dict(),
+               "state_dict": model.state_dict(), **extra}
+    with atomic_output(path) as f:
+        torch.save(payload, f)
+    return Path(path)
+
+
+def _migrated_model_config(payload: dict) -> dict:
+    """The payload's model config, with what older checkpoints kept in the train config and
+    now belongs to the model (the sweep counts) moved over; the train config loses them."""
+    model = dict(payload.pop("model_config"))
+    train = payload.get("train_config")
+    if isinstance(train, dict):
+        train = dict(train)
+        for key in MOVED_TO_MODEL_CONFIG:
+            if key in train:
+                value = train.pop(key)
+                model.setdefault(key, value)
+        payload["train_config"] = train
+    return model
+
+
+def _read_payload(path: str | Path, map_location, mmap: bool = False) -> dict:
+    """The checkpoint file's payload, checked to be one of ours, model config migrated."""
+    if str(path) == "":
+        raise CheckpointError("checkpoint path is empty")
+    path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a directory, not a checkpoint file")
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
+    except Exception as e:  # noqa: BLE001 - torch raises many types for a bad file
+        lines = str(e).strip().splitlines() or [type(e).__name__]
+        raise CheckpointError(f"checkpoint {path} cannot be read (not a complete checkpoint "
+                              f"written by this project): {lines[0].split('. ')[0][:160]}") from e
+    if not isinstance(payload, dict) or "model_config" not in payload or \
+            "state_dict" not in payload:
+        raise CheckpointError(f"checkpoint {path} has no model_config/state_dict")
+    if payload.get("format") != FORMAT:
+        raise CheckpointError(f"checkpoint {path} has format {payload.get('format')!r}, "
+                              f"this code reads {FORMAT}")
+    payload.pop("format")
+    payload["model_config"] = _migrated_model_config(payload)
+    return payload
+
+
+def read_configs(path: str | Path) -> tuple[ModelConfig, dict]:
+    """(the model's config, the rest of the payload but the weights) without building the
+    model; the weights are mapped, not read."""
+    payload = _read_payload(path, "cpu", mmap=True)
+    payload.pop("state_dict")
+    return ModelConfig.from_dict(payload.pop("model_config")), payload
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"
+                    ) -> tuple[OEBevSeg, dict]:
+    """Rebuild the model from the checkpoint alone. Returns (model, the rest of the payload)."""
+    payload = _read_payload(path, map_location)
+    model = OEBevSeg(ModelConfig.from_dict(payload.pop("model_config")))
+    try:
+        model.load_state_dict(payload.pop("state_dict"))
+    except RuntimeError as e:
+        raise CheckpointError(f"checkpoint {path} does not fit its own config: {e}") from e
+    return model.to(map_location), payload

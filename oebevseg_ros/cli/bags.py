@@ -1,0 +1,79 @@
+"""`oebevseg convert | eval-bag`: nuScenes -> MCAP bags, and bags scored offline."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from oebevseg_core.util.argtypes import float_in, non_negative_int
+from oebevseg_ros.cli.common import (
+    add_bool,
+    add_dataset,
+    add_force,
+    add_json,
+    add_parser,
+    add_quiet,
+    version_of,
+    write_json,
+)
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from bags.convert import convert
+
+    reports = convert(Path(args.dataroot), version_of(args), Path(args.out),
+                      scenes=args.scenes, force=args.force, workers=args.workers,
+                      progress=not args.quiet)
+    for r in reports:
+        print(f"{r.bag}: {r.keyframes} keyframes, {r.messages} messages, "
+              f"{r.bytes / 2**20:.1f} MiB in {r.seconds:.1f} s")
+    return 0
+
+
+def _cmd_eval_bag(args: argparse.Namespace) -> int:
+    from bags.eval_bag import evaluate_bags
+    from oebevseg_core.engine.evaluate import format_iou_table, results_json
+
+    result, _ = evaluate_bags(args.checkpoint, args.bag, args.out, device=args.device,
+                              force=args.force, workers=args.workers, bf16=args.bf16,
+                              slop_ms=args.slop_ms, rigs=args.rig, progress=not args.quiet)
+    print(f"bags {', '.join(map(str, args.bag))}")
+    print(format_iou_table({str(args.checkpoint): result.counts}, "center"))
+    print(result.summary())
+    print(f"wrote {args.out}")
+    if args.json:
+        write_json(args.json, results_json({str(args.checkpoint): result.counts}, "center",
+                                           bags=[str(b) for b in args.bag],
+                                           **result.to_dict()))
+    return 0
+
+
+def register(sub) -> None:
+    v = add_parser(sub, "convert", "nuScenes -> one rosbag2 MCAP bag per scene (+ rig YAML)",
+                   _cmd_convert)
+    add_dataset(v)
+    v.add_argument("--out", required=True, help="directory for the bags")
+    v.add_argument("--scenes", nargs="+", default=None, help="scene names (default: all)")
+    v.add_argument("--workers", type=non_negative_int, default=0,
+                   help="processes (0: one per core)")
+    add_force(v, "bags")
+    add_quiet(v)
+
+    b = add_parser(sub, "eval-bag", "score converted bags offline through the node's path and "
+                                    "write the predictions as a bag", _cmd_eval_bag)
+    b.add_argument("--checkpoint", required=True, help="checkpoint written by `oebevseg train`")
+    b.add_argument("--bag", nargs="+", required=True,
+                   help="rosbag2 directories (with /gt/vehicle_grid)")
+    b.add_argument("--out", required=True, help="output rosbag2 directory (MCAP)")
+    b.add_argument("--rig", nargs="+", default=None,
+                   help="rig calibration per bag (default: <bag>.rig.yaml beside each)")
+    b.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    b.add_argument("--workers", type=non_negative_int, default=None,
+                   help="decoding threads, which run while the model does (0: decode in the "
+                        "main thread; default: 2 on a GPU or with spare cores, else 0)")
+    b.add_argument("--slop-ms", type=float_in(0.0), default=60.0,
+                   help="sync window around each LIDAR_TOP keyframe")
+    add_bool(b, "--bf16", "bf16 autocast")
+    add_force(b, "an output bag")
+    add_json(b)
+    add_quiet(b)

@@ -1,0 +1,327 @@
+"""`oebevseg demo` (what `make demo` runs): the whole path on a world the demo checkpoint never
+saw, through the real node.
+
+1. a synthetic nuScenes-format world of held-out scenes (its own seed), checked with the devkit;
+2. converted to MCAP bags (`oebevseg convert`);
+3. the committed checkpoint loaded (its configs printed);
+4. `bev_node` started as a ROS 2 process, the bags replayed into it by `oebevseg replay` (another
+   process), its /bev outputs and /diagnostics recorded into an MCAP bag
+   (``oebevseg_ros.live_run``);
+5. the recorded grids scored against the bags' ground truth with the one metric, and compared,
+   keyframe by keyframe, with `oebevseg eval-bag` on the same bags and checkpoint (the
+   published grid's cells above 50 are exactly the metric's decision, so the two must agree
+   cell for cell); the IoU table and PNGs (cameras, prediction vs truth, center heatmap);
+6. everything shut down (the node must exit 0) and where each output is printed.
+
+The ROS processes run on their own domain, discovery limited to this host, so the demo never
+publishes into a graph the user has running.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from bags.convert import T_GRID
+from bags.eval_bag import T_IMAGE32, ground_truth
+from bags.reading import checked_messages, open_bag
+from bags.typestore import TYPESTORE
+from live_runtime.topics import GRID_OUT, GT_TOPIC, HEATMAP_OUT, image_topic
+from msg_adapters.common import header_stamp_ns
+from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
+from msg_adapters.image import compressed_to_rgb
+from oebevseg_core.types import CAMERA_ORDER
+from oebevseg_ros.live_run import LiveRunError, run_live
+from oebevseg_ros.package_files import DEMO_CHECKPOINT
+
+T_FLOAT = "std_msgs/msg/Float64"
+T_DIAG = "diagnostic_msgs/msg/DiagnosticArray"
+RECORDED = {GRID_OUT: T_GRID, HEATMAP_OUT: T_IMAGE32, "/diagnostics": T_DIAG,
+            "/bev_node/processing_time_ms": T_FLOAT, "/bev_node/pipeline_latency_ms": T_FLOAT}
+
+
+# What the demo writes under --out (sample.png: what an earlier `make demo` drew); anything else
+# there makes it refuse the directory, so it never replaces a user's data.
+DEMO_ENTRIES = {"nuscenes", "bags", "live", "eval_bag", "pictures", "results.json",
+                "bev_node.log", "replay.log", "sample.png"}
+
+
+class DemoError(RuntimeError):
+    """A stage that failed; the message says which and why."""
+
+
+@dataclass
+class DemoOptions:
+    out: Path = Path("out/demo")
+    checkpoint: Path = DEMO_CHECKPOINT
+    scenes: int = 4
+    samples_per_scene: int = 10
+    seed: int = 0  # the demo checkpoint trained on seed 101 (models/README.md)
+    image_size: tuple[int, int] = (1600, 900)
+    rate: float = 0.5  # replay speed: keyframes at 1 Hz, within the node's ~1.6 Hz here
+    pictures: int = 4
+    domain_id: int | None = None  # None: one of our own, from the process id
+    progress: bool = True
+
+
+@dataclass
+class DemoResult:
+    table: str = ""
+    keyframes: int = 0  # ground-truth keyframes in the bags
+    scored: int = 0  # keyframes the node published, scored
+    dropped: int = 0  # keyframes it did not publish
+    equal_to_eval_bag: bool = False
+    differing_cells: int = 0
+    node_exit: int | None = None
+    node_counters: dict = field(default_factory=dict)
+    paths: dict = field(default_factory=dict)
+
+
+class _Stages:
+    def __init__(self, total: int, log) -> None:
+        self.total, self.n, self.log, self.t0 = total, 0, log, time.perf_counter()
+
+    def __call__(self, what: str) -> None:
+        self.n += 1
+        self.log(f"\n[{self.n}/{self.total}] {what}  ({time.perf_counter() - self.t0:.0f} s)")
+
+
+def _world(opts: DemoOptions, stage, log) -> Path:
+    from oebevseg_core.data.check import check_dataset
+    from oebevseg_core.synth.config import SynthConfig
+    from oebevseg_core.synth.generate import MARKER, generate, is_synthetic_world
+
+    w, h = opts.image_size
+    cfg = SynthConfig(scenes=opts.scenes, samples_per_scene=opts.samples_per_scene,
+                      seed=opts.seed, image_width=w, image_height=h)
+    root = opts.out / "nuscenes"
+    stage(f"synthetic world: {opts.scenes} scenes x {opts.samples_per_scene} keyframes at "
+          f"{w}x{h}, seed {opts.seed} (held out: the demo checkpoint trained on seed 101)")
+    same = False
+    if is_synthetic_world(root):
+        with contextlib.suppress(ValueError, OSError):
+            had = json.loads((root / MARKER).read_text())
+            same = {k: v for k, v in had.items() if k != "workers"} == {
+                k: v for k, v in cfg.__dict__.items() if k != "workers"}
+    if same:
+        log(f"  {root} holds this world already (same config and seed: same bytes); kept")
+    else:
+        generate(cfg, root, force=True, progress=opts.progress)
+        log(f"  wrote {root}")
+    report = check_dataset(root, cfg.version, samples=1)
+    if not report.ok:
+        raise DemoError(f"the world at {root} does not check:\n{report.summary()}")
+    log("  nuscenes-devkit loads it; every table link, chain, pose and file checks")
+    return root
+
+
+def _bags(opts: DemoOptions, world: Path, stage, log) -> list[Path]:
+    from bags.convert import convert
+
+    stage("converting to rosbag2 MCAP bags (oebevseg convert)")
+    out = opts.out / "bags"
+    reports = convert(world, "v1.0-mini", out, force=True, progress=opts.progress)
+    bags = [Path(r.bag) for r in reports]
+    log(f"  {len(bags)} bags in {out}: " + ", ".join(b.name for b in bags))
+    return bags
+
+
+def _checkpoint(opts: DemoOptions, stage, log) -> dict:
+    from oebevseg_core.engine.checkpoint import load_checkpoint
+
+    stage(f"checkpoint {opts.checkpoint}")
+    model, extra = load_checkpoint(opts.checkpoint, map_location="cpu")
+    cfg = model.cfg
+    n = sum(p.numel() for p in model.parameters())
+    train = extra.get("train_config", {})
+    log(f"  modality {cfg.modality}, input {cfg.image_hw[0]}x{cfg.image_hw[1]}, "
+        f"{n / 1e6:.2f} M parameters; {extra.get('step', '?')} steps of `oebevseg train` on "
+        f"{train.get('dataroot', '?')} (command and seed: "
+        f"{Path(opts.checkpoint).parent / 'README.md'})")
+    return {"modality": cfg.modality, "grid": cfg.grid}
+
+
+def _live(opts: DemoOptions, bags: list[Path], keyframes: int, stage, log,
+          result: DemoResult) -> Path:
+    """Node + replay + recorder (``oebevseg_ros.live_run``); returns the recorded bag."""
+    stage(f"live: bev_node as a ROS 2 process, the bags replayed into it at {opts.rate:g}x, "
+          "its outputs recorded")
+    try:
+        live, result.node_exit = run_live(
+            bags, opts.checkpoint, opts.out, RECORDED, rate=opts.rate,
+            domain_id=opts.domain_id, expected_grids=keyframes, progress=opts.progress,
+            log=log)
+    except LiveRunError as e:
+        raise DemoError(str(e)) from None
+    return live
+
+
+def _read_gt(bags: list[Path], grid) -> dict[int, tuple[str, np.ndarray, np.ndarray]]:
+    """Keyframe stamp -> (bag, vehicle, visibility) from each bag's /gt/vehicle_grid."""
+    out = {}
+    for bag in bags:
+        reader = open_bag(bag, verify=False)
+        with contextlib.closing(reader):
+            conns = [c for c in reader.connections if c.topic == GT_TOPIC]
+            for c, _, raw in checked_messages(reader, bag, connections=conns):
+                msg = TYPESTORE.deserialize_cdr(raw, c.msgtype)
+                vehicle, vis = ground_truth(msg, grid, bag)
+                out[header_stamp_ns(msg)] = (str(bag), vehicle, vis)
+    return out
+
+
+def _read_live(live: Path) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict]:
+    """(stamp -> grid values, stamp -> heatmap, the last diagnostics' values)."""
+    grids, heat, diag = {}, {}, {}
+    reader = open_bag(live)
+    with contextlib.closing(reader):
+        for c, _, raw in checked_messages(reader, live):
+            msg = TYPESTORE.deserialize_cdr(raw, c.msgtype)
+            if c.topic == GRID_OUT:
+                grids[header_stamp_ns(msg)] = occupancy_to_array(msg)[0]
+            elif c.topic == HEATMAP_OUT:
+                heat[header_stamp_ns(msg)] = image32_to_bev(msg)
+            elif c.topic == "/diagnostics" and msg.status:
+                diag = {kv.key: kv.value for kv in msg.status[0].values}
+    return grids, heat, diag
+
+
+def _camera_images(bag: Path, stamp: int, slop_ns: int = 60_000_000) -> np.ndarray:
+    """The six cameras nearest ``stamp`` in ``bag``, decoded (CAMERA_ORDER)."""
+    best: dict[str, tuple[int, bytes]] = {}
+    reader = open_bag(bag, verify=False)
+    with contextlib.closing(reader):
+        conns = [c for c in reader.connections if c.topic in
+                 {image_topic(cam) for cam in CAMERA_ORDER}]
+        for c, t, raw in checked_messages(reader, bag, connections=conns,
+                                          start=stamp - slop_ns, stop=stamp + slop_ns + 1):
+            if c.topic not in best or abs(t - stamp) < abs(best[c.topic][0] - stamp):
+                best[c.topic] = (t, TYPESTORE.deserialize_cdr(raw, c.msgtype))
+    return np.stack([compressed_to_rgb(best[image_topic(cam)][1]) for cam in CAMERA_ORDER])
+
+
+def clear_pictures(pics: Path) -> None:
+    """Remove an earlier run's pictures: PNG files only, or the folder is not ours to empty."""
+    if not pics.exists():
+        return
+    old = list(pics.iterdir()) if pics.is_dir() else [pics]
+    if not pics.is_dir() or any(not (f.is_file() and f.suffix == ".png") for f in old):
+        raise DemoError(f"{pics} holds something other than the demo's pictures; move it")
+    for f in old:
+        f.unlink()
+
+
+def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
+           result: DemoResult) -> None:
+    from bags.eval_bag import evaluate_bags
+    from oebevseg_core.engine.evaluate import results_json
+    from oebevseg_core.engine.metric import IoUCounts, format_iou_table, predicted_cells
+    from oebevseg_core.engine.pictures import prediction_sheet
+    from oebevseg_core.util.files import write_png, write_text_atomic
+
+    stage("scoring the recorded outputs against the bags' ground truth, beside eval-bag")
+    gt = _read_gt(bags, grid)
+    grids, heat, diag = _read_live(live)
+    scored = sorted(s for s in grids if s in gt)
+    result.keyframes, result.scored = len(gt), len(scored)
+    result.dropped = len(gt) - len(scored)
+    result.node_counters = {k: v for k, v in diag.items() if k.startswith(
+        ("sets superseded", "sync drops", "errors", "frames published", "latency"))}
+    if not scored:
+        raise DemoError(f"the node published no grid at a keyframe stamp ({len(grids)} grids "
+                        f"recorded in {live}); see {opts.out / 'bev_node.log'}")
+    ev, _ = evaluate_bags(opts.checkpoint, bags, opts.out / "eval_bag", device="cpu",
+                          force=True, keep_predictions=True, progress=opts.progress)
+    preds = {stamp: p for (_, stamp), p in ev.predictions.items()}
+    live_counts, same_counts = IoUCounts(grid), IoUCounts(grid)
+    differing = 0
+    for s in scored:
+        _, vehicle, vis = gt[s]
+        cells = occupied_cells(grids[s])
+        live_counts.update(cells, vehicle, vis)
+        if s in preds:
+            theirs = predicted_cells(preds[s].vehicle_prob)
+            same_counts.update(theirs, vehicle, vis)
+            differing += int((theirs != cells).sum())
+        else:
+            differing += cells.size  # eval-bag could not score what the node published
+    result.differing_cells = differing
+    # Equal cells on every keyframe (one eval-bag did not score counts all its cells) imply
+    # equal integer counts.
+    result.equal_to_eval_bag = differing == 0
+    rows = {"bev_node (recorded live)": live_counts, "eval-bag, same keyframes": same_counts}
+    if result.dropped:
+        rows["eval-bag, every keyframe"] = ev.counts
+    result.table = format_iou_table(rows, "center")
+    log(result.table)
+    log(f"  the node published {result.scored} of {result.keyframes} keyframes"
+        + (f" ({result.dropped} dropped)" if result.dropped else " (none dropped)"))
+    log("  live = eval-bag: " + ("the same cells on every published keyframe, so the same "
+                                 "integer counts" if result.equal_to_eval_bag else
+                                 f"NO, {differing} cells differ"))
+    for k, v in result.node_counters.items():
+        log(f"  node: {k} = {v}")
+    write_text_atomic(opts.out / "results.json", results_json(
+        rows, "center", bags=[str(b) for b in bags], checkpoint=str(opts.checkpoint),
+        keyframes=result.keyframes, published=result.scored, dropped=result.dropped,
+        live_equals_eval_bag=result.equal_to_eval_bag, differing_cells=differing,
+        node=result.node_counters))
+
+    pics = opts.out / "pictures"
+    clear_pictures(pics)
+    chosen = [scored[int(i)] for i in np.unique(np.linspace(
+        0, len(scored) - 1, min(opts.pictures, len(scored))).round().astype(int))]
+    written = []
+    for s in chosen:
+        bag, _, vis = gt[s]
+        values = grids[s]
+        prob = np.where(values >= 0, values, 0).astype(np.float32) / 100
+        center = heat.get(s, np.zeros_like(prob))
+        sheet = prediction_sheet(_camera_images(Path(bag), s), prob, center, grid, vis,
+                                 title=f"{Path(bag).name} @ {s} ns: bev_node output as "
+                                       "recorded", what="published grid / 100")
+        written.append(write_png(pics / f"{Path(bag).name}_{s}.png", sheet))
+    log(f"  {len(written)} pictures in {pics}")
+    result.paths.update(results=opts.out / "results.json", pictures=pics,
+                        eval_bag=opts.out / "eval_bag")
+
+
+def run_demo(opts: DemoOptions, log=print) -> DemoResult:
+    from oebevseg_core.util.interrupt import signals_raise
+    from oebevseg_core.util.safety import check_output_path
+
+    opts.out = check_output_path(opts.out)
+    if not Path(opts.checkpoint).is_file():
+        raise DemoError(f"checkpoint {opts.checkpoint} does not exist")
+    if not (opts.rate > 0 and np.isfinite(opts.rate)):
+        raise ValueError(f"--rate must be a positive number, got {opts.rate}")
+    if opts.out.is_dir():
+        foreign = sorted(p.name for p in opts.out.iterdir() if p.name not in DEMO_ENTRIES
+                         and not p.name.startswith(".partial-"))
+        if foreign:
+            raise DemoError(f"--out {opts.out} holds {foreign[:5]}, which the demo did not "
+                            "write; name a new directory (the demo replaces what it wrote "
+                            "there on every run)")
+    opts.out.mkdir(parents=True, exist_ok=True)
+    result = DemoResult()
+    stage = _Stages(6, log)
+    t0 = time.perf_counter()
+    with signals_raise():
+        world = _world(opts, stage, log)
+        bags = _bags(opts, world, stage, log)
+        info = _checkpoint(opts, stage, log)
+        keyframes = opts.scenes * opts.samples_per_scene
+        live = _live(opts, bags, keyframes, stage, log, result)
+        _score(opts, bags, live, info["grid"], stage, log, result)
+    stage("done: everything is shut down")
+    result.paths.update(world=world, bags=opts.out / "bags", live=live,
+                        node_log=opts.out / "bev_node.log")
+    for name, p in result.paths.items():
+        log(f"  {name:<10} {p}")
+    log(f"demo finished in {time.perf_counter() - t0:.0f} s")
+    return result

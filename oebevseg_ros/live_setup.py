@@ -1,0 +1,91 @@
+"""bev_node's parameter values -> the model and the live pipeline, without ROS: where the
+model runs, the rig, the input topics by role and the loop's configuration."""
+
+from __future__ import annotations
+
+import os
+
+from live_runtime.pipeline import LiveConfig, LivePipeline
+from live_runtime.topics import LiveTopics
+from oebevseg_ros.params import model_layout
+
+
+class StartupError(Exception):
+    """A configuration the node cannot start with; the message names it."""
+
+
+def open_model(v: dict):
+    """The checkpoint in model processes (``ModelPool``) or in the node (``InThreadModel``)
+    on ``device``, with torch's threads set as the parameters say."""
+    import torch
+
+    from live_runtime.model_process import InThreadModel, ModelPool, ModelProcessError
+    from oebevseg_core.engine.device import resolve_device
+
+    try:
+        device = resolve_device(v["device"])
+        workers, threads = model_layout(v["model_workers"], v["torch_threads"],
+                                        v["model_process"], device.type, os.cpu_count() or 2)
+    except ValueError as e:
+        raise StartupError(str(e)) from None
+    torch.set_num_threads(threads)
+    if not v["model_process"]:
+        return InThreadModel(v["checkpoint"], device, v["bf16"])
+    try:  # the children load the checkpoint and send its config; this process needs no model
+        return ModelPool(v["checkpoint"], str(device), threads, v["bf16"], workers)
+    except ModelProcessError as e:
+        raise StartupError(str(e)) from None
+
+
+def live_topics(v: dict, model_cfg, rig) -> LiveTopics:
+    """Input topics by role: the LiDAR where the model or the rig has one (it may anchor the
+    sets), the rig's radars for a radar model."""
+    if model_cfg.modality.uses_lidar and rig.ego_T_lidar is None:
+        raise StartupError(f"checkpoint {v['checkpoint']} is a camera + LiDAR model but the "
+                           f"rig {v['rig_calibration']} has no LiDAR mounting")
+    if model_cfg.modality.uses_radar and not rig.ego_T_radars:
+        raise StartupError(f"checkpoint {v['checkpoint']} is a camera + radar model but the "
+                           f"rig {v['rig_calibration']} has no radar mountings")
+    has_lidar = model_cfg.modality.uses_lidar or rig.ego_T_lidar is not None
+    return LiveTopics.of(camera=v["camera_topic"], camera_info=v["camera_info_topic"],
+                         lidar=v["lidar_topic"] if has_lidar else None, radar=v["radar_topic"],
+                         radar_channels=rig.ego_T_radars if model_cfg.modality.uses_radar
+                         else (), odom=v["odom_topic"])
+
+
+def live_config(v: dict, topics: LiveTopics) -> LiveConfig:
+    reference = v["reference"]
+    if reference == "auto":
+        reference = topics.lidar or topics.images["CAM_FRONT"]
+    offsets = dict(zip(topics.images.values(), (int(ms * 1e6) for ms in
+                                                v["camera_offsets_ms"])))
+    return LiveConfig(reference=reference, slop_ns=int(v["slop_ms"] * 1e6),
+                      max_delay_ns=int(v["max_delay_ms"] * 1e6), queue_size=v["queue_size"],
+                      offsets_ns=offsets, stale_timeout_ns=int(v["stale_timeout_s"] * 1e9),
+                      degraded_mode=v["degraded_mode"], threshold=v["threshold"],
+                      bf16=v["bf16"])
+
+
+def open_pipeline(v: dict):
+    """(the model's host, the LivePipeline) for parameter values ``v``; StartupError (or a
+    checkpoint's or rig's own error) for what cannot start. The rig is read first: its
+    errors are quick, the model's load is not."""
+    from oebevseg_core.rig_yaml import load_rig
+
+    rig = load_rig(v["rig_calibration"])
+    model = open_model(v)
+    try:
+        topics = live_topics(v, model.model_config, rig)
+        cfg = live_config(v, topics)
+        try:
+            pipeline = LivePipeline(model.model_config, rig, topics, cfg,
+                                    predictor=model.predict)
+        except ValueError as e:
+            raise StartupError(str(e)) from None
+        if cfg.reference not in pipeline.sync_topics():
+            raise StartupError(f"reference {cfg.reference!r} is not one of the synchronised "
+                               f"topics {pipeline.sync_topics()}")
+    except BaseException:
+        model.close()
+        raise
+    return model, pipeline

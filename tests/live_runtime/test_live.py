@@ -1,0 +1,216 @@
+"""The node's logic without a graph: a bag's messages fed in order give eval-bag's
+predictions; the newest set wins; a stale camera is masked out in degraded mode."""
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from rosbags.highlevel import AnyReader
+
+from bags.eval_bag import evaluate_bags, rig_path_for
+from bags.typestore import TYPESTORE
+from live_runtime.frame import MASKED_EGO_T_CAM
+from live_runtime.pipeline import WARN, LiveConfig, LivePipeline, LiveTopics
+from live_runtime.topics import (
+    GT_TOPIC,
+    LIDAR_TOPIC,
+    ODOM_TOPIC,
+    image_topic,
+    info_topic,
+    radar_topic,
+)
+from msg_adapters.common import header_stamp_ns
+from oebevseg_core.engine.batch import predict
+from oebevseg_core.engine.checkpoint import load_checkpoint, save_checkpoint
+from oebevseg_core.models import preset
+from oebevseg_core.models.oebevseg import OEBevSeg
+from oebevseg_core.rig_yaml import load_rig
+from oebevseg_core.types import CAMERA_ORDER
+
+DEMO = Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt"
+TOPICS = LiveTopics(images={c: image_topic(c) for c in CAMERA_ORDER},
+                    infos={c: info_topic(c) for c in CAMERA_ORDER}, lidar=LIDAR_TOPIC,
+                    odom=ODOM_TOPIC)
+
+
+class Clock:
+    def __init__(self):
+        self.t = 0
+
+    def __call__(self):
+        return self.t
+
+
+def bag_messages(bag):
+    with AnyReader([bag], default_typestore=TYPESTORE) as r:
+        return [(c.topic, r.deserialize(raw, c.msgtype)) for c, _, raw in r.messages()
+                if not c.msgtype.startswith("tf2_msgs/")]
+
+
+def feed(pipe, msgs, skip=()):
+    sets = []
+    for topic, msg in msgs:
+        if topic in skip:
+            continue
+        if topic == ODOM_TOPIC:
+            pipe.on_odom(msg)
+        elif topic.endswith("camera_info"):
+            pipe.on_camera_info(topic.split("/")[1], msg)
+        elif topic in pipe.sync.topics or topic in TOPICS.images.values():
+            pipe.on_message(topic, msg)
+            p = pipe.next_set(0)
+            if p is not None:
+                sets.append(p)
+    return sets
+
+
+@pytest.mark.parametrize("modality", ["cl", "cr"])
+def test_fed_in_order_a_bag_gives_eval_bag_s_predictions(bags_dir, tmp_path, modality):
+    """Frames are built only after the whole bag went in (a slow model): each set must still
+    get its own earlier sweeps (three radar sweeps for cr)."""
+    bag = bags_dir / "scene-0001"
+    ckpt = DEMO
+    if modality == "cr":
+        torch.manual_seed(0)
+        ckpt = save_checkpoint(tmp_path / "cr.pt",
+                               OEBevSeg(preset("tiny", modality="cr", image_hw=(64, 112))),
+                               train_config={"radar_sweeps": 3, "lidar_sweeps": 1})
+    model, _ = load_checkpoint(ckpt)
+    rig = load_rig(rig_path_for(bag))
+    topics = TOPICS if modality == "cl" else LiveTopics(
+        TOPICS.images, TOPICS.infos, lidar=LIDAR_TOPIC, odom=ODOM_TOPIC,
+        radars={ch: radar_topic(ch) for ch in rig.ego_T_radars})
+    pipe = LivePipeline(model, rig, topics, LiveConfig(reference=LIDAR_TOPIC))
+    sets = feed(pipe, bag_messages(bag))
+    if modality == "cl":  # the last keyframe's window is still open (CAM_BACK* fire before
+        assert len(sets) == 2  # the LiDAR); once the clock has passed it, the set goes out
+        time.sleep(0.15 + pipe.cfg.tick_grace_ns / 1e9)
+        sets.append(pipe.next_set(0))
+    assert len(sets) == 3  # (for cr, a radar message after the window closed it already)
+    outs = [pipe.process(p) for p in sets]
+    result, _ = evaluate_bags(ckpt, [bag], tmp_path / "out", device="cpu",
+                              keep_predictions=True, progress=False)
+    want = {s: p for (_, s), p in result.predictions.items()}
+    assert sorted(o.stamp_ns for o in outs) == sorted(want)
+    for o in outs:
+        np.testing.assert_allclose(o.prediction.vehicle_prob, want[o.stamp_ns].vehicle_prob,
+                                   atol=1e-6)
+        assert set(o.report.poses) == {"exact"} and o.processing_ms > 0
+    assert pipe.published == 3 and pipe.superseded == 0
+
+
+def test_the_newest_complete_set_wins(bags_dir):
+    bag = bags_dir / "scene-0001"
+    model = OEBevSeg(preset("tiny", modality="cl", image_hw=(64, 112)))
+    clock = Clock()  # stands still while the messages come
+    pipe = LivePipeline(model, load_rig(rig_path_for(bag)), TOPICS,
+                        LiveConfig(reference=LIDAR_TOPIC), clock=clock)
+    for topic, msg in bag_messages(bag):  # nobody takes the sets while they come
+        if topic in pipe.sync.topics:
+            pipe.on_message(topic, msg)
+    gt = sorted(header_stamp_ns(m) for t, m in bag_messages(bag) if t == GT_TOPIC)
+    pending = pipe.next_set(0)  # two keyframes were complete: the second is kept
+    assert pending.synced.stamp_ns == gt[1] and pipe.superseded == 1
+    assert pipe.next_set(0) is None
+    clock.t += 10**9  # a second without messages: the last keyframe's window has closed
+    last = pipe.next_set(0)
+    assert last.synced.stamp_ns == gt[2]
+    for p in (pending, last):  # the clock stands still while they run
+        pipe.process(p)
+    level, _, values = pipe.diagnostics()
+    assert values["sets superseded (newest wins)"] == "1"
+    # Where the latency went: the last set waited the second for its window (the first none),
+    # and neither frame waited for the model.
+    assert list(pipe.sync_wait_ms) == [0.0, 1000.0] and list(pipe.model_wait_ms) == [0.0, 0.0]
+    assert values["latency: sync window p50 (ms)"] == "500.0"
+    assert values["latency: frame waits for the model p50 (ms)"] == "0.0"
+
+
+def test_the_clock_decides_a_last_set_only_after_a_grace_for_late_messages(bags_dir):
+    """The last keyframe of a bag: no message follows it, so only the clock can decide it.
+    A camera still waiting in the DDS reader (the executor behind, or a slow replay) must get
+    in if it comes within the grace; one that never comes makes it a "no partner" drop."""
+    bag = bags_dir / "scene-0001"
+    model = OEBevSeg(preset("tiny", modality="cl", image_hw=(64, 112)))
+    msgs = bag_messages(bag)
+    gt = sorted(header_stamp_ns(m) for t, m in msgs if t == GT_TOPIC)
+    late = image_topic("CAM_BACK")
+    last = [(t, m) for t, m in msgs if t in (LIDAR_TOPIC, late) or t in TOPICS.images.values()]
+    last = [(t, m) for t, m in last if abs(header_stamp_ns(m) - gt[-1]) < 60_000_000 and
+            (t != LIDAR_TOPIC or header_stamp_ns(m) == gt[-1])]  # one reference
+    held = [(t, m) for t, m in last if t == late]
+    assert len(held) == 1
+    for come_late in (True, False):
+        clock = Clock()
+        pipe = LivePipeline(model, load_rig(rig_path_for(bag)), TOPICS,
+                            LiveConfig(reference=LIDAR_TOPIC), clock=clock)
+        for topic, msg in last:
+            if topic != late:
+                pipe.on_message(topic, msg)
+        clock.t += 60_000_000 + 100_000_000  # the window closed 100 ms ago by the clock
+        assert pipe.next_set(0) is None  # ... but within the grace: not decided yet
+        if come_late:
+            pipe.on_message(*held[0])
+        clock.t += pipe.cfg.tick_grace_ns
+        got = pipe.next_set(0)
+        if come_late:
+            assert got is not None and got.synced.stamp_ns == gt[-1]
+            assert late in got.synced.messages
+        else:
+            assert got is None
+            assert pipe.sync.drop_counts[(LIDAR_TOPIC, "no partner")] == 1
+
+
+def test_a_stale_camera_is_masked_out_in_degraded_mode(bags_dir):
+    bag = bags_dir / "scene-0001"
+    torch.manual_seed(0)
+    model = OEBevSeg(preset("tiny", modality="cl", image_hw=(64, 112))).eval()
+    clock = Clock()
+    pipe = LivePipeline(model, load_rig(rig_path_for(bag)), TOPICS,
+                        LiveConfig(reference=LIDAR_TOPIC, degraded_mode=True,
+                                   stale_timeout_ns=10**9), clock=clock)
+    msgs = bag_messages(bag)
+    clock.t = 5 * 10**9  # CAM_BACK never came: stale once the timeout has passed
+    for topic in pipe.sync_topics():
+        if topic != image_topic("CAM_BACK"):
+            pipe.rates.add(topic, clock.t)
+    level, message, values = pipe.diagnostics()
+    assert level == WARN and image_topic("CAM_BACK") in message
+    assert values["masked cameras"] == "CAM_BACK"
+    sets = feed(pipe, msgs, skip={image_topic("CAM_BACK")})
+    clock.t += 10**9
+    sets.append(pipe.next_set(0))
+    assert len(sets) == 3 and all(s.masked == ("CAM_BACK",) for s in sets)
+    out = pipe.process(sets[0])
+    assert out is not None and out.masked == ("CAM_BACK",)
+
+
+def test_a_masked_camera_contributes_nothing():
+    """A camera at MASKED_EGO_T_CAM sees no voxel: whatever its image holds, the prediction
+    is the same (lifting and PV attention average over the other five)."""
+    from oebevseg_core.types import SensorFrame
+
+    torch.manual_seed(0)
+    model = OEBevSeg(preset("tiny", modality="c", image_hw=(64, 112))).eval()
+    rng = np.random.default_rng(0)
+    K = np.array([[60.0, 0, 56], [0, 60.0, 32], [0, 0, 1]])
+    Ts = np.stack([np.eye(4)] * 6)
+    for i in range(6):
+        yaw = np.radians(60 * i)
+        R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        Ts[i, :3, :3] = R @ np.array([[0, 0, 1.0], [-1, 0, 0], [0, -1, 0]])
+        Ts[i, 2, 3] = 1.5
+    images = rng.integers(0, 255, (6, 64, 112, 3), dtype=np.uint8)
+    Ts[4] = MASKED_EGO_T_CAM
+    a = SensorFrame(1, images.copy(), np.stack([K] * 6), Ts)
+    images[4] = rng.integers(0, 255, (64, 112, 3), dtype=np.uint8)
+    b = SensorFrame(1, images, np.stack([K] * 6), Ts)
+    pa, pb = predict(model, [a])[0], predict(model, [b])[0]
+    np.testing.assert_array_equal(pa.vehicle_prob, pb.vehicle_prob)
+    Ts2 = Ts.copy()
+    Ts2[4] = Ts[3]
+    c = SensorFrame(1, images, np.stack([K] * 6), Ts2)
+    with pytest.raises(AssertionError):  # unmasked, the same image does change the output
+        np.testing.assert_array_equal(predict(model, [c])[0].vehicle_prob, pb.vehicle_prob)

@@ -1,0 +1,115 @@
+"""The node's threads without a graph: frames prepared beside inference, outputs in order, a
+frame that finishes after a newer one dropped (counted as superseded), threads that stop."""
+
+import threading
+import time
+
+import pytest
+
+from bags.eval_bag import rig_path_for
+from live_runtime.pipeline import LiveConfig, LivePipeline
+from live_runtime.runner import LiveRunner
+from live_runtime.topics import GT_TOPIC, LIDAR_TOPIC, ODOM_TOPIC
+from msg_adapters.common import header_stamp_ns
+from oebevseg_core.engine.batch import predict_prepared
+from oebevseg_core.models import preset
+from oebevseg_core.models.oebevseg import OEBevSeg
+from oebevseg_core.rig_yaml import load_rig
+from tests.live_runtime.test_live import TOPICS, bag_messages
+
+
+class BagClock:
+    """The pipeline's clock, set by the test: each message arrives at its own stamp, so a
+    window closes only when a later message (or the end of the bag) closes it, however slow
+    the machine is."""
+
+    def __init__(self) -> None:
+        self.t = 0
+
+    def __call__(self) -> int:
+        return self.t
+
+
+def wait_for(condition, what, timeout_s: float = 120.0) -> None:
+    t0 = time.monotonic()
+    while not condition():
+        assert time.monotonic() - t0 < timeout_s, what()
+        time.sleep(0.01)
+
+
+def run_bag(bag, infer_threads: int, hold_first: bool):
+    """The bag's messages into a pipeline on the test's clock, each LiDAR message fed only
+    once every set decided so far has reached the model (so none is replaced in the hand-off
+    while a thread is free). With ``hold_first`` the first frame's model call waits until two
+    later outputs are out. Returns the outputs published, the pipeline, the runner and the
+    model's calls."""
+    model = OEBevSeg(preset("tiny", modality="cl", image_hw=(64, 112))).eval()
+    calls, published, lock = [], [], threading.Lock()
+    two_out = threading.Event()
+
+    def predictor(prepared, stamps):
+        calls.append(stamps[0])
+        if hold_first and len(calls) == 1:
+            assert two_out.wait(120), "the later frames never went out"
+        return predict_prepared(model, prepared, stamps)
+
+    def publish(out):
+        with lock:
+            published.append(out.stamp_ns)
+            if len(published) == 2:
+                two_out.set()
+
+    clock = BagClock()
+    pipe = LivePipeline(model.cfg, load_rig(rig_path_for(bag)), TOPICS,
+                        LiveConfig(reference=LIDAR_TOPIC), clock=clock, predictor=predictor)
+    offered = []  # every set the sync decided, in order
+    offer = pipe._offer
+    pipe._offer = lambda sets, now: (offered.extend(s.stamp_ns for s in sets), offer(sets, now))
+    dropped = lambda: pipe.superseded + sum(pipe.errors.values())  # noqa: E731
+    left = lambda: pipe.published + dropped()  # noqa: E731
+    state = lambda: (calls, published, offered, pipe.recent_errors)  # noqa: E731
+    runner = LiveRunner(pipe, publish, infer_threads=infer_threads)
+    runner.start()
+    try:
+        for topic, msg in bag_messages(bag):
+            clock.t = max(clock.t, header_stamp_ns(msg))
+            if topic == ODOM_TOPIC:
+                pipe.on_odom(msg)
+            elif topic.endswith("camera_info"):
+                pipe.on_camera_info(topic.split("/")[1], msg)
+            elif topic in pipe.sync.topics:
+                if topic == LIDAR_TOPIC:
+                    wait_for(lambda: len(calls) + dropped() == len(offered), state)
+                pipe.on_message(topic, msg)
+        clock.t += 10 * 10**9  # past every window: the last set is decided by the clock
+        wait_for(lambda: len(offered) == 3 and left() == 3, state)
+    finally:
+        runner.stop()
+    return published, pipe, runner, calls
+
+
+@pytest.fixture(scope="module")
+def keyframes(bags_dir):
+    return sorted(header_stamp_ns(m) for t, m in bag_messages(bags_dir / "scene-0001")
+                  if t == GT_TOPIC)
+
+
+def test_one_inference_thread_publishes_every_frame_in_order(bags_dir, keyframes):
+    published, pipe, runner, _ = run_bag(bags_dir / "scene-0001", 1, hold_first=False)
+    assert published == keyframes and pipe.published == 3 and pipe.superseded == 0
+    assert runner.alive == []
+
+
+def test_a_frame_that_finishes_after_a_newer_one_is_dropped_as_superseded(bags_dir, keyframes):
+    """Two threads: the first frame's model call waits until the two after it are out; the
+    first is then dropped instead of published out of order."""
+    published, pipe, runner, calls = run_bag(bags_dir / "scene-0001", 2, hold_first=True)
+    assert sorted(calls) == keyframes  # the model ran on all three
+    assert published == keyframes[1:]
+    assert pipe.published == 2 and pipe.superseded == 1 and len(pipe.latency_ms) == 2
+    assert runner.alive == []
+
+
+def test_no_inference_thread_is_refused():
+    with pytest.raises(ValueError, match="infer_threads"):
+        LiveRunner(None, print, infer_threads=0)
