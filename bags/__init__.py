@@ -1,1 +1,1 @@
-"""nuScenes -> MCAP rosbag2 conversion, replay and offline bag evaluation."""
+"""nuScenes -> MCAP rosbag2 conversion, bag reading, and offline bag evaluation (eval-bag)."""

@@ -1,1 +1,2 @@
-"""The rclpy side of OE-BevSeg (the live node). Only this package imports rclpy."""
+"""The ROS 2 side and the top floor: the node, bag replay and recording, the DDS profile, and
+the `oebevseg` command line with the demo. Only this package imports rclpy."""

@@ -1,1 +1,2 @@
-
+"""Training, evaluation, the one inference path (run_batch / predict), the metric and
+checkpoints."""

@@ -72,3 +72,30 @@ def test_the_model_feeds_bev_enhance_the_decoder_output_and_c_f():
     assert c_in is last_cf
     torch.testing.assert_close(seen["seg_head"][0][0][0], enhanced)
     torch.testing.assert_close(out["seg"], seen["seg_head"][0][1])
+
+
+def test_the_center_head_reads_c_f_and_its_loss_trains_the_center_block():
+    """center = sigmoid(center_head(center_block(decoder output + PV enhance))), from the
+    model's own modules, and the center output's gradient reaches the center block."""
+    torch.manual_seed(0)
+    model = OEBevSeg(preset("tiny", modality="c", image_hw=(64, 112))).eval()
+    seen = {}
+    for name in ("decoder", "pv_enhance", "center_head"):
+        getattr(model, name).register_forward_hook(
+            lambda m, args, out, name=name: seen.setdefault(name, []).append((args, out)))
+    images = torch.rand(1, 6, 3, 64, 112)
+    K = torch.tensor([[60.0, 0, 56], [0, 60.0, 32], [0, 0, 1]]).expand(1, 6, 3, 3)
+    T = torch.eye(4).expand(1, 6, 4, 4).clone()
+    T[..., :3, :3] = torch.tensor([[0, 0, 1.0], [-1, 0, 0], [0, -1, 0]])
+    out = model(images, K, T)
+    x = seen["decoder"][0][1] + seen["pv_enhance"][0][1]
+    with torch.no_grad():
+        want = torch.sigmoid(model.center_head(model.center_block(x)))
+    torch.testing.assert_close(out["center"], want)
+    # The first center estimate (what PV enhance samples with) reads C_F of the decoder alone.
+    with torch.no_grad():
+        first = model.center_head(model.center_block(seen["decoder"][0][1]))
+    torch.testing.assert_close(seen["center_head"][0][1], first)
+    out["center"].mean().backward()
+    grads = [p.grad for p in model.center_block.parameters()]
+    assert all(g is not None and g.abs().sum() > 0 for g in grads)

@@ -128,6 +128,50 @@ def test_the_newest_complete_set_wins(bags_dir):
     assert values["latency: frame waits for the model p50 (ms)"] == "0.0"
 
 
+def _two_sets_held_open(bags_dir):
+    """The bag's first two keyframes fed into a pipeline whose windows stay open for 2 s
+    (max_delay; the queues deep enough for the sweeps between), with nothing after them:
+    both sets are complete and still undecided."""
+    bag = bags_dir / "scene-0001"
+    model = OEBevSeg(preset("tiny", modality="cl", image_hw=(64, 112)))
+    clock = Clock()
+    pipe = LivePipeline(model, load_rig(rig_path_for(bag)), TOPICS,
+                        LiveConfig(reference=LIDAR_TOPIC, max_delay_ns=2_000_000_000,
+                                   queue_size=100),
+                        clock=clock)
+    msgs = bag_messages(bag)
+    gt = sorted(header_stamp_ns(m) for t, m in msgs if t == GT_TOPIC)
+    last = None
+    for topic, msg in msgs:
+        if topic in pipe.sync.topics and header_stamp_ns(msg) <= gt[1] + 100_000_000:
+            clock.t = max(clock.t, header_stamp_ns(msg))
+            pipe.on_message(topic, msg)
+            last = msg if topic == LIDAR_TOPIC else last
+    assert pipe._pending is None and pipe.superseded == 0  # nothing decided yet
+    return pipe, clock, gt, last
+
+
+def test_one_message_that_decides_two_sets_keeps_the_newer(bags_dir):
+    import dataclasses
+
+    pipe, clock, gt, lidar = _two_sets_held_open(bags_dir)
+    later = gt[1] + 3_000_000_000  # past both windows
+    stamp = dataclasses.replace(lidar.header.stamp, sec=later // 10**9,
+                                nanosec=later % 10**9)
+    clock.t = later
+    pipe.on_message(LIDAR_TOPIC, dataclasses.replace(
+        lidar, header=dataclasses.replace(lidar.header, stamp=stamp)))
+    assert pipe._pending.stamp_ns == gt[1] and pipe.superseded == 1
+
+
+def test_one_tick_that_decides_two_sets_keeps_the_newer(bags_dir):
+    pipe, clock, gt, _ = _two_sets_held_open(bags_dir)
+    clock.t += 5 * 10**9  # no message, but the clock has passed both windows
+    pending = pipe.next_set(0)
+    assert pending.stamp_ns == gt[1] and pipe.superseded == 1
+    assert pipe.next_set(0) is None
+
+
 def test_the_clock_decides_a_last_set_only_after_a_grace_for_late_messages(bags_dir):
     """The last keyframe of a bag: no message follows it, so only the clock can decide it.
     A camera still waiting in the DDS reader (the executor behind, or a slow replay) must get
