@@ -1,5 +1,5 @@
 """A prepared frame to a child process and an answer back: through the pipe (pickled) against
-through a shared-memory block (``engine.shared_arrays``), interleaved.
+through a shared-memory block (``live_runtime.shared_arrays``), interleaved.
 
     .venv/bin/python bench/bench_frame_transport.py [--rounds 20] [--image-size 480x224]
 
