@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from oebevseg_core.models.config import PRESETS
+from oebevseg_ros.cli.data import SUMMARY_PRESETS  # the presets, without importing torch
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
@@ -131,7 +131,7 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=0, help="the rows' training seed")
     p.add_argument("--repeat-seed", type=int, default=None,
                    help="train the first row again with this seed (seed noise)")
-    p.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
+    p.add_argument("--preset", default="cpu", choices=SUMMARY_PRESETS,
                    help="model preset (cpu: tiny's widths, a shallow encoder, 224x480)")
     p.add_argument("--image-size", default="480x224", help="WxH")
     p.add_argument("--batch-size", type=int, default=2)
