@@ -33,16 +33,20 @@ class EgoBox:
 
 
 # Ground-truth rasterisations: ours (a cell is a vehicle cell when its centre lies inside the
-# footprint) and SimpleBEV's (cv2.fillPoly on the footprint corners truncated to integer cell
-# coordinates, which marks every touched cell; the paper's numbers are measured against it).
+# footprint) and SimpleBEV's (cv2.fillPoly on the footprint corners in cell-centre coordinates
+# truncated to integers, which marks every touched cell; the paper's numbers are measured
+# against it).
 RASTERIZATIONS = ("center", "simplebev")
 
 
 def _fillpoly_mask(grid: BevGrid, box: EgoBox) -> np.ndarray:
+    """SimpleBEV's ground truth (its ``get_seg_bev``): the footprint's corners in memory
+    coordinates, where cell i's centre is at i (``get_mem_T_ref``: (x - xmin) / res - 1/2),
+    truncated toward zero to integers, then cv2.fillPoly, which marks every touched cell."""
     ny, nx = grid.shape
     fp = box.footprint()
-    cols = (fp[:, 0] - grid.xmin) / grid.resolution
-    rows = (fp[:, 1] - grid.ymin) / grid.resolution
+    cols = (fp[:, 0] - grid.xmin) / grid.resolution - 0.5
+    rows = (fp[:, 1] - grid.ymin) / grid.resolution - 0.5
     corners = np.stack([cols, rows], axis=1).astype(np.int32)  # truncated, as SimpleBEV does
     img = np.zeros((ny, nx), dtype=np.uint8)
     cv2.fillPoly(img, [corners], 1)

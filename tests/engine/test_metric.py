@@ -94,21 +94,45 @@ def test_the_two_rasterisations_on_a_hand_counted_box():
     rows, cols = np.nonzero(ours)
     assert sorted(zip(rows, cols)) == [cell(x, 0.75) for x in (0.75, 1.25, 1.75)]
     simple = footprint_mask(GRID, box, "simplebev")
-    # fillPoly on corners truncated to cells: cols 100..104 (x 0.3 -> 100.6, 2.2 -> 104.4),
-    # rows 100..102 (y 0.3 -> 100.6, 1.2 -> 102.4), every touched cell: 5 x 3.
+    # fillPoly on corners in cell-centre coordinates ((x + 50) / 0.5 - 0.5), truncated:
+    # cols 100..103 (x 0.3 -> 100.1, 2.2 -> 103.9), rows 100..101 (y 0.3 -> 100.1,
+    # 1.2 -> 101.9), every touched cell: 4 x 2.
     rows, cols = np.nonzero(simple)
-    assert (rows.min(), rows.max(), cols.min(), cols.max(), simple.sum()) == (100, 102, 100, 104,
-                                                                              15)
+    assert (rows.min(), rows.max(), cols.min(), cols.max(), simple.sum()) == (100, 101, 100, 103,
+                                                                              8)
     t_ours = make_target(GRID, [box], rasterization="center")
     t_simple = make_target(GRID, [box], rasterization="simplebev")
-    assert t_ours.vehicle.sum() == 3 and t_simple.vehicle.sum() == 15
+    assert t_ours.vehicle.sum() == 3 and t_simple.vehicle.sum() == 8
     # The same prediction scored against each: IoU 3/15 against SimpleBEV's larger truth.
     counts = {name: IoUCounts(GRID) for name in ("center", "simplebev")}
     counts["center"].update(ours, t_ours.vehicle, t_ours.visibility)
     counts["simplebev"].update(ours, t_simple.vehicle, t_simple.visibility)
     assert counts["center"].iou()["unfiltered"]["all"] == 1.0
-    assert counts["simplebev"].iou()["unfiltered"]["all"] == pytest.approx(3 / 15)
+    assert counts["simplebev"].iou()["unfiltered"]["all"] == pytest.approx(3 / 8)
     with pytest.raises(ValueError, match="rasterization"):
         footprint_mask(GRID, box, "fancy")
     table = format_iou_table(counts, "simplebev")
-    assert "fillPoly" in table and "20.00" in table and "100.00" in table
+    assert "fillPoly" in table and "37.50" in table and "100.00" in table
+
+
+@pytest.mark.parametrize("center, size, yaw, want", [
+    # (x, y), (w, l), yaw -> (row min, row max, col min, col max, cells), counted by hand from
+    # SimpleBEV's rule: corner -> (v + 50) / 0.5 - 0.5, truncated toward zero; fillPoly.
+    # x in [-0.9, 1.1]: cols 97.7 -> 97 .. 101.7 -> 101 (the half cell moves both x edges a
+    # whole cell: without it, 98 .. 102); y in [-0.2, 0.8]: rows 99.1 -> 99 .. 101.1 -> 101.
+    ((0.1, 0.3), (1.0, 2.0), 0.0, (99, 101, 97, 101, 15)),
+    # On cell edges: x in [0, 2] -> 99.5 -> 99 .. 103.5 -> 103; y in [0, 1] -> 99 .. 101.
+    ((1.0, 0.5), (1.0, 2.0), 0.0, (99, 101, 99, 103, 15)),
+    # Against the grid's low edge: x -50.2 -> -0.9 -> 0 (toward zero), -48.2 -> 3.1 -> 3.
+    ((-49.2, 0.5), (1.0, 2.0), 0.0, (99, 101, 0, 3, 12)),
+    # A diamond: a 2.83 m square at 45 degrees, corners (5 +- 2, 5) and (5, 5 +- 2) ->
+    # cols / rows 105.5 -> 105, 109.5 -> 109, 113.5 -> 113: rows 105..113, widths
+    # 1, 3, 5, 7, 9, 7, 5, 3, 1 = 41 cells.
+    ((5.0, 5.0), (2 * 2**0.5, 2 * 2**0.5), np.pi / 4, (105, 113, 105, 113, 41)),
+])
+def test_simplebev_rasterisation_against_hand_counted_cells(center, size, yaw, want):
+    w, length = size
+    box = EgoBox(center=(*center, 0.0), size=(w, length, 1.5), yaw=yaw, visibility=4)
+    mask = footprint_mask(GRID, box, "simplebev")
+    rows, cols = np.nonzero(mask)
+    assert (rows.min(), rows.max(), cols.min(), cols.max(), int(mask.sum())) == want
