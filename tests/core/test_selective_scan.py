@@ -187,3 +187,61 @@ def test_output_is_contiguous_b_d_l_like_mamba_ssm(impl):
     for length, chunk in ((300, 100), (230, 100)):  # whole chunks, and a padded tail
         out = selective_scan(**_inputs(length=length), delta_softplus=True, chunk=chunk)
         assert out.shape == (2, 6, length) and out.is_contiguous()
+
+
+def _loop64(u, delta, A, B, C, D, delta_bias):
+    """An independent float64 loop (softplus on): y_t = C_t h_t + D u_t,
+    h_t = exp(dt_t A) h_{t-1} + dt_t u_t B_t."""
+    dt = torch.nn.functional.softplus(delta + delta_bias[:, None])
+    h = torch.zeros(*u.shape[:2], A.shape[1], dtype=torch.float64)
+    ys = []
+    for t in range(u.shape[-1]):
+        h = torch.exp(dt[..., t, None] * A) * h + (dt[..., t] * u[..., t])[..., None] * \
+            B[:, None, :, t]
+        ys.append((h * C[:, None, :, t]).sum(-1) + D * u[..., t])
+    return torch.stack(ys, -1)
+
+
+def _grads_against_loop64(inputs):
+    """(ours, float64's) gradients of the same loss, ours from float32 inputs."""
+    keys = ("u", "delta", "A", "B", "C", "D", "delta_bias")
+    x32 = {k: inputs[k].float().clone().requires_grad_() for k in keys}
+    x64 = {k: inputs[k].double().clone().requires_grad_() for k in keys}
+    out = selective_scan(**x32, delta_softplus=True)
+    g = torch.linspace(-1, 1, out.numel()).reshape(out.shape)
+    (out * g).sum().backward()
+    (_loop64(**x64) * g.double()).sum().backward()
+    return {k: x32[k].grad.double() for k in keys}, {k: x64[k].grad for k in keys}
+
+
+def test_the_step_size_gradient_holds_for_very_negative_pre_activations(impl):
+    """softplus'(pre) = sigmoid(pre): at pre in [-16, -10] it must not come from
+    1 - exp(-softplus(pre)), which cancels to a few bits (and to 0 below about -17)."""
+    g = torch.Generator().manual_seed(3)
+    b, d, length, n = 1, 8, 60, 4
+    inputs = dict(u=torch.randn(b, d, length, generator=g),
+                  delta=-16 + 6 * torch.rand(b, d, length, generator=g),
+                  A=-(torch.rand(d, n, generator=g) + 0.5),
+                  B=torch.randn(b, n, length, generator=g),
+                  C=torch.randn(b, n, length, generator=g), D=torch.randn(d, generator=g),
+                  delta_bias=torch.zeros(d))
+    ours, want = _grads_against_loop64(inputs)
+    rel = (ours["delta"] - want["delta"]).abs() / want["delta"].abs().clamp_min(1e-30)
+    assert rel.median() < 1e-4 and rel.max() < 1e-2, (rel.median(), rel.max())
+
+
+def test_the_decay_gradient_stays_exact_where_the_decay_underflows(impl):
+    """exp(dt A) underflows to 0 (dt about 3, A = -100): the true dA is about 1e-130; a_t h_{t-1}
+    taken as h_t - dt u B would be rounding noise of the size of h_t."""
+    g = torch.Generator().manual_seed(4)
+    b, d, length, n = 1, 8, 40, 4
+    inputs = dict(u=torch.randn(b, d, length, generator=g),
+                  delta=3 + 0.1 * torch.randn(b, d, length, generator=g),
+                  A=torch.full((d, n), -100.0), B=torch.randn(b, n, length, generator=g),
+                  C=torch.randn(b, n, length, generator=g), D=torch.randn(d, generator=g),
+                  delta_bias=torch.zeros(d))
+    ours, want = _grads_against_loop64(inputs)
+    assert want["A"].abs().max() < 1e-100
+    assert ours["A"].abs().max() < 1e-30, ours["A"].abs().max()
+    for k in ("u", "delta", "B", "C"):  # the rest still agrees with float64
+        torch.testing.assert_close(ours[k], want[k], rtol=1e-4, atol=1e-5)

@@ -148,21 +148,27 @@ void oebevseg_scan_bwd(const float* u, const float* delta, const float* bias, co
         const Group grp(s, task / s.groups, task % s.groups, bias, D, A);
         const int64_t bi = grp.bi, j0 = grp.j0, nG = n * G;
         // One chunk's states, decays and step sizes, recomputed from its checkpoint.
-        std::vector<vf> h(nG), lam(nG), gA(nG), hs(T * nG), as(T * nG), dts(T * G);
+        std::vector<vf> h(nG), h0(nG), lam(nG), gA(nG), hs(T * nG), as(T * nG), dts(T * G),
+            sigs(T * G);
         vf gD[G] = {}, gbias[G] = {};
         for (int64_t c = s.nck - 1; c >= 0; --c) {
             const int64_t t0 = c * T, t1 = std::min(l, t0 + T);
             const float* ck = ckpt + (bi * s.nck + c) * n * d;
             for (int64_t k = 0; k < n; ++k)
                 for (int g = 0; g < G; ++g) h[k * G + g] = load(ck + k * d, j0 + g * W, d);
+            std::copy(h.begin(), h.end(), h0.begin());  // h_{t0 - 1}, for the first step
             for (int64_t t = t0; t < t1; ++t) {
                 prefetch(delta, vd, bi, t + PREFETCH, j0, l, d);
                 prefetch(u, vu, bi, t + PREFETCH, j0, l, d);
                 vf* dt = &dts[(t - t0) * G];
+                vf* sig = &sigs[(t - t0) * G];
                 vf dtu[G];
                 for (int g = 0; g < G; ++g) {
                     const vf pre = load(delta, vd, bi, t, j0 + g * W, d) + grp.bias[g];
                     dt[g] = softplus ? vsoftplus(pre) : pre;
+                    // softplus'(pre) = sigmoid(pre), from pre itself: 1 - exp(-softplus(pre))
+                    // cancels to nothing for very negative pre.
+                    sig[g] = softplus ? vsigmoid(pre) : vf{} + 1.0f;
                     dtu[g] = dt[g] * load(u, vu, bi, t, j0 + g * W, d);
                 }
                 const float* Bt = B + bi * vB.sb + t * vB.sl;
@@ -190,6 +196,7 @@ void oebevseg_scan_bwd(const float* u, const float* delta, const float* bias, co
                 }
                 const float *Bt = B + bi * vB.sb + t * vB.sl, *Ct = C + bi * vC.sb + t * vC.sl;
                 const vf *ht = &hs[(t - t0) * nG], *at = &as[(t - t0) * nG];
+                const vf* hprev = t > t0 ? &hs[(t - 1 - t0) * nG] : h0.data();
                 for (int64_t k = 0; k < n; ++k) {
                     const float bk = Bt[k * vB.sc], ck = Ct[k * vC.sc];
                     vf sc{}, sb{};
@@ -199,7 +206,9 @@ void oebevseg_scan_bwd(const float* u, const float* delta, const float* bias, co
                         sc += gt[g] * ht[i];
                         lb[g] += lam[i] * bk;
                         sb += lam[i] * dtu[g];
-                        const vf q = (ht[i] - dtu[g] * bk) * lam[i];   // lam_t a_t h_{t-1}
+                        // lam_t a_t h_{t-1}, from h_{t-1} itself: h_t - dt u B cancels to
+                        // rounding noise where a_t underflows.
+                        const vf q = at[i] * hprev[i] * lam[i];
                         qa[g] += q * grp.A[i];
                         gA[i] += q * dt[g];
                         lam[i] *= at[i];                               // a_t lam_t, for t - 1
@@ -208,9 +217,7 @@ void oebevseg_scan_bwd(const float* u, const float* delta, const float* bias, co
                     pB[bc + k] += hsum(sb);
                 }
                 for (int g = 0; g < G; ++g) {
-                    // softplus'(pre) = sigmoid(pre) = 1 - exp(-softplus(pre)).
-                    const vf gpre =
-                        (qa[g] + ut[g] * lb[g]) * (softplus ? 1.0f - vexp(-dt[g]) : vf{} + 1.0f);
+                    const vf gpre = (qa[g] + ut[g] * lb[g]) * sigs[(t - t0) * G + g];
                     store(dt[g] * lb[g] + grp.D[g] * gt[g], du, vdu, bi, t, j0 + g * W, d);
                     store(gpre, ddelta, vdd, bi, t, j0 + g * W, d);
                     gD[g] += gt[g] * ut[g];
