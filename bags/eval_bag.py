@@ -211,8 +211,9 @@ class BagEvaluator:
         result.seconds = time.perf_counter() - t0
         return result
 
-    def score(self, kf: _Keyframe, output: _Output, result: BagEvalResult) -> None:
-        """Predict a keyframe's prepared frame, score it and write it out."""
+    def score(self, loop: LiveLoop, kf: _Keyframe, output: _Output,
+              result: BagEvalResult) -> None:
+        """Predict a keyframe's prepared frame through its loop, score it and write it out."""
         try:
             prepared = kf.future.result()
             vehicle, visibility = ground_truth(TYPESTORE.deserialize_cdr(kf.gt_raw, T_GRID),
@@ -220,7 +221,7 @@ class BagEvaluator:
         except MessageError as e:
             result.unscored.append(Unscored(kf.bag, kf.stamp_ns, str(e)))
             return
-        pred = self.predictor([prepared.inputs], [kf.stamp_ns])[0]
+        pred = loop.predict([prepared])[0]
         result.counts.update(predicted_cells(pred.vehicle_prob), vehicle, visibility)
         result.motion.update(prepared.report.poses)
         result.scored.append((kf.bag, kf.stamp_ns))
@@ -238,6 +239,7 @@ class _BagRun:
         self.output, self.result, self.bar = output, result, bar
         self.gt: dict[int, bytes] = {}  # keyframe stamp -> its /gt/vehicle_grid, as read
         self.submitted: set[int] = set()
+        self.loop: LiveLoop | None = None
         self.inflight: deque[_Keyframe] = deque()
 
     def run(self) -> None:
@@ -249,7 +251,7 @@ class _BagRun:
             if GT_TOPIC not in conns:
                 raise BagError(f"bag {self.bag} has no {GT_TOPIC} (ground truth); eval-bag "
                                "scores bags written by `oebevseg convert`")
-            loop = self.ev.loop_for(self.bag, self.rig, set(conns))
+            loop = self.loop = self.ev.loop_for(self.bag, self.rig, set(conns))
             topics = loop.topics
             wanted = [conns[t] for t in set(loop.sync_topics()) | set(topics.infos.values())
                       | {GT_TOPIC} | ({topics.odom} if topics.odom else set())]
@@ -295,7 +297,7 @@ class _BagRun:
 
     def _finish_one(self) -> None:
         self.bar.update()
-        self.ev.score(self.inflight.popleft(), self.output, self.result)
+        self.ev.score(self.loop, self.inflight.popleft(), self.output, self.result)
 
     def _why_unsynced(self, stamp: int, seen: dict[str, list[int]]) -> str:
         slop = self.ev.slop_ns

@@ -23,6 +23,7 @@ from msg_adapters.errors import MessageError
 from msg_adapters.image import compressed_bytes, image_to_array
 from msg_adapters.pointcloud2 import pointcloud2_to_array
 from oebevseg_core.geometry import invert_rigid, scale_intrinsics
+from oebevseg_core.models.config import Modality
 from oebevseg_core.poses import PoseBuffer
 from oebevseg_core.preprocess import decode_camera, decode_reduction
 from oebevseg_core.sweeps import (
@@ -130,19 +131,21 @@ class SweepHistory:
 
 @dataclass
 class FrameBuilder:
-    """Builds SensorFrames for one rig and one model's inputs (``modality`` c, cr or cl)."""
+    """Builds SensorFrames for one rig and one model's inputs (its ``Modality``, or c, cr, cl)."""
 
     rig: CameraRig
-    modality: str = "c"
+    modality: Modality = Modality.CAMERA
     radar_filter: RadarFilter = field(default_factory=RadarFilter)
     image_hw: tuple[int, int] | None = None  # the model's input: decode no larger than it needs
 
     def __post_init__(self) -> None:
-        if self.modality not in ("c", "cr", "cl"):
-            raise ValueError(f"modality must be c, cr or cl, got {self.modality!r}")
-        if self.modality == "cl" and self.rig.ego_T_lidar is None:
+        try:
+            self.modality = Modality(self.modality)
+        except ValueError:
+            raise ValueError(f"modality must be c, cr or cl, got {self.modality!r}") from None
+        if self.modality.uses_lidar and self.rig.ego_T_lidar is None:
             raise ValueError("the rig has no LiDAR mounting, which a cl model needs")
-        if self.modality == "cr" and not self.rig.ego_T_radars:
+        if self.modality.uses_radar and not self.rig.ego_T_radars:
             raise ValueError("the rig has no radar mountings, which a cr model needs")
 
     def build(self, ref_stamp_ns: int, images: dict[str, Any],
@@ -181,9 +184,9 @@ class FrameBuilder:
             raise MessageError(f"camera images differ in size: {', '.join(sizes)}")
         frame = SensorFrame(stamp_ns=int(ref_stamp_ns), images=np.stack(imgs),
                             intrinsics=np.stack(Ks), ego_T_cams=np.stack(Ts))
-        if self.modality == "cl":
+        if self.modality.uses_lidar:
             frame.lidar = self._lidar(lidar, place, report)
-        elif self.modality == "cr":
+        elif self.modality.uses_radar:
             frame.radar = self._radar(ref_stamp_ns, radars, place, report)
         return frame, report
 

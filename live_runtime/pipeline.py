@@ -52,14 +52,12 @@ class LivePipeline:
         if isinstance(model, ModelConfig):
             if predictor is None:
                 raise ValueError("LivePipeline: a ModelConfig without a model needs a predictor")
-            model_cfg, model = model, None
+            model_cfg = model
         else:
             model_cfg = model.cfg
             predictor = predictor or in_thread_predictor(model, cfg.bf16)
-        self.model, self.model_cfg, self.topics, self.cfg, self.clock = (
-            model, model_cfg, topics, cfg, clock)
+        self.model_cfg, self.topics, self.cfg, self.clock = model_cfg, topics, cfg, clock
         self.loop = LiveLoop(model_cfg, rig, topics, cfg, predictor)
-        self.modality = model_cfg.modality
         self.rates = _Rate()
         self.errors: Counter = Counter()  # (topic or "frame", reason) -> count
         self.recent_errors: deque = deque(maxlen=20)
