@@ -15,11 +15,12 @@ DEMO    ?= out/demo
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt constraints.txt setup.py setup.cfg
+$(STAMP): requirements.txt constraints.txt setup.py setup.cfg $(wildcard interfaces/*/*.* interfaces/*/msg/*)
 	test -x $(VPY) || $(PY) -m venv $(VENV)
 	$(VPY) -m pip install --quiet -r requirements.txt -c constraints.txt
 	$(VPY) -m pip install --quiet --no-deps --no-build-isolation -e . --config-settings editable_mode=compat
 	$(VPY) -m oebevseg_core.ops.build
+	$(VPY) -m oebevseg_ros.build_interfaces
 	touch $(STAMP)
 
 demo: $(STAMP)

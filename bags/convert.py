@@ -50,6 +50,25 @@ class SceneReport:
     seconds: float
 
 
+def latched_qos():
+    """Reliable, transient-local, keep-last 1: what /tf_static is offered with (a late
+    subscriber of `ros2 bag play` still gets the mountings), in rosbag2's metadata terms."""
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+
+    infinite = QosTime(sec=9223372036, nsec=854775807)  # rmw's "infinite", as rosbag2 writes it
+    return Qos(history=QosHistory.KEEP_LAST, depth=1, reliability=QosReliability.RELIABLE,
+               durability=QosDurability.TRANSIENT_LOCAL, deadline=infinite, lifespan=infinite,
+               liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=infinite,
+               avoid_ros_namespace_conventions=False)
+
+
 class _BagOut:
     """Connections created on first use; messages serialised with the Jazzy type store."""
 
@@ -58,7 +77,9 @@ class _BagOut:
 
     def write(self, topic: str, msgtype: str, stamp_ns: int, msg) -> None:
         if topic not in self.conns:
-            self.conns[topic] = self.writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+            qos = [latched_qos()] if topic == "/tf_static" else []
+            self.conns[topic] = self.writer.add_connection(topic, msgtype, typestore=TYPESTORE,
+                                                           offered_qos_profiles=qos)
         raw = TYPESTORE.serialize_cdr(msg, msgtype)
         self.writer.write(self.conns[topic], stamp_ns, raw)
         self.count += 1

@@ -3,7 +3,9 @@ the predictions as a bag.
 
 Per bag: its /gt/vehicle_grid stamps are the keyframes. Every other message goes into the
 node's own loop (``live_runtime.loop.LiveLoop``: the approximate-time sync with LIDAR_TOP as
-the reference, the sweep history, the ego poses from /odom, the frame builder). Each
+the reference, the sweep history, the ego poses, the frame builder). Calibration and ego
+motion come from the bag's own /tf_static and /tf (``calibration="tf"``, so each bag runs on
+its own mountings), or from a rig YAML and /odom (``calibration="rig"``). Each
 keyframe's frame is decoded and prepared in a thread pool while the model (main thread) runs
 on the previous one, then scored with the one metric against the bag's ground truth. OUT (rosbag2
 MCAP: /bev/vehicle_grid, /bev/center_heatmap, /gt/vehicle_grid copied, all at the keyframe
@@ -35,6 +37,8 @@ from live_runtime.topics import (
     GT_TOPIC,
     HEATMAP_OUT,
     LIDAR_TOPIC,
+    TF_STATIC_TOPIC,
+    TF_TOPIC,
     LiveTopics,
     radar_topic,
 )
@@ -50,10 +54,11 @@ from msg_adapters.grid import (
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.rig_yaml import load_rig
-from oebevseg_core.types import BevPrediction
+from oebevseg_core.types import RADAR_CHANNELS, BevPrediction
 from oebevseg_core.util.safety import RefusedPath, check_output_path
 
 T_IMAGE32 = "sensor_msgs/msg/Image"
+CALIBRATIONS = ("tf", "rig")
 
 
 @dataclass(frozen=True)
@@ -152,31 +157,45 @@ class BagEvaluator:
     """One checkpoint's model over bags; ``run`` scores them and writes the output bag."""
 
     def __init__(self, model, slop_ns: int = 60_000_000, workers: int = 2, bf16: bool = False,
-                 keep_predictions: bool = False, progress: bool = True) -> None:
+                 keep_predictions: bool = False, progress: bool = True,
+                 calibration: str = "tf") -> None:
         from live_runtime.loop import in_thread_predictor
 
         if workers < 0:
             raise ValueError(f"workers must be >= 0, got {workers}")
+        if calibration not in CALIBRATIONS:
+            raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
+        self.calibration = calibration
         self.model, self.cfg = model, model.cfg
         self.predictor = in_thread_predictor(model, bf16)
         self.slop_ns, self.workers = slop_ns, workers
         self.keep_predictions, self.progress = keep_predictions, progress
 
     def loop_for(self, bag: Path, rig, present: set[str]) -> LiveLoop:
-        """The live loop for a bag with topics ``present`` on ``rig``: the converter's topic
-        names, the radars the rig calibrates and the bag holds, /odom if it has one. The
-        sync keeps more per topic than the node does: a bag is read far faster than real
-        time, so more messages are open at once."""
-        topics = LiveTopics.of(radar_channels=[ch for ch in rig.ego_T_radars
+        """The live loop for a bag with topics ``present``: the converter's topic names, the
+        radars the bag holds (and ``rig``, when given, calibrates). With ``rig`` None the
+        calibration is the bag's /tf_static and the ego motion its /tf; with a rig, the ego
+        motion is /odom if the bag has one. The sync keeps more per topic than the node does:
+        a bag is read far faster than real time, so more messages are open at once."""
+        channels = rig.ego_T_radars if rig is not None else RADAR_CHANNELS
+        topics = LiveTopics.of(radar_channels=[ch for ch in channels
                                                if radar_topic(ch) in present])
-        if topics.odom not in present:
+        if rig is None:
+            if TF_STATIC_TOPIC not in present:
+                raise BagError(f"bag {bag} has no {TF_STATIC_TOPIC} to take its calibration "
+                               "from; give its rig YAML (--calibration rig)")
+            topics.tf_static = TF_STATIC_TOPIC
+            topics.tf = TF_TOPIC if TF_TOPIC in present else None
+            topics.odom = None
+        elif topics.odom not in present:
             topics.odom = None
         missing = [t for t in list(topics.images.values()) + [LIDAR_TOPIC] if t not in present]
         if missing:
             raise BagError(f"bag {bag} lacks topics {missing}")
         if self.cfg.modality.uses_radar and not topics.radars:
             raise BagError(f"the checkpoint is a {self.cfg.modality.label} model but bag {bag} "
-                           "has no radar topics (/RADAR_*) its rig calibrates")
+                           "has no radar topics (/RADAR_*)" +
+                           (" its rig calibrates" if rig is not None else ""))
         cfg = LiveConfig(reference=LIDAR_TOPIC, slop_ns=self.slop_ns, queue_size=100)
         return LiveLoop(self.cfg, rig, topics, cfg, self.predictor)
 
@@ -197,12 +216,12 @@ class BagEvaluator:
             try:
                 output = _Output(out, force)
                 for i, bag in enumerate(bags):
-                    rig = rigs[i] if rigs else rig_path_for(bag)
+                    rig = None if self.calibration == "tf" else \
+                        load_rig(Path(rigs[i] if rigs else rig_path_for(bag)))
                     bar = tqdm(desc=f"eval-bag {Path(bag).name}", unit="keyframe",
                                disable=not self.progress, leave=False)
                     with contextlib.closing(bar):
-                        _BagRun(self, Path(bag), load_rig(Path(rig)), pool, output, result,
-                                bar).run()
+                        _BagRun(self, Path(bag), rig, pool, output, result, bar).run()
                 output.commit()
             except BaseException:
                 if output is not None:
@@ -254,7 +273,8 @@ class _BagRun:
             loop = self.loop = self.ev.loop_for(self.bag, self.rig, set(conns))
             topics = loop.topics
             wanted = [conns[t] for t in set(loop.sync_topics()) | set(topics.infos.values())
-                      | {GT_TOPIC} | ({topics.odom} if topics.odom else set())]
+                      | {GT_TOPIC} | {t for t in (topics.odom, topics.tf, topics.tf_static)
+                                     if t}]
             seen: dict[str, list[int]] = {t: [] for t in loop.sync_topics()}
             waiting: deque[DecidedSet] = deque()  # sets waiting for the odometry to catch up
             for conn, t, raw in checked_messages(reader, self.bag, connections=wanted):
@@ -326,9 +346,11 @@ def auto_workers(device) -> int:
 def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Path,
                   device: str = "auto", force: bool = False, workers: int | None = None,
                   bf16: bool = False, slop_ms: float = 60.0, rigs: list[str | Path] | None = None,
-                  keep_predictions: bool = False, progress: bool = True
-                  ) -> tuple[BagEvalResult, dict]:
-    """Score ``bags`` with ``checkpoint``; returns (result, the checkpoint's extra payload)."""
+                  keep_predictions: bool = False, progress: bool = True,
+                  calibration: str | None = None) -> tuple[BagEvalResult, dict]:
+    """Score ``bags`` with ``checkpoint``; returns (result, the checkpoint's extra payload).
+    ``calibration``: "tf" (each bag's /tf_static and /tf; the default without ``rigs``) or
+    "rig" (``rigs``, default each bag's ``<bag>.rig.yaml``, and /odom)."""
     from oebevseg_core.engine.checkpoint import load_checkpoint
     from oebevseg_core.engine.device import resolve_device
 
@@ -343,12 +365,18 @@ def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Pat
             raise BagError(f"{b} is not a rosbag2 directory (no metadata.yaml)")
         if b.resolve() == out:
             raise RefusedPath(f"--out {out} is one of the input bags")
+    calibration = calibration or ("rig" if rigs else "tf")
+    if calibration not in CALIBRATIONS:
+        raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
+    if rigs and calibration != "rig":
+        raise ValueError("--rig gives the calibration; it goes with --calibration rig")
     if rigs is not None and len(rigs) != len(bags):
         raise ValueError(f"--rig names {len(rigs)} files for {len(bags)} bags")
     dev = resolve_device(device)
     model, extra = load_checkpoint(checkpoint, map_location=dev)
     workers = auto_workers(dev) if workers is None else workers
     ev = BagEvaluator(model, slop_ns=int(slop_ms * 1e6), workers=workers, bf16=bf16,
-                      keep_predictions=keep_predictions, progress=progress)
+                      keep_predictions=keep_predictions, progress=progress,
+                      calibration=calibration)
     return ev.run(bags, out, force=force,
                   rigs=[Path(r) for r in rigs] if rigs else None), extra

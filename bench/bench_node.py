@@ -133,8 +133,8 @@ def main() -> None:
                                  "-p", f"model_workers:={args.model_workers}"], env=env,
                                 stderr=subprocess.PIPE, text=True)
         listener = Listener({"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
-                             "/bev_node/pipeline_latency_ms": "std_msgs/msg/Float64",
-                             "/bev_node/processing_time_ms": "std_msgs/msg/Float64",
+                             "/bev_node/debug/pipeline_latency_ms": "std_msgs/msg/Float64",
+                             "/bev_node/debug/processing_time_ms": "std_msgs/msg/Float64",
                              "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
         replay = None
         try:
@@ -171,11 +171,11 @@ def main() -> None:
             wall = time.monotonic() - t0 - 2.0  # replay's discovery delay
             grids = listener.messages("/bev/vehicle_grid")
             arrivals = list(listener.arrivals["/bev/vehicle_grid"])
-            lat_msgs = listener.messages("/bev_node/pipeline_latency_ms")
-            lat_at = [t - t0 for t in listener.arrivals["/bev_node/pipeline_latency_ms"]]
+            lat_msgs = listener.messages("/bev_node/debug/pipeline_latency_ms")
+            lat_at = [t - t0 for t in listener.arrivals["/bev_node/debug/pipeline_latency_ms"]]
             lat = sorted(m.data for m in lat_msgs)
-            proc = ([t - t0 for t in listener.arrivals["/bev_node/processing_time_ms"]],
-                    listener.messages("/bev_node/processing_time_ms"))
+            proc = ([t - t0 for t in listener.arrivals["/bev_node/debug/processing_time_ms"]],
+                    listener.messages("/bev_node/debug/processing_time_ms"))
             diag = {kv.key: kv.value for kv in
                     listener.messages("/diagnostics")[-1].status[0].values}
         finally:

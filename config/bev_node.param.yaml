@@ -4,8 +4,11 @@
 # with `ros2 param set`.
 /**:
   ros__parameters:
-    checkpoint: models/demo_cl.pt           # required
-    rig_calibration: ""                     # required
+    checkpoint: package://oebevseg_ros/models/demo_cl.pt # required
+    extrinsics_source: tf
+    rig_calibration: ""
+    ego_motion_source: tf
+    world_frame: map
     device: cpu
     image_transport: compressed
     camera_topic: /{camera}/image_rect_compressed
@@ -20,8 +23,8 @@
     queue_size: 10                          # [1, 1000]
     stale_timeout_s: 1.0                    # [0.05, 3600], settable
     degraded_mode: false                    # settable
-    grid_topic: /bev/vehicle_grid
-    heatmap_topic: /bev/center_heatmap
+    grid_topic: bev/vehicle_grid
+    heatmap_topic: bev/center_heatmap
     publish_heatmap: true                   # settable
     frame_id: base_link
     threshold: 0.0                          # [0, 1], settable

@@ -1,17 +1,38 @@
-"""Launch bev_node with the package's parameter file (the launch package is not installable
-here, so this file is unchecked by the tests; `ros2 run` with --params-file is checked).
+"""Launch bev_node with the package's parameter
+file and the arguments a robot's bring-up sets.
 
-    ros2 launch oebevseg_ros bev_node.launch.py params:=/path/to/bev_node.param.yaml
+    ros2 launch oebevseg_ros bev_node.launch.py namespace:=perception \\
+        checkpoint:=/models/my.pt extrinsics_source:=tf device:=cuda
+
+Every argument but ``params`` and ``namespace`` overrides that parameter of the file when
+it is not empty.
 """
 
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
-from launch.actions import DeclareLaunchArgument
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 from launch import LaunchDescription
+
+# (argument, description); each, when given, sets the node parameter of the same name.
+OVERRIDES = (
+    ("checkpoint", "checkpoint file or package://<package>/<path> (default: the file's)"),
+    ("extrinsics_source", "tf (/tf_static) or rig (rig_calibration)"),
+    ("rig_calibration", "rig YAML, for extrinsics_source rig"),
+    ("ego_motion_source", "tf, odom or none"),
+    ("device", "cpu, cuda or cuda:N"),
+)
+
+
+def _node(context):
+    overrides = {name: LaunchConfiguration(name).perform(context) for name, _ in OVERRIDES}
+    return [Node(package="oebevseg_ros", executable="bev_node", name="bev_node",
+                 namespace=LaunchConfiguration("namespace"), output="screen",
+                 parameters=[LaunchConfiguration("params"),
+                             {k: v for k, v in overrides.items() if v}])]
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -20,6 +41,9 @@ def generate_launch_description() -> LaunchDescription:
     return LaunchDescription([
         DeclareLaunchArgument("params", default_value=str(default),
                               description="bev_node parameter file"),
-        Node(package="oebevseg_ros", executable="bev_node", name="bev_node", output="screen",
-             parameters=[LaunchConfiguration("params")]),
+        DeclareLaunchArgument("namespace", default_value="",
+                              description="namespace of the node and its outputs"),
+        *(DeclareLaunchArgument(name, default_value="", description=text)
+          for name, text in OVERRIDES),
+        OpaqueFunction(function=_node),
     ])

@@ -17,6 +17,8 @@ import numpy as np
 from live_runtime.frame import FrameBuilder, FrameReport, SweepHistory
 from live_runtime.records import DecidedSet, LiveConfig, PreparedFrame
 from live_runtime.sync import ApproximateTimeSync, SyncedSet
+from live_runtime.tf_buffer import TfBuffer, TfPoses
+from live_runtime.tf_rig import rig_from_tf
 from live_runtime.topics import LiveTopics
 from msg_adapters.common import LazyMessage, loaded, message_stamp_ns, odometry_pose
 from msg_adapters.errors import MessageError
@@ -43,14 +45,24 @@ def in_thread_predictor(model, bf16: bool = False) -> Predictor:
 
 
 class LiveLoop:
-    """Sync, sweeps, poses and frames for one model (its ``ModelConfig``) on one rig."""
+    """Sync, sweeps, poses and frames for one model (its ``ModelConfig``).
 
-    def __init__(self, model_cfg: ModelConfig, rig: CameraRig, topics: LiveTopics,
+    Calibration: ``rig`` (a rig YAML's) for every frame, or, with ``rig`` None, each set's
+    own from the TF tree of ``topics.tf_static`` / ``topics.tf`` and the camera_infos
+    (``live_runtime.tf_rig``). Ego motion: ``topics.odom`` when it is set, else
+    ``cfg.world_frame -> cfg.base_frame`` from ``topics.tf``, else none (static mountings)."""
+
+    def __init__(self, model_cfg: ModelConfig, rig: CameraRig | None, topics: LiveTopics,
                  cfg: LiveConfig, predictor: Predictor) -> None:
         self.model_cfg, self.rig, self.topics, self.cfg = model_cfg, rig, topics, cfg
         self.predictor = predictor
         modality = model_cfg.modality
-        self.builder = FrameBuilder(rig, modality, image_hw=model_cfg.image_hw)
+        if rig is None and not topics.tf_static:
+            raise ValueError("calibration from TF needs a /tf_static topic (or give a rig)")
+        self.builder = FrameBuilder(rig, modality, image_hw=model_cfg.image_hw) \
+            if rig is not None else None
+        self.tf = TfBuffer(capacity=cfg.pose_capacity) \
+            if topics.tf or topics.tf_static else None
         self._cam_of = {t: c for c, t in topics.images.items()}
         self._info_cam = {t: c for c, t in topics.infos.items()}
         self.sweep_counts: dict[str, int] = {}  # point topic -> sweeps a frame stacks
@@ -60,7 +72,8 @@ class LiveLoop:
             self.sweep_counts |= {t: model_cfg.radar_sweeps for t in topics.radars.values()}
         self.history = SweepHistory(max(model_cfg.lidar_sweeps, model_cfg.radar_sweeps)
                                     + HISTORY_MARGIN)
-        self.poses = PoseBuffer(capacity=cfg.pose_capacity) if topics.odom else None
+        self.poses = PoseBuffer(capacity=cfg.pose_capacity) if topics.odom else \
+            TfPoses(self.tf, cfg.world_frame, cfg.base_frame) if topics.tf else None
         self.infos: dict[str, object] = {}  # camera -> its newest camera_info
         self.masked: tuple[str, ...] = ()
         self.sync = self._make_sync()
@@ -106,23 +119,54 @@ class LiveLoop:
         if topic in self._info_cam:
             self.infos[self._info_cam[topic]] = msg
             return []
+        if self.tf is not None and topic in (self.topics.tf_static, self.topics.tf):
+            return self._add_transforms(loaded(msg), static=topic == self.topics.tf_static)
         stamp = message_stamp_ns(msg) if stamp_ns is None else stamp_ns
         if topic == self.topics.odom:
             self._add_pose(stamp, msg)
             return []
-        if topic in self.sweep_counts:
+        sweep = topic in self.sweep_counts
+        newest = self.history.newest_ns(topic) if sweep else None
+        back = newest is not None and stamp <= newest  # restarts the topic's history
+        if sweep and not back:
             self.history.add(topic, msg, stamp)
         if topic not in self.sync.topics:
-            return []  # a masked camera, or a point topic only the history keeps
-        sets = self.sync.add(topic, msg, stamp_ns=stamp)
-        if self.sync.jumps != self._jumps:  # a bag loop or a reset: start afresh
-            self._jumps = self.sync.jumps
-            self.history.clear()
-            if topic in self.sweep_counts:
+            if back:
                 self.history.add(topic, msg, stamp)
-            if self.poses is not None:
-                self.poses.clear()
-        return self._decided(sets)
+            return []  # a masked camera, or a point topic only the history keeps
+        jumps = self.sync.jumps
+        sets = self.sync.add(topic, msg, stamp_ns=stamp)
+        if self.sync.jumps == jumps:
+            decided = self._decided(sets)  # before a sweep back in time empties its history
+            if back:
+                self.history.add(topic, msg, stamp)
+            return decided
+        # A bag loop, the next bag or a reset: the sets decided before it take their sweeps
+        # first, then the sweep history starts afresh. The ego poses are kept (the frames of
+        # those sets still need them); each pose buffer starts afresh on its own when its
+        # stamps go back (POSE_JUMP_BACK_NS, tf_buffer.JUMP_BACK_NS).
+        self._jumps = self.sync.jumps
+        decided = self._decided(sets)
+        self.history.clear()
+        if sweep:
+            self.history.add(topic, msg, stamp)
+        return decided
+
+    def _add_transforms(self, msg, static: bool) -> list[DecidedSet]:
+        """A TFMessage into the tree. A /tf_static that moves a mounting (a recalibration,
+        the next bag of another car) first decides every set still open, each with a frozen
+        copy of the tree as it was: their messages were taken under the old calibration."""
+        decided = []
+        try:
+            if static and self.rig is None and self.tf.changes_static(msg):
+                before = self.tf.frozen()
+                decided = self._decided(self.sync.flush())
+                for d in decided:
+                    d.tf, d.static_tf = before, before.static_edges
+            self.tf.add_message(msg, static=static)
+        except (ValueError, AttributeError) as e:
+            raise MessageError(f"bad transform: {e}") from None
+        return decided
 
     def _add_pose(self, stamp: int, msg) -> None:
         if self.poses is None:
@@ -151,7 +195,9 @@ class LiveLoop:
         may have pushed its earlier ones out of the bounded history."""
         return [DecidedSet(s, {t: self.history.sweeps(t, s.messages[t], n, s.stamps_ns[t])
                                for t, n in self.sweep_counts.items() if t in s.messages},
-                           dict(self.infos), self.masked) for s in sets]
+                           dict(self.infos), self.masked,
+                           static_tf=self.tf.static_edges if self.tf else None)
+                for s in sets]
 
     # -- frames and predictions ------------------------------------------------------------
 
@@ -168,8 +214,16 @@ class LiveLoop:
         radars = {ch: sweeps[t] for ch, t in self.topics.radars.items() if t in sweeps} \
             if self.model_cfg.modality.uses_radar else None
         infos = {c: loaded(m) for c, m in decided.infos.items()}
-        frame, report = self.builder.build(stamp, images, infos, lidar=lidar, radars=radars,
-                                           poses=self.poses, masked=decided.masked)
+        builder, poses = self.builder, self.poses
+        if decided.tf is not None and isinstance(poses, TfPoses):
+            poses = TfPoses(decided.tf, self.cfg.world_frame, self.cfg.base_frame)
+        if builder is None:  # this set's own calibration, from the tree it was decided under
+            rig = rig_from_tf(decided.tf or self.tf, self.cfg.base_frame, images, infos, lidar,
+                              radars, decided.masked, decided.static_tf)
+            builder = FrameBuilder(rig, self.model_cfg.modality,
+                                   image_hw=self.model_cfg.image_hw)
+        frame, report = builder.build(stamp, images, infos, lidar=lidar, radars=radars,
+                                      poses=poses, masked=decided.masked)
         return PreparedFrame(decided, stamp, prepare_frame(frame, self.model_cfg), report)
 
     def predict(self, frames: list[PreparedFrame]) -> list[BevPrediction]:

@@ -14,6 +14,7 @@ predictions is ``live_runtime.loop.LiveLoop``, the same loop eval-bag runs.
 from __future__ import annotations
 
 import logging
+import re
 import statistics
 import threading
 import time
@@ -39,6 +40,16 @@ log = logging.getLogger(__name__)
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 
 __all__ = ["LiveConfig", "LiveOutput", "LivePipeline", "LiveTopics", "percentile"]
+
+
+def short_reason(reason: str) -> str:
+    """A reason as a /diagnostics key: without the sensor it starts with (the key names the
+    topic) and without the details in parentheses, at most 80 characters."""
+    head, sep, rest = reason.partition(": ")
+    if sep and (head in CAMERA_ORDER or head == "LIDAR_TOP" or head.startswith("RADAR_")):
+        reason = rest
+    reason = re.sub(r"\s*\([^()]*\)", "", reason)
+    return reason if len(reason) <= 80 else reason[:77] + "..."
 
 
 class LivePipeline:
@@ -154,6 +165,16 @@ class LivePipeline:
             except MessageError as e:
                 self._error(self.topics.odom, str(e))
 
+    def on_transforms(self, topic: str, msg) -> None:
+        """A tf2_msgs/TFMessage of /tf or /tf_static."""
+        with self._lock:
+            try:
+                sets = self.loop.feed(topic, msg)
+            except MessageError as e:
+                self._error(topic, str(e))
+                return
+            self._offer(sets, self.clock())
+
     def set_slop(self, slop_ns: int) -> None:
         """A new sync window, in effect for the sets decided from now on."""
         with self._lock:
@@ -166,7 +187,7 @@ class LivePipeline:
 
     def _error(self, topic: str, reason: str) -> None:
         """Count (lock held); the node logs ``recent_errors`` at a limited rate."""
-        short = reason.split(":")[0] if len(reason) > 60 else reason
+        short = short_reason(reason)
         self.errors[(topic, short)] += 1
         self.recent_errors.append(f"{topic}: {reason}")
 
@@ -221,7 +242,10 @@ class LivePipeline:
         return LiveOutput(pred, built.stamp_ns, (done - built.started_ns) / 1e6,
                           (done - built.decided.received_ns) / 1e6, built.report,
                           built.decided.masked, model_started_ns=t0,
-                          model_ms=(done - t0) / 1e6)
+                          model_ms=(done - t0) / 1e6,
+                          prepare_ms=(built.prepared_ns - built.started_ns) / 1e6,
+                          sync_wait_ms=(built.decided.decided_ns
+                                        - built.decided.received_ns) / 1e6)
 
     def record(self, built: PreparedFrame, out: LiveOutput) -> None:
         """Count ``out`` as published: its latency, its parts and its frame's warnings."""

@@ -32,6 +32,8 @@ class LiveConfig:
     threshold: float = 0.0  # probabilities below it are published as 0
     bf16: bool = False
     pose_capacity: int = 4000  # ego poses kept (odometry at 50-160 Hz: half a minute or more)
+    world_frame: str = "map"  # ego motion from /tf: world_frame -> base_frame
+    base_frame: str = "base_link"  # the ego frame: mountings and outputs are in it
     # How long after a window closes by the clock ``tick`` may decide it. The clock runs ahead
     # of the messages when the executor falls behind (they wait in the DDS reader) or a bag
     # replays slower than real time; without this margin the last set of a burst was decided
@@ -48,7 +50,9 @@ class LiveOutput:
     report: FrameReport
     masked: tuple[str, ...] = ()
     model_started_ns: int = 0  # by the pipeline's clock
-    model_ms: float = 0.0
+    model_ms: float = 0.0  # inference
+    prepare_ms: float = 0.0  # decoding and preprocessing the frame
+    sync_wait_ms: float = 0.0  # reference message received -> its set decided
 
 
 @dataclass
@@ -61,6 +65,8 @@ class DecidedSet:
     masked: tuple[str, ...] = ()  # cameras left out (degraded mode)
     received_ns: int = 0  # when the reference message arrived (the node's clock)
     decided_ns: int = 0  # when the sync decided the set
+    static_tf: object = None  # the static TF tree when it was decided (calibration from TF)
+    tf: object = None  # a frozen TfBuffer for sets decided at a recalibration, else None
 
     @property
     def stamp_ns(self) -> int:

@@ -20,7 +20,8 @@ arrive in order, a set goes out as soon as it is complete). A stamp at or before
 emitted set's is late (so a set goes out at most once per stamp), unless it is more than
 ``jump_back_ns`` (beyond the slop and ``max_delay_ns``) behind the newest stamp seen: that is
 a time jump (a bag loop, a simulator
-reset), after which the queues are cleared and matching starts afresh (counted in ``jumps``).
+reset, the next bag): the sets complete by then are decided as at the end of a bag, then the
+queues are cleared and matching starts afresh (counted in ``jumps``).
 ``flush`` emits what can still be emitted and drops the rest (end of a bag).
 
 With a ``reference`` topic (LIDAR_TOP, or CAM_FRONT for camera-only) every set is built around
@@ -192,12 +193,14 @@ class ApproximateTimeSync:
                                f"got {stamp_ns!r}")
         stamp_ns = int(stamp_ns)
         key = stamp_ns - self.offsets_ns.get(topic, 0)
+        before: list[SyncedSet] = []
         if self._newest is not None and \
                 key < self._newest - self.jump_back_ns - self.max_delay_ns - self.slop_ns:
+            before = self._emit(final=True)  # nothing more comes for them: decide them now
             self._reset()
         if self._is_late(topic, key):
             self._drop(topic, stamp_ns, "late")
-            return []
+            return before
         self._newest = key if self._newest is None else max(self._newest, key)
         q = self._queues[topic]
         replaced = q.insert(key, stamp_ns, msg)
@@ -211,7 +214,7 @@ class ApproximateTimeSync:
                     used.discard(key)
                 else:
                     self._drop(topic, stamp, "queue overflow")
-        return self._emit()
+        return before + self._emit()
 
     def _is_late(self, topic: str, key: int) -> bool:
         if self._last_emitted is None:

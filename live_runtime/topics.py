@@ -10,6 +10,8 @@ from oebevseg_core.types import CAMERA_ORDER, RADAR_CHANNELS
 
 GT_TOPIC = "/gt/vehicle_grid"
 ODOM_TOPIC = "/odom"
+TF_TOPIC = "/tf"
+TF_STATIC_TOPIC = "/tf_static"
 LIDAR_TOPIC = "/LIDAR_TOP"
 GRID_OUT = "/bev/vehicle_grid"
 HEATMAP_OUT = "/bev/center_heatmap"
@@ -42,15 +44,18 @@ class LiveTopics:
     lidar: str | None = None
     radars: dict[str, str] = field(default_factory=dict)  # channel -> topic
     odom: str | None = None
+    tf: str | None = None  # tf2_msgs/TFMessage: dynamic transforms (ego motion)
+    tf_static: str | None = None  # tf2_msgs/TFMessage: the mountings
 
     @classmethod
     def of(cls, camera: str = IMAGE_TOPIC, camera_info: str = INFO_TOPIC,
            lidar: str | None = LIDAR_TOPIC, radar: str = RADAR_TOPIC,
-           radar_channels: Iterable[str] = (), odom: str | None = ODOM_TOPIC) -> LiveTopics:
+           radar_channels: Iterable[str] = (), odom: str | None = ODOM_TOPIC,
+           tf: str | None = None, tf_static: str | None = None) -> LiveTopics:
         """From name patterns (``{camera}``, ``{radar}`` stand for the channel); the defaults
         are the converter's names."""
         return cls(images={c: camera.format(camera=c) for c in CAMERA_ORDER},
                    infos={c: camera_info.format(camera=c) for c in CAMERA_ORDER},
                    lidar=lidar or None, radars={ch: radar.format(radar=ch)
                                                 for ch in radar_channels},
-                   odom=odom or None)
+                   odom=odom or None, tf=tf or None, tf_static=tf_static or None)

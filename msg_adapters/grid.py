@@ -14,6 +14,7 @@ import numpy as np
 from msg_adapters.common import Lookup, byte_field, make_header, make_time
 from msg_adapters.errors import MessageError
 from msg_adapters.image import array_to_image, image_to_array
+from oebevseg_core.viz import bev_to_picture, picture_to_bev
 
 UNKNOWN = -1
 
@@ -113,11 +114,15 @@ def occupied_cells(values: np.ndarray) -> np.ndarray:
 
 
 def bev_to_image32(lookup: Lookup, bev: np.ndarray, stamp_ns: int, frame_id: str = "base_link"):
-    """[Y, X] float -> 32FC1 Image in the same grid order (row 0 is y = ymin)."""
-    return array_to_image(lookup, np.asarray(bev, dtype=np.float32), "32FC1", stamp_ns, frame_id)
+    """[Y, X] float -> 32FC1 Image as the project's pictures show a grid: forward (+x) up and
+    left (+y) on the left, so an image panel shows it the right way round (row 0 is
+    x = xmax, column 0 is y = ymax; ``oebevseg_core.viz.bev_to_picture``)."""
+    return array_to_image(lookup, bev_to_picture(np.asarray(bev, dtype=np.float32)), "32FC1",
+                          stamp_ns, frame_id)
 
 
 def image32_to_bev(msg) -> np.ndarray:
+    """A ``bev_to_image32`` image back to the [Y, X] grid order."""
     if str(msg.encoding) != "32FC1":
         raise MessageError(f"expected a 32FC1 image, got {msg.encoding!r}")
-    return image_to_array(msg)
+    return picture_to_bev(image_to_array(msg))

@@ -18,6 +18,11 @@ def bev_to_picture(bev: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.swapaxes(bev, 0, 1)[::-1, ::-1])
 
 
+def picture_to_bev(picture: np.ndarray) -> np.ndarray:
+    """The inverse of ``bev_to_picture``: back to [..., Y, X] grid order."""
+    return np.ascontiguousarray(np.swapaxes(picture[::-1, ::-1], 0, 1))
+
+
 def target_picture(target: BevTarget, grid: BevGrid, scale: int = 3) -> np.ndarray:
     """RGB picture of a BevTarget: vehicles by visibility, centerness glow, zones, ego."""
     return truth_picture(target.visibility, grid, target.center, scale)

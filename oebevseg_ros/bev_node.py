@@ -15,6 +15,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 from rcl_interfaces.msg import (
     FloatingPointRange,
@@ -23,7 +24,13 @@ from rcl_interfaces.msg import (
     SetParametersResult,
 )
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, qos_profile_sensor_data
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
 from rclpy.serialization import deserialize_message
 
 from live_runtime.runner import LiveRunner
@@ -34,7 +41,21 @@ from oebevseg_ros.live_setup import StartupError, open_pipeline
 from oebevseg_ros.params import BY_NAME, PARAMS, check_values
 
 SENSOR_DEPTH = 32  # reader history per sensor subscription (bounded: 32 messages)
+TF_DEPTH = 100  # as tf2_ros's listeners
+STAGES = ("sync_wait", "prepare", "inference", "publish")  # ~/debug/processing_time/<stage>_ms
 L = rclpy_lookup
+
+
+def transform_type():
+    """tf2_msgs/msg/TFMessage, or StartupError saying how to get it."""
+    try:
+        return L("tf2_msgs/msg/TFMessage")
+    except (ImportError, AttributeError):
+        raise StartupError(
+            "extrinsics_source / ego_motion_source tf need tf2_msgs, which does not import "
+            "here: build it with `python -m oebevseg_ros.build_interfaces` (make venv does), "
+            "or set extrinsics_source rig (with rig_calibration) and ego_motion_source "
+            "odom") from None
 
 
 def _descriptor(p) -> ParameterDescriptor:
@@ -57,7 +78,11 @@ class BevNode(Node):
         problem = check_values(self.values)
         if problem:
             raise StartupError(problem)
+        if "tf" in (self.values["extrinsics_source"], self.values["ego_motion_source"]):
+            transform_type()  # before the model loads: a missing type fails at once
         self.model, self.pipeline = open_pipeline(self.values)
+        self.hardware_id = f"{self.values['device']}: {self.pipeline.model_cfg.modality.label} " \
+            f"model {os.path.basename(self.values['checkpoint'])}"
         self.add_on_set_parameters_callback(self._on_set)
         self._make_publishers()
         self._make_subscriptions()
@@ -67,10 +92,13 @@ class BevNode(Node):
         self.runner.start()
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
         m, v = self.pipeline.model_cfg, self.values
+        calib = "calibration from /tf_static" if v["extrinsics_source"] == "tf" else \
+            f"calibration from {v['rig_calibration']}"
         self.get_logger().info(
             f"bev_node: {v['checkpoint']} (modality {m.modality}, input {m.image_hw[0]}x"
-            f"{m.image_hw[1]}) on {v['device']} in {self.model.describe()}; reference "
-            f"{self.pipeline.cfg.reference}; publishing {v['grid_topic']}")
+            f"{m.image_hw[1]}) on {v['device']} in {self.model.describe()}; {calib}, ego "
+            f"motion {v['ego_motion_source']}; reference {self.pipeline.cfg.reference}; "
+            f"publishing {self.grid_pub.topic_name}")
 
     def _get(self, name: str):
         v = self.get_parameter(name).value
@@ -82,10 +110,12 @@ class BevNode(Node):
                                               v["grid_topic"], 10)
         self.heat_pub = self.create_publisher(L("sensor_msgs/msg/Image"), v["heatmap_topic"],
                                               10)
-        self.proc_pub = self.create_publisher(L("std_msgs/msg/Float64"),
-                                              "~/processing_time_ms", 10)
-        self.lat_pub = self.create_publisher(L("std_msgs/msg/Float64"),
-                                             "~/pipeline_latency_ms", 10)
+        F = L("std_msgs/msg/Float64")
+        self.proc_pub = self.create_publisher(F, "~/debug/processing_time_ms", 10)
+        self.stage_pubs = {s: self.create_publisher(F, f"~/debug/processing_time/{s}_ms", 10)
+                           for s in STAGES}
+        self.lat_pub = self.create_publisher(F, "~/debug/pipeline_latency_ms", 10)
+        self._publish_ms = 0.0  # the previous output's publishing time
         self.diag_pub = self.create_publisher(L("diagnostic_msgs/msg/DiagnosticArray"),
                                               "/diagnostics", 10)
 
@@ -119,6 +149,14 @@ class BevNode(Node):
         if t.odom:
             self._subs.append(self.create_subscription(L("nav_msgs/msg/Odometry"), t.odom,
                                                        pl.on_odom, 50))
+        latched = QoSProfile(depth=TF_DEPTH, history=HistoryPolicy.KEEP_LAST,
+                             reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        for topic, qos_tf in ((t.tf_static, latched), (t.tf, TF_DEPTH)):
+            if topic:
+                self._subs.append(self.create_subscription(
+                    transform_type(), topic,
+                    lambda m, topic=topic: pl.on_transforms(topic, m), qos_tf))
 
     def _on_set(self, params) -> SetParametersResult:
         for p in params:
@@ -142,6 +180,7 @@ class BevNode(Node):
         return SetParametersResult(successful=True)
 
     def _publish(self, out) -> None:
+        t0 = time.perf_counter()
         g, fid = self.pipeline.model_cfg.grid, self.values["frame_id"]
         info = GridInfo(g.xmin, g.ymin, g.resolution, g.nx, g.ny)
         self.grid_pub.publish(occupancy_grid(
@@ -149,14 +188,21 @@ class BevNode(Node):
         if self.values["publish_heatmap"]:
             self.heat_pub.publish(bev_to_image32(L, out.prediction.center, out.stamp_ns, fid))
         F = L("std_msgs/msg/Float64")
+        # Autoware's debug topics; publish is the previous output's (this one's is not done).
+        stages = {"sync_wait": out.sync_wait_ms, "prepare": out.prepare_ms,
+                  "inference": out.model_ms, "publish": self._publish_ms}
+        for stage, ms in stages.items():
+            self.stage_pubs[stage].publish(F(data=float(ms)))
         self.proc_pub.publish(F(data=float(out.processing_ms)))
         self.lat_pub.publish(F(data=float(out.latency_ms)))
+        self._publish_ms = (time.perf_counter() - t0) * 1e3
 
     def _publish_diagnostics(self) -> None:
         level, message, values = self.pipeline.diagnostics()
         values["model process"] = self.model.describe()
         status = L("diagnostic_msgs/msg/DiagnosticStatus")(
-            level=bytes([level]), name="oebevseg: bev_node", message=message, hardware_id="",
+            level=bytes([level]), name=f"oebevseg: {self.get_fully_qualified_name()}",
+            message=message, hardware_id=self.hardware_id,
             values=[L("diagnostic_msgs/msg/KeyValue")(key=k, value=v)
                     for k, v in values.items()])
         arr = L("diagnostic_msgs/msg/DiagnosticArray")(status=[status])
@@ -216,13 +262,16 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     from oebevseg_core.util.heap import fix_mmap_threshold
-    from oebevseg_ros.dds import use_large_data_transport
+    from oebevseg_ros.dds import transport_note, use_large_data_transport
 
     argv = sys.argv if argv is None else argv
     if {"-h", "--help"} & set(argv[1:]):
         print(usage(), end="")
         return 0
     use_large_data_transport()
+    note = transport_note()
+    if note:
+        print(f"bev_node: warning: {note}", file=sys.stderr)
     fix_mmap_threshold()  # resident memory must not creep up over hours (util.heap)
     # The executor thread's callbacks and the inference thread share the GIL; torch drops it
     # in every op and must get it back after each, so a short switch interval keeps the

@@ -29,3 +29,17 @@ def use_large_data_transport() -> Path | None:
     if profile is not None:
         os.environ[_ENV] = str(profile)
     return profile
+
+
+def transport_note() -> str | None:
+    """A warning when Fast DDS runs with neither our profile nor transports of the user's:
+    best-effort samples over 512 KiB (a LiDAR sweep) then do not fit the default shared
+    memory segment and are lost over fragmented UDP, so no frame ever completes."""
+    if os.environ.get(_ENV) or os.environ.get("FASTDDS_BUILTIN_TRANSPORTS"):
+        return None
+    if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
+        return None
+    return (f"no Fast DDS profile: config/{PROFILE_NAME} is neither in the source tree nor in "
+            "the installed share/oebevseg_ros, and FASTRTPS_DEFAULT_PROFILES_FILE is not set; "
+            "LiDAR sweeps over 512 KiB will likely never arrive (set "
+            "FASTRTPS_DEFAULT_PROFILES_FILE or FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA)")

@@ -42,7 +42,8 @@ from oebevseg_ros.package_files import DEMO_CHECKPOINT
 T_FLOAT = "std_msgs/msg/Float64"
 T_DIAG = "diagnostic_msgs/msg/DiagnosticArray"
 RECORDED = {GRID_OUT: T_GRID, HEATMAP_OUT: T_IMAGE32, "/diagnostics": T_DIAG,
-            "/bev_node/processing_time_ms": T_FLOAT, "/bev_node/pipeline_latency_ms": T_FLOAT}
+            "/bev_node/debug/processing_time_ms": T_FLOAT,
+            "/bev_node/debug/pipeline_latency_ms": T_FLOAT}
 
 
 # What the demo writes under --out (sample.png: what an earlier `make demo` drew); anything else

@@ -1,15 +1,14 @@
 """Bags through the real node: `bev_node` started as a ROS 2 process, `oebevseg replay` feeding
-it from another, its outputs recorded here (``Recorder``). The demo's live stage.
+it from another, its outputs recorded here (``Recorder``). The demo's live stage. One node
+runs for every bag: each bag's /tf_static gives it that bag's calibration.
 
 The processes run on a ROS domain of their own with discovery limited to this host, so they
-never publish into a graph the user has running. One node runs per distinct rig calibration
-(the rig YAMLs of one car differ only in their ``source:`` line).
+never publish into a graph the user has running.
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import signal
 import subprocess
@@ -17,9 +16,6 @@ import sys
 import time
 from pathlib import Path
 
-import yaml
-
-from bags.convert import rig_path_for
 from live_runtime.topics import GRID_OUT
 from oebevseg_ros.dds import use_large_data_transport
 from oebevseg_ros.package_files import package_file
@@ -74,16 +70,6 @@ def _tail(path: Path, n: int = 15) -> str:
     with contextlib.suppress(OSError):
         return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
     return ""
-
-
-def rig_groups(bags: list[Path]) -> list[list[Path]]:
-    """Bags grouped by calibration (the rig YAML beside each, its ``source:`` ignored)."""
-    groups: dict[str, list[Path]] = {}
-    for b in bags:
-        doc = yaml.safe_load(rig_path_for(b).read_text())
-        doc.pop("source", None)  # which scene it came from: not part of the calibration
-        groups.setdefault(json.dumps(doc, sort_keys=True), []).append(b)
-    return list(groups.values())
 
 
 class _Session:
@@ -177,25 +163,23 @@ def run_live(bags: list[Path], checkpoint: Path, out: Path, topics: dict[str, st
         recorder = Recorder(live, topics, force=True, node_name="oebevseg_demo_record")
         bar = None  # made once the node is up, so that it does not split the log lines
         try:
-            for group in rig_groups(bags):
-                rig = rig_path_for(group[0])
-                log(f"  starting bev_node (log: {paths['node']}) with {rig.name}")
-                session = _Session(recorder, env, logs, log)
-                try:
-                    session.start_node(
-                        [sys.executable, "-m", "oebevseg_ros.bev_node", "--ros-args",
-                         "--params-file", str(params), "-p", f"checkpoint:={checkpoint}",
-                         "-p", f"rig_calibration:={rig}", "-p", f"stale_timeout_s:={stale}"])
-                    if bar is None:
-                        bar = tqdm(total=expected_grids, desc="grids recorded", unit="grid",
-                                   disable=not progress, leave=False)
-                    session.replay_bags(group, rate, bar)
-                    session.drain(expected_grids)
-                    bar.n = recorder.counts[GRID_OUT]
-                    bar.refresh()
-                    code = session.stop_node()
-                finally:
-                    session.close()
+            log(f"  starting bev_node (log: {paths['node']}), calibration from each bag's "
+                "/tf_static")
+            session = _Session(recorder, env, logs, log)
+            try:
+                session.start_node(
+                    [sys.executable, "-m", "oebevseg_ros.bev_node", "--ros-args",
+                     "--params-file", str(params), "-p", f"checkpoint:={checkpoint}",
+                     "-p", f"stale_timeout_s:={stale}"])
+                bar = tqdm(total=expected_grids, desc="grids recorded", unit="grid",
+                           disable=not progress, leave=False)
+                session.replay_bags(bags, rate, bar)
+                session.drain(expected_grids)
+                bar.n = recorder.counts[GRID_OUT]
+                bar.refresh()
+                code = session.stop_node()
+            finally:
+                session.close()
         except BaseException:
             recorder.abandon()
             raise

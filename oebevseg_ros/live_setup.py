@@ -6,7 +6,9 @@ from __future__ import annotations
 import os
 
 from live_runtime.pipeline import LiveConfig, LivePipeline
-from live_runtime.topics import LiveTopics
+from live_runtime.topics import TF_STATIC_TOPIC, TF_TOPIC, LiveTopics
+from oebevseg_core.types import RADAR_CHANNELS
+from oebevseg_ros.package_files import resolve_package_url
 from oebevseg_ros.params import model_layout
 
 
@@ -28,18 +30,32 @@ def open_model(v: dict):
                                         v["model_process"], device.type, os.cpu_count() or 2)
     except ValueError as e:
         raise StartupError(str(e)) from None
+    try:
+        checkpoint = resolve_package_url(v["checkpoint"])
+    except FileNotFoundError as e:
+        raise StartupError(f"checkpoint {e}") from None
     torch.set_num_threads(threads)
     if not v["model_process"]:
-        return InThreadModel(v["checkpoint"], device, v["bf16"])
+        return InThreadModel(checkpoint, device, v["bf16"])
     try:  # the children load the checkpoint and send its config; this process needs no model
-        return ModelPool(v["checkpoint"], str(device), threads, v["bf16"], workers)
+        return ModelPool(checkpoint, str(device), threads, v["bf16"], workers)
     except ModelProcessError as e:
         raise StartupError(str(e)) from None
 
 
 def live_topics(v: dict, model_cfg, rig) -> LiveTopics:
     """Input topics by role: the LiDAR where the model or the rig has one (it may anchor the
-    sets), the rig's radars for a radar model."""
+    sets), the rig's radars for a radar model; with calibration from TF (``rig`` None) the
+    LiDAR topic unless it is '', every nuScenes radar channel, and /tf_static. Ego motion:
+    /tf or the odometry topic, as ``ego_motion_source`` says."""
+    motion = v["ego_motion_source"]
+    tf = TF_TOPIC if motion == "tf" else None
+    odom = v["odom_topic"] if motion == "odom" else None
+    if rig is None:
+        return LiveTopics.of(camera=v["camera_topic"], camera_info=v["camera_info_topic"],
+                             lidar=v["lidar_topic"], radar=v["radar_topic"],
+                             radar_channels=RADAR_CHANNELS if model_cfg.modality.uses_radar
+                             else (), odom=odom, tf=tf, tf_static=TF_STATIC_TOPIC)
     if model_cfg.modality.uses_lidar and rig.ego_T_lidar is None:
         raise StartupError(f"checkpoint {v['checkpoint']} is a camera + LiDAR model but the "
                            f"rig {v['rig_calibration']} has no LiDAR mounting")
@@ -50,7 +66,7 @@ def live_topics(v: dict, model_cfg, rig) -> LiveTopics:
     return LiveTopics.of(camera=v["camera_topic"], camera_info=v["camera_info_topic"],
                          lidar=v["lidar_topic"] if has_lidar else None, radar=v["radar_topic"],
                          radar_channels=rig.ego_T_radars if model_cfg.modality.uses_radar
-                         else (), odom=v["odom_topic"])
+                         else (), odom=odom, tf=tf)
 
 
 def live_config(v: dict, topics: LiveTopics) -> LiveConfig:
@@ -63,7 +79,7 @@ def live_config(v: dict, topics: LiveTopics) -> LiveConfig:
                       max_delay_ns=int(v["max_delay_ms"] * 1e6), queue_size=v["queue_size"],
                       offsets_ns=offsets, stale_timeout_ns=int(v["stale_timeout_s"] * 1e9),
                       degraded_mode=v["degraded_mode"], threshold=v["threshold"],
-                      bf16=v["bf16"])
+                      bf16=v["bf16"], world_frame=v["world_frame"], base_frame=v["frame_id"])
 
 
 def open_pipeline(v: dict):
@@ -72,7 +88,7 @@ def open_pipeline(v: dict):
     errors are quick, the model's load is not."""
     from oebevseg_core.rig_yaml import load_rig
 
-    rig = load_rig(v["rig_calibration"])
+    rig = load_rig(v["rig_calibration"]) if v["extrinsics_source"] == "rig" else None
     model = open_model(v)
     try:
         topics = live_topics(v, model.model_config, rig)

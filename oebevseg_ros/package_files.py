@@ -21,3 +21,38 @@ def package_file(relpath: str) -> Path | None:
         return p if p.is_file() else None
     except Exception:  # noqa: BLE001 - no ament index (pip-only install)
         return None
+
+
+PACKAGE_URL = "package://"
+
+
+def resolve_package_url(value: str) -> str:
+    """``package://<package>/<path>`` -> that file of the package's share directory (the
+    source tree for this package when run from it), as ROS resource URLs name them; any other
+    value unchanged. FileNotFoundError names what is missing."""
+    if not value.startswith(PACKAGE_URL):
+        return value
+    package, _, rel = value[len(PACKAGE_URL):].partition("/")
+    if not package or not rel:
+        raise FileNotFoundError(f"{value!r} is not package://<package>/<path>")
+    if package == "oebevseg_ros":
+        found = package_file(rel)
+        if found is None:
+            raise FileNotFoundError(f"{value}: oebevseg_ros has no {rel} (neither in the source "
+                                    "tree nor in an installed share directory)")
+        return str(found)
+    try:
+        from ament_index_python.packages import (
+            PackageNotFoundError,
+            get_package_share_directory,
+        )
+    except ImportError:
+        raise FileNotFoundError(f"{value}: no ament index here to find {package}") from None
+    try:
+        path = Path(get_package_share_directory(package)) / rel
+    except PackageNotFoundError:
+        raise FileNotFoundError(f"{value}: package {package} is not installed (AMENT_PREFIX_PATH"
+                                " does not list it)") from None
+    if not path.is_file():
+        raise FileNotFoundError(f"{value}: {path} does not exist")
+    return str(path)

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 from oebevseg_core.types import CAMERA_ORDER
 
 TRANSPORTS = ("compressed", "raw")
+EXTRINSICS = ("tf", "rig")
+EGO_MOTION = ("tf", "odom", "none")
 
 
 @dataclass(frozen=True)
@@ -53,10 +55,18 @@ def _num(v: float) -> str:
 
 
 PARAMS = (
-    Param("checkpoint", "", "checkpoint written by `oebevseg train`", required=True,
-          example="models/demo_cl.pt"),
-    Param("rig_calibration", "", "rig YAML written by `oebevseg convert` (<bag>.rig.yaml)",
-          required=True),
+    Param("checkpoint", "", "checkpoint written by `oebevseg train`, a path or "
+                            "package://<package>/<path>", required=True,
+          example="package://oebevseg_ros/models/demo_cl.pt"),
+    Param("extrinsics_source", "tf", "tf: each sensor's mounting is base frame <- its "
+                                     "header.frame_id from /tf_static, intrinsics from "
+                                     "camera_info; rig: the rig_calibration file",
+          choices=EXTRINSICS),
+    Param("rig_calibration", "", "rig YAML written by `oebevseg convert` (<bag>.rig.yaml); "
+                                 "needed with extrinsics_source rig"),
+    Param("ego_motion_source", "tf", "motion compensation from tf (world_frame -> frame_id "
+                                     "on /tf), odom (odom_topic) or none", choices=EGO_MOTION),
+    Param("world_frame", "map", "fixed frame of the ego poses on /tf"),
     Param("device", "cpu", "cpu, cuda or cuda:N; an unavailable device is an error"),
     Param("image_transport", "compressed", "compressed (CompressedImage) or raw (Image)",
           choices=TRANSPORTS),
@@ -65,7 +75,7 @@ PARAMS = (
     Param("lidar_topic", "/LIDAR_TOP", "PointCloud2 of the LiDAR (camera + LiDAR models)"),
     Param("radar_topic", "/{radar}", "PointCloud2 per rig radar, {radar} = channel (camera + "
                                      "radar models)"),
-    Param("odom_topic", "/odom", "nav_msgs/Odometry for motion compensation; '' for none"),
+    Param("odom_topic", "/odom", "nav_msgs/Odometry, for ego_motion_source odom"),
     Param("reference", "auto", "topic anchoring each set; auto: the LiDAR topic if the model or "
                                "the rig has one, else CAM_FRONT's image topic"),
     Param("slop_ms", 60.0, "sync window around the reference stamp", range=(0.0, 1000.0),
@@ -79,10 +89,13 @@ PARAMS = (
           range=(0.05, 3600.0), read_only=False),
     Param("degraded_mode", False, "keep running without stale cameras (masked out)",
           read_only=False),
-    Param("grid_topic", "/bev/vehicle_grid", "OccupancyGrid output"),
-    Param("heatmap_topic", "/bev/center_heatmap", "32FC1 center heatmap output"),
+    Param("grid_topic", "bev/vehicle_grid", "OccupancyGrid output (relative: under the node's "
+                                            "namespace)"),
+    Param("heatmap_topic", "bev/center_heatmap", "32FC1 center heatmap output, forward up and "
+                                                 "left on the left as in the project's pictures"),
     Param("publish_heatmap", True, "publish the center heatmap", read_only=False),
-    Param("frame_id", "base_link", "frame of the outputs"),
+    Param("frame_id", "base_link", "the ego frame: of the outputs, and the parent of the "
+                                   "sensor mountings on /tf_static"),
     Param("threshold", 0.0, "probabilities below it are published as 0 (0: all)",
           range=(0.0, 1.0), read_only=False),
     Param("bf16", False, "bf16 autocast for inference"),
@@ -100,7 +113,14 @@ BY_NAME = {p.name: p for p in PARAMS}
 
 def check_values(values: dict) -> str | None:
     """The first problem with a full set of parameter values, or None."""
-    return next((m for p in PARAMS if (m := p.problem(values[p.name]))), None)
+    problem = next((m for p in PARAMS if (m := p.problem(values[p.name]))), None)
+    if problem is None and values["extrinsics_source"] == "rig" and \
+            not values["rig_calibration"]:
+        problem = "parameter rig_calibration is required with extrinsics_source rig (a file " \
+                  "path)"
+    if problem is None and values["ego_motion_source"] == "odom" and not values["odom_topic"]:
+        problem = "ego_motion_source odom needs an odom_topic"
+    return problem
 
 
 def model_layout(model_workers: int, torch_threads: int, model_process: bool, device_type: str,

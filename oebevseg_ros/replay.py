@@ -62,7 +62,7 @@ def _qos(topic: str, msgtype: str):
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                           reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100 if topic == "/tf" else 10,
                       reliability=ReliabilityPolicy.RELIABLE)
 
 
@@ -163,12 +163,15 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
-    from oebevseg_ros.dds import use_large_data_transport
+    from oebevseg_ros.dds import transport_note, use_large_data_transport
 
     bags = _check_arguments(rate, start_s, delay_s, wait_timeout_s, wait_for_node, bags)
     stats = ReplayStats()
     readers = _open_all(bags, start_s)
     use_large_data_transport()  # a 64 MiB SHM segment, so best-effort sweeps are not lost
+    note = transport_note()
+    if note:
+        log(f"replay: warning: {note}", file=sys.stderr)
     # Our own handlers: rclpy's would invalidate the context mid-publish on SIGTERM.
     rclpy.init(args=None, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("oebevseg_replay")
@@ -242,7 +245,12 @@ def wait_for_subscriptions(node, target: str, pubs: dict, timeout_s: float,
                 return ours
         if time.monotonic() >= deadline:
             if not present:
-                why = "it is not in the ROS graph (check its name and ROS_DOMAIN_ID)"
+                others = sorted(f"{n_ns.rstrip('/')}/{n}" for n, n_ns in
+                                node.get_node_names_and_namespaces() if n == name)
+                why = (f"it is not in the ROS graph, but {', '.join(others)} is: pass "
+                       f"--wait-for-node {others[0]}" if others else
+                       "it is not in the ROS graph (check its name, its namespace and "
+                       "ROS_DOMAIN_ID)")
             elif not ours:
                 why = "it subscribes to none of the topics these bags have"
             else:

@@ -45,6 +45,9 @@ def test_colcon_build_lays_out_the_ros_install_and_ros2_run_works(tmp_path, bags
     assert (inst / "lib" / "oebevseg_ros" / "oebevseg").is_file()
     assert (inst / "share" / "oebevseg_ros" / "config" / "bev_node.param.yaml").is_file()
     assert (inst / "share" / "oebevseg_ros" / "launch" / "bev_node.launch.py").is_file()
+    # What the defaults need: the DDS profile and the demo checkpoint, found via the index.
+    assert (inst / "share" / "oebevseg_ros" / "config" / "fastdds_large_data.xml").is_file()
+    assert (inst / "share" / "oebevseg_ros" / "models" / "demo_cl.pt").is_file()
     # The CPU kernels' sources travel with the package, to be compiled on the target.
     for name in ("scan.cpp", "causal_conv.cpp", "vec.h"):
         assert list(inst.rglob(f"oebevseg_core/ops/kernels/{name}")), name
@@ -53,7 +56,8 @@ def test_colcon_build_lays_out_the_ros_install_and_ros2_run_works(tmp_path, bags
 
 def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
     """What `ros2 run oebevseg_ros bev_node` does: source the workspace, find the package
-    prefix in the ament index, run lib/<pkg>/bev_node; it must publish."""
+    prefix in the ament index, run lib/<pkg>/bev_node from another directory with the
+    installed parameter file alone; fed a bag by the installed replay, it publishes grids."""
     import os
 
     from oebevseg_ros.listener import Listener
@@ -70,27 +74,39 @@ def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
     assert Path(prefix) == install / "oebevseg_ros"
     exe = Path(prefix) / "lib" / "oebevseg_ros" / "bev_node"
     assert exe.is_file() and os.access(exe, os.X_OK)
-    rig = bags_dir / "scene-0001.rig.yaml"
     params = Path(prefix) / "share" / "oebevseg_ros" / "config" / "bev_node.param.yaml"
-    proc = subprocess.Popen([str(exe), "--ros-args", "--params-file", str(params), "-p",
-                             f"checkpoint:={ROOT / 'models' / 'demo_cl.pt'}", "-p",
-                             f"rig_calibration:={rig}"], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    elsewhere = tmp_path / "elsewhere"  # nothing of the source tree around
+    elsewhere.mkdir()
+    # The installed parameter file as it is: its checkpoint is package://, calibration tf.
+    proc = subprocess.Popen([str(exe), "--ros-args", "--params-file", str(params)], env=env,
+                            cwd=elsewhere, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
     os.environ.update({k: env[k] for k in saved})
-    listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+    listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+                         "/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid"})
     try:
         diag = listener.wait_for("/diagnostics", timeout=60, proc=proc)[0]
-        assert diag.status[0].name == "oebevseg: bev_node"
+        assert diag.status[0].name == "oebevseg: /bev_node"
+        assert diag.status[0].hardware_id.startswith("cpu: camera + LiDAR model")
+        # The installed replay feeds it a converted bag; the 1 MB sweeps must arrive.
+        replay = subprocess.run(
+            [str(Path(prefix) / "lib" / "oebevseg_ros" / "oebevseg"), "replay",
+             str(bags_dir / "scene-0001"), "--wait-for-node", "bev_node", "--delay", "0.5"],
+            env=env, cwd=elsewhere, capture_output=True, text=True, timeout=120)
+        assert replay.returncode == 0, replay.stderr
+        assert "no Fast DDS profile" not in replay.stderr, replay.stderr
+        assert len(listener.wait_for("/bev/vehicle_grid", n=3, timeout=60, proc=proc)) >= 3
     finally:
         listener.close()
         proc.terminate()
-        proc.communicate(timeout=10)
+        _, err = proc.communicate(timeout=10)
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+    assert "no Fast DDS profile" not in err, err
     assert proc.returncode == 0
 
 
@@ -101,3 +117,28 @@ def test_a_second_make_run_installs_nothing():
     res = subprocess.run(["make", "-q", ".venv/.installed"], cwd=ROOT, capture_output=True,
                          text=True)
     assert res.returncode == 0, "make would reinstall the venv: " + res.stdout + res.stderr
+
+
+def test_the_launch_file_declares_the_bring_up_arguments_and_runs_bev_node():
+    """The launch package does not install here: the file is read, not run. Its arguments
+    and the executable it starts are checked against the package."""
+    import ast
+
+    src = (ROOT / "launch" / "bev_node.launch.py").read_text()
+    tree = ast.parse(src)
+    overrides = next(n for n in ast.walk(tree) if isinstance(n, ast.Assign)
+                     and getattr(n.targets[0], "id", "") == "OVERRIDES")
+    names = {e.elts[0].value for e in overrides.value.elts}
+    declared = {c.args[0].value for c in ast.walk(tree) if isinstance(c, ast.Call)
+                and getattr(c.func, "id", "") == "DeclareLaunchArgument" and c.args
+                and isinstance(c.args[0], ast.Constant)}
+    assert {"checkpoint", "extrinsics_source", "device"} <= names
+    assert {"params", "namespace"} <= declared
+    from oebevseg_ros.params import BY_NAME
+
+    assert names <= set(BY_NAME)  # each override is a node parameter
+    node = next(c for c in ast.walk(tree) if isinstance(c, ast.Call)
+                and getattr(c.func, "id", "") == "Node")
+    kw = {k.arg: getattr(k.value, "value", None) for k in node.keywords}
+    assert kw["package"] == "oebevseg_ros" and kw["executable"] == "bev_node"
+    assert "bev_node = oebevseg_ros.bev_node:main" in (ROOT / "setup.py").read_text()

@@ -36,7 +36,8 @@ def _cmd_eval_bag(args: argparse.Namespace) -> int:
 
     result, _ = evaluate_bags(args.checkpoint, args.bag, args.out, device=args.device,
                               force=args.force, workers=args.workers, bf16=args.bf16,
-                              slop_ms=args.slop_ms, rigs=args.rig, progress=not args.quiet)
+                              slop_ms=args.slop_ms, rigs=args.rig, progress=not args.quiet,
+                              calibration=args.calibration)
     print(f"bags {', '.join(map(str, args.bag))}")
     print(format_iou_table({str(args.checkpoint): result.counts}, "center"))
     print(result.summary())
@@ -65,8 +66,12 @@ def register(sub) -> None:
     b.add_argument("--bag", nargs="+", required=True,
                    help="rosbag2 directories (with /gt/vehicle_grid)")
     b.add_argument("--out", required=True, help="output rosbag2 directory (MCAP)")
+    b.add_argument("--calibration", choices=("tf", "rig"), default=None,
+                   help="tf: each bag's /tf_static mountings and /tf ego motion; rig: a rig "
+                        "YAML and /odom (default: rig with --rig, else tf)")
     b.add_argument("--rig", nargs="+", default=None,
-                   help="rig calibration per bag (default: <bag>.rig.yaml beside each)")
+                   help="rig calibration per bag, for --calibration rig (default: "
+                        "<bag>.rig.yaml beside each)")
     b.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     b.add_argument("--workers", type=non_negative_int, default=None,
                    help="decoding threads, which run while the model does (0: decode in the "

@@ -31,6 +31,7 @@ from msg_adapters.pointcloud2 import (
     pointcloud2_to_array,
     xyz,
 )
+from oebevseg_core.viz import bev_to_picture
 from tests.lookup_fixture import TYPESTORE
 
 RGB = np.random.default_rng(0).integers(0, 255, (24, 40, 3), dtype=np.uint8)
@@ -219,6 +220,19 @@ def test_bev_image32_round_trip(lookup):
     np.testing.assert_array_equal(image32_to_bev(bev_to_image32(lookup, bev, 1)), bev)
 
 
+def test_the_heatmap_image_shows_forward_up_and_left_on_the_left(lookup):
+    """A grid of 4 rows (y) x 6 columns (x): the cell farthest forward and farthest left
+    (the last column, the last row) is the image's top-left pixel, the one nearest behind
+    and rightmost its bottom-right; the image is 6 high and 4 wide."""
+    bev = np.zeros((4, 6), np.float32)
+    bev[3, 5] = 1.0  # x = xmax side, y = ymax (left)
+    bev[0, 0] = 2.0  # x = xmin (behind), y = ymin (right)
+    bev[0, 5] = 3.0  # forward, right
+    img = image_to_array(bev_to_image32(lookup, bev, 1))
+    assert img.shape == (6, 4)
+    assert img[0, 0] == 1.0 and img[5, 3] == 2.0 and img[0, 3] == 3.0
+
+
 def test_same_bytes_in_both_worlds():
     """A rosbags-serialised message deserialised by rclpy reads back identically."""
     from tests.lookup_fixture import rosbags_lookup
@@ -253,7 +267,8 @@ def test_byte_fields_are_what_each_world_stores():
         img, grid = bev_to_image32(lk, values, 7), occupancy_grid(lk, occ, info, 7)
         want = array.array if lk is rclpy_lookup else np.ndarray
         assert isinstance(img.data, want) and isinstance(grid.data, want)
-        assert bytes(img.data) == values.tobytes() and bytes(grid.data) == occ.tobytes()
+        assert bytes(img.data) == bev_to_picture(values).tobytes()
+        assert bytes(grid.data) == occ.tobytes()
     back = deserialize_message(serialize_message(occupancy_grid(rclpy_lookup, occ, info, 7)),
                                rclpy_lookup("nav_msgs/msg/OccupancyGrid"))
     np.testing.assert_array_equal(occupancy_to_array(back)[0], occ)

@@ -55,7 +55,8 @@ def start_node(params: Path, env, *extra) -> subprocess.Popen:
 
 
 def replay(bag, env, *args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "oebevseg_ros.cli", "replay", str(bag),
+    bags = [str(b) for b in (bag if isinstance(bag, list) else [bag])]
+    return subprocess.run([sys.executable, "-m", "oebevseg_ros.cli", "replay", *bags,
                            "--delay", "0.5", "--wait-for-node", "bev_node", *args], env=env,
                           capture_output=True, text=True, timeout=timeout)
 
@@ -63,7 +64,7 @@ def replay(bag, env, *args, timeout=120):
 TOPICS = {"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
           "/bev/center_heatmap": "sensor_msgs/msg/Image",
           "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-          "/bev_node/processing_time_ms": "std_msgs/msg/Float64"}
+          "/bev_node/debug/processing_time_ms": "std_msgs/msg/Float64"}
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +72,7 @@ def live(bags_dir, ros_env, tmp_path_factory):
     """The node running on the demo checkpoint, a listener, and eval-bag's predictions."""
     tmp = tmp_path_factory.mktemp("node")
     bag = bags_dir / SCENE
-    params = params_file(tmp, checkpoint=str(DEMO), rig_calibration=str(rig_path_for(bag)),
-                         slop_ms=45.5, stale_timeout_s=2.0)
+    params = params_file(tmp, checkpoint=str(DEMO), slop_ms=45.5, stale_timeout_s=2.0)
     proc = start_node(params, ros_env)
     listener = Listener(TOPICS)
     try:
@@ -100,7 +100,7 @@ def test_replayed_bag_gives_eval_bag_s_grids(live, ros_env):
         raise AssertionError(f"{e}; diagnostics: "
                              f"{values_of(listener.messages('/diagnostics')[-1])}") from None
     heat = listener.wait_for("/bev/center_heatmap", n=3, proc=proc)
-    assert listener.wait_for("/bev_node/processing_time_ms", n=3)[0].data > 0
+    assert listener.wait_for("/bev_node/debug/processing_time_ms", n=3)[0].data > 0
     want = {stamp: pred for (_, stamp), pred in result.predictions.items()}
     assert len(want) == 3
     by_stamp = {stamp_to_ns(g.header.stamp): g for g in grids}
@@ -115,6 +115,80 @@ def test_replayed_bag_gives_eval_bag_s_grids(live, ros_env):
         assert (values == expected).mean() > 0.999
     h = heat[0]
     assert (h.encoding, h.width, h.height) == ("32FC1", 200, 200)
+
+
+def test_two_bags_of_different_calibrations_are_each_run_on_their_own(live, ros_env, bags_dir,
+                                                                     tmp_path):
+    """Two scenes back to back in one replay, with no rig file, the second recorded on a car
+    whose LiDAR and cameras are mounted elsewhere: its /tf_static takes over from its first
+    frame, and each bag's grids are eval-bag's on that bag."""
+    from tests.bagtools import recalibrated_copy
+
+    proc, listener, bag, result = live
+    moved = {"LIDAR_TOP": (1.5, 0.0, 0.0)} | {f"{c}_optical": (0.0, 0.4, 0.0)
+                                             for c in ("CAM_FRONT", "CAM_BACK")}
+    other = recalibrated_copy(bags_dir / "scene-0002", tmp_path / "other-car", moved)
+    runs = [evaluate_bags(DEMO, [b], tmp_path / f"eval{i}", device="cpu",
+                          keep_predictions=True, progress=False, slop_ms=45.5)[0]
+            for i, b in enumerate((other, bags_dir / "scene-0002"))]
+    want = [{s: p.vehicle_prob for (_, s), p in r.predictions.items()}
+            for r in (result, runs[0])]
+    nominal = {s: p.vehicle_prob for (_, s), p in runs[1].predictions.items()}
+    differ = [np.abs(want[1][s] - nominal[s]).max() for s in nominal]
+    assert min(differ) > 0.2, differ  # its own calibration matters
+    before = len(listener.messages("/bev/vehicle_grid"))
+    res = replay([bag, other], ros_env, "--rate", "0.5")
+    assert res.returncode == 0, res.stderr
+    try:
+        grids = listener.wait_for("/bev/vehicle_grid", n=before + 6, proc=proc)[before:]
+    except AssertionError as e:
+        got = [stamp_to_ns(g.header.stamp) for g in listener.messages("/bev/vehicle_grid")]
+        raise AssertionError(f"{e}; got {got}; want {sorted(want[0])}; diagnostics: "
+                             f"{values_of(listener.messages('/diagnostics')[-1])}") from None
+    assert len(grids) == 6
+    assert [stamp_to_ns(g.header.stamp) for g in grids] == sorted(want[0]) + sorted(want[1])
+    for i, grid in enumerate(grids):  # bag 1's three keyframes, then bag 2's
+        stamp = stamp_to_ns(grid.header.stamp)
+        expected = probability_to_occupancy(want[i // 3][stamp])
+        values = occupancy_to_array(grid)[0].astype(int)
+        assert np.abs(values - expected).max() <= 1, (i, stamp)
+        assert (values == expected).mean() > 0.999, (i, stamp)
+
+
+def test_a_namespace_moves_every_output_and_replay_says_how_to_wait_for_it(bags_dir, ros_env,
+                                                                          tmp_path):
+    """`-r __ns:=/perception`: the grid, the heatmap and the debug topics move under it,
+    /diagnostics stays absolute; replay waiting for the bare name says which name to use."""
+    params = params_file(tmp_path, checkpoint=str(DEMO), slop_ms=45.5)
+    proc = start_node(params, ros_env, "-r", "__ns:=/perception")
+    listener = Listener({"/perception/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+                         "/perception/bev/center_heatmap": "sensor_msgs/msg/Image",
+                         "/perception/bev_node/debug/processing_time/inference_ms":
+                             "std_msgs/msg/Float64",
+                         "/perception/bev_node/debug/pipeline_latency_ms":
+                             "std_msgs/msg/Float64",
+                         "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+    try:
+        diag = listener.wait_for("/diagnostics", proc=proc, timeout=60)[0]
+        assert diag.status[0].name == "oebevseg: /perception/bev_node"
+        bare = replay(bags_dir / SCENE, ros_env, "--wait-timeout", "3")
+        assert bare.returncode != 0
+        assert "--wait-for-node /perception/bev_node" in bare.stderr, bare.stderr
+        res = subprocess.run([sys.executable, "-m", "oebevseg_ros.cli", "replay",
+                              str(bags_dir / SCENE), "--delay", "0.5", "--wait-for-node",
+                              "/perception/bev_node"], env=ros_env, capture_output=True,
+                             text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+        for topic in ("/perception/bev/vehicle_grid", "/perception/bev/center_heatmap",
+                      "/perception/bev_node/debug/processing_time/inference_ms",
+                      "/perception/bev_node/debug/pipeline_latency_ms"):
+            listener.wait_for(topic, n=3, proc=proc)
+        assert listener.messages("/perception/bev_node/debug/processing_time/"
+                                 "inference_ms")[0].data > 0
+    finally:
+        proc.kill()
+        proc.communicate(timeout=10)
+        listener.close()
 
 
 def test_parameters_from_the_yaml_are_in_effect_and_bad_values_are_refused(live):
@@ -161,13 +235,15 @@ def test_garbage_on_every_input_is_counted_and_the_node_keeps_running(live):
     pts["x"] = np.nan
     cloud = array_to_pointcloud2(L, pts, stamp, "LIDAR_TOP")
     cloud.point_step = 4  # fields run past it
-    odom = L("nav_msgs/msg/Odometry")()
-    odom.header.stamp.sec = stamp // 10**9
-    odom.pose.pose.position.x = float("nan")
+    tf = L("tf2_msgs/msg/TFMessage")(transforms=[L("geometry_msgs/msg/TransformStamped")(
+        child_frame_id="base_link")])
+    tf.transforms[0].header.frame_id = "map"
+    tf.transforms[0].header.stamp.sec = stamp // 10**9
+    tf.transforms[0].transform.translation.x = float("nan")
     later = array_to_pointcloud2(L, pts, stamp + 10**8, "LIDAR_TOP")
     v = {}
     for _ in range(3):  # best-effort samples may be lost while discovery settles
-        for topic, msg, qos in sent + [("/LIDAR_TOP", cloud, None), ("/odom", odom, 50),
+        for topic, msg, qos in sent + [("/LIDAR_TOP", cloud, None), ("/tf", tf, 100),
                                        ("/LIDAR_TOP", later, None)]:
             listener.publish(topic, msg, qos)
         t0 = time.monotonic()
@@ -175,7 +251,7 @@ def test_garbage_on_every_input_is_counted_and_the_node_keeps_running(live):
             diag = listener.messages("/diagnostics")[-1]
             v = values_of(diag)
             errors = {k: n for k, n in v.items() if k.startswith("errors")}
-            if any("/odom" in k for k in errors) and len(errors) >= 2:
+            if any("/tf" in k for k in errors) and len(errors) >= 2:
                 break
             time.sleep(0.2)
         else:
@@ -184,7 +260,8 @@ def test_garbage_on_every_input_is_counted_and_the_node_keeps_running(live):
     assert proc.poll() is None
     errors = {k: n for k, n in v.items() if k.startswith("errors")}
     assert errors, v
-    assert any("/odom" in k for k in errors), errors
+    assert any("/tf: bad transform" in k for k in errors), errors
+    assert any("CompressedImage" in k and "decode" in k for k in errors), errors
     assert diag.status[0].level == b"\x01"  # WARN
 
 
@@ -238,7 +315,10 @@ def test_bad_start_up_is_one_line_and_a_non_zero_exit(bags_dir, ros_env, tmp_pat
          "cannot be read"),
         (dict(checkpoint=str(DEMO), rig_calibration=str(rig), device="cuda:3"), "cuda"),
         (dict(checkpoint=str(DEMO), rig_calibration=str(rig), slop_ms=-3.0), "slop_ms"),
-        (dict(checkpoint=str(DEMO), rig_calibration=""), "rig_calibration"),
+        (dict(checkpoint=str(DEMO), extrinsics_source="rig", rig_calibration=""),
+         "rig_calibration is required with extrinsics_source rig"),
+        (dict(checkpoint=str(DEMO), extrinsics_source="yaml"), "extrinsics_source"),
+        (dict(checkpoint="package://oebevseg_ros/models/none.pt"), "oebevseg_ros has no"),
         (dict(checkpoint=str(DEMO), rig_calibration=str(rig), model_workers=2,
               model_process=False), "model_workers 2 needs model_process true"),
         (dict(checkpoint=str(DEMO), rig_calibration=str(rig), model_workers=17),
