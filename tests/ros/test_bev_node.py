@@ -155,42 +155,6 @@ def test_two_bags_of_different_calibrations_are_each_run_on_their_own(live, ros_
         assert (values == expected).mean() > 0.999, (i, stamp)
 
 
-def test_a_namespace_moves_every_output_and_replay_says_how_to_wait_for_it(bags_dir, ros_env,
-                                                                          tmp_path):
-    """`-r __ns:=/perception`: the grid, the heatmap and the debug topics move under it,
-    /diagnostics stays absolute; replay waiting for the bare name says which name to use."""
-    params = params_file(tmp_path, checkpoint=str(DEMO), slop_ms=45.5)
-    proc = start_node(params, ros_env, "-r", "__ns:=/perception")
-    listener = Listener({"/perception/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
-                         "/perception/bev/center_heatmap": "sensor_msgs/msg/Image",
-                         "/perception/bev_node/debug/processing_time/inference_ms":
-                             "std_msgs/msg/Float64",
-                         "/perception/bev_node/debug/pipeline_latency_ms":
-                             "std_msgs/msg/Float64",
-                         "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
-    try:
-        diag = listener.wait_for("/diagnostics", proc=proc, timeout=60)[0]
-        assert diag.status[0].name == "oebevseg: /perception/bev_node"
-        bare = replay(bags_dir / SCENE, ros_env, "--wait-timeout", "3")
-        assert bare.returncode != 0
-        assert "--wait-for-node /perception/bev_node" in bare.stderr, bare.stderr
-        res = subprocess.run([sys.executable, "-m", "oebevseg_ros.cli", "replay",
-                              str(bags_dir / SCENE), "--delay", "0.5", "--wait-for-node",
-                              "/perception/bev_node"], env=ros_env, capture_output=True,
-                             text=True, timeout=120)
-        assert res.returncode == 0, res.stderr
-        for topic in ("/perception/bev/vehicle_grid", "/perception/bev/center_heatmap",
-                      "/perception/bev_node/debug/processing_time/inference_ms",
-                      "/perception/bev_node/debug/pipeline_latency_ms"):
-            listener.wait_for(topic, n=3, proc=proc)
-        assert listener.messages("/perception/bev_node/debug/processing_time/"
-                                 "inference_ms")[0].data > 0
-    finally:
-        proc.kill()
-        proc.communicate(timeout=10)
-        listener.close()
-
-
 def test_parameters_from_the_yaml_are_in_effect_and_bad_values_are_refused(live):
     from rclpy.parameter import Parameter
 
@@ -330,3 +294,43 @@ def test_bad_start_up_is_one_line_and_a_non_zero_exit(bags_dir, ros_env, tmp_pat
         lines = [ln for ln in err.splitlines() if ln.strip()]
         assert proc.returncode != 0 and "Traceback" not in err, (values, err)
         assert any(expect in ln for ln in lines) and len(lines) <= 2, (values, err)
+
+
+def test_a_namespace_moves_every_output_and_replay_says_how_to_wait_for_it(bags_dir, ros_env,
+                                                                          tmp_path):
+    """`-r __ns:=/perception`: the grid, the heatmap and the debug topics move under it,
+    /diagnostics stays absolute; replay waiting for the bare name says which name to use.
+    (Last in the module: the module's other bev_node has stopped by now.)"""
+    params = params_file(tmp_path, checkpoint=str(DEMO), slop_ms=45.5)
+    proc = start_node(params, ros_env, "-r", "__ns:=/perception")
+    listener = Listener({"/perception/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+                         "/perception/bev/center_heatmap": "sensor_msgs/msg/Image",
+                         "/perception/bev_node/debug/processing_time/inference_ms":
+                             "std_msgs/msg/Float64",
+                         "/perception/bev_node/debug/pipeline_latency_ms":
+                             "std_msgs/msg/Float64",
+                         "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+    try:
+        t0 = time.monotonic()  # another bev_node of this module may publish /diagnostics too
+        while not any(d.status[0].name == "oebevseg: /perception/bev_node"
+                      for d in listener.messages("/diagnostics")):
+            assert proc.poll() is None and time.monotonic() - t0 < 60, "no /diagnostics"
+            time.sleep(0.2)
+        bare = replay(bags_dir / SCENE, ros_env, "--wait-timeout", "3")
+        assert bare.returncode != 0
+        assert "--wait-for-node /perception/bev_node" in bare.stderr, bare.stderr
+        res = subprocess.run([sys.executable, "-m", "oebevseg_ros.cli", "replay",
+                              str(bags_dir / SCENE), "--delay", "0.5", "--wait-for-node",
+                              "/perception/bev_node"], env=ros_env, capture_output=True,
+                             text=True, timeout=120)
+        assert res.returncode == 0, res.stderr
+        for topic in ("/perception/bev/vehicle_grid", "/perception/bev/center_heatmap",
+                      "/perception/bev_node/debug/processing_time/inference_ms",
+                      "/perception/bev_node/debug/pipeline_latency_ms"):
+            listener.wait_for(topic, n=3, proc=proc)
+        assert listener.messages("/perception/bev_node/debug/processing_time/"
+                                 "inference_ms")[0].data > 0
+    finally:
+        proc.kill()
+        proc.communicate(timeout=10)
+        listener.close()

@@ -40,8 +40,14 @@ def test_the_readme_parameter_table_is_the_table_written_out():
 def test_the_defaults_pass_their_own_checks_but_the_required_ones():
     values = {p.name: p.default for p in PARAMS}
     assert check_values(values) == "parameter checkpoint is required (a file path)"
-    values |= {"checkpoint": "c.pt", "rig_calibration": "r.yaml"}
-    assert check_values(values) is None
+    values |= {"checkpoint": "c.pt"}
+    assert check_values(values) is None  # calibration and ego motion from tf by default
+    rig = values | {"extrinsics_source": "rig"}
+    assert check_values(rig) == ("parameter rig_calibration is required with "
+                                 "extrinsics_source rig (a file path)")
+    assert check_values(rig | {"rig_calibration": "r.yaml"}) is None
+    assert "odom_topic" in check_values(values | {"ego_motion_source": "odom",
+                                                  "odom_topic": ""})
 
 
 @pytest.mark.parametrize("name, value, message", [
@@ -52,7 +58,8 @@ def test_the_defaults_pass_their_own_checks_but_the_required_ones():
     ("camera_offsets_ms", [0.0] * 5, "camera_offsets_ms must be 6 values in [-1000, 1000]"),
     ("camera_offsets_ms", [0.0] * 5 + [2000.0], "camera_offsets_ms must be 6 values"),
     ("image_transport", "theora", "image_transport must be one of ('compressed', 'raw')"),
-    ("rig_calibration", "", "parameter rig_calibration is required"),
+    ("extrinsics_source", "urdf", "extrinsics_source must be one of ('tf', 'rig')"),
+    ("ego_motion_source", "gps", "ego_motion_source must be one of ('tf', 'odom', 'none')"),
 ])
 def test_each_row_refuses_what_it_should(name, value, message):
     assert message in BY_NAME[name].problem(value)

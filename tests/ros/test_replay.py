@@ -105,7 +105,7 @@ def test_replay_reaches_a_subscriber_in_another_process(bags_dir, ros_env):
         node.destroy_node()
         rclpy.shutdown()
     assert proc.returncode == 0, err
-    assert "skipping ['/tf', '/tf_static']" in err  # one clear warning, not one per message
+    assert "skipping" not in err  # tf2_msgs is built in the set-up: /tf and /tf_static go too
     assert f"subscriptions to {len(stamps)} topics matched after" in err, err
     assert "published" in out and "lateness" in out
     for topic, want in stamps.items():
