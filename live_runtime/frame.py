@@ -120,10 +120,6 @@ class SweepHistory:
     def clear(self) -> None:
         self._msgs.clear()
 
-    def newest_ns(self, topic: str) -> int | None:
-        q = self._msgs.get(topic)
-        return q[-1][0] if q else None
-
     def sweeps(self, topic: str, msg, n: int, stamp_ns: int | None = None) -> list:
         """``msg`` (stamped ``stamp_ns``, default its header's) and up to ``n - 1`` messages
         before it on ``topic``, newest first."""

@@ -77,7 +77,6 @@ class LiveLoop:
         self.infos: dict[str, object] = {}  # camera -> its newest camera_info
         self.masked: tuple[str, ...] = ()
         self.sync = self._make_sync()
-        self._jumps = 0
 
     # -- what is synchronised --------------------------------------------------------------
 
@@ -104,7 +103,6 @@ class LiveLoop:
         if masked != self.masked:
             self.masked = masked
             self.sync = self._make_sync()
-            self._jumps = 0
 
     def set_slop(self, slop_ns: int) -> None:
         """A new sync window, in effect for the sets decided from now on."""
@@ -126,28 +124,20 @@ class LiveLoop:
             self._add_pose(stamp, msg)
             return []
         sweep = topic in self.sweep_counts
-        newest = self.history.newest_ns(topic) if sweep else None
-        back = newest is not None and stamp <= newest  # restarts the topic's history
-        if sweep and not back:
-            self.history.add(topic, msg, stamp)
         if topic not in self.sync.topics:
-            if back:
+            if sweep:
                 self.history.add(topic, msg, stamp)
             return []  # a masked camera, or a point topic only the history keeps
         jumps = self.sync.jumps
         sets = self.sync.add(topic, msg, stamp_ns=stamp)
-        if self.sync.jumps == jumps:
-            decided = self._decided(sets)  # before a sweep back in time empties its history
-            if back:
-                self.history.add(topic, msg, stamp)
-            return decided
-        # A bag loop, the next bag or a reset: the sets decided before it take their sweeps
-        # first, then the sweep history starts afresh. The ego poses are kept (the frames of
-        # those sets still need them); each pose buffer starts afresh on its own when its
-        # stamps go back (POSE_JUMP_BACK_NS, tf_buffer.JUMP_BACK_NS).
-        self._jumps = self.sync.jumps
+        # Each set takes its sweeps before this message joins the history: a sweep back in
+        # time restarts its topic there, and a time jump (a bag loop, the next bag, a reset)
+        # restarts them all, after the sets decided before it. The ego poses are kept (the
+        # frames of those sets still need them); each pose buffer starts afresh on its own
+        # when its stamps go back (POSE_JUMP_BACK_NS, tf_buffer.JUMP_BACK_NS).
         decided = self._decided(sets)
-        self.history.clear()
+        if self.sync.jumps != jumps:
+            self.history.clear()
         if sweep:
             self.history.add(topic, msg, stamp)
         return decided

@@ -63,8 +63,9 @@ def build(name: str, prefix: Path, log=print) -> str:
     stamp = _stamp(prefix, name)
     ours = stamp.is_file() and stamp.read_text().strip() == digest
     spec = importlib.util.find_spec(name)
-    if spec is not None and not stamp.is_file():
-        return f"{name}: provided by {Path(spec.origin).parent} (not built)"
+    found = Path(spec.origin).parent if spec is not None and spec.origin else None
+    if found is not None and not stamp.is_file() and not found.is_relative_to(prefix):
+        return f"{name}: provided by {found} (not built)"  # a ROS install's own
     if ours and _importable(name):
         return f"{name}: up to date in {prefix}"
     missing = _missing_tools()
