@@ -30,6 +30,7 @@ setup(
         "console_scripts": [
             "oebevseg = oebevseg_ros.cli:main",
             "bev_node = oebevseg_ros.bev_node:main",
+            "bev_managed_node = oebevseg_ros.managed_node:main",
         ],
     },
 )

@@ -1,5 +1,5 @@
-"""Launch bev_node with the package's parameter
-file and the arguments a robot's bring-up sets.
+"""Launch bev_node (or, with ``managed:=true``, the lifecycle node bev_managed_node) with the
+package's parameter file and the arguments a robot's bring-up sets.
 
     ros2 launch oebevseg_ros bev_node.launch.py namespace:=perception \\
         checkpoint:=/models/my.pt extrinsics_source:=tf device:=cuda
@@ -13,7 +13,7 @@ from pathlib import Path
 from ament_index_python.packages import get_package_share_directory
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
-from launch_ros.actions import Node
+from launch_ros.actions import LifecycleNode, Node
 
 from launch import LaunchDescription
 
@@ -29,10 +29,13 @@ OVERRIDES = (
 
 def _node(context):
     overrides = {name: LaunchConfiguration(name).perform(context) for name, _ in OVERRIDES}
-    return [Node(package="oebevseg_ros", executable="bev_node", name="bev_node",
-                 namespace=LaunchConfiguration("namespace"), output="screen",
-                 parameters=[LaunchConfiguration("params"),
-                             {k: v for k, v in overrides.items() if v}])]
+    args = dict(package="oebevseg_ros", name="bev_node",
+                namespace=LaunchConfiguration("namespace").perform(context), output="screen",
+                parameters=[LaunchConfiguration("params"),
+                            {k: v for k, v in overrides.items() if v}])
+    if LaunchConfiguration("managed").perform(context).lower() in ("true", "1"):
+        return [LifecycleNode(executable="bev_managed_node", **args)]
+    return [Node(executable="bev_node", **args)]
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -43,6 +46,9 @@ def generate_launch_description() -> LaunchDescription:
                               description="bev_node parameter file"),
         DeclareLaunchArgument("namespace", default_value="",
                               description="namespace of the node and its outputs"),
+        DeclareLaunchArgument("managed", default_value="false",
+                              description="true: the lifecycle node bev_managed_node, for a "
+                                          "lifecycle manager to configure and activate"),
         *(DeclareLaunchArgument(name, default_value="", description=text)
           for name, text in OVERRIDES),
         OpaqueFunction(function=_node),

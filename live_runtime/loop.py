@@ -104,6 +104,12 @@ class LiveLoop:
             self.masked = masked
             self.sync = self._make_sync()
 
+    def restart(self) -> None:
+        """Forget the open sets and the sweeps (inputs stopped for a while); the TF tree, the
+        poses and the camera_infos stay."""
+        self.sync = self._make_sync()
+        self.history.clear()
+
     def set_slop(self, slop_ns: int) -> None:
         """A new sync window, in effect for the sets decided from now on."""
         self.cfg.slop_ns = self.sync.slop_ns = int(slop_ns)

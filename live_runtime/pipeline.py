@@ -206,6 +206,17 @@ class LivePipeline:
             self._stopped = True
             self._ready.notify_all()
 
+    def resume(self) -> None:
+        """After ``stop``: ready for new inputs (a managed node activated again). What was
+        open or waiting is forgotten; the TF tree, the poses and the error and output
+        counters stay (the sync counts its drops afresh)."""
+        with self._ready:
+            self._stopped = False
+            self._pending = None
+            self._received.clear()
+            self._clock_offset = None
+            self.loop.restart()
+
     def process(self, pending: DecidedSet) -> LiveOutput | None:
         """Build the frame and predict; a bad message is counted and None returned."""
         built = self.prepare(pending)

@@ -58,8 +58,10 @@ def transform_type():
             "odom") from None
 
 
-def _descriptor(p) -> ParameterDescriptor:
-    desc = ParameterDescriptor(description=p.description, read_only=p.read_only)
+def _descriptor(p, fixed: bool = True) -> ParameterDescriptor:
+    """``fixed``: a start-up parameter is read-only (a managed node's take ``ros2 param
+    set`` while unconfigured; ``_on_set`` refuses them once configured)."""
+    desc = ParameterDescriptor(description=p.description, read_only=p.read_only and fixed)
     if p.range is not None and not p.length:
         lo, hi = p.range
         if isinstance(p.default, int):
@@ -69,11 +71,23 @@ def _descriptor(p) -> ParameterDescriptor:
     return desc
 
 
-class BevNode(Node):
-    def __init__(self, **kwargs) -> None:
-        super().__init__("bev_node", **kwargs)
+class BevParts:
+    """What bev_node is made of, in the order a managed node goes through it: ``declare``
+    the parameters; ``load`` the checkpoint (configure); ``make_publishers``; ``start``
+    subscribing and inferring (activate); ``stop`` (deactivate); ``unload`` (cleanup). Mixed
+    into an rclpy ``Node`` (``BevNode``) or ``LifecycleNode`` (``managed_node``)."""
+
+    model = pipeline = runner = None
+
+    def declare(self, fixed: bool = True) -> None:
         for p in PARAMS:
-            self.declare_parameter(p.name, p.default, _descriptor(p))
+            self.declare_parameter(p.name, p.default, _descriptor(p, fixed))
+        self.add_on_set_parameters_callback(self._on_set)
+        self._subs, self._diag_timer = [], None
+
+    def load(self) -> None:
+        """Parameters checked, then the model and the pipeline; StartupError (or the
+        checkpoint's own error) for what cannot start."""
         self.values = {p.name: self._get(p.name) for p in PARAMS}
         problem = check_values(self.values)
         if problem:
@@ -83,41 +97,61 @@ class BevNode(Node):
         self.model, self.pipeline = open_pipeline(self.values)
         self.hardware_id = f"{self.values['device']}: {self.pipeline.model_cfg.modality.label} " \
             f"model {os.path.basename(self.values['checkpoint'])}"
-        self.add_on_set_parameters_callback(self._on_set)
-        self._make_publishers()
+
+    def start(self) -> None:
         self._make_subscriptions()
         self.runner = LiveRunner(self.pipeline, self._publish,
                                  max(1, len(self.model.processes)),
                                  warn=self.get_logger().warning)
         self.runner.start()
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+
+    def stop(self) -> None:
+        """No more inputs, inference or outputs; the model stays loaded."""
+        if self._diag_timer is not None:
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = None
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        self._subs = []
+        if self.runner is not None:
+            self.runner.stop()
+            self.runner = None
+            self.pipeline.resume()
+
+    def unload(self) -> None:
+        self.stop()
+        if self.model is not None:
+            self.model.close()
+        self.model = self.pipeline = None
+
+    def describe_start(self) -> str:
         m, v = self.pipeline.model_cfg, self.values
         calib = "calibration from /tf_static" if v["extrinsics_source"] == "tf" else \
             f"calibration from {v['rig_calibration']}"
-        self.get_logger().info(
-            f"bev_node: {v['checkpoint']} (modality {m.modality}, input {m.image_hw[0]}x"
-            f"{m.image_hw[1]}) on {v['device']} in {self.model.describe()}; {calib}, ego "
-            f"motion {v['ego_motion_source']}; reference {self.pipeline.cfg.reference}; "
-            f"publishing {self.grid_pub.topic_name}")
+        return (f"{self.get_name()}: {v['checkpoint']} (modality {m.modality}, input "
+                f"{m.image_hw[0]}x{m.image_hw[1]}) on {v['device']} in "
+                f"{self.model.describe()}; {calib}, ego motion {v['ego_motion_source']}; "
+                f"reference {self.pipeline.cfg.reference}; publishing "
+                f"{self.grid_pub.topic_name}")
 
     def _get(self, name: str):
         v = self.get_parameter(name).value
         return [float(x) for x in v] if isinstance(BY_NAME[name].default, list) else v
 
-    def _make_publishers(self) -> None:
+    def make_publishers(self, create) -> list:
+        """The outputs, made by ``create(type, topic, depth)``; returns them all."""
         v = self.values
-        self.grid_pub = self.create_publisher(L("nav_msgs/msg/OccupancyGrid"),
-                                              v["grid_topic"], 10)
-        self.heat_pub = self.create_publisher(L("sensor_msgs/msg/Image"), v["heatmap_topic"],
-                                              10)
+        self.grid_pub = create(L("nav_msgs/msg/OccupancyGrid"), v["grid_topic"], 10)
+        self.heat_pub = create(L("sensor_msgs/msg/Image"), v["heatmap_topic"], 10)
         F = L("std_msgs/msg/Float64")
-        self.proc_pub = self.create_publisher(F, "~/debug/processing_time_ms", 10)
-        self.stage_pubs = {s: self.create_publisher(F, f"~/debug/processing_time/{s}_ms", 10)
-                           for s in STAGES}
-        self.lat_pub = self.create_publisher(F, "~/debug/pipeline_latency_ms", 10)
+        self.proc_pub = create(F, "~/debug/processing_time_ms", 10)
+        self.stage_pubs = {s: create(F, f"~/debug/processing_time/{s}_ms", 10) for s in STAGES}
+        self.lat_pub = create(F, "~/debug/pipeline_latency_ms", 10)
         self._publish_ms = 0.0  # the previous output's publishing time
-        self.diag_pub = self.create_publisher(L("diagnostic_msgs/msg/DiagnosticArray"),
-                                              "/diagnostics", 10)
+        self.diag_pub = create(L("diagnostic_msgs/msg/DiagnosticArray"), "/diagnostics", 10)
+        return [self.grid_pub, self.heat_pub, self.proc_pub, *self.stage_pubs.values(),
+                self.lat_pub, self.diag_pub]
 
     def _make_subscriptions(self) -> None:
         pl, t = self.pipeline, self.pipeline.topics
@@ -159,12 +193,15 @@ class BevNode(Node):
                     lambda m, topic=topic: pl.on_transforms(topic, m), qos_tf))
 
     def _on_set(self, params) -> SetParametersResult:
+        configured = self.pipeline is not None
         for p in params:
             row = BY_NAME.get(p.name)
-            problem = row and (f"{p.name} is fixed at start-up" if row.read_only
-                               else row.problem(p.value))
+            problem = row and (f"{p.name} is fixed at start-up" if row.read_only and
+                               configured else row.problem(p.value))
             if problem:
                 return SetParametersResult(successful=False, reason=problem)
+        if not configured:  # a managed node reads them all when it is configured
+            return SetParametersResult(successful=True)
         cfg = self.pipeline.cfg
         for p in params:
             if p.name == "slop_ms":
@@ -209,9 +246,21 @@ class BevNode(Node):
         arr.header.stamp = self.get_clock().now().to_msg()
         self.diag_pub.publish(arr)
 
+
+
+class BevNode(BevParts, Node):
+    """bev_node: loads, publishes and subscribes as it is made."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__("bev_node", **kwargs)
+        self.declare()
+        self.load()
+        self.make_publishers(self.create_publisher)
+        self.start()
+        self.get_logger().info(self.describe_start())
+
     def shutdown(self) -> None:
-        self.runner.stop()
-        self.model.close()
+        self.unload()
 
 
 def make_executor():
@@ -234,7 +283,8 @@ def make_executor():
 USAGE = """usage: bev_node [--ros-args --params-file FILE | -p NAME:=VALUE ...]
 
 The OE-BevSeg node: six cameras (+ LiDAR or radar) in, the BEV vehicle grid out.
-Start it with `ros2 run oebevseg_ros bev_node --ros-args ...` or the `bev_node` script.
+Start it with `ros2 run oebevseg_ros bev_node --ros-args ...` or the `bev_node` script;
+`bev_managed_node` is the same node as a lifecycle node (configure loads, activate runs).
 Parameters (config/bev_node.param.yaml lists them all with their defaults):
 """
 
@@ -255,8 +305,9 @@ def _startup_error(e: Exception) -> bool:
                              "InvalidParameterTypeException")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of `ros2 run oebevseg_ros bev_node`; exits 0 on SIGINT / SIGTERM."""
+def main(argv: list[str] | None = None, node_class=None) -> int:
+    """Entry point of `ros2 run oebevseg_ros bev_node` (``node_class`` BevNode, or the managed
+    node's); exits 0 on SIGINT / SIGTERM."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
@@ -285,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     node = None
     try:
         try:
-            node = BevNode()
+            node = (node_class or BevNode)()
         except Exception as e:  # noqa: BLE001 - sorted by _startup_error
             if not _startup_error(e):
                 raise

@@ -34,6 +34,10 @@ def open_model(v: dict):
         checkpoint = resolve_package_url(v["checkpoint"])
     except FileNotFoundError as e:
         raise StartupError(f"checkpoint {e}") from None
+    if not os.path.isfile(checkpoint):  # said here, before any model process starts
+        raise StartupError(f"checkpoint {checkpoint} does not exist" if not
+                           os.path.exists(checkpoint) else
+                           f"checkpoint {checkpoint} is not a file")
     torch.set_num_threads(threads)
     if not v["model_process"]:
         return InThreadModel(checkpoint, device, v["bf16"])

@@ -43,6 +43,7 @@ def test_colcon_build_lays_out_the_ros_install_and_ros2_run_works(tmp_path, bags
             "oebevseg_ros").is_file()
     assert (inst / "share" / "oebevseg_ros" / "package.xml").is_file()
     assert (inst / "lib" / "oebevseg_ros" / "oebevseg").is_file()
+    assert (inst / "lib" / "oebevseg_ros" / "bev_managed_node").is_file()
     assert (inst / "share" / "oebevseg_ros" / "config" / "bev_node.param.yaml").is_file()
     assert (inst / "share" / "oebevseg_ros" / "launch" / "bev_node.launch.py").is_file()
     # What the defaults need: the DDS profile and the demo checkpoint, found via the index.
@@ -137,8 +138,16 @@ def test_the_launch_file_declares_the_bring_up_arguments_and_runs_bev_node():
     from oebevseg_ros.params import BY_NAME
 
     assert names <= set(BY_NAME)  # each override is a node parameter
-    node = next(c for c in ast.walk(tree) if isinstance(c, ast.Call)
-                and getattr(c.func, "id", "") == "Node")
-    kw = {k.arg: getattr(k.value, "value", None) for k in node.keywords}
-    assert kw["package"] == "oebevseg_ros" and kw["executable"] == "bev_node"
-    assert "bev_node = oebevseg_ros.bev_node:main" in (ROOT / "setup.py").read_text()
+    assert {"params", "namespace", "managed"} <= declared
+    started = {c.func.id: {k.arg: getattr(k.value, "value", None) for k in c.keywords}
+               for c in ast.walk(tree) if isinstance(c, ast.Call)
+               and getattr(c.func, "id", "") in ("Node", "LifecycleNode")}
+    assert started["Node"]["executable"] == "bev_node"
+    assert started["LifecycleNode"]["executable"] == "bev_managed_node"
+    package = next(c for c in ast.walk(tree) if isinstance(c, ast.Call)
+                   and getattr(c.func, "id", "") == "dict")
+    assert {k.arg: getattr(k.value, "value", None) for k in package.keywords}["package"] \
+        == "oebevseg_ros"
+    setup = (ROOT / "setup.py").read_text()
+    assert "bev_node = oebevseg_ros.bev_node:main" in setup
+    assert "bev_managed_node = oebevseg_ros.managed_node:main" in setup

@@ -1,0 +1,84 @@
+"""`bev_managed_node`: bev_node as a managed (lifecycle) node, for bring-ups that sequence
+their nodes (Nav2's lifecycle manager, `ros2 lifecycle set`).
+
+    unconfigured --configure--> inactive: the checkpoint loaded, its model processes running,
+                                          the publishers made (silent while inactive)
+    inactive --activate--> active: subscribed, inferring, publishing (the grid, the heatmap,
+                                   ~/debug/*, /diagnostics)
+    active --deactivate--> inactive: unsubscribed and silent; the model stays loaded
+    inactive --cleanup--> unconfigured: the model processes and publishers gone
+    any --shutdown--> finalized: everything freed
+
+A configure that cannot load (a bad parameter, checkpoint or device) fails with the reason
+in the log and leaves the node unconfigured, to be configured again once the parameters are
+fixed (`ros2 param set` takes every parameter while unconfigured).
+"""
+
+from __future__ import annotations
+
+import sys
+
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+
+from oebevseg_ros.bev_node import BevParts, _startup_error
+from oebevseg_ros.bev_node import main as _main
+
+SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
+
+
+class ManagedBevNode(BevParts, LifecycleNode):
+    def __init__(self, **kwargs) -> None:
+        super().__init__("bev_node", **kwargs)
+        self.declare(fixed=False)
+        self._pubs: list = []
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self.load()
+        except Exception as e:  # noqa: BLE001 - sorted by _startup_error
+            if not _startup_error(e):
+                raise
+            self.get_logger().error(f"configure failed: {e}")
+            return FAILURE
+        self._pubs = self.make_publishers(self.create_lifecycle_publisher)
+        self.get_logger().info(f"configured: {self.describe_start()}")
+        return SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.start()
+        return super().on_activate(state)  # the lifecycle publishers publish from now on
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.stop()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._free()
+        return SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._free()
+        return SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._free()
+        return SUCCESS  # back to unconfigured
+
+    def _free(self) -> None:
+        self.unload()
+        for pub in self._pubs:
+            self.destroy_lifecycle_publisher(pub)
+        self._pubs = []
+
+    def shutdown(self) -> None:
+        """The process ends (SIGINT / SIGTERM) in whatever state: free everything."""
+        self._free()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of `ros2 run oebevseg_ros bev_managed_node`."""
+    return _main(argv, ManagedBevNode)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

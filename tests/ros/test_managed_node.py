@@ -1,0 +1,108 @@
+"""bev_managed_node over real DDS, driven through its lifecycle_msgs services as a lifecycle
+manager drives it: a bad checkpoint fails configure with the reason and leaves it
+unconfigured; fixed, it configures (model processes up, silent), activates (grids for a
+replayed bag), deactivates (silent, model kept), cleans up (model processes gone),
+configures again and shuts down."""
+
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from msg_adapters.common import rclpy_lookup
+from oebevseg_ros.listener import Listener
+from tests.ros.test_bev_node import DEMO, SCENE, params_file, replay, ros_env  # noqa: F401
+
+CONFIGURE, CLEANUP, ACTIVATE, DEACTIVATE, INACTIVE_SHUTDOWN = 1, 2, 3, 4, 6
+UNCONFIGURED, INACTIVE, ACTIVE, FINALIZED = 1, 2, 3, 4
+
+
+def children(pid: int) -> list[str]:
+    return subprocess.run(["pgrep", "-P", str(pid)], capture_output=True,
+                          text=True).stdout.split()
+
+
+@pytest.fixture
+def managed(ros_env, tmp_path):  # noqa: F811 - the module-scoped fixture imported above
+    params = params_file(tmp_path, checkpoint=str(tmp_path / "missing.pt"), slop_ms=45.5)
+    proc = subprocess.Popen([sys.executable, "-m", "oebevseg_ros.managed_node", "--ros-args",
+                             "--params-file", str(params)], env=ros_env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    listener = Listener({"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+                         "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+    try:
+        yield proc, listener
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=10)
+        listener.close()
+
+
+def test_the_lifecycle_over_its_services(managed, bags_dir, ros_env):  # noqa: F811
+    from rclpy.parameter import Parameter
+
+    proc, listener = managed
+    L = rclpy_lookup
+
+    def state() -> int:
+        return listener.call("lifecycle_msgs/srv/GetState", "/bev_node/get_state",
+                             L("lifecycle_msgs/srv/GetState").Request()).current_state.id
+
+    def change(transition: int) -> bool:
+        req = L("lifecycle_msgs/srv/ChangeState").Request()
+        req.transition.id = transition
+        return listener.call("lifecycle_msgs/srv/ChangeState", "/bev_node/change_state", req,
+                             timeout=120).success
+
+    t0 = time.monotonic()
+    while True:  # the services appear once the node is up
+        try:
+            assert state() == UNCONFIGURED
+            break
+        except AssertionError:
+            assert proc.poll() is None and time.monotonic() - t0 < 60
+    assert not change(CONFIGURE)  # the checkpoint does not exist
+    assert state() == UNCONFIGURED and proc.poll() is None
+    req = L("rcl_interfaces/srv/SetParameters").Request(parameters=[
+        Parameter("checkpoint", value=str(DEMO)).to_parameter_msg()])
+    assert listener.call("rcl_interfaces/srv/SetParameters", "/bev_node/set_parameters",
+                         req).results[0].successful
+
+    assert change(CONFIGURE) and state() == INACTIVE
+    assert children(proc.pid)  # the model processes run while inactive
+    time.sleep(2.5)
+    assert not listener.messages("/diagnostics")  # nothing published while inactive
+
+    assert change(ACTIVATE) and state() == ACTIVE
+    listener.wait_for("/diagnostics", proc=proc, timeout=30)
+    res = replay(bags_dir / SCENE, ros_env, "--rate", "0.5")
+    assert res.returncode == 0, res.stderr
+    listener.wait_for("/bev/vehicle_grid", n=3, proc=proc)
+
+    assert change(DEACTIVATE) and state() == INACTIVE
+    time.sleep(1.5)
+    seen = len(listener.messages("/diagnostics"))
+    time.sleep(2.5)
+    assert len(listener.messages("/diagnostics")) == seen  # silent, model kept
+    assert children(proc.pid)
+
+    described = {kv.key: kv.value for kv in
+                 listener.messages("/diagnostics")[-1].status[0].values}["model process"]
+    pids = re.search(r"\(pid ([\d, ]+)\)", described).group(1).split(", ")
+    assert set(pids) <= set(children(proc.pid)), described
+    assert change(CLEANUP) and state() == UNCONFIGURED
+    t0 = time.monotonic()
+    while [c for c in pids if Path(f"/proc/{c}").exists()] and time.monotonic() - t0 < 10:
+        time.sleep(0.1)
+    assert not [c for c in pids if Path(f"/proc/{c}").exists()], pids  # the model processes
+
+    assert change(CONFIGURE) and state() == INACTIVE  # configured again
+    assert change(INACTIVE_SHUTDOWN) and state() == FINALIZED
+    proc.terminate()
+    _, err = proc.communicate(timeout=15)
+    assert proc.returncode == 0 and "Traceback" not in err, err
+    assert "configure failed: checkpoint" in err and "missing.pt does not exist" in err, err
