@@ -29,6 +29,7 @@ from oebevseg_core.geometry import make_transform
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.rig_yaml import write_rig_yaml
 from oebevseg_core.types import CAMERA_ORDER, LIDAR_CHANNEL, CameraModel, CameraRig
+from oebevseg_core.util.files import process_alive
 from oebevseg_core.util.interrupt import signals_raise, worker_signals
 from oebevseg_core.util.safety import RefusedPath
 
@@ -95,15 +96,35 @@ def is_bag(path: Path) -> bool:
                for c in path.iterdir())
 
 
-def check_bag_target(final: Path, force: bool) -> None:
-    """Refuse to overwrite ``final`` unless ``force`` and it is a bag."""
+WRITER_KEY = "oebevseg_writer"  # metadata.yaml custom_data: the command that wrote the bag
+
+
+def bag_writer(path: Path) -> str | None:
+    """The oebevseg command a bag's metadata says wrote it (None: no mark, or no bag)."""
+    import yaml
+
+    try:
+        doc = yaml.safe_load((Path(path) / "metadata.yaml").read_text())
+        return ((doc or {}).get("rosbag2_bagfile_information", {}).get("custom_data")
+                or {}).get(WRITER_KEY)
+    except (OSError, yaml.YAMLError, AttributeError):
+        return None
+
+
+def check_bag_target(final: Path, force: bool, writer: str = "convert") -> None:
+    """Refuse to overwrite ``final`` unless ``force`` and it is a bag that ``oebevseg
+    writer`` wrote (for convert, also an unmarked bag of the converter's shape, as bags
+    converted before the mark existed are)."""
     if not final.exists():
         return
     if not force:
         raise FileExistsError(f"bag {final} exists (pass --force to replace it)")
-    if not final.is_dir() or not is_bag(final):
-        raise RefusedPath(f"{final} exists and is not a bag written by oebevseg convert; "
-                          "--force only replaces bags, so remove it yourself if you mean it")
+    found = bag_writer(final) if final.is_dir() and is_bag(final) else "?"
+    if found != writer and not (writer == "convert" and found is None):
+        what = "not a bag" if found == "?" else \
+            f"a bag written by oebevseg {found}" if found else "a bag oebevseg did not write"
+        raise RefusedPath(f"{final} exists and is {what}; --force only replaces what oebevseg "
+                          f"{writer} wrote, so remove it yourself if you mean it")
 
 
 def remove_stale_partials(out: Path) -> list[Path]:
@@ -111,15 +132,8 @@ def remove_stale_partials(out: Path) -> list[Path]:
     removed = []
     for p in Path(out).glob(".partial-*-*"):
         pid = p.name.rsplit("-", 1)[-1]
-        if not pid.isdigit() or not p.is_dir():
-            continue
-        try:
-            os.kill(int(pid), 0)
-            continue  # that run is still going
-        except ProcessLookupError:
-            pass
-        except PermissionError:
-            continue
+        if not pid.isdigit() or not p.is_dir() or process_alive(int(pid)):
+            continue  # not ours, or that run is still going
         shutil.rmtree(p, ignore_errors=True)
         removed.append(p)
     return removed
@@ -209,6 +223,7 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
         rig, calib = _inconsistency_as_error(scene_name, scene_rig, nusc, scene, grid)
         K_by_cam = {c.channel: c.pix_T_cam for c in rig.cameras}
         with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+            writer.set_custom_data(WRITER_KEY, "convert")
             bag = _BagOut(writer)
             sds = _inconsistency_as_error(scene_name, scene_sample_data, nusc, scene)
             if not sds:

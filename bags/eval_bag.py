@@ -116,6 +116,9 @@ def ground_truth(msg, grid: BevGrid, bag: Path) -> tuple[np.ndarray, np.ndarray]
 class _Output(StagedBag):
     """The output bag: predictions and the ground truth, all at the keyframe stamp."""
 
+    def __init__(self, out: Path, force: bool = False) -> None:
+        super().__init__(out, force, writer="eval-bag")
+
     def write_prediction(self, pred: BevPrediction, grid: BevGrid, gt_raw: bytes) -> None:
         stamp = pred.stamp_ns
         info = GridInfo(grid.xmin, grid.ymin, grid.resolution, grid.nx, grid.ny)

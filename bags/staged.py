@@ -12,7 +12,7 @@ import os
 import shutil
 from pathlib import Path
 
-from bags.convert import check_bag_target, finish_bag, remove_stale_partials
+from bags.convert import WRITER_KEY, check_bag_target, finish_bag, remove_stale_partials
 from bags.typestore import TYPESTORE
 from oebevseg_core.util.safety import check_output_path
 
@@ -20,11 +20,13 @@ from oebevseg_core.util.safety import check_output_path
 class StagedBag:
     """A rosbag2 MCAP writer whose connections are made on first use."""
 
-    def __init__(self, out: str | Path, force: bool = False) -> None:
+    def __init__(self, out: str | Path, force: bool = False, writer: str = "record") -> None:
+        """``writer``: the command writing it, marked in its metadata; ``force`` replaces only
+        a bag that command wrote."""
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         self.final = check_output_path(out)
-        check_bag_target(self.final, force)
+        check_bag_target(self.final, force, writer)
         self.final.parent.mkdir(parents=True, exist_ok=True)
         remove_stale_partials(self.final.parent)
         self.staging = self.final.parent / f".partial-{self.final.name}-{os.getpid()}"
@@ -32,6 +34,7 @@ class StagedBag:
         self.staging.mkdir()
         self.writer = Writer(self.staging / self.final.name, version=9,
                              storage_plugin=StoragePlugin.MCAP)
+        self.writer.set_custom_data(WRITER_KEY, writer)
         self.writer.open()
         self.conns: dict[str, object] = {}
         self.count = 0

@@ -32,9 +32,16 @@ class Recorder:
         bad = [t for t in topics if not t.startswith("/") or " " in t]
         if bad:
             raise ValueError(f"topic names must be absolute (start with /): {bad}")
+        for topic, typ in topics.items():
+            if typ is not None:
+                try:
+                    rclpy_lookup(typ)
+                except (ImportError, AttributeError, ValueError):
+                    raise ValueError(f"{topic}: message type {typ!r} is not installed here "
+                                     "(pkg/msg/Type)") from None
         self.wanted = dict(topics)
         self.depth = depth
-        self.bag = StagedBag(out, force)
+        self.bag = StagedBag(out, force, writer="record")
         self.counts: Counter = Counter()
         self.types: dict[str, str] = {}
         self.last_ns: int | None = None  # time.monotonic_ns() of the newest message

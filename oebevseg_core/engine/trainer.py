@@ -34,6 +34,7 @@ from oebevseg_core.engine.runlog import RunLog
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.losses import OEBevSegLoss
 from oebevseg_core.models.oebevseg import OEBevSeg
+from oebevseg_core.util.files import remove_stale_partials
 from oebevseg_core.util.interrupt import Interrupted
 
 LAST, BEST = "last.pt", "best.pt"
@@ -161,6 +162,8 @@ class Trainer:
                              f"{out_dir / LAST} or choose another directory")
         self.ctx = distributed.setup(device)
         self.model_cfg, self.cfg, self.out_dir = model_cfg, cfg, out_dir
+        if self.ctx.main and out_dir.is_dir():
+            remove_stale_partials(out_dir)  # checkpoint writes of a killed run
         self.progress_bar = progress and self.ctx.main
         seed_everything(cfg.seed)
         dev = self.ctx.device
@@ -247,6 +250,10 @@ class Trainer:
         if ctx.main:
             val_loader = eval_loader(self.trainable.net, cfg, cfg.val_split,
                                      nusc=train.dataset.nusc)
+            if len(val_loader.dataset) == 0:  # a one-scene world: training goes on
+                print(f"oebevseg train: split {cfg.val_split!r} of {cfg.dataroot} has no "
+                      "keyframes: nothing to validate (no best.pt)", file=sys.stderr)
+                val_loader = None
         self.log = RunLog(self.out_dir, enabled=ctx.main, tensorboard=self._tensorboard)
         if cfg.cache_frames:
             train.fill_cache(progress=self.progress_bar)
@@ -277,7 +284,8 @@ class Trainer:
                     bar.set_postfix(loss=f"{parts['total']:.3f}", ce=f"{parts['ce']:.3f}",
                                     samples_s=f"{rate:.2f}")
                 last = st.step == cfg.steps
-                if ctx.main and ((cfg.val_every and st.step % cfg.val_every == 0) or last):
+                if val_loader is not None and ((cfg.val_every and st.step % cfg.val_every == 0)
+                                               or last):
                     self._validate_and_keep_best(val_loader)
                 timeout = cfg.max_minutes and time.monotonic() - t_start > 60 * cfg.max_minutes
                 if distributed.any_rank(ctx, stop.signum is not None or bool(timeout)):

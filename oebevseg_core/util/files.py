@@ -23,7 +23,8 @@ def atomic_output(path: str | Path):
     if path.is_dir():
         raise ValueError(f"{path} is a directory, not a file name")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".partial",
+                               dir=path.parent)
     try:
         os.fchmod(fd, 0o666 & ~_UMASK)  # what open() would give, not mkstemp's 0600
         with os.fdopen(fd, "wb") as f:
@@ -34,6 +35,30 @@ def atomic_output(path: str | Path):
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists (one of another user counts as alive)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    return True
+
+
+def remove_stale_partials(directory: str | Path) -> list[Path]:
+    """Remove the ``.<name>.<pid>.<random>.partial`` files ``atomic_output`` left in
+    ``directory`` when its process was killed mid-write (that pid no longer running)."""
+    removed = []
+    for p in Path(directory).glob(".*.partial"):
+        parts = p.name.rsplit(".", 3)
+        if len(parts) == 4 and parts[1].isdigit() and p.is_file() and \
+                not process_alive(int(parts[1])):
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> Path:

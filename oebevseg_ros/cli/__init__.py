@@ -22,7 +22,13 @@ def main(argv: list[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        out = args.writes(args) if args.writes else None
+        if out is None:
+            return args.func(args)
+        from oebevseg_core.util.lock import output_lock
+
+        with output_lock(out, f"oebevseg {args.command}"):
+            return args.func(args)
     except (ValueError, OSError) as e:  # bad input, a full disk, a path we may not write
         print(f"oebevseg {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -13,6 +13,7 @@ from oebevseg_ros.cli.common import (
     add_json,
     add_parser,
     add_quiet,
+    out_dir,
     version_of,
     write_json,
 )
@@ -51,7 +52,7 @@ def _cmd_eval_bag(args: argparse.Namespace) -> int:
 
 def register(sub) -> None:
     v = add_parser(sub, "convert", "nuScenes -> one rosbag2 MCAP bag per scene (+ rig YAML)",
-                   _cmd_convert)
+                   _cmd_convert, writes=out_dir)
     add_dataset(v)
     v.add_argument("--out", required=True, help="directory for the bags")
     v.add_argument("--scenes", nargs="+", default=None, help="scene names (default: all)")
@@ -61,7 +62,8 @@ def register(sub) -> None:
     add_quiet(v)
 
     b = add_parser(sub, "eval-bag", "score converted bags offline through the node's path and "
-                                    "write the predictions as a bag", _cmd_eval_bag)
+                                    "write the predictions as a bag", _cmd_eval_bag,
+                                    writes=out_dir)
     b.add_argument("--checkpoint", required=True, help="checkpoint written by `oebevseg train`")
     b.add_argument("--bag", nargs="+", required=True,
                    help="rosbag2 directories (with /gt/vehicle_grid)")

@@ -23,10 +23,17 @@ class Formatter(argparse.ArgumentDefaultsHelpFormatter):
         return f"{text} (default: %(default)s)"
 
 
-def add_parser(sub, name: str, help: str, func) -> argparse.ArgumentParser:
+def add_parser(sub, name: str, help: str, func, writes=None) -> argparse.ArgumentParser:
+    """``writes(args)``: the output directory the command writes, which it then holds
+    exclusively while it runs (``oebevseg_core.util.lock``); None for none."""
     p = sub.add_parser(name, help=help, description=help, formatter_class=Formatter)
-    p.set_defaults(func=func)
+    p.set_defaults(func=func, writes=writes)
     return p
+
+
+def out_dir(args: argparse.Namespace):
+    """``--out``, the output of most writing commands."""
+    return args.out
 
 
 def add_dataset(p: argparse.ArgumentParser) -> None:

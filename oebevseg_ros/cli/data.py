@@ -12,6 +12,7 @@ from oebevseg_ros.cli.common import (
     add_parser,
     add_quiet,
     add_world,
+    out_dir,
     version_of,
 )
 
@@ -62,7 +63,8 @@ def _cmd_summary(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    s = add_parser(sub, "synth", "write a synthetic world in the nuScenes format", _cmd_synth)
+    s = add_parser(sub, "synth", "write a synthetic world in the nuScenes format", _cmd_synth,
+                   writes=out_dir)
     s.add_argument("--out", required=True, help="dataroot to create")
     add_world(s, "world seed (same seed, same bytes)")
     s.add_argument("--version", default="v1.0-mini", help="nuScenes version to write")

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from oebevseg_core.util.argtypes import float_in, int_at_least, non_negative_int
-from oebevseg_ros.cli.common import add_force, add_parser, add_quiet, add_world
+from oebevseg_ros.cli.common import add_force, add_parser, add_quiet, add_world, out_dir
 from oebevseg_ros.package_files import DEMO_CHECKPOINT
 
 
@@ -66,7 +66,8 @@ def register(sub) -> None:
                    help="seconds --wait-for-node may take before replay gives up")
 
     d = add_parser(sub, "demo", "the main job: synthetic world -> bags -> bev_node (live) -> "
-                                "recorded outputs -> IoU table and pictures", _cmd_demo)
+                                "recorded outputs -> IoU table and pictures", _cmd_demo,
+                                writes=out_dir)
     d.add_argument("--out", default="out/demo", help="directory for everything it writes")
     d.add_argument("--checkpoint", default=str(DEMO_CHECKPOINT),
                    help="checkpoint (the committed demo checkpoint by default)")
@@ -79,7 +80,7 @@ def register(sub) -> None:
     add_quiet(d)
 
     rec = add_parser(sub, "record", "record live topics into an MCAP bag until Ctrl-C (our "
-                                    "ros2 bag record)", _cmd_record)
+                                    "ros2 bag record)", _cmd_record, writes=out_dir)
     rec.add_argument("topic", nargs="+",
                      help="/name, or /name:pkg/msg/Type to insist on a type")
     rec.add_argument("--out", required=True, help="output rosbag2 directory (MCAP)")

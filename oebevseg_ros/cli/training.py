@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 from oebevseg_core.util.argtypes import non_negative_int, positive_int
@@ -12,6 +13,7 @@ from oebevseg_ros.cli.common import (
     add_json,
     add_parser,
     add_quiet,
+    out_dir,
     version_of,
     write_json,
 )
@@ -60,11 +62,20 @@ def _cmd_visualize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_dir(args: argparse.Namespace):
+    """The run directory train writes; only the first process of a torchrun writes there."""
+    if int(os.environ.get("RANK", "0")) != 0:
+        return None
+    if args.out is None and args.resume:
+        return Path(args.resume).parent
+    return args.out
+
+
 def register(sub) -> None:
     from oebevseg_ros.cli.train_args import add_model_args, add_train_config
 
     t = add_parser(sub, "train", "train a model (the paper's recipe by default; torchrun for "
-                                 "several GPUs or nodes)", _cmd_train)
+                                 "several GPUs or nodes)", _cmd_train, writes=_run_dir)
     add_model_args(t)
     add_train_config(t)
     t.add_argument("--out", default=None,
@@ -90,7 +101,7 @@ def register(sub) -> None:
     add_quiet(e)
 
     z = add_parser(sub, "visualize", "PNG per sample: cameras, BEV prediction vs truth, center "
-                                     "heatmap, errors", _cmd_visualize)
+                                     "heatmap, errors", _cmd_visualize, writes=out_dir)
     z.add_argument("--checkpoint", required=True, help="checkpoint written by `oebevseg train`")
     add_dataset(z)
     z.add_argument("--split", default="val", help="split the samples are taken from")

@@ -32,3 +32,19 @@ def test_a_failed_write_leaves_neither_file_nor_temporary(tmp_path):
             raise Boom
     assert target.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.json"]
+
+
+def test_partials_of_dead_processes_are_removed_and_live_ones_kept(tmp_path):
+    import subprocess
+
+    from oebevseg_core.util.files import remove_stale_partials
+
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    gone = tmp_path / f".last.pt.{dead.pid}.abc123.partial"
+    live = tmp_path / f".last.pt.{os.getpid()}.def456.partial"
+    other = tmp_path / ".notes.txt.partial"  # not one of atomic_output's: left alone
+    for p in (gone, live, other):
+        p.touch()
+    assert remove_stale_partials(tmp_path) == [gone]
+    assert live.exists() and other.exists() and not gone.exists()

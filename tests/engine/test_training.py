@@ -125,9 +125,12 @@ def test_killed_run_resumes_to_the_uninterrupted_losses(train_cfg, tmp_path, how
     _, extra = load_checkpoint(run / "last.pt")  # whole, whatever the kill interrupted
     done = extra["step"]
     assert 2 <= done < steps
+    stale = run / f".last.pt.{proc.pid}.k1ll3d.partial"  # a write the kill cut short
+    stale.touch()
     res = subprocess.run(_train_cli(train_cfg, run, steps, ["--resume", str(run / "last.pt")]),
                          capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
+    assert not stale.exists()  # its process is gone: removed on start
     got = losses(run)  # later lines for a step win: the resumed run's
     for s in range(done + 1, steps + 1):
         assert got[s] == pytest.approx(want[s], rel=1e-5, abs=1e-6), (s, got[s], want[s])
@@ -239,3 +242,21 @@ def test_predict_is_run_batch_on_prepared_frames(train_cfg, tmp_path):
         predict(net.train(), frames)
     with pytest.raises(CheckpointError):
         load_checkpoint(tmp_path / "none.pt")
+
+
+def test_a_world_without_validation_keyframes_trains_and_says_so_once(tmp_path, capsys):
+    """One scene, all of it in train: the run validates nothing, says so once, and writes
+    its last.pt (it used to end in a StopIteration traceback after its last step)."""
+    from oebevseg_core.engine.config import TrainConfig
+    from oebevseg_core.synth.generate import generate
+    from tests.engine.conftest import WORLD
+
+    world = generate(replace(WORLD, scenes=1, samples_per_scene=2, val_fraction=0.0),
+                     tmp_path / "one", progress=False)
+    cfg = replace(TrainConfig(), dataroot=str(world), version=WORLD.version, steps=2,
+                  batch_size=1, accumulate=1, workers=0, val_every=1, log_every=1, lr=1e-3)
+    st = Trainer(SMALL_MODEL, cfg, tmp_path / "run", device="cpu", progress=False).fit()
+    assert st.step == 2 and (tmp_path / "run" / "last.pt").is_file()
+    assert not (tmp_path / "run" / "best.pt").exists()
+    err = capsys.readouterr().err
+    assert err.count("nothing to validate") == 1, err

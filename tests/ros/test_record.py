@@ -86,3 +86,23 @@ def test_record_refuses_bad_output_paths(tmp_path, ros_env):
                          capture_output=True, text=True, timeout=60)
     assert res.returncode == 2 and "absolute" in res.stderr
     assert not (tmp_path / "r").exists() and not list(tmp_path.glob(".partial-*"))
+
+
+def test_record_refuses_an_unknown_type_and_force_over_what_it_did_not_write(bags_dir,
+                                                                             tmp_path):
+    """`/x:not/a/Type` is refused (it used to record nothing and exit 0); `--force` replaces a
+    recording, never a converted bag or an eval-bag output."""
+    import shutil
+
+    from oebevseg_core.util.safety import RefusedPath
+    from oebevseg_ros.record import Recorder
+
+    with pytest.raises(ValueError, match="message type 'not/a/Type' is not installed"):
+        Recorder(tmp_path / "r", {"/x": "not/a/Type"})
+    sensor = shutil.copytree(bags_dir / "scene-0001", tmp_path / "sensor-bag")
+    before = sorted((p.name, p.stat().st_size) for p in sensor.iterdir())
+    with pytest.raises(RefusedPath, match="a bag written by oebevseg convert; --force only "
+                                          "replaces what oebevseg record wrote"):
+        Recorder(sensor, {"/x": None}, force=True)
+    assert sorted((p.name, p.stat().st_size) for p in sensor.iterdir()) == before
+    assert not list(tmp_path.glob(".partial-*"))
