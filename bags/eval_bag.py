@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import sys
 import time
 from collections import Counter, deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -26,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bags.convert import T_GRID, rig_path_for
-from bags.reading import BagError, checked_messages, open_bag
+from bags.reading import BagError, checked_messages, count_mismatch, open_bag
 from bags.scene_messages import GT_SCALE
 from bags.staged import StagedBag
 from bags.typestore import TYPESTORE, lookup
@@ -53,7 +54,7 @@ from msg_adapters.grid import (
 )
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
 from oebevseg_core.grid import BevGrid
-from oebevseg_core.rig_yaml import load_rig
+from oebevseg_core.rig_yaml import check_rig_grid, load_rig
 from oebevseg_core.types import RADAR_CHANNELS, BevPrediction
 from oebevseg_core.util.safety import RefusedPath, check_output_path
 
@@ -161,7 +162,7 @@ class BagEvaluator:
 
     def __init__(self, model, slop_ns: int = 60_000_000, workers: int = 2, bf16: bool = False,
                  keep_predictions: bool = False, progress: bool = True,
-                 calibration: str = "tf") -> None:
+                 calibration: str = "tf", allow_count_mismatch: bool = False) -> None:
         from live_runtime.loop import in_thread_predictor
 
         if workers < 0:
@@ -169,6 +170,7 @@ class BagEvaluator:
         if calibration not in CALIBRATIONS:
             raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
         self.calibration = calibration
+        self.allow_count_mismatch = allow_count_mismatch
         self.model, self.cfg = model, model.cfg
         self.predictor = in_thread_predictor(model, bf16)
         self.slop_ns, self.workers = slop_ns, workers
@@ -219,8 +221,8 @@ class BagEvaluator:
             try:
                 output = _Output(out, force)
                 for i, bag in enumerate(bags):
-                    rig = None if self.calibration == "tf" else \
-                        load_rig(Path(rigs[i] if rigs else rig_path_for(bag)))
+                    rig = None if self.calibration == "tf" else self._rig(
+                        Path(rigs[i] if rigs else rig_path_for(bag)))
                     bar = tqdm(desc=f"eval-bag {Path(bag).name}", unit="keyframe",
                                disable=not self.progress, leave=False)
                     with contextlib.closing(bar):
@@ -232,6 +234,14 @@ class BagEvaluator:
                 raise
         result.seconds = time.perf_counter() - t0
         return result
+
+    def _rig(self, path: Path):
+        """A bag's rig YAML, checked against the checkpoint's grid."""
+        rig = load_rig(path)
+        note = check_rig_grid(rig, self.cfg.grid, path)
+        if note:
+            print(f"eval-bag: {note}", file=sys.stderr)
+        return rig
 
     def score(self, loop: LiveLoop, kf: _Keyframe, output: _Output,
               result: BagEvalResult) -> None:
@@ -269,6 +279,11 @@ class _BagRun:
         # them), and a damaged chunk met half-way abandons the output like any other error.
         reader = open_bag(self.bag, verify=False)
         with contextlib.closing(reader):
+            mismatch = count_mismatch(self.bag, reader)
+            if mismatch and not self.ev.allow_count_mismatch:
+                raise BagError(f"{mismatch}; pass --allow-count-mismatch to score it anyway")
+            if mismatch:
+                print(f"eval-bag: warning: {mismatch}", file=sys.stderr)
             conns = {c.topic: c for c in reader.connections}
             if GT_TOPIC not in conns:
                 raise BagError(f"bag {self.bag} has no {GT_TOPIC} (ground truth); eval-bag "
@@ -350,7 +365,8 @@ def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Pat
                   device: str = "auto", force: bool = False, workers: int | None = None,
                   bf16: bool = False, slop_ms: float = 60.0, rigs: list[str | Path] | None = None,
                   keep_predictions: bool = False, progress: bool = True,
-                  calibration: str | None = None) -> tuple[BagEvalResult, dict]:
+                  calibration: str | None = None, allow_count_mismatch: bool = False
+                  ) -> tuple[BagEvalResult, dict]:
     """Score ``bags`` with ``checkpoint``; returns (result, the checkpoint's extra payload).
     ``calibration``: "tf" (each bag's /tf_static and /tf; the default without ``rigs``) or
     "rig" (``rigs``, default each bag's ``<bag>.rig.yaml``, and /odom)."""
@@ -380,6 +396,6 @@ def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Pat
     workers = auto_workers(dev) if workers is None else workers
     ev = BagEvaluator(model, slop_ns=int(slop_ms * 1e6), workers=workers, bf16=bf16,
                       keep_predictions=keep_predictions, progress=progress,
-                      calibration=calibration)
+                      calibration=calibration, allow_count_mismatch=allow_count_mismatch)
     return ev.run(bags, out, force=force,
                   rigs=[Path(r) for r in rigs] if rigs else None), extra

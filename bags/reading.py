@@ -44,6 +44,30 @@ def open_bag(bag: str | Path, verify: bool = True) -> AnyReader:
     return reader
 
 
+def count_mismatch(bag: str | Path, reader: AnyReader) -> str | None:
+    """Why the messages in ``bag``'s MCAP files (their summaries' statistics) are not the
+    number its metadata.yaml lists, or None when they agree (or cannot be counted cheaply:
+    a file without a summary)."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    found = 0
+    for mcap in sorted(Path(bag).glob("*.mcap")):
+        try:
+            with open(mcap, "rb") as f:
+                summary = make_reader(f).get_summary()
+        except (McapError, OSError, ValueError, EOFError):
+            return None  # a damaged file: the CRC check and the reader say so
+        if summary is None or summary.statistics is None:
+            return None
+        found += summary.statistics.message_count
+    listed = reader.message_count
+    if found == listed:
+        return None
+    return (f"bag {bag}: its metadata.yaml lists {listed} messages but its MCAP files hold "
+            f"{found} (a bag edited or cut after it was written?)")
+
+
 def checked_messages(reader: AnyReader, bag: str | Path, **kwargs):
     """``reader.messages(**kwargs)``, with a damaged chunk turned into BagError."""
     try:

@@ -46,9 +46,11 @@ def _matrix(value, shape, where: str) -> np.ndarray:
         m = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as e:
         raise RigError(f"{where}: not a numeric matrix ({e})") from e
-    if m.shape != shape or not np.all(np.isfinite(m)):
-        raise RigError(f"{where}: must be a finite {shape[0]}x{shape[1]} matrix, got shape "
-                       f"{m.shape}")
+    if m.shape != shape:
+        raise RigError(f"{where}: must be a {shape[0]}x{shape[1]} matrix, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise RigError(f"{where}: has non-finite values ({int((~np.isfinite(m)).sum())} of "
+                       f"{m.size} are NaN or infinite)")
     return m
 
 
@@ -89,6 +91,8 @@ def write_rig_yaml(path: str | Path, rig: CameraRig, grid: BevGrid, source: str 
 def load_rig(path: str | Path) -> CameraRig:
     """Read and check a rig file; returns CameraRig with ``grid`` set."""
     path = Path(path)
+    if path.is_dir():
+        raise RigError(f"rig file {path} is a directory, not a rig YAML")
     if not path.is_file():
         raise RigError(f"rig file {path} does not exist")
     try:
@@ -101,6 +105,11 @@ def load_rig(path: str | Path) -> CameraRig:
     cams = d.get("cameras")
     if not isinstance(cams, list):
         raise RigError(f"rig file {path}: 'cameras' must be a list of the six cameras")
+    listed = [c.get("channel") for c in cams if isinstance(c, dict)]
+    twice = sorted({ch for ch in listed if listed.count(ch) > 1}, key=str)
+    if twice:
+        raise RigError(f"rig file {path}: cameras {twice} are listed more than once (which "
+                       "one is meant?)")
     by_channel = {c.get("channel"): c for c in cams if isinstance(c, dict)}
     missing = [ch for ch in CAMERA_ORDER if ch not in by_channel]
     if missing:
@@ -128,6 +137,8 @@ def load_rig(path: str | Path) -> CameraRig:
     for r in d.get("radars") or []:
         if "channel" not in r or "ego_T_sensor" not in r:
             raise RigError(f"{path}: radar entry {r} needs channel and ego_T_sensor")
+        if r["channel"] in radars:
+            raise RigError(f"{path}: radar {r['channel']} is listed more than once")
         radars[r["channel"]] = _rigid(r["ego_T_sensor"], f"{path}: radar {r['channel']}")
     try:
         grid = BevGrid.from_dict(d["grid"]) if "grid" in d else None
@@ -135,3 +146,14 @@ def load_rig(path: str | Path) -> CameraRig:
         raise RigError(f"{path}: grid: {e}") from e
     return CameraRig(cameras=tuple(models), ego_T_lidar=ego_T_lidar, ego_T_radars=radars,
                      grid=grid)
+
+
+def check_rig_grid(rig: CameraRig, grid: BevGrid, path: str | Path) -> str | None:
+    """RigError when the rig was written for another BEV grid than ``grid`` (the model's);
+    a note to show when the rig names no grid (the model's is used)."""
+    if rig.grid is None:
+        return f"rig file {path} has no grid section; using the checkpoint's grid"
+    if rig.grid != grid:
+        raise RigError(f"rig file {path} was written for the grid {rig.grid.to_dict()}, but the "
+                       f"checkpoint's is {grid.to_dict()}")
+    return None

@@ -3,6 +3,7 @@ model runs, the rig, the input topics by role and the loop's configuration."""
 
 from __future__ import annotations
 
+import logging
 import os
 
 from live_runtime.pipeline import LiveConfig, LivePipeline
@@ -10,6 +11,8 @@ from live_runtime.topics import TF_STATIC_TOPIC, TF_TOPIC, LiveTopics
 from oebevseg_core.types import RADAR_CHANNELS
 from oebevseg_ros.package_files import resolve_package_url
 from oebevseg_ros.params import model_layout
+
+log = logging.getLogger("bev_node")
 
 
 class StartupError(Exception):
@@ -90,11 +93,15 @@ def open_pipeline(v: dict):
     """(the model's host, the LivePipeline) for parameter values ``v``; StartupError (or a
     checkpoint's or rig's own error) for what cannot start. The rig is read first: its
     errors are quick, the model's load is not."""
-    from oebevseg_core.rig_yaml import load_rig
+    from oebevseg_core.rig_yaml import check_rig_grid, load_rig
 
     rig = load_rig(v["rig_calibration"]) if v["extrinsics_source"] == "rig" else None
     model = open_model(v)
     try:
+        if rig is not None:
+            note = check_rig_grid(rig, model.model_config.grid, v["rig_calibration"])
+            if note:
+                log.warning(note)
         topics = live_topics(v, model.model_config, rig)
         cfg = live_config(v, topics)
         try:

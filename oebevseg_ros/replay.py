@@ -87,13 +87,16 @@ def _check_arguments(rate: float, start_s: float, delay_s: float, wait_timeout_s
 def _open_all(bags: list[Path], start_s: float) -> list:
     """Every bag's reader (its chunk CRCs checked): a damaged bag fails here, before anything
     is published."""
-    from bags.reading import open_bag
+    from bags.reading import count_mismatch, open_bag
 
     readers = []
     try:
         for bag in bags:
             reader = open_bag(bag)
             readers.append(reader)
+            mismatch = count_mismatch(bag, reader)
+            if mismatch:
+                print(f"replay: warning: {mismatch}", file=sys.stderr)
             if reader.start_time + int(start_s * 1e9) >= reader.end_time and \
                     reader.message_count:
                 duration = (reader.end_time - reader.start_time) * 1e-9

@@ -38,7 +38,8 @@ def _cmd_eval_bag(args: argparse.Namespace) -> int:
     result, _ = evaluate_bags(args.checkpoint, args.bag, args.out, device=args.device,
                               force=args.force, workers=args.workers, bf16=args.bf16,
                               slop_ms=args.slop_ms, rigs=args.rig, progress=not args.quiet,
-                              calibration=args.calibration)
+                              calibration=args.calibration,
+                              allow_count_mismatch=args.allow_count_mismatch)
     print(f"bags {', '.join(map(str, args.bag))}")
     print(format_iou_table({str(args.checkpoint): result.counts}, "center"))
     print(result.summary())
@@ -81,6 +82,9 @@ def register(sub) -> None:
     b.add_argument("--slop-ms", type=float_in(0.0), default=60.0,
                    help="sync window around each LIDAR_TOP keyframe")
     add_bool(b, "--bf16", "bf16 autocast")
+    b.add_argument("--allow-count-mismatch", action="store_true",
+                   help="score a bag whose MCAP files hold another number of messages than "
+                        "its metadata.yaml lists (refused otherwise)")
     add_force(b, "an output bag")
     add_json(b)
     add_quiet(b)

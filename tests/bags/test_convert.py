@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from mcap_ros2.reader import read_ros2_messages
 from nuscenes.utils.data_classes import LidarPointCloud, RadarPointCloud
 from rclpy.serialization import deserialize_message
@@ -184,6 +185,33 @@ def test_rig_yaml_beside_each_bag(bags_dir, nusc, tmp_path):
         load_rig(bad)
     with pytest.raises(RigError, match="does not exist"):
         load_rig(tmp_path / "none.yaml")
+    with pytest.raises(RigError, match="is a directory, not a rig YAML"):
+        load_rig(tmp_path)
+    doc = yaml.safe_load(text)
+    doc["cameras"].append(dict(doc["cameras"][1]))  # CAM_FRONT twice
+    bad.write_text(yaml.safe_dump(doc))
+    with pytest.raises(RigError, match=r"cameras \['CAM_FRONT'\] are listed more than once"):
+        load_rig(bad)
+    doc = yaml.safe_load(text)
+    doc["cameras"][0]["K"][0][0] = float("nan")
+    bad.write_text(yaml.safe_dump(doc))
+    with pytest.raises(RigError, match="CAM_FRONT_LEFT K: has non-finite values"):
+        load_rig(bad)
+
+
+def test_a_rig_for_another_grid_is_refused_and_one_without_a_grid_said(bags_dir, tmp_path):
+    from oebevseg_core.rig_yaml import check_rig_grid
+
+    doc = yaml.safe_load((bags_dir / "scene-0001.rig.yaml").read_text())
+    rig = load_rig(bags_dir / "scene-0001.rig.yaml")
+    assert check_rig_grid(rig, BevGrid(), "r.yaml") is None
+    with pytest.raises(RigError, match="written for the grid .*'resolution': 0.5.* but the "
+                                       "checkpoint's is .*'resolution': 1.0"):
+        check_rig_grid(rig, BevGrid(resolution=1.0), "r.yaml")
+    del doc["grid"]
+    (tmp_path / "nogrid.yaml").write_text(yaml.safe_dump(doc))
+    note = check_rig_grid(load_rig(tmp_path / "nogrid.yaml"), BevGrid(), "nogrid.yaml")
+    assert note == "rig file nogrid.yaml has no grid section; using the checkpoint's grid"
 
 
 def test_existing_bags_are_refused_and_failures_leave_nothing(bags_dir, synth_root, tmp_path,

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 from mcap_ros2.reader import read_ros2_messages
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
@@ -180,7 +181,16 @@ def test_bad_input_is_one_line_and_leaves_no_output(bags_dir, tmp_path, capsys):
     cr = save_checkpoint(tmp_path / "cr.pt", OEBevSeg(preset("tiny", modality="cr",
                                                              image_hw=(64, 112))))
     (tmp_path / "foreign.pt").write_bytes(b"not a checkpoint")
+    no_tf = copy_bag(src, tmp_path / "no_tf", lambda topic, t: topic != "/tf_static")
+    miscounted = shutil.copytree(src, tmp_path / "miscounted")
+    meta = miscounted / "metadata.yaml"
+    doc = yaml.safe_load(meta.read_text())
+    n = doc["rosbag2_bagfile_information"]["message_count"]
+    doc["rosbag2_bagfile_information"]["message_count"] = n + 5
+    meta.write_text(yaml.safe_dump(doc))
     cases = [
+        ((DEMO, no_tf), "has no /tf_static to take its calibration from"),
+        ((DEMO, miscounted), "pass --allow-count-mismatch"),
         ((DEMO, no_gt), "has no /gt/vehicle_grid"),
         ((cr, no_radar), "camera + radar model but bag"),
         ((DEMO, damaged), "is damaged"),
@@ -194,6 +204,9 @@ def test_bad_input_is_one_line_and_leaves_no_output(bags_dir, tmp_path, capsys):
         lines = [ln for ln in err.splitlines() if not ln.startswith("warning:")]
         assert code == 2 and len(lines) == 1 and expect in lines[0], (expect, err)
         assert not out.exists() and not list(tmp_path.glob(".partial-*")), expect
+    code, _, err = run_cli(capsys, "--checkpoint", DEMO, "--bag", miscounted, "--out",
+                           tmp_path / "asked", "--allow-count-mismatch")
+    assert code == 0 and f"lists {n + 5} messages but its MCAP files hold {n}" in err, err
 
 
 def test_output_is_never_replaced_unless_it_is_a_bag_and_forced(demo_eval_bag, bags_dir,
