@@ -218,7 +218,7 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
     tmp = staging / scene_name
     keyframes = 0
     try:
-        staging.mkdir()
+        staging.mkdir(mode=0o700)  # sensor data: the owner's only until it is whole
         ds = NuScenesBevDataset(dataroot, version, None, grid=grid, nusc=nusc)
         rig, calib = _inconsistency_as_error(scene_name, scene_rig, nusc, scene, grid)
         K_by_cam = {c.channel: c.pix_T_cam for c in rig.cameras}

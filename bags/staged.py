@@ -31,7 +31,7 @@ class StagedBag:
         remove_stale_partials(self.final.parent)
         self.staging = self.final.parent / f".partial-{self.final.name}-{os.getpid()}"
         shutil.rmtree(self.staging, ignore_errors=True)
-        self.staging.mkdir()
+        self.staging.mkdir(mode=0o700)  # sensor data: the owner's only until it is whole
         self.writer = Writer(self.staging / self.final.name, version=9,
                              storage_plugin=StoragePlugin.MCAP)
         self.writer.set_custom_data(WRITER_KEY, writer)

@@ -61,10 +61,11 @@ class BevGrid:
         return (self.zmax - self.zmin) / self.z_bins
 
     def xy_to_cell(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Metric (x, y) in base_link -> (row, col) integer cell indices (may be out of range)."""
+        """Metric (x, y) in base_link -> (row, col) integer cell indices (may be out of range:
+        anything beyond the grid, however far, or NaN, becomes -1 or the size)."""
         col = np.floor((np.asarray(x, dtype=np.float64) - self.xmin) / self.resolution)
         row = np.floor((np.asarray(y, dtype=np.float64) - self.ymin) / self.resolution)
-        return row.astype(np.int64), col.astype(np.int64)
+        return _index(row, self.ny), _index(col, self.nx)
 
     def xy_to_cell_float(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Continuous cell coordinates (row, col) where cell centres sit at integers."""
@@ -79,8 +80,9 @@ class BevGrid:
         return x, y
 
     def z_to_bin(self, z: np.ndarray) -> np.ndarray:
-        return np.floor((np.asarray(z, dtype=np.float64) - self.zmin) / self.z_resolution).astype(
-            np.int64)
+        """Height -> bin index (out of range as in ``xy_to_cell``)."""
+        return _index(np.floor((np.asarray(z, dtype=np.float64) - self.zmin)
+                               / self.z_resolution), self.z_bins)
 
     def in_bounds(self, row: np.ndarray, col: np.ndarray) -> np.ndarray:
         row, col = np.asarray(row), np.asarray(col)
@@ -120,3 +122,9 @@ class BevGrid:
         if unknown:
             raise ValueError(f"BevGrid: unknown keys {sorted(unknown)}")
         return cls(**d)
+
+
+def _index(v: np.ndarray, n: int) -> np.ndarray:
+    """Floored float indices as int64, those outside [0, n) (NaN and 1e30 included) clipped
+    to -1 or n, so the cast is exact and never warns."""
+    return np.clip(np.nan_to_num(v, nan=-1.0), -1, n).astype(np.int64)

@@ -43,6 +43,26 @@ def _migrated_model_config(payload: dict) -> dict:
     return model
 
 
+def _unreadable(path: Path, error: Exception) -> str:
+    """What is wrong with a file torch.load refused, in words: torch's checkpoints are zip
+    archives, and its message for anything else is a bare byte value."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+    size = path.stat().st_size
+    if not head:
+        return "the file is empty"
+    if not head.startswith(b"PK\x03\x04"):
+        try:
+            head.decode("utf-8")
+            kind = "text"
+        except UnicodeDecodeError:
+            kind = "binary data"
+        return f"{size} bytes of {kind}, not a zip archive as torch.save writes"
+    lines = str(error).strip().splitlines() or [type(error).__name__]
+    return f"a zip archive of {size} bytes that torch cannot load (truncated or damaged?): " \
+        f"{lines[0].split('. ')[0][:120]}"
+
+
 def _read_payload(path: str | Path, map_location, mmap: bool = False) -> dict:
     """The checkpoint file's payload, checked to be one of ours, model config migrated."""
     if str(path) == "":
@@ -55,9 +75,8 @@ def _read_payload(path: str | Path, map_location, mmap: bool = False) -> dict:
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as e:  # noqa: BLE001 - torch raises many types for a bad file
-        lines = str(e).strip().splitlines() or [type(e).__name__]
         raise CheckpointError(f"checkpoint {path} cannot be read (not a complete checkpoint "
-                              f"written by this project): {lines[0].split('. ')[0][:160]}") from e
+                              f"written by this project): {_unreadable(path, e)}") from e
     if not isinstance(payload, dict) or "model_config" not in payload or \
             "state_dict" not in payload:
         raise CheckpointError(f"checkpoint {path} has no model_config/state_dict")

@@ -76,3 +76,17 @@ def test_bad_grid_is_rejected_with_a_clear_message():
         BevGrid(resolution=0)
     with pytest.raises(ValueError, match="whole number"):
         BevGrid(resolution=0.3)
+
+
+def test_points_however_far_or_nan_index_outside_the_grid_without_a_warning():
+    import warnings
+
+    g = BevGrid()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # "invalid value encountered in cast" would raise
+        r, c = g.xy_to_cell(np.array([3e38, -3e38, np.nan, 0.2]),
+                            np.array([1e30, np.inf, 0.0, -49.9]))
+        zb = g.z_to_bin(np.array([1e300, -np.inf, np.nan, 0.0]))
+    assert c.tolist() == [g.nx, -1, -1, 100] and r.tolist() == [g.ny, g.ny, 100, 0]
+    assert zb.tolist() == [g.z_bins, -1, -1, 4]
+    assert not g.in_bounds(r[:3], c[:3]).any()

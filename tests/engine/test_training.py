@@ -170,8 +170,13 @@ def test_bad_checkpoints_give_one_clear_line(train_cfg, tmp_path, capsys):
     truncated.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
     foreign = tmp_path / "foreign.pt"
     torch.save({"model": {"w": torch.zeros(1)}}, foreign)
+    text = tmp_path / "notes.pt"
+    text.write_text("not a checkpoint\n")
     cases = [
         (["--resume", str(truncated)], "truncated.pt cannot be read"),
+        (["--resume", str(truncated)], "a zip archive of"),
+        (["--resume", str(text)], "notes.pt cannot be read (not a complete checkpoint written "
+                                  "by this project): 17 bytes of text, not a zip archive"),
         (["--resume", str(foreign)], "foreign.pt has no model_config"),
         (["--resume", str(tmp_path / "missing.pt")], "missing.pt does not exist"),
         (["--resume", str(last), "--lr", "2e-3"], "cannot change: --lr (the run has 0.001)"),
