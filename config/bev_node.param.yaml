@@ -21,6 +21,7 @@
     max_delay_ms: 0.0                       # [0, 5000]
     camera_offsets_ms: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0] # [-1000, 1000]
     queue_size: 10                          # [1, 1000]
+    max_cloud_points: 2000000               # [1, 1e+09]
     stale_timeout_s: 1.0                    # [0.05, 3600], settable
     degraded_mode: false                    # settable
     grid_topic: bev/vehicle_grid

@@ -22,6 +22,7 @@ from live_runtime.tf_rig import rig_from_tf
 from live_runtime.topics import LiveTopics
 from msg_adapters.common import LazyMessage, loaded, message_stamp_ns, odometry_pose
 from msg_adapters.errors import MessageError
+from msg_adapters.pointcloud2 import cloud_points
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.poses import PoseBuffer
 from oebevseg_core.preprocess import prepare_frame
@@ -65,6 +66,7 @@ class LiveLoop:
             if topics.tf or topics.tf_static else None
         self._cam_of = {t: c for c, t in topics.images.items()}
         self._info_cam = {t: c for c, t in topics.infos.items()}
+        self._point_topics = {t for t in [topics.lidar, *topics.radars.values()] if t}
         self.sweep_counts: dict[str, int] = {}  # point topic -> sweeps a frame stacks
         if modality.uses_lidar and topics.lidar:
             self.sweep_counts[topics.lidar] = model_cfg.lidar_sweeps
@@ -125,6 +127,11 @@ class LiveLoop:
             return []
         if self.tf is not None and topic in (self.topics.tf_static, self.topics.tf):
             return self._add_transforms(loaded(msg), static=topic == self.topics.tf_static)
+        if topic in self._point_topics:
+            n = cloud_points(msg)
+            if n is not None and n > self.cfg.max_cloud_points:
+                raise MessageError(f"PointCloud2 of {n} points over max_cloud_points "
+                                   f"{self.cfg.max_cloud_points}, dropped unread")
         stamp = message_stamp_ns(msg) if stamp_ns is None else stamp_ns
         if topic == self.topics.odom:
             self._add_pose(stamp, msg)

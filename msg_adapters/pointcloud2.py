@@ -8,6 +8,8 @@ contiguous the result is a zero-copy view of the message buffer.
 
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 
 from msg_adapters.common import Lookup, as_bytes, byte_field, make_header
@@ -49,6 +51,24 @@ def fields_dtype(fields, point_step: int, bigendian: bool) -> np.dtype:
                          "itemsize": int(point_step)})
     except ValueError as e:
         raise MessageError(f"PointCloud2 fields overlap or are inconsistent: {e}") from e
+
+
+def cloud_points(msg) -> int | None:
+    """height x width of a PointCloud2, read from the message or, for a LazyMessage, from
+    its serialised bytes without deserialising them (a huge cloud is never copied); None
+    when the bytes are not little-endian CDR of one."""
+    raw = getattr(msg, "raw", None)
+    if raw is None:
+        return int(msg.height) * int(msg.width)
+    if len(raw) < 16 or raw[0] != 0 or raw[1] != 1:
+        return None
+    (n,) = struct.unpack_from("<I", raw, 12)  # header.frame_id's length, NUL included
+    off = 16 + n
+    off += -(off - 4) % 4  # CDR aligns from the end of the 4-byte encapsulation
+    if len(raw) < off + 8:
+        return None
+    height, width = struct.unpack_from("<II", raw, off)
+    return height * width
 
 
 def pointcloud2_to_array(msg) -> np.ndarray:

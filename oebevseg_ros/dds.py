@@ -9,6 +9,7 @@ from oebevseg_ros.package_files import package_file
 
 PROFILE_NAME = "fastdds_large_data.xml"
 _ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+QOS_FROM_XML = "RMW_FASTRTPS_USE_QOS_FROM_XML"
 
 
 def large_data_profile() -> Path | None:
@@ -28,6 +29,7 @@ def use_large_data_transport() -> Path | None:
     profile = large_data_profile()
     if profile is not None:
         os.environ[_ENV] = str(profile)
+        os.environ.setdefault(QOS_FROM_XML, "1")  # its memory policy, see the profile
     return profile
 
 

@@ -86,7 +86,8 @@ def live_config(v: dict, topics: LiveTopics) -> LiveConfig:
                       max_delay_ns=int(v["max_delay_ms"] * 1e6), queue_size=v["queue_size"],
                       offsets_ns=offsets, stale_timeout_ns=int(v["stale_timeout_s"] * 1e9),
                       degraded_mode=v["degraded_mode"], threshold=v["threshold"],
-                      bf16=v["bf16"], world_frame=v["world_frame"], base_frame=v["frame_id"])
+                      bf16=v["bf16"], world_frame=v["world_frame"], base_frame=v["frame_id"],
+                      max_cloud_points=v["max_cloud_points"])
 
 
 def open_pipeline(v: dict):

@@ -85,6 +85,9 @@ PARAMS = (
           "per-camera trigger offsets in camera order, subtracted from their stamps before "
           "matching", range=(-1000.0, 1000.0), length=len(CAMERA_ORDER)),
     Param("queue_size", 10, "messages kept per synchronised topic", range=(1, 1000)),
+    Param("max_cloud_points", 2_000_000, "a PointCloud2 with more points is dropped before it "
+                                         "is read (counted on /diagnostics)",
+          range=(1, 1_000_000_000)),
     Param("stale_timeout_s", 1.0, "a topic silent this long is stale (diagnostics WARN)",
           range=(0.05, 3600.0), read_only=False),
     Param("degraded_mode", False, "keep running without stale cameras (masked out)",

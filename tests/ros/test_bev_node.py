@@ -29,6 +29,7 @@ def ros_env():
     env["ROS_DOMAIN_ID"] = str(20 + os.getpid() % 150)
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(ROOT / "config" / "fastdds_large_data.xml")
+    env["RMW_FASTRTPS_USE_QOS_FROM_XML"] = "1"
     env.pop("FASTDDS_BUILTIN_TRANSPORTS", None)
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
@@ -72,7 +73,8 @@ def live(bags_dir, ros_env, tmp_path_factory):
     """The node running on the demo checkpoint, a listener, and eval-bag's predictions."""
     tmp = tmp_path_factory.mktemp("node")
     bag = bags_dir / SCENE
-    params = params_file(tmp, checkpoint=str(DEMO), slop_ms=45.5, stale_timeout_s=2.0)
+    params = params_file(tmp, checkpoint=str(DEMO), slop_ms=45.5, stale_timeout_s=2.0,
+                         max_cloud_points=1_000_000)
     proc = start_node(params, ros_env)
     listener = Listener(TOPICS)
     try:
@@ -227,6 +229,43 @@ def test_garbage_on_every_input_is_counted_and_the_node_keeps_running(live):
     assert any("/tf: bad transform" in k for k in errors), errors
     assert any("CompressedImage" in k and "decode" in k for k in errors), errors
     assert diag.status[0].level == b"\x01"  # WARN
+
+
+def rss_anon_mb(pid: int) -> float:
+    """The process's private resident memory (shared-memory transport pages excluded)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("RssAnon:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError("no RssAnon")
+
+
+def test_an_oversized_cloud_is_refused_unread_and_leaves_memory_where_it_was(live):
+    """Three 2.5 M-point clouds (40 MB each) over max_cloud_points 1 M: counted on
+    /diagnostics with the reason, never kept, and the node's private memory back within
+    10 % (before the limit each was kept in the sweep history)."""
+    proc, listener, _, _ = live
+    from msg_adapters.pointcloud2 import array_to_pointcloud2
+
+    base = rss_anon_mb(proc.pid)
+    pts = np.zeros(2_500_000, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                     ("intensity", "<f4")])
+    stamp = 1_950_000_000 * 10**9
+    key = ("errors /LIDAR_TOP: PointCloud2 of 2500000 points over max_cloud_points 1000000, "
+           "dropped unread")
+    for i in range(3):
+        listener.publish("/LIDAR_TOP", array_to_pointcloud2(rclpy_lookup, pts, stamp + i * 10**8,
+                                                             "LIDAR_TOP"))
+    del pts
+    t0, v = time.monotonic(), {}
+    while time.monotonic() - t0 < 20 and key not in v:
+        v = values_of(listener.messages("/diagnostics")[-1])
+        time.sleep(0.5)
+    assert key in v, [k for k in v if k.startswith("errors")]
+    assert proc.poll() is None
+    t0 = time.monotonic()
+    while rss_anon_mb(proc.pid) > 1.1 * base and time.monotonic() - t0 < 60:
+        time.sleep(1.0)
+    assert rss_anon_mb(proc.pid) <= 1.1 * base, (base, rss_anon_mb(proc.pid))
 
 
 def test_loop_replay_keeps_publishing_after_the_time_jump(live, ros_env):
