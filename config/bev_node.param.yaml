@@ -23,6 +23,8 @@
     queue_size: 10                          # [1, 1000]
     max_cloud_points: 2000000               # [1, 1e+09]
     stale_timeout_s: 1.0                    # [0.05, 3600], settable
+    output_timeout_s: 10.0                  # [0.5, 3600], settable
+    model_timeout_s: 0.0                    # [0, 3600]
     degraded_mode: false                    # settable
     grid_topic: bev/vehicle_grid
     heatmap_topic: bev/center_heatmap

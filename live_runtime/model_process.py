@@ -96,14 +96,22 @@ def _serve_frames(conn, model, reader: BlockReader, predict_prepared, bf16: bool
 class ModelProcess:
     """``predict(prepared, stamps)`` runs ``predict_prepared`` in a child process.
 
-    If the child dies, the call raises ModelProcessError and the next call starts a new one
-    (``restarts`` counts them)."""
+    If the child dies, or does not answer within the reply timeout (hung, or stopped), the
+    call raises ModelProcessError, a hung child is killed, and the next call starts a new one
+    (``restarts`` and ``timeouts`` count them). The reply timeout is ``reply_timeout_s``, or
+    by default REPLY_FACTOR times the warm-up forward, at least MIN_REPLY_S."""
+
+    REPLY_FACTOR = 20.0
+    MIN_REPLY_S = 5.0
 
     def __init__(self, checkpoint: str | Path, device: str = "cpu", threads: int = 0,
-                 bf16: bool = False, start_timeout_s: float = 300.0) -> None:
+                 bf16: bool = False, start_timeout_s: float = 300.0,
+                 reply_timeout_s: float | None = None) -> None:
         self.args = (str(checkpoint), device, int(threads), bool(bf16))
         self.start_timeout_s = start_timeout_s
+        self._reply_timeout_s = reply_timeout_s
         self.restarts = 0
+        self.timeouts = 0
         self.threads = None
         self.model_config = None  # the checkpoint's ModelConfig, from the child
         self.last_model_s = float("nan")  # the child's own time for the last call
@@ -143,6 +151,12 @@ class ModelProcess:
     def pid(self) -> int | None:
         return self._proc.pid if self._proc is not None else None
 
+    @property
+    def reply_timeout_s(self) -> float:
+        if self._reply_timeout_s:
+            return self._reply_timeout_s
+        return max(self.MIN_REPLY_S, self.REPLY_FACTOR * self.warm_up_s)
+
     def predict(self, prepared: list[dict[str, np.ndarray]], stamps_ns: list[int]
                 ) -> list[BevPrediction]:
         if self._proc is None or not self._proc.is_alive():
@@ -152,6 +166,14 @@ class ModelProcess:
         job = (*self._frame_in(prepared), [int(s) for s in stamps_ns])
         try:
             self._conn.send(job)
+            if not self._conn.poll(self.reply_timeout_s):
+                self.timeouts += 1
+                pid = self.pid
+                self._proc.kill()  # hung or stopped: it would never answer
+                self.close()
+                raise ModelProcessError(f"the model process (pid {pid}) did not answer in "
+                                        f"{self.reply_timeout_s:.1f} s: killed; the next frame "
+                                        "starts a new one")
             kind, value, *rest = self._conn.recv()
         except (EOFError, OSError) as e:
             self._proc.join(1.0)
@@ -204,13 +226,14 @@ class ModelPool:
     process, whose threads wait for each other whenever one is descheduled."""
 
     def __init__(self, checkpoint: str | Path, device: str = "cpu", threads: int = 0,
-                 bf16: bool = False, workers: int = 1) -> None:
+                 bf16: bool = False, workers: int = 1,
+                 reply_timeout_s: float | None = None) -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         # They start side by side: each imports torch and reads the checkpoint.
         with ThreadPoolExecutor(workers) as ex:
-            futures = [ex.submit(ModelProcess, checkpoint, device, threads, bf16)
-                       for _ in range(workers)]
+            futures = [ex.submit(ModelProcess, checkpoint, device, threads, bf16,
+                                 reply_timeout_s=reply_timeout_s) for _ in range(workers)]
         started = [f.result() for f in futures if f.exception() is None]
         failed = [f.exception() for f in futures if f.exception() is not None]
         if failed:
@@ -232,11 +255,17 @@ class ModelPool:
     def restarts(self) -> int:
         return sum(p.restarts for p in self.processes)
 
+    @property
+    def timeouts(self) -> int:
+        return sum(p.timeouts for p in self.processes)
+
     def describe(self) -> str:
         n = len(self.processes)
         return (f"{n} process{'es' if n > 1 else ''} (pid {', '.join(map(str, self.pids))}), "
                 f"{self.threads} thread{'s' if self.threads != 1 else ''} each, warm-up "
-                f"{max(p.warm_up_s for p in self.processes):.2f} s, restarts {self.restarts}")
+                f"{max(p.warm_up_s for p in self.processes):.2f} s, reply timeout "
+                f"{self.processes[0].reply_timeout_s:.1f} s, restarts {self.restarts}, "
+                f"hung and killed {self.timeouts}")
 
     def predict(self, prepared: list[dict[str, np.ndarray]], stamps_ns: list[int]
                 ) -> list[BevPrediction]:

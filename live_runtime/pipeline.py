@@ -89,6 +89,8 @@ class LivePipeline:
         self._received: dict[int, int] = {}  # reference stamp -> arrival (bounded below)
         self._clock_offset: int | None = None  # arrival - stamp of the newest message
         self._stopped = False
+        self._first_input_ns: int | None = None
+        self._last_output_ns: int | None = None
 
     @property
     def sync(self):
@@ -113,6 +115,8 @@ class LivePipeline:
         now = self.clock()
         with self._lock:
             self.rates.add(topic, now)
+            if self._first_input_ns is None:
+                self._first_input_ns = now
             try:
                 stamp = message_stamp_ns(msg)
                 if topic == self.cfg.reference:
@@ -262,6 +266,7 @@ class LivePipeline:
         """Count ``out`` as published: its latency, its parts and its frame's warnings."""
         with self._lock:
             self.published += 1
+            self._last_output_ns = self.clock()
             self.latency_ms.append(out.latency_ms)
             self.processing_ms.append(out.processing_ms)
             self.infer_ms.append(out.model_ms)
@@ -296,6 +301,15 @@ class LivePipeline:
                 self.loop.set_masked(masked)
             return stale
 
+    def _silent_s(self, now: int, stale: list[str]) -> float | None:
+        """Seconds without an output while inputs keep coming (lock held), once that is
+        longer than the output timeout; else None."""
+        since = self._last_output_ns or self._first_input_ns
+        arriving = any(t not in stale for t in self.sync_topics())
+        if since is None or not arriving or now - since <= self.cfg.output_timeout_ns:
+            return None
+        return (now - since) / 1e9
+
     def diagnostics(self) -> tuple[int, str, dict[str, str]]:
         """(level, message, key -> value) for /diagnostics."""
         stale = self.check_stale()
@@ -326,6 +340,10 @@ class LivePipeline:
             values["stale topics"] = ", ".join(stale) or "none"
             values["masked cameras"] = ", ".join(self.loop.masked) or "none"
             errors = sum(self.errors.values())
+            silent = self._silent_s(now, stale)
+        if silent is not None:
+            return ERROR, (f"inputs arrive but nothing was published for {silent:.0f} s "
+                           "(the model hung or every set is dropped: see the counts)"), values
         if stale:
             return WARN, f"stale: {', '.join(stale)}", values
         if errors:

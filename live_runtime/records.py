@@ -33,6 +33,7 @@ class LiveConfig:
     bf16: bool = False
     pose_capacity: int = 4000  # ego poses kept (odometry at 50-160 Hz: half a minute or more)
     max_cloud_points: int = 2_000_000  # a PointCloud2 with more is dropped unread
+    output_timeout_ns: int = 10_000_000_000  # inputs but no output this long: ERROR
     world_frame: str = "map"  # ego motion from /tf: world_frame -> base_frame
     base_frame: str = "base_link"  # the ego frame: mountings and outputs are in it
     # How long after a window closes by the clock ``tick`` may decide it. The clock runs ahead

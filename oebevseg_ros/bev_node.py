@@ -208,6 +208,8 @@ class BevParts:
                 self.pipeline.set_slop(int(p.value * 1e6))
             elif p.name == "stale_timeout_s":
                 cfg.stale_timeout_ns = int(p.value * 1e9)
+            elif p.name == "output_timeout_s":
+                cfg.output_timeout_ns = int(p.value * 1e9)
             elif p.name == "degraded_mode":
                 cfg.degraded_mode = bool(p.value)
             elif p.name == "threshold":

@@ -45,7 +45,8 @@ def open_model(v: dict):
     if not v["model_process"]:
         return InThreadModel(checkpoint, device, v["bf16"])
     try:  # the children load the checkpoint and send its config; this process needs no model
-        return ModelPool(checkpoint, str(device), threads, v["bf16"], workers)
+        return ModelPool(checkpoint, str(device), threads, v["bf16"], workers,
+                         reply_timeout_s=v["model_timeout_s"] or None)
     except ModelProcessError as e:
         raise StartupError(str(e)) from None
 
@@ -87,7 +88,8 @@ def live_config(v: dict, topics: LiveTopics) -> LiveConfig:
                       offsets_ns=offsets, stale_timeout_ns=int(v["stale_timeout_s"] * 1e9),
                       degraded_mode=v["degraded_mode"], threshold=v["threshold"],
                       bf16=v["bf16"], world_frame=v["world_frame"], base_frame=v["frame_id"],
-                      max_cloud_points=v["max_cloud_points"])
+                      max_cloud_points=v["max_cloud_points"],
+                      output_timeout_ns=int(v["output_timeout_s"] * 1e9))
 
 
 def open_pipeline(v: dict):

@@ -90,6 +90,11 @@ PARAMS = (
           range=(1, 1_000_000_000)),
     Param("stale_timeout_s", 1.0, "a topic silent this long is stale (diagnostics WARN)",
           range=(0.05, 3600.0), read_only=False),
+    Param("output_timeout_s", 10.0, "inputs arriving but nothing published this long: "
+                                    "/diagnostics ERROR", range=(0.5, 3600.0), read_only=False),
+    Param("model_timeout_s", 0.0, "a model process that does not answer a frame this long is "
+                                  "killed and replaced (0: 20 x its warm-up forward, at least "
+                                  "5 s)", range=(0.0, 3600.0)),
     Param("degraded_mode", False, "keep running without stale cameras (masked out)",
           read_only=False),
     Param("grid_topic", "bev/vehicle_grid", "OccupancyGrid output (relative: under the node's "

@@ -258,3 +258,32 @@ def test_a_masked_camera_contributes_nothing():
     c = SensorFrame(1, images, np.stack([K] * 6), Ts2)
     with pytest.raises(AssertionError):  # unmasked, the same image does change the output
         np.testing.assert_array_equal(predict(model, [c])[0].vehicle_prob, pb.vehicle_prob)
+
+
+def test_inputs_without_outputs_for_the_output_timeout_turn_diagnostics_error(bags_dir):
+    """The model hangs: messages keep coming, nothing is published. ERROR once the output
+    timeout has passed since the last output (or the first input), OK again after one."""
+    from live_runtime.pipeline import ERROR, OK
+
+    bag = bags_dir / "scene-0001"
+    torch.manual_seed(0)
+    model = OEBevSeg(preset("tiny", modality="cl", image_hw=(64, 112))).eval()
+    clock = Clock()
+    pipe = LivePipeline(model, load_rig(rig_path_for(bag)), TOPICS,
+                        LiveConfig(reference=LIDAR_TOPIC, stale_timeout_ns=10**9,
+                                   output_timeout_ns=3 * 10**9), clock=clock)
+    msgs = bag_messages(bag)
+    sets = feed(pipe, msgs)  # inputs arrive (at clock 0); nothing is processed
+    clock.t = 2 * 10**9
+    for topic in pipe.sync_topics():
+        pipe.rates.add(topic, clock.t)
+    assert pipe.diagnostics()[0] != ERROR  # 2 s without output: not yet
+    clock.t = 4 * 10**9
+    for topic in pipe.sync_topics():
+        pipe.rates.add(topic, clock.t)
+    level, message = pipe.diagnostics()[:2]
+    assert level == ERROR and "nothing was published for 4 s" in message, message
+    assert pipe.process(sets[0]) is not None  # an output: fine again
+    assert pipe.diagnostics()[0] == OK
+    clock.t = 20 * 10**9  # and no inputs for long: stale (WARN), not this ERROR
+    assert pipe.diagnostics()[0] != ERROR

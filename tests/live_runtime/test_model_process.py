@@ -199,3 +199,22 @@ def test_a_pool_that_cannot_start_one_process_leaves_none(tmp_path):
     assert not [p for p in multiprocessing.active_children() if p.name == "oebevseg-model"]
     with pytest.raises(ValueError, match="workers"):
         ModelPool(bad, workers=0)
+
+
+def test_a_hung_child_is_killed_after_the_reply_timeout_and_replaced(checkpoint, frames):
+    """SIGSTOP: the frame's reply never comes. The call gives up after the timeout, naming
+    it, the stopped child is killed (not left behind) and the next frame runs on a new one."""
+    mp = ModelProcess(checkpoint, threads=1, reply_timeout_s=2.0)
+    try:
+        first = mp.pid
+        os.kill(first, signal.SIGSTOP)
+        t0 = time.monotonic()
+        with pytest.raises(ModelProcessError, match=rf"\(pid {first}\) did not answer in 2.0 s"):
+            mp.predict(frames[:1], [1])
+        assert 2.0 <= time.monotonic() - t0 < 10.0 and mp.timeouts == 1
+        time.sleep(0.2)
+        assert not Path(f"/proc/{first}").exists() or \
+            Path(f"/proc/{first}/stat").read_text().split()[2] == "Z"
+        assert mp.predict(frames[:1], [2])[0].stamp_ns == 2 and mp.restarts == 1
+    finally:
+        mp.close()
