@@ -96,3 +96,19 @@ def test_json_outputs_need_a_file_path(capsys, tmp_path):
                 main(cmd + ["--json", value])
             assert e.value.code == 2
             assert "--json: needs a file path" in capsys.readouterr().err
+
+
+def test_a_full_disk_names_the_output_it_was_writing(tmp_path):
+    """The OS reports ENOSPC without a path from deep inside a writer: the one line says
+    which output and how much room is left; other errors pass through as they are."""
+    import errno
+
+    from oebevseg_ros.cli import _said
+
+    full = OSError(errno.ENOSPC, "No space left on device")
+    said = _said(full, tmp_path / "world" / "deeper")
+    assert said.startswith(f"no space left on the device of {tmp_path / 'world' / 'deeper'} (")
+    assert "MiB free) while writing it" in said
+    named = OSError(errno.ENOSPC, "No space left on device", "x.mcap")
+    assert _said(named, tmp_path) == str(named)  # it names its file already
+    assert _said(ValueError("bad"), tmp_path) == "bad"
