@@ -1,6 +1,7 @@
 """bev_node end to end on this machine: replay -> DDS -> node -> DDS -> a listener.
 
     .venv/bin/python bench/bench_node.py [--minutes 0] [--scenes 1 --samples-per-scene 20]
+        [--camera-hz 12]
 
 Generates a world (six 1600x900 JPEG cameras, LiDAR at 20 Hz, five radars), converts it,
 starts bev_node on the demo checkpoint and replays the bag at 1x (``--rate``) with
@@ -9,7 +10,10 @@ pipeline latency (the reference LiDAR message's arrival -> grid published; repla
 each message within a few ms of its recorded time, so this is input stamp -> publish) p50 /
 p95, where it went, the drops by reason from /diagnostics and each process's CPU time.
 With ``--minutes M`` the bag loops for M minutes (a soak) and the node's resident memory
-(with its model process) is sampled every 10 s: growth after a 2-minute warm-up.
+(with its model process) is sampled every 10 s: growth after a 2-minute warm-up. With
+``--camera-hz 12`` the cameras fire between keyframes as nuScenes' do (12 Hz; LiDAR 20 Hz,
+radar 13 Hz), so sets come far faster than the model runs: the newest wins, and every
+keyframe the node publishes is checked against eval-bag's grid for it.
 """
 
 from __future__ import annotations
@@ -88,6 +92,8 @@ def main() -> None:
     p.add_argument("--scenes", type=int, default=1)
     p.add_argument("--samples-per-scene", type=int, default=20)
     p.add_argument("--image-size", default="1600x900")
+    p.add_argument("--camera-hz", type=float, default=0.0,
+                   help="camera frames between keyframes (nuScenes: 12); 0: keyframes only")
     p.add_argument("--checkpoint", type=Path, default=ROOT / "models" / "demo_cl.pt")
     p.add_argument("--torch-threads", type=int, default=0, help="the node's torch_threads")
     p.add_argument("--bf16", action="store_true", help="the node's bf16")
@@ -120,13 +126,16 @@ def main() -> None:
         tmp = Path(tmp)
         w, h = (int(v) for v in args.image_size.split("x"))
         root = generate(SynthConfig(scenes=args.scenes, samples_per_scene=args.samples_per_scene,
-                                    seed=505, image_width=w, image_height=h), tmp / "ns",
-                        progress=False)
+                                    seed=505, image_width=w, image_height=h,
+                                    camera_hz=args.camera_hz), tmp / "ns", progress=False)
         convert(root, "v1.0-mini", tmp / "bags", workers=1, progress=False)
         bag = tmp / "bags" / "scene-0001"
+        from bags.eval_bag import evaluate_bags
+
+        truth, _ = evaluate_bags(args.checkpoint, [bag], tmp / "eval_bag", device="cpu",
+                                 keep_predictions=True, progress=False)
         node = subprocess.Popen([sys.executable, "-m", "oebevseg_ros.bev_node", "--ros-args",
                                  "-p", f"checkpoint:={args.checkpoint}",
-                                 "-p", f"rig_calibration:={bag}.rig.yaml",
                                  "-p", f"torch_threads:={args.torch_threads}",
                                  "-p", f"bf16:={str(args.bf16).lower()}",
                                  "-p", f"model_process:={args.model_process}",
@@ -187,10 +196,12 @@ def main() -> None:
             node.communicate(timeout=20)
         alone_after = forward_alone_ms(args.checkpoint)
         keyframes = args.scenes * args.samples_per_scene
+        cams = f"at {args.camera_hz:g} Hz" if args.camera_hz else "at keyframes"
         print(f"bev_node (torch_threads {args.torch_threads}, bf16 {args.bf16}, model_process "
               f"{args.model_process}, model_workers {args.model_workers}), "
-              f"{args.checkpoint.name}, six {w}x{h} JPEG cameras + LiDAR, replay at "
+              f"{args.checkpoint.name}, six {w}x{h} JPEG cameras {cams} + LiDAR, replay at "
               f"{args.rate:g}x on the same {os.cpu_count()} cores; {out.strip()}")
+        print("  " + keyframes_against_eval_bag(grids, truth))
         span = arrivals[-1] - arrivals[0] if len(arrivals) > 1 else float("nan")
         gaps = [b - a for a, b in zip(arrivals, arrivals[1:])]
         print(f"  grids published: {len(grids)} in {wall:.1f} s of replay; sustained "
@@ -228,6 +239,29 @@ def main() -> None:
             marks = [r for r in rss if int(r[0]) // 300 != int(r[0] - 10) // 300]
             print("  every 5 min, node + model process: " + ", ".join(
                 f"{t / 60:.0f} min {own:.0f} + {kids:.0f} MiB" for t, _, own, kids in marks))
+
+
+def keyframes_against_eval_bag(grids, truth) -> str:
+    """How many published grids are keyframes, and how far each is from eval-bag's."""
+    import numpy as np
+
+    from msg_adapters.common import stamp_to_ns
+    from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
+
+    want = {s: p for (_, s), p in truth.predictions.items()}
+    diffs = []
+    for g in grids:
+        stamp = stamp_to_ns(g.header.stamp)
+        if stamp in want:
+            got = occupancy_to_array(g)[0].astype(int)
+            diffs.append(int(np.abs(got - probability_to_occupancy(want[stamp].vehicle_prob))
+                             .max()))
+    if not diffs:
+        return "keyframes published: none (every keyframe set was superseded or dropped)"
+    same = sum(d <= 1 for d in diffs)
+    return (f"keyframes published: {len(diffs)} ({len(set(want))} per pass); equal to "
+            f"eval-bag's (within 1 occupancy unit): {same} of {len(diffs)}, largest cell "
+            f"difference {max(diffs)}")
 
 
 def _interrupt(signum, frame):

@@ -19,6 +19,7 @@ class SynthConfig:
     lidar_beams: int = 32
     lidar_azimuth_steps: int = 1084
     lidar_hz: float = 20.0
+    camera_hz: float = 0.0  # 0: camera frames at keyframes only; 12: nuScenes' camera sweeps
     radar_hz: float = 13.0
     vehicles_per_lane: int = 6
     parked_per_side: int = 5
@@ -38,6 +39,7 @@ class SynthConfig:
             "lidar_beams": 1 <= self.lidar_beams <= 128,
             "lidar_azimuth_steps": 16 <= self.lidar_azimuth_steps <= 8192,
             "lidar_hz": 2.0 <= self.lidar_hz <= 100.0,
+            "camera_hz": self.camera_hz == 0.0 or 2.0 <= self.camera_hz <= 60.0,
             "radar_hz": 2.0 <= self.radar_hz <= 100.0,
             "vehicles_per_lane": 0 <= self.vehicles_per_lane <= 100,
             "parked_per_side": 0 <= self.parked_per_side <= 100,

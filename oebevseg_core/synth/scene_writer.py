@@ -61,7 +61,18 @@ def sensor_times(world: SceneWorld, cfg: SynthConfig, mount: SensorMount,
     key_t = [world.t0_us + k * KEYFRAME_US for k in range(n)]
     if mount.modality == "camera":
         off = int(round(mount.trigger_offset_s * 1e6))
-        return [t + off for t in key_t], list(range(n))
+        if not cfg.camera_hz:
+            return [t + off for t in key_t], list(range(n))
+        # Sweeps at camera_hz; the keyframe is the frame nearest each LiDAR keyframe (its
+        # own trigger offset kept), as in nuScenes.
+        period = int(round(1e6 / cfg.camera_hz))
+        count = int((key_t[-1] - key_t[0]) / period) + 1
+        times = [key_t[0] + off + j * period for j in range(count)]
+        arr = np.asarray(times)
+        key_idx = [int(np.argmin(np.abs(arr - (t + off)))) for t in key_t]
+        for k, j in enumerate(key_idx):  # the keyframe itself at the keyframe's trigger
+            times[j] = key_t[k] + off
+        return times, key_idx
     if mount.modality == "lidar":
         per = int(round(cfg.lidar_hz / 2))
         step = KEYFRAME_US // per
@@ -199,8 +210,9 @@ def generate_scene(cfg: SynthConfig, index: int, out: Path, static: dict) -> dic
             got = _write_sample(cfg, world, m, t, path, rng, mask)
             height = width = 0
             if m.modality == "camera":
-                visible[k] += got.visible
-                unoccluded[k] += got.unoccluded
+                if is_key:  # visibility is the keyframe's, as annotated
+                    visible[k] += got.visible
+                    unoccluded[k] += got.unoccluded
                 height, width = cfg.image_height, cfg.image_width
             elif is_key:  # radar counted as stored: float32
                 key_points[m.modality][k].append((t, m, got[:, :3].astype(np.float32)

@@ -31,7 +31,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
                       seed=args.seed, image_width=w, image_height=h, version=args.version,
                       val_fraction=args.val_fraction, vehicles_per_lane=args.vehicles_per_lane,
                       parked_per_side=args.parked_per_side, pedestrians=args.pedestrians,
-                      write_masks=args.masks, workers=args.workers)
+                      write_masks=args.masks, workers=args.workers, camera_hz=args.camera_hz)
     out = generate(cfg, Path(args.out), force=args.force, progress=not args.quiet)
     print(f"wrote {cfg.scenes} scenes x {cfg.samples_per_scene} keyframes to {out}")
     return 0
@@ -75,6 +75,9 @@ def register(sub) -> None:
     s.add_argument("--parked-per-side", type=non_negative_int, default=5,
                    help="parked vehicles per road side")
     s.add_argument("--pedestrians", type=non_negative_int, default=10, help="pedestrians")
+    s.add_argument("--camera-hz", type=float_in(0.0, 60.0), default=0.0,
+                   help="camera frames between keyframes at this rate, as nuScenes has them "
+                        "(12); 0: at keyframes only")
     s.add_argument("--masks", action="store_true",
                    help="also write instance-id PNGs under synth_debug/")
     s.add_argument("--workers", type=non_negative_int, default=0,
