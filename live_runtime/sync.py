@@ -105,6 +105,9 @@ class _Queue:
 
     def pop_front(self, n: int = 1) -> list[tuple[int, Any]]:
         out = self.items[self.head:self.head + n]
+        # The slots stay until the next compaction; the messages must not (a queue would
+        # otherwise keep up to 64 popped LiDAR sweeps, or one huge cloud, alive).
+        self.items[self.head:self.head + n] = [None] * len(out)
         self.head += n
         if self.head > 64 and self.head * 2 > len(self.keys):  # compact now and then
             del self.keys[:self.head], self.items[:self.head]

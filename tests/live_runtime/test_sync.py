@@ -271,3 +271,21 @@ def test_reference_set_waits_until_no_nearer_partner_can_come():
 def test_reference_must_be_a_topic():
     with pytest.raises(ValueError, match="reference topic"):
         ApproximateTimeSync(["a", "b"], reference="c")
+
+
+def test_a_message_that_left_its_queue_is_not_kept_alive():
+    """Popped slots wait for the next compaction; the messages in them must not."""
+    import gc
+    import weakref
+
+    class Msg:
+        pass
+
+    sync = ApproximateTimeSync(["/a", "/b"], queue_size=100, slop_ns=10)
+    first = Msg()
+    ref = weakref.ref(first)
+    sync.add("/a", first, stamp_ns=1000)
+    sync.add("/b", Msg(), stamp_ns=1000)  # completes the set: both leave their queues
+    del first
+    gc.collect()
+    assert ref() is None

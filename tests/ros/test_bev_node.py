@@ -239,11 +239,13 @@ def rss_anon_mb(pid: int) -> float:
     raise AssertionError("no RssAnon")
 
 
-def test_an_oversized_cloud_is_refused_unread_and_leaves_memory_where_it_was(live):
+def test_an_oversized_cloud_is_refused_unread_and_leaves_memory_where_it_was(live, ros_env):
     """Three 2.5 M-point clouds (40 MB each) over max_cloud_points 1 M: counted on
     /diagnostics with the reason, never kept, and the node's private memory back within
-    10 % (before the limit each was kept in the sweep history)."""
-    proc, listener, _, _ = live
+    10 % (before the limit each was kept in the sweep history). Then three accepted ones of
+    0.9 M points: held while they may be a set's sweeps, gone once a bag's traffic follows
+    (the sync's queues kept popped messages alive until they compacted)."""
+    proc, listener, bag, _ = live
     from msg_adapters.pointcloud2 import array_to_pointcloud2
 
     base = rss_anon_mb(proc.pid)
@@ -262,6 +264,19 @@ def test_an_oversized_cloud_is_refused_unread_and_leaves_memory_where_it_was(liv
         time.sleep(0.5)
     assert key in v, [k for k in v if k.startswith("errors")]
     assert proc.poll() is None
+    t0 = time.monotonic()
+    while rss_anon_mb(proc.pid) > 1.1 * base and time.monotonic() - t0 < 60:
+        time.sleep(1.0)
+    assert rss_anon_mb(proc.pid) <= 1.1 * base, (base, rss_anon_mb(proc.pid))
+    big = np.zeros(900_000, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                   ("intensity", "<f4")])
+    for i in range(3):
+        listener.publish("/LIDAR_TOP", array_to_pointcloud2(rclpy_lookup, big,
+                                                             stamp + (5 + i) * 10**8,
+                                                             "LIDAR_TOP"))
+    del big
+    res = replay(bag, ros_env, "--rate", "1")
+    assert res.returncode == 0, res.stderr
     t0 = time.monotonic()
     while rss_anon_mb(proc.pid) > 1.1 * base and time.monotonic() - t0 < 60:
         time.sleep(1.0)
