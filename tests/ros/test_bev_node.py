@@ -73,8 +73,10 @@ def live(bags_dir, ros_env, tmp_path_factory):
     """The node running on the demo checkpoint, a listener, and eval-bag's predictions."""
     tmp = tmp_path_factory.mktemp("node")
     bag = bags_dir / SCENE
+    # output_timeout_s: the ERROR for a silent model is tested on its own (test_live); here a
+    # pause between tests must not turn the bad-message WARN into it.
     params = params_file(tmp, checkpoint=str(DEMO), slop_ms=45.5, stale_timeout_s=2.0,
-                         max_cloud_points=1_000_000)
+                         max_cloud_points=1_000_000, output_timeout_s=3600.0)
     proc = start_node(params, ros_env)
     listener = Listener(TOPICS)
     try:
@@ -240,7 +242,8 @@ def rss_anon_mb(pid: int) -> float:
 
 
 def test_an_oversized_cloud_is_refused_unread_and_leaves_memory_where_it_was(live, ros_env):
-    """Three 2.5 M-point clouds (40 MB each) over max_cloud_points 1 M: counted on
+    """Three 2 M-point clouds (32 MB each, one at a time, so each fits the shared-memory
+    segment) over max_cloud_points 1 M: counted on
     /diagnostics with the reason, never kept, and the node's private memory back within
     10 % (before the limit each was kept in the sweep history). Then three accepted ones of
     0.9 M points: held while they may be a set's sweeps, gone once a bag's traffic follows
@@ -249,20 +252,21 @@ def test_an_oversized_cloud_is_refused_unread_and_leaves_memory_where_it_was(liv
     from msg_adapters.pointcloud2 import array_to_pointcloud2
 
     base = rss_anon_mb(proc.pid)
-    pts = np.zeros(2_500_000, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+    pts = np.zeros(2_000_000, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
                                      ("intensity", "<f4")])
     stamp = 1_950_000_000 * 10**9
-    key = ("errors /LIDAR_TOP: PointCloud2 of 2500000 points over max_cloud_points 1000000, "
+    key = ("errors /LIDAR_TOP: PointCloud2 of 2000000 points over max_cloud_points 1000000, "
            "dropped unread")
-    for i in range(3):
+    v = {}
+    for i in range(3):  # each refused and counted before the next goes out
         listener.publish("/LIDAR_TOP", array_to_pointcloud2(rclpy_lookup, pts, stamp + i * 10**8,
                                                              "LIDAR_TOP"))
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 20 and int(v.get(key, 0)) <= i:
+            v = values_of(listener.messages("/diagnostics")[-1])
+            time.sleep(0.3)
     del pts
-    t0, v = time.monotonic(), {}
-    while time.monotonic() - t0 < 20 and key not in v:
-        v = values_of(listener.messages("/diagnostics")[-1])
-        time.sleep(0.5)
-    assert key in v, [k for k in v if k.startswith("errors")]
+    assert int(v.get(key, 0)) >= 1, [k for k in v if k.startswith("errors")]
     assert proc.poll() is None
     t0 = time.monotonic()
     while rss_anon_mb(proc.pid) > 1.1 * base and time.monotonic() - t0 < 60:
@@ -274,6 +278,7 @@ def test_an_oversized_cloud_is_refused_unread_and_leaves_memory_where_it_was(liv
         listener.publish("/LIDAR_TOP", array_to_pointcloud2(rclpy_lookup, big,
                                                              stamp + (5 + i) * 10**8,
                                                              "LIDAR_TOP"))
+        time.sleep(1.0)  # one at a time through the shared-memory segment
     del big
     res = replay(bag, ros_env, "--rate", "1")
     assert res.returncode == 0, res.stderr
