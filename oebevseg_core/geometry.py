@@ -147,6 +147,18 @@ def crop_intrinsics(pix_T_cam: np.ndarray, x0: float, y0: float) -> np.ndarray:
     return K
 
 
+def flip_intrinsics(pix_T_cam: np.ndarray, width: int) -> np.ndarray:
+    """Intrinsics for the image mirrored left to right: pixel u moves to ``width - 1 - u``
+    (pixel centres at integers, so every resize of the image agrees on the mirror)."""
+    F = np.array([[-1.0, 0.0, width - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    return F @ np.asarray(pix_T_cam, dtype=np.float64)
+
+
+def mirror_matrix(flip_x: bool, flip_y: bool) -> np.ndarray:
+    """The 4x4 reflection of base_link that negates x (``flip_x``) and/or y (``flip_y``)."""
+    return np.diag([-1.0 if flip_x else 1.0, -1.0 if flip_y else 1.0, 1.0, 1.0])
+
+
 def box_corners(center, size_wlh, yaw: float) -> np.ndarray:
     """8 corners (8, 3) of a yawed box; size is nuScenes (width, length, height).
 

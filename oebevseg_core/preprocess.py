@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import torch
 
-from oebevseg_core.geometry import crop_intrinsics, scale_intrinsics
+from oebevseg_core.geometry import crop_intrinsics, flip_intrinsics, scale_intrinsics
 from oebevseg_core.images import REDUCTIONS, decode_rgb
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.rasterize import rasterize_lidar, rasterize_radar
@@ -17,28 +19,52 @@ from oebevseg_core.types import SensorFrame
 
 @dataclass(frozen=True)
 class ResizeCrop:
-    """Where the resize/crop lands: ``zoom`` >= 1 scales beyond the smallest cover; the crop
-    window sits at ``x_frac`` of the horizontal and ``y_frac`` of the vertical slack. The
-    default (1, 0.5, 1) is evaluation's: centred horizontally, the top (sky) rows cut.
-    Training's jitter draws these per sample (``oebevseg_core.engine.data``)."""
+    """Where one camera's resize/crop lands. ``zoom`` scales the smallest cover of the output
+    (below 1 the image no longer covers it, and the rest is black); the crop window sits at
+    ``x_frac`` of the horizontal and ``y_frac`` of the vertical slack, moved by (``dx``,
+    ``dy``) output pixels; ``flip`` mirrors the cropped image left to right. The default
+    (1, 0.5, 1) is evaluation's: centred horizontally, the top (sky) rows cut. Training's
+    jitter draws these per camera (``oebevseg_core.engine.augment``)."""
 
     zoom: float = 1.0
     x_frac: float = 0.5
     y_frac: float = 1.0
+    dx: int = 0
+    dy: int = 0
+    flip: bool = False
 
     def __post_init__(self) -> None:
-        if not (self.zoom >= 1.0 and 0.0 <= self.x_frac <= 1.0 and 0.0 <= self.y_frac <= 1.0):
-            raise ValueError(f"ResizeCrop needs zoom >= 1 and fractions in [0, 1], got {self}")
+        if not (math.isfinite(self.zoom) and self.zoom > 0
+                and 0.0 <= self.x_frac <= 1.0 and 0.0 <= self.y_frac <= 1.0):
+            raise ValueError(f"ResizeCrop needs a finite zoom > 0 and fractions in [0, 1], "
+                             f"got {self}")
 
 
 def resize_crop_plan(in_hw: tuple[int, int], out_hw: tuple[int, int],
                      aug: ResizeCrop = ResizeCrop()):
     """Scale so the output is covered (times ``aug.zoom``), then crop where ``aug`` says.
-    Returns (scale, resized (h, w), crop (x0, y0))."""
+    Returns (scale, resized (h, w), crop (x0, y0)); x0 or y0 is negative, or the window
+    reaches past the resized image, where a zoom below 1 or an offset leaves black."""
     (h, w), (oh, ow) = in_hw, out_hw
     s = max(ow / w, oh / h) * aug.zoom
-    rh, rw = max(int(round(h * s)), oh), max(int(round(w * s)), ow)
-    return s, (rh, rw), (int(aug.x_frac * (rw - ow)), int(aug.y_frac * (rh - oh)))
+    rh, rw = int(round(h * s)), int(round(w * s))
+    if aug.zoom >= 1.0:  # rounding never uncovers the output
+        rh, rw = max(rh, oh), max(rw, ow)
+    x0 = math.floor(aug.x_frac * (rw - ow)) + aug.dx
+    y0 = math.floor(aug.y_frac * (rh - oh)) + aug.dy
+    return s, (rh, rw), (x0, y0)
+
+
+def _window(img: np.ndarray, x0: int, y0: int, oh: int, ow: int) -> np.ndarray:
+    """The (oh, ow) window of ``img`` whose top-left pixel is (x0, y0); zeros outside it."""
+    rh, rw = img.shape[:2]
+    if x0 >= 0 and y0 >= 0 and x0 + ow <= rw and y0 + oh <= rh:
+        return img[y0:y0 + oh, x0:x0 + ow]
+    out = np.zeros((oh, ow, *img.shape[2:]), dtype=img.dtype)
+    xa, xb, ya, yb = max(x0, 0), min(x0 + ow, rw), max(y0, 0), min(y0 + oh, rh)
+    if xa < xb and ya < yb:
+        out[ya - y0:yb - y0, xa - x0:xb - x0] = img[ya:yb, xa:xb]
+    return out
 
 
 def decode_reduction(in_hw: tuple[int, int], out_hw: tuple[int, int] | None,
@@ -68,21 +94,32 @@ def decode_camera(data: bytes, pix_T_cam: np.ndarray, in_hw: tuple[int, int],
     return rgb, (K if f == 1 else scale_intrinsics(K, 1.0 / f, 1.0 / f))
 
 
-def prepare_frame(frame: SensorFrame, cfg: ModelConfig, aug: ResizeCrop = ResizeCrop()
+def prepare_frame(frame: SensorFrame, cfg: ModelConfig,
+                  aug: ResizeCrop | Sequence[ResizeCrop] = ResizeCrop()
                   ) -> dict[str, np.ndarray]:
     """Resize/crop the six images to ``cfg.image_hw`` (intrinsics follow), rasterise points.
+    ``aug`` is one placement for every camera or one per camera.
 
     Returns float32 arrays: images (6, 3, H, W) in [0, 1], pix_T_cams (6, 3, 3), ego_T_cams
     (6, 4, 4) and, for radar/LiDAR modalities, points_bev (P, Y, X).
     """
     oh, ow = cfg.image_hw
-    s, (rh, rw), (x0, y0) = resize_crop_plan(frame.image_hw, (oh, ow), aug)
-    sx, sy = rw / frame.image_hw[1], rh / frame.image_hw[0]
-    images = np.empty((len(frame.images), 3, oh, ow), dtype=np.float32)
-    for i, im in enumerate(frame.images):
+    n = len(frame.images)
+    augs = [aug] * n if isinstance(aug, ResizeCrop) else list(aug)
+    if len(augs) != n:
+        raise ValueError(f"prepare_frame: {len(augs)} placements for {n} cameras")
+    images = np.empty((n, 3, oh, ow), dtype=np.float32)
+    K = np.empty((n, 3, 3), dtype=np.float64)
+    for i, (im, a) in enumerate(zip(frame.images, augs)):
+        s, (rh, rw), (x0, y0) = resize_crop_plan(frame.image_hw, (oh, ow), a)
         r = cv2.resize(im, (rw, rh), interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR)
-        images[i] = r[y0:y0 + oh, x0:x0 + ow].transpose(2, 0, 1) / np.float32(255.0)
-    K = crop_intrinsics(scale_intrinsics(frame.intrinsics, sx, sy), x0, y0)
+        win = _window(r, x0, y0, oh, ow)
+        Ki = crop_intrinsics(scale_intrinsics(frame.intrinsics[i], rw / frame.image_hw[1],
+                                              rh / frame.image_hw[0]), x0, y0)
+        if a.flip:
+            win, Ki = win[:, ::-1], flip_intrinsics(Ki, ow)
+        images[i] = win.transpose(2, 0, 1) / np.float32(255.0)
+        K[i] = Ki
     out = {"images": images, "pix_T_cams": K.astype(np.float32),
            "ego_T_cams": frame.ego_T_cams.astype(np.float32)}
     if cfg.modality.uses_radar:

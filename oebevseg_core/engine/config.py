@@ -8,6 +8,8 @@ from dataclasses import asdict, dataclass, fields
 from oebevseg_core.data.targets import RASTERIZATIONS
 
 SCHEDULES = ("onecycle", "constant")
+CROPS = ("offset", "slack", "none")
+CLIP_OF = ("sum", "mean")
 # Fields that older checkpoints kept in the train config; they shape the model's input and
 # live in ModelConfig now (``oebevseg_core.engine.checkpoint`` moves them on load).
 MOVED_TO_MODEL_CONFIG = ("lidar_sweeps", "radar_sweeps")
@@ -16,7 +18,10 @@ MOVED_TO_MODEL_CONFIG = ("lidar_sweeps", "radar_sweeps")
 @dataclass(frozen=True)
 class TrainConfig:
     """Defaults are the paper's recipe (Sec. IV-B): AdamW at 5e-4, one-cycle schedule, 20k
-    iterations of batch 8 accumulated over 5 (= 40), gradients clipped at 5."""
+    iterations of batch 8 accumulated over 5 (= 40), gradients clipped at 5. Where the paper
+    is silent they follow the released code: the visibility-filtered target, the sum of the
+    accumulated gradients clipped, resize 0.8-1.2 with a crop offset, image and BEV flips
+    (``oebevseg_core.engine.augment``)."""
 
     dataroot: str = "data/nuscenes"
     version: str = "v1.0-trainval"
@@ -29,14 +34,19 @@ class TrainConfig:
     weight_decay: float = 1e-7
     pct_start: float = 0.05  # one-cycle warm-up share of the steps
     schedule: str = "onecycle"  # onecycle (the paper's) | constant (after the same warm-up)
-    grad_clip: float = 5.0
+    grad_clip: float = 5.0  # 0: no clipping
+    grad_clip_of: str = "sum"  # sum (the released code's) or mean of the accumulated gradients
     seed: int = 0
     workers: int = 4  # DataLoader processes per training process
     bf16: bool = False  # bf16 autocast (CUDA, or CPUs with AMX)
-    visibility_filter: bool = False  # the filtered protocol in the training target
+    visibility_filter: bool = True  # the filtered protocol in the training target
     rasterization: str = "center"
-    aug_zoom: float = 0.2  # resize jitter: zoom drawn from [1, 1 + aug_zoom]
-    aug_crop: bool = True  # crop window placed at random instead of evaluation's place
+    aug_zoom_min: float = 0.8  # resize jitter: zoom of the smallest cover, uniform in [min, max]
+    aug_zoom_max: float = 1.2
+    aug_crop: str = "offset"  # offset: evaluation's place moved; slack: anywhere; none
+    aug_crop_offset: float = 0.2  # the offset's reach, a share of the input height, each axis
+    aug_image_flip: float = 0.5  # chance that a camera's image is mirrored
+    aug_bev_flip: float = 0.5  # chance of a mirror about x, and (independently) about y
     cache_frames: bool = False  # decode each keyframe once and keep it in memory
     val_every: int = 500  # steps between validations (0: only at the end)
     val_samples: int = 0  # keyframes validated (0: the whole split)
@@ -52,12 +62,24 @@ class TrainConfig:
         for name in ("workers", "val_every", "val_samples"):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("lr", "weight_decay", "grad_clip", "aug_zoom", "max_minutes"):
+        for name in ("lr", "weight_decay", "grad_clip", "aug_crop_offset", "max_minutes"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"TrainConfig.{name} must be finite and >= 0, got {v}")
         if self.lr == 0:
             raise ValueError("TrainConfig.lr must be > 0")
+        if not (math.isfinite(self.aug_zoom_min) and math.isfinite(self.aug_zoom_max)
+                and 0 < self.aug_zoom_min <= self.aug_zoom_max):
+            raise ValueError(f"TrainConfig.aug_zoom_min and aug_zoom_max must satisfy "
+                             f"0 < min <= max, got {self.aug_zoom_min}, {self.aug_zoom_max}")
+        for name in ("aug_image_flip", "aug_bev_flip"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"TrainConfig.{name} is a probability in [0, 1], "
+                                 f"got {getattr(self, name)}")
+        for name, allowed in (("aug_crop", CROPS), ("grad_clip_of", CLIP_OF)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"TrainConfig.{name} must be one of {allowed}, "
+                                 f"got {getattr(self, name)!r}")
         if not 0 < self.pct_start < 1:
             raise ValueError(f"TrainConfig.pct_start must be in (0, 1), got {self.pct_start}")
         if self.schedule not in SCHEDULES:
@@ -77,11 +99,33 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
+        """The config a saved dict describes; see ``upgrade_saved`` for older layouts."""
         d = {k: v for k, v in d.items() if k not in MOVED_TO_MODEL_CONFIG}
         unknown = set(d) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"TrainConfig: unknown keys {sorted(unknown)}")
         return cls(**d)
+
+
+# What a run did before the augmentation and clip followed the released code: a dict with
+# ``aug_zoom`` (zoom in [1, 1 + aug_zoom]) and ``aug_crop`` a bool, no flips, the mean clipped.
+_BEFORE_RELEASED_RECIPE = {"grad_clip_of": "mean", "visibility_filter": False,
+                           "aug_image_flip": 0.0, "aug_bev_flip": 0.0}
+
+
+def upgrade_saved(d: dict) -> dict:
+    """A train-config dict as a checkpoint stored it -> today's layout, every field filled
+    with what that run really did: a field added since was at its default then, except those
+    of the released recipe, which an older run did not have."""
+    d = dict(d)
+    if "aug_zoom" in d:
+        zoom = d.pop("aug_zoom")
+        d.setdefault("aug_zoom_min", 1.0)
+        d.setdefault("aug_zoom_max", 1.0 + zoom)
+        if isinstance(d.get("aug_crop"), bool):
+            d["aug_crop"] = "slack" if d["aug_crop"] else "none"
+        d = _BEFORE_RELEASED_RECIPE | d
+    return TrainConfig().to_dict() | d
 
 
 # Fields that may differ between a run and the checkpoint it resumes: where it runs and for

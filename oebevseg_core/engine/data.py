@@ -1,5 +1,6 @@
 """Training and evaluation data: NuScenesBevDataset -> the one ``prepare_frame`` (+ targets)
--> a DataLoader, with augmentation in the pipeline (never in the model).
+-> a DataLoader, with augmentation (``oebevseg_core.engine.augment``) in the pipeline, never
+in the model.
 
 Augmentation draws from a generator seeded by (run seed, epoch, sample index), so a sample's
 jitter does not depend on which worker loads it or on where a resumed run restarted. The
@@ -17,6 +18,12 @@ import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from oebevseg_core.data.nuscenes_dataset import BevSample, NuScenesBevDataset
+from oebevseg_core.engine.augment import (
+    check_mirrorable,
+    draw_augmentation,
+    mirror_frame,
+    mirror_target,
+)
 from oebevseg_core.engine.batch import prepare_target
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.geometry import scale_intrinsics
@@ -35,14 +42,12 @@ def open_split(cfg: TrainConfig, model_cfg: ModelConfig, split: str, nusc=None,
         use_lidar=model_cfg.modality.uses_lidar, use_radar=model_cfg.modality.uses_radar,
         lidar_sweeps=model_cfg.lidar_sweeps, radar_sweeps=model_cfg.radar_sweeps,
         rasterization=cfg.rasterization, image_hw=model_cfg.image_hw,
-        zoom_max=1.0 + cfg.aug_zoom if augment else 1.0, nusc=nusc)
+        zoom_max=largest_zoom(cfg, augment), nusc=nusc)
 
 
-def draw_augmentation(rng: np.random.Generator, cfg: TrainConfig) -> ResizeCrop:
-    zoom = 1.0 + cfg.aug_zoom * rng.random()
-    if not cfg.aug_crop:
-        return ResizeCrop(zoom=zoom)
-    return ResizeCrop(zoom=zoom, x_frac=float(rng.random()), y_frac=float(rng.random()))
+def largest_zoom(cfg: TrainConfig, augment: bool) -> float:
+    """The largest zoom the inputs are drawn at: what decoding and the cache must keep."""
+    return max(cfg.aug_zoom_max, 1.0) if augment else 1.0
 
 
 def shrink_frame(frame: SensorFrame, out_hw: tuple[int, int], zoom_max: float) -> SensorFrame:
@@ -63,6 +68,8 @@ class BevTrainingData(Dataset):
 
     def __init__(self, dataset: NuScenesBevDataset, model_cfg: ModelConfig, cfg: TrainConfig,
                  augment: bool) -> None:
+        if augment:
+            check_mirrorable(model_cfg.grid, cfg)
         self.dataset, self.model_cfg, self.cfg, self.augment = dataset, model_cfg, cfg, augment
         self._cache: list[BevSample] | None = None
 
@@ -73,7 +80,7 @@ class BevTrainingData(Dataset):
         """Decode every keyframe once (images shrunk to what training needs) and keep it."""
         from tqdm import tqdm
 
-        zoom = 1.0 + (self.cfg.aug_zoom if self.augment else 0.0)
+        zoom = largest_zoom(self.cfg, self.augment)
         cache = []
         for i in tqdm(range(len(self.dataset)), desc="caching keyframes", disable=not progress,
                       leave=False):
@@ -87,11 +94,15 @@ class BevTrainingData(Dataset):
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
         epoch, i = divmod(int(index), len(self))
         s = self.sample(i)
-        aug = ResizeCrop()
+        frame, target, place = s.frame, s.target, ResizeCrop()
         if self.augment:
-            aug = draw_augmentation(np.random.default_rng([self.cfg.seed, epoch, i]), self.cfg)
-        return prepare_frame(s.frame, self.model_cfg, aug) | prepare_target(
-            s.target, self.cfg.visibility_filter)
+            aug = draw_augmentation(np.random.default_rng([self.cfg.seed, epoch, i]), self.cfg,
+                                    len(frame.images), self.model_cfg.image_hw)
+            frame = mirror_frame(frame, aug.flip_x, aug.flip_y)
+            target = mirror_target(target, aug.flip_x, aug.flip_y)
+            place = aug.cameras
+        return prepare_frame(frame, self.model_cfg, place) | prepare_target(
+            target, self.cfg.visibility_filter)
 
 
 class EpochSampler(DistributedSampler):

@@ -27,7 +27,12 @@ from torch.nn.parallel import DistributedDataParallel
 from oebevseg_core.engine import distributed
 from oebevseg_core.engine.batch import run_batch, to_device
 from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from oebevseg_core.engine.config import RESUMABLE_FIELDS, TrainConfig, config_mismatch
+from oebevseg_core.engine.config import (
+    RESUMABLE_FIELDS,
+    TrainConfig,
+    config_mismatch,
+    upgrade_saved,
+)
 from oebevseg_core.engine.data import BevTrainingData, EpochSampler, make_loader, open_split
 from oebevseg_core.engine.evaluate import eval_loader, evaluate_model
 from oebevseg_core.engine.runlog import RunLog
@@ -132,6 +137,17 @@ class _StopFlag:
             signal.signal(s, h)
 
 
+def clip_gradients(params, cfg: TrainConfig) -> float:
+    """Clip the accumulated gradients as ``cfg`` says; returns the norm of what is clipped
+    (before clipping). The gradients hold the mean of the ``accumulate`` forwards; the
+    released code clips their sum at ``grad_clip``, which is the mean clipped at
+    ``grad_clip / accumulate``, and AdamW's step is the same for a gradient and any multiple
+    of it (up to its eps), so ``sum`` trains as the released code does."""
+    scale = cfg.accumulate if cfg.grad_clip_of == "sum" else 1
+    limit = cfg.grad_clip / scale if cfg.grad_clip > 0 else math.inf
+    return float(nn.utils.clip_grad_norm_(params, limit)) * scale
+
+
 def check_resume(path: Path, payload: dict, model_cfg: ModelConfig, cfg: TrainConfig) -> None:
     """A clear error naming every field where the checkpoint's run differs from this one."""
     if "optimizer" not in payload or "train_config" not in payload:
@@ -139,8 +155,7 @@ def check_resume(path: Path, payload: dict, model_cfg: ModelConfig, cfg: TrainCo
                               "it can be evaluated but not resumed")
     diffs = [f"model {d}" for d in config_mismatch(payload["model_config_dict"],
                                                    model_cfg.to_dict())]
-    # A field added since the checkpoint was written had its default in that run.
-    saved = TrainConfig().to_dict() | payload["train_config"]
+    saved = upgrade_saved(payload["train_config"])
     diffs += [f"train {d}" for d in config_mismatch(saved, cfg.to_dict(),
                                                     ignore=RESUMABLE_FIELDS)]
     if diffs:
@@ -319,7 +334,7 @@ class Trainer:
                 (res.loss / cfg.accumulate).backward()
             for key, v in res.losses.items():
                 sums[key] = sums.get(key, 0.0) + v / cfg.accumulate
-        grad_norm = nn.utils.clip_grad_norm_(self.trainable.parameters(), cfg.grad_clip)
+        grad_norm = clip_gradients(self.trainable.parameters(), cfg)
         self.optimizer.step()
         self.scheduler.step()
         keys = sorted(sums)

@@ -11,7 +11,14 @@ from enum import Enum
 from pathlib import Path
 
 from oebevseg_core.data.targets import RASTERIZATIONS
-from oebevseg_core.engine.config import RESUMABLE_FIELDS, SCHEDULES, TrainConfig
+from oebevseg_core.engine.config import (
+    CLIP_OF,
+    CROPS,
+    RESUMABLE_FIELDS,
+    SCHEDULES,
+    TrainConfig,
+    upgrade_saved,
+)
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.models.config import EBC_MODES, MODALITIES, PRESETS, ModelConfig, preset
 from oebevseg_core.util.argtypes import image_size, positive_int
@@ -51,19 +58,30 @@ HELP = {
     "lr": "AdamW peak learning rate (one-cycle)", "weight_decay": "AdamW weight decay",
     "pct_start": "share of the steps the learning rate warms up over",
     "schedule": "learning rate after the warm-up: onecycle (anneals, the paper's) or constant",
-    "grad_clip": "gradient norm clip", "seed": "seed of weights, data order and augmentation",
+    "grad_clip": "gradient norm clip (0: none)",
+    "grad_clip_of": "what is clipped: the sum of the accumulated gradients (the released "
+                    "code's) or their mean",
+    "seed": "seed of weights, data order and augmentation",
     "workers": "DataLoader processes", "bf16": "bf16 autocast (CUDA, or CPUs with AMX)",
     "visibility_filter": "ignore cells of visibility-1 vehicles in the training target",
     "rasterization": "ground truth: center (cell centre in footprint) or simplebev (fillPoly)",
-    "aug_zoom": "resize jitter: zoom drawn from [1, 1 + this]",
-    "aug_crop": "place the crop window at random (else where evaluation places it)",
+    "aug_zoom_min": "resize jitter: zoom of the smallest cover drawn from [min, max]; below 1 "
+                    "the rest is black",
+    "aug_zoom_max": "resize jitter's largest zoom",
+    "aug_crop": "crop window: offset (evaluation's place moved by up to --aug-crop-offset), "
+                "slack (anywhere the resized image allows) or none (evaluation's place)",
+    "aug_crop_offset": "the crop offset's reach, a share of the input height, each axis",
+    "aug_image_flip": "chance that a camera's image is mirrored (its intrinsics follow)",
+    "aug_bev_flip": "chance of mirroring the scene about x, and independently about y "
+                    "(mountings, points and targets follow)",
     "cache_frames": "decode each keyframe once and keep it in memory (small datasets)",
     "val_every": "steps between validations (0: only at the end)",
     "val_samples": "keyframes validated (0: the whole split)",
     "log_every": "steps between log lines", "checkpoint_every": "steps between last.pt writes",
     "max_minutes": "stop with a checkpoint after this wall time (0: no limit)",
 }
-CHOICES = {"rasterization": RASTERIZATIONS, "schedule": SCHEDULES}
+CHOICES = {"rasterization": RASTERIZATIONS, "schedule": SCHEDULES, "aug_crop": CROPS,
+           "grad_clip_of": CLIP_OF}
 # Model flags -> the ModelConfig fields they set.
 MODEL_FLAGS = ("modality", "ebc", "cioe_bev", "cioe_pv", "lidar_sweeps", "radar_sweeps")
 
@@ -150,7 +168,7 @@ def resumed_configs(args: argparse.Namespace, model_cfg: ModelConfig, train: dic
     """The checkpoint's configs with the flags given on top: those that may change on a
     resumed run (where it runs, for how long, its logging) are taken; any other that differs
     from the run's is refused with the field named."""
-    saved = TrainConfig.from_dict(TrainConfig().to_dict() | train)
+    saved = TrainConfig.from_dict(upgrade_saved(train))
     refused = []
     for name, value in _model_overrides(args).items():
         if getattr(model_cfg, name) != value:

@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from oebevseg_core.data.nuscenes_dataset import BevSample
+from oebevseg_core.engine.augment import draw_augmentation
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.data import BevTrainingData, shrink_frame
 from oebevseg_core.models import preset
-from oebevseg_core.preprocess import ResizeCrop, decode_camera, decode_reduction, prepare_frame
+from oebevseg_core.preprocess import decode_camera, decode_reduction, prepare_frame
 from oebevseg_core.types import BevTarget, SensorFrame
 
 HW = (900, 1600)
@@ -85,17 +86,26 @@ def test_a_reduced_jpeg_decode_scales_its_intrinsics(f):
         assert np.abs(a - b).max() < 60
 
 
-def test_training_jitter_moves_the_intrinsics_with_the_crop():
+@pytest.mark.parametrize("crop", ["offset", "slack"])
+def test_training_jitter_moves_the_intrinsics_with_the_crop(crop):
+    """Zooms of 0.8-1.2 (below 1 with black around the image), crop offsets and mirrored
+    images, drawn as training draws them, one per camera."""
     cfg = preset("cpu", modality="c")
     frame = disc_frame()
-    rng = np.random.default_rng(0)
-    for _ in range(8):
-        aug = ResizeCrop(zoom=float(1 + 0.2 * rng.random()), x_frac=float(rng.random()),
-                         y_frac=float(rng.random()))
-        out = prepare_frame(frame, cfg, aug)
-        img = (out["images"][0].transpose(1, 2, 0) * 255).round().astype(np.uint8)
-        assert img.shape[:2] == cfg.image_hw
-        assert_on_their_discs(img, out["pix_T_cams"][0], at_least=3)
+    train = TrainConfig(aug_crop=crop)
+    flipped = small = 0
+    for i in range(4):
+        aug = draw_augmentation(np.random.default_rng([5, 0, i]), train, 6, cfg.image_hw)
+        out = prepare_frame(frame, cfg, aug.cameras)
+        for cam, place in enumerate(aug.cameras):
+            img = (out["images"][cam].transpose(1, 2, 0) * 255).round().astype(np.uint8)
+            assert img.shape[:2] == cfg.image_hw
+            assert_on_their_discs(img, out["pix_T_cams"][cam], at_least=3)
+            flipped += place.flip
+            if place.zoom < 0.95 and crop == "offset":  # the picture no longer covers it all
+                small += 1
+                assert (img.reshape(-1, 3) == 0).all(axis=1).mean() > 0.05
+    assert flipped >= 4 and (small >= 1 or crop == "slack")
 
 
 def test_the_training_cache_keeps_intrinsics_for_its_shrunk_images():

@@ -46,3 +46,24 @@ def test_demo_checkpoint_segments_an_unseen_world(synth_root):
     # Measured 0.61 per split when committed (the `cpu` checkpoint before it: 0.57-0.58);
     # an untrained model gives about 0.02.
     assert counts.iou()["unfiltered"]["all"] > 0.35, counts.iou()
+
+
+def test_the_recorded_command_gives_the_checkpoints_train_config():
+    """models/README.md's training command, parsed as `oebevseg train` parses it, asks for
+    the recipe the checkpoint says it was trained with (read as older configs are read)."""
+    import re
+    import shlex
+
+    from oebevseg_core.engine.config import RESUMABLE_FIELDS, upgrade_saved
+    from oebevseg_ros.cli import build_parser
+    from oebevseg_ros.cli.train_args import train_config_from
+
+    text = (DEMO.parent / "README.md").read_text()
+    cmd = re.search(r"oebevseg train (.*?)\ncp ", text, re.S).group(1).replace("\\\n", " ")
+    args = build_parser().parse_args(["train", *shlex.split(cmd)])
+    want = train_config_from(args).to_dict()
+    _, extra = load_checkpoint(DEMO)
+    got = upgrade_saved(extra["train_config"])
+    diffs = {k: (got[k], want[k]) for k in want
+             if k not in RESUMABLE_FIELDS | {"version"} and got[k] != want[k]}
+    assert not diffs

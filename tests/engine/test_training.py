@@ -139,14 +139,17 @@ def test_killed_run_resumes_to_the_uninterrupted_losses(train_cfg, tmp_path, how
 def test_ddp_two_ranks_equal_one_process_with_the_same_global_batch(train_cfg, tmp_path):
     # One thread in both: the backward's float sums depend on the thread count (at this
     # initialisation a few per cent on some gradients), and torchrun gives each rank one.
+    # The mean is clipped: the released recipe clips the sum over accumulated forwards, which
+    # depends on how the global batch is split into forwards (2 here, 1 per rank there).
     env = os.environ | {"OMP_NUM_THREADS": "1"}
+    clip = ["--grad-clip-of", "mean"]
     single = tmp_path / "single"
-    subprocess.run(_train_cli(train_cfg, single, 3, ["--accumulate", "2"]), check=True,
+    subprocess.run(_train_cli(train_cfg, single, 3, ["--accumulate", "2", *clip]), check=True,
                    capture_output=True, env=env)
     ddp = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
            "--master_port", str(29500 + os.getpid() % 1000), "-m", "oebevseg_ros.cli",
-           *_train_cli(train_cfg, ddp, 3)[3:]]
+           *_train_cli(train_cfg, ddp, 3, clip)[3:]]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     sync = read_log(ddp / "log.jsonl", "ddp")
