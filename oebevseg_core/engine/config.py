@@ -37,6 +37,7 @@ class TrainConfig:
     grad_clip: float = 5.0  # 0: no clipping
     grad_clip_of: str = "sum"  # sum (the released code's) or mean of the accumulated gradients
     seed: int = 0
+    encoder_weights: str = ""  # a timm / DD3D V2-99 weights file the encoder starts from
     workers: int = 4  # DataLoader processes per training process
     bf16: bool = False  # bf16 autocast (CUDA, or CPUs with AMX)
     visibility_filter: bool = True  # the filtered protocol in the training target

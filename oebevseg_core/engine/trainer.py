@@ -36,6 +36,7 @@ from oebevseg_core.engine.config import (
 from oebevseg_core.engine.data import BevTrainingData, EpochSampler, make_loader, open_split
 from oebevseg_core.engine.evaluate import eval_loader, evaluate_model
 from oebevseg_core.engine.runlog import RunLog
+from oebevseg_core.models.backbone_weights import load_encoder_weights
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.losses import OEBevSegLoss
 from oebevseg_core.models.oebevseg import OEBevSeg
@@ -189,8 +190,15 @@ class Trainer:
             self.optimizer, one_cycle(cfg.steps, cfg.pct_start,
                                       anneal=cfg.schedule == "onecycle"))
         self.state = Progress()
+        self.encoder_report = None
         if resume is not None:
             self._resume(Path(resume))
+        elif cfg.encoder_weights:
+            self.encoder_report = load_encoder_weights(self.trainable.net.encoder,
+                                                       cfg.encoder_weights)
+            if self.ctx.main:
+                print(f"encoder weights from {cfg.encoder_weights}: "
+                      f"{self.encoder_report.summary()}", file=sys.stderr, flush=True)
         self.model = (DistributedDataParallel(self.trainable,
                                               device_ids=[dev] if dev.type == "cuda" else None)
                       if self.ctx.active else self.trainable)
@@ -270,6 +278,12 @@ class Trainer:
                       "keyframes: nothing to validate (no best.pt)", file=sys.stderr)
                 val_loader = None
         self.log = RunLog(self.out_dir, enabled=ctx.main, tensorboard=self._tensorboard)
+        if self.encoder_report is not None:
+            r = self.encoder_report
+            self.log.scalars(0, "encoder_weights", {
+                "path": cfg.encoder_weights, "layout": r.layout, "loaded": len(r.loaded),
+                "skipped": len(r.skipped), "random_ese": len(r.random_ese),
+                "bgr_to_rgb": r.bgr_to_rgb})
         if cfg.cache_frames:
             train.fill_cache(progress=self.progress_bar)
         sampler = EpochSampler(train, ctx.world, ctx.rank, shuffle=True, seed=cfg.seed)

@@ -62,6 +62,8 @@ HELP = {
     "grad_clip_of": "what is clipped: the sum of the accumulated gradients (the released "
                     "code's) or their mean",
     "seed": "seed of weights, data order and augmentation",
+    "encoder_weights": "start the encoder from a V2-99 weights file: timm's ese_vovnet99b or "
+                       "DD3D's (a .pt/.pth state dict or checkpoint, or .safetensors)",
     "workers": "DataLoader processes", "bf16": "bf16 autocast (CUDA, or CPUs with AMX)",
     "visibility_filter": "ignore cells of visibility-1 vehicles in the training target",
     "rasterization": "ground truth: center (cell centre in footprint) or simplebev (fillPoly)",

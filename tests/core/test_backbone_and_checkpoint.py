@@ -100,11 +100,12 @@ def test_timm_layout_loads_completely():
             assert torch.equal(ours[target], value), key
 
 
-def test_paper_layout_reports_the_extra_ese_as_missing():
+def test_paper_layout_reports_the_extra_ese_apart():
     cfg = preset("tiny")  # eSE in every block, as the paper's parameter count implies
     enc = VoVNetEncoder(cfg)
     report = load_timm_vovnet(enc, timm_state_dict(cfg))
-    assert report.missing and all(re.search(r"\.ese\.fc\.", k) for k in report.missing)
+    assert report.missing == []
+    assert report.random_ese and all(re.search(r"\.ese\.fc\.", k) for k in report.random_ese)
 
 
 def test_shape_mismatch_is_named():

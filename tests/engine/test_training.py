@@ -268,3 +268,34 @@ def test_a_world_without_validation_keyframes_trains_and_says_so_once(tmp_path, 
     assert not (tmp_path / "run" / "best.pt").exists()
     err = capsys.readouterr().err
     assert err.count("nothing to validate") == 1, err
+
+
+def test_train_starts_the_encoder_from_a_weights_file(train_cfg, tmp_path):
+    from tests.core.test_backbone_and_checkpoint import timm_state_dict
+
+    sd = timm_state_dict(SMALL_MODEL)
+    weights = tmp_path / "ese_vovnet99b.pth"
+    torch.save(sd, weights)
+    run = tmp_path / "run"
+    res = subprocess.run(_train_cli(train_cfg, run, 1, ["--encoder-weights", str(weights),
+                                                        "--lr", "1e-12"]),
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert f"encoder weights from {weights}: timm ese_vovnet99b layout" in res.stderr
+    (line,) = read_log(run / "log.jsonl", "encoder_weights")
+    assert line["layout"] == "timm" and line["loaded"] > 400 and line["random_ese"] > 0
+    model, extra = load_checkpoint(run / "last.pt")
+    assert extra["train_config"]["encoder_weights"] == str(weights)
+    got = model.encoder.state_dict()  # one step at lr 1e-12 leaves the weights where they were
+    for key, ours in (("stem.0.conv.weight", "stem.0.0.weight"),
+                      ("stages.2.blocks.8.conv_concat.conv.weight",
+                       "stages.2.blocks.8.concat.0.weight")):
+        torch.testing.assert_close(got[ours], sd[key], rtol=0, atol=1e-6)
+    # A file that does not fit: one line, exit 2, nothing written into --out.
+    torch.save({k: v for k, v in sd.items() if not k.startswith("stages.1.")}, weights)
+    bad = tmp_path / "bad"
+    res = subprocess.run(_train_cli(train_cfg, bad, 1, ["--encoder-weights", str(weights)]),
+                         capture_output=True, text=True)
+    assert res.returncode == 2 and "Traceback" not in res.stderr
+    assert "backbone tensors" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert not (bad / "log.jsonl").exists() and not (bad / "last.pt").exists()
