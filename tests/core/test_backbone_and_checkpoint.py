@@ -20,6 +20,17 @@ from oebevseg_core.models.summary import PAPER_PARAMS_M, table_ii
 from oebevseg_core.models.vovnet import VoVNetEncoder
 
 
+def random_conv_norm(sd: dict, g: torch.Generator, conv: str, norm: str, c_in: int,
+                     c_out: int, k: int, counter: bool = True) -> None:
+    """Random weights of one conv (``conv``.weight) and its BatchNorm (``norm``.*) into sd."""
+    sd[f"{conv}.weight"] = torch.randn(c_out, c_in, k, k, generator=g)
+    for name in ("weight", "bias", "running_mean"):
+        sd[f"{norm}.{name}"] = torch.randn(c_out, generator=g)
+    sd[f"{norm}.running_var"] = torch.randn(c_out, generator=g).abs() + 0.1
+    if counter:
+        sd[f"{norm}.num_batches_tracked"] = torch.tensor(7)
+
+
 def timm_state_dict(cfg: ModelConfig, seed=0) -> dict:
     """A state dict named as timm's VovNet names it (timm/models/vovnet.py), random values.
 
@@ -32,11 +43,7 @@ def timm_state_dict(cfg: ModelConfig, seed=0) -> dict:
     sd = {}
 
     def conv_bn(prefix, c_in, c_out, k):
-        sd[f"{prefix}.conv.weight"] = rnd(c_out, c_in, k, k)
-        for name in ("weight", "bias", "running_mean"):
-            sd[f"{prefix}.bn.{name}"] = rnd(c_out)
-        sd[f"{prefix}.bn.running_var"] = rnd(c_out).abs() + 0.1
-        sd[f"{prefix}.bn.num_batches_tracked"] = torch.tensor(7)
+        random_conv_norm(sd, g, f"{prefix}.conv", f"{prefix}.bn", c_in, c_out, k)
 
     s = cfg.stem_channels
     for i, (a, b) in enumerate(zip((3,) + s[:2], s)):

@@ -16,7 +16,7 @@ from oebevseg_core.models.backbone_weights import (
 )
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.vovnet import VoVNetEncoder
-from tests.core.test_backbone_and_checkpoint import timm_state_dict
+from tests.core.test_backbone_and_checkpoint import random_conv_norm, timm_state_dict
 
 PREFIX = "backbone.bottom_up."  # where DD3D's checkpoints keep the VoVNet
 
@@ -37,11 +37,8 @@ def dd3d_state_dict(cfg: ModelConfig, seed=1) -> dict:
     rnd = lambda *s: torch.randn(*s, generator=g)  # noqa: E731
     sd = {}
 
-    def conv_norm(name, c_in, c_out, k):
-        sd[f"{name}/conv.weight"] = rnd(c_out, c_in, k, k)
-        for p in ("weight", "bias", "running_mean"):
-            sd[f"{name}/norm.{p}"] = rnd(c_out)
-        sd[f"{name}/norm.running_var"] = rnd(c_out).abs() + 0.1
+    def conv_norm(name, c_in, c_out, k):  # detectron2's FrozenBatchNorm: no step counter
+        random_conv_norm(sd, g, f"{name}/conv", f"{name}/norm", c_in, c_out, k, counter=False)
 
     s = cfg.stem_channels
     for i, (a, b) in enumerate(zip((3,) + s[:2], s), start=1):
