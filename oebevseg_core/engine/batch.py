@@ -34,6 +34,32 @@ def prepare_target(target: BevTarget, visibility_filter: bool) -> dict[str, np.n
             "visibility": target.visibility.astype(np.int64)}
 
 
+# Ground-truth boxes per keyframe in a batch: rows of (x, y, yaw, length, width,
+# visibility), NaN-padded to a fixed count so that frames stack.
+MAX_BOXES = 512
+BOX_COLUMNS = 6
+
+
+def prepare_instances(target: BevTarget, boxes) -> dict[str, np.ndarray]:
+    """The instance metric's ground truth: the instance map (Y, X) and the vehicle boxes
+    (MAX_BOXES, 6) of a keyframe (``EgoBox`` list; those beyond MAX_BOXES, the farthest
+    from the ego origin, are dropped)."""
+    rows = np.full((MAX_BOXES, BOX_COLUMNS), np.nan, dtype=np.float64)
+    order = sorted(boxes, key=lambda b: float(np.hypot(*b.center[:2])))[:MAX_BOXES]
+    for i, b in enumerate(order):
+        w, length, _ = b.size
+        rows[i] = (b.center[0], b.center[1], b.yaw, length, w, b.visibility)
+    return {"instance": target.instance.astype(np.int32), "boxes": rows}
+
+
+def boxes_from_rows(rows: np.ndarray) -> list:
+    """``prepare_instances``'s rows -> EgoBox list (the NaN padding dropped)."""
+    from oebevseg_core.data.targets import EgoBox
+
+    return [EgoBox((float(r[0]), float(r[1]), 0.0), (float(r[4]), float(r[3]), 0.0),
+                   float(r[2]), int(r[5])) for r in rows if np.isfinite(r[0])]
+
+
 @dataclass
 class BatchResult:
     outputs: dict[str, torch.Tensor]  # seg logits, center, offset (B, C, Y, X)

@@ -24,7 +24,7 @@ from oebevseg_core.engine.augment import (
     mirror_frame,
     mirror_target,
 )
-from oebevseg_core.engine.batch import prepare_target
+from oebevseg_core.engine.batch import prepare_instances, prepare_target
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.geometry import scale_intrinsics
 from oebevseg_core.models.config import ModelConfig
@@ -64,13 +64,18 @@ def shrink_frame(frame: SensorFrame, out_hw: tuple[int, int], zoom_max: float) -
 
 
 class BevTrainingData(Dataset):
-    """Index ``epoch * len(self) + i`` -> prepared inputs + targets of keyframe i (numpy)."""
+    """Index ``epoch * len(self) + i`` -> prepared inputs + targets of keyframe i (numpy);
+    with ``instances``, also the instance metric's ground truth (evaluation only)."""
 
     def __init__(self, dataset: NuScenesBevDataset, model_cfg: ModelConfig, cfg: TrainConfig,
-                 augment: bool) -> None:
+                 augment: bool, instances: bool = False) -> None:
         if augment:
             check_mirrorable(model_cfg.grid, cfg)
+        if augment and instances:
+            raise ValueError("BevTrainingData: the instance ground truth is for evaluation "
+                             "(unaugmented) data")
         self.dataset, self.model_cfg, self.cfg, self.augment = dataset, model_cfg, cfg, augment
+        self.instances = instances
         self._cache: list[BevSample] | None = None
 
     def __len__(self) -> int:
@@ -101,8 +106,11 @@ class BevTrainingData(Dataset):
             frame = mirror_frame(frame, aug.flip_x, aug.flip_y)
             target = mirror_target(target, aug.flip_x, aug.flip_y)
             place = aug.cameras
-        return prepare_frame(frame, self.model_cfg, place) | prepare_target(
+        out = prepare_frame(frame, self.model_cfg, place) | prepare_target(
             target, self.cfg.visibility_filter)
+        if self.instances:
+            out |= prepare_instances(target, s.boxes)
+        return out
 
 
 class EpochSampler(DistributedSampler):

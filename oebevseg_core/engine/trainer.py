@@ -257,11 +257,14 @@ class Trainer:
     # -- the loop ------------------------------------------------------------------------
 
     def validate(self, val_loader) -> dict[str, float]:
-        counts = evaluate_model(self.trainable.net, val_loader, self.ctx.device,
+        scores = evaluate_model(self.trainable.net, val_loader, self.ctx.device,
                                 bf16=self.cfg.bf16, limit=self.cfg.val_samples)
-        iou = counts.iou()
-        return {"iou_unfiltered": iou["unfiltered"]["all"],
-                "iou_filtered": iou["filtered"]["all"], "frames": counts.frames}
+        iou, inst = scores.iou.iou(), scores.instances.result()
+        out = {"iou_unfiltered": iou["unfiltered"]["all"],
+               "iou_filtered": iou["filtered"]["all"], "frames": scores.frames}
+        for p in ("unfiltered", "filtered"):
+            out |= {f"map_{p}": inst[p]["map"], f"pq_{p}": inst[p]["pq"]}
+        return out
 
     def fit(self) -> Progress:
         cfg, ctx, st = self.cfg, self.ctx, self.state

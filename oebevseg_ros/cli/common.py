@@ -85,3 +85,21 @@ def write_json(path: str | None, text: str) -> None:
 
         write_text_atomic(Path(path), text)
         print(f"wrote {path}")
+
+
+def add_instance_args(p: argparse.ArgumentParser) -> None:
+    """How vehicles are grouped from the heads (``oebevseg_core.instances``)."""
+    from oebevseg_core.instances import InstanceConfig
+
+    d = InstanceConfig()
+    p.add_argument("--peak-kernel", type=int_at_least(1), default=d.kernel, metavar="CELLS",
+                   help="vehicle centres: maxima over this odd square of cells")
+    p.add_argument("--peak-threshold", type=float, default=d.threshold, metavar="HEAT",
+                   help="vehicle centres: heat above this, in [0, 1)")
+
+
+def instance_config(args: argparse.Namespace):
+    """The InstanceConfig the flags ask for; ValueError names a bad one."""
+    from oebevseg_core.instances import InstanceConfig
+
+    return InstanceConfig(kernel=args.peak_kernel, threshold=args.peak_threshold)

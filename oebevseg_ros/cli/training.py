@@ -10,9 +10,11 @@ from oebevseg_core.util.argtypes import non_negative_int, positive_int
 from oebevseg_ros.cli.common import (
     add_bool,
     add_dataset,
+    add_instance_args,
     add_json,
     add_parser,
     add_quiet,
+    instance_config,
     out_dir,
     version_of,
     write_json,
@@ -36,19 +38,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from oebevseg_core.engine.evaluate import (
-        evaluate_checkpoints,
-        format_iou_table,
-        results_json,
-    )
+    from oebevseg_core.engine.evaluate import evaluate_checkpoints, format_tables, results_json
 
     version = version_of(args)
     results = evaluate_checkpoints(args.checkpoint, args.dataroot, version, args.split,
                                    rasterization=args.rasterization, device=args.device,
                                    batch_size=args.batch_size, workers=args.workers,
-                                   bf16=args.bf16, progress=not args.quiet)
+                                   bf16=args.bf16, progress=not args.quiet,
+                                   instances=instance_config(args))
     print(f"split {args.split} of {args.dataroot} ({version})")
-    print(format_iou_table(results, args.rasterization))
+    print(format_tables(results, args.rasterization))
     write_json(args.json, results_json(results, args.rasterization, split=args.split))
     return 0
 
@@ -86,7 +85,8 @@ def register(sub) -> None:
     t.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     add_quiet(t)
 
-    e = add_parser(sub, "eval", "IoU over a split (both protocols, distance zones)", _cmd_eval)
+    e = add_parser(sub, "eval", "IoU and vehicle instances (AP, PQ) over a split, both "
+                                "protocols", _cmd_eval)
     e.add_argument("--checkpoint", nargs="+", action="extend", required=True,
                    help="one or more checkpoints (--checkpoint A B, or the flag repeated)")
     add_dataset(e)
@@ -97,6 +97,7 @@ def register(sub) -> None:
     e.add_argument("--batch-size", type=positive_int, default=1, help="keyframes per forward")
     e.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader processes")
     add_bool(e, "--bf16", "bf16 autocast")
+    add_instance_args(e)
     add_json(e)
     add_quiet(e)
 

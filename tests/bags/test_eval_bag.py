@@ -47,10 +47,10 @@ def test_same_iou_and_predictions_as_eval_on_the_dataset(demo_eval_bag, synth_ro
     ev.merge(evaluate_checkpoints([DEMO], str(synth_root), "v1.0-mini", "val", device="cpu",
                                   progress=False)[str(DEMO)])
     assert ev.frames == result.counts.frames == 6
-    np.testing.assert_array_equal(result.counts.intersection, ev.intersection)
-    np.testing.assert_array_equal(result.counts.union, ev.union)
+    np.testing.assert_array_equal(result.counts.intersection, ev.iou.intersection)
+    np.testing.assert_array_equal(result.counts.union, ev.iou.union)
     for p in ("filtered", "unfiltered"):
-        for z, v in ev.iou()[p].items():
+        for z, v in ev.iou.iou()[p].items():
             assert result.counts.iou()[p][z] == pytest.approx(v, abs=1e-6, nan_ok=True)
     from oebevseg_core.engine.checkpoint import load_checkpoint
 

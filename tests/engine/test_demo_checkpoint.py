@@ -11,7 +11,10 @@ from oebevseg_core.engine.batch import predict
 from oebevseg_core.engine.checkpoint import load_checkpoint
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.data import open_split
+from oebevseg_core.engine.evaluate import evaluate_checkpoints
+from oebevseg_core.engine.instance_metric import InstanceCounts
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
+from oebevseg_core.instances import vehicles
 
 DEMO = Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt"
 
@@ -34,6 +37,7 @@ def test_demo_checkpoint_segments_an_unseen_world(synth_root):
     model, _ = load_checkpoint(DEMO)
     model.eval()
     counts = IoUCounts(model.cfg.grid)
+    instances = InstanceCounts(model.cfg.grid)
     for split in ("train", "val"):
         ds = open_split(TrainConfig(dataroot=str(synth_root), version="v1.0-mini"), model.cfg,
                         split)
@@ -43,9 +47,25 @@ def test_demo_checkpoint_segments_an_unseen_world(synth_root):
             assert np.isfinite(pred.vehicle_prob).all() and np.isfinite(pred.offset).all()
             counts.update(predicted_cells(pred.vehicle_prob), s.target.vehicle,
                           s.target.visibility)
+            found, labels = vehicles(pred.vehicle_prob, pred.center, pred.offset,
+                                     model.cfg.grid)
+            instances.update(found, labels, s.boxes, s.target.instance, s.target.visibility)
+        if split == "val":  # `oebevseg eval`'s batched path scores the same vehicles
+            ev = evaluate_checkpoints([DEMO], str(synth_root), "v1.0-mini", "val",
+                                      device="cpu", progress=False)[str(DEMO)]
+            alone = InstanceCounts(model.cfg.grid)
+            for i in range(len(ds)):
+                s = ds[i]
+                pred = predict(model, [s.frame])[0]
+                alone.update(*vehicles(pred.vehicle_prob, pred.center, pred.offset,
+                                       model.cfg.grid), s.boxes, s.target.instance,
+                             s.target.visibility)
+            assert ev.instances.to_dict() == alone.to_dict()
     # Measured 0.61 per split when committed (the `cpu` checkpoint before it: 0.57-0.58);
     # an untrained model gives about 0.02.
     assert counts.iou()["unfiltered"]["all"] > 0.35, counts.iou()
+    res = instances.result()["unfiltered"]
+    assert res["detections"] > 0 and res["map"] > 0.2 and res["pq"] > 0.1, res
 
 
 def test_the_recorded_command_gives_the_checkpoints_train_config():
