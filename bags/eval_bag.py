@@ -8,8 +8,10 @@ motion come from the bag's own /tf_static and /tf (``calibration="tf"``, so each
 its own mountings), or from a rig YAML and /odom (``calibration="rig"``). Each
 keyframe's frame is decoded and prepared in a thread pool while the model (main thread) runs
 on the previous one, then scored with the one metric against the bag's ground truth. OUT (rosbag2
-MCAP: /bev/vehicle_grid, /bev/center_heatmap, /gt/vehicle_grid copied, all at the keyframe
-stamp) is written under a temporary name and renamed when complete.
+MCAP: /bev/vehicle_grid, /bev/center_heatmap, the vehicles as the node publishes them
+(/bev_node/output/objects, a MarkerArray, and /bev_node/output/detections, a Detection3DArray),
+/gt/vehicle_grid copied, all at the keyframe stamp) is written under a temporary name and
+renamed when complete.
 """
 
 from __future__ import annotations
@@ -34,10 +36,12 @@ from bags.typestore import TYPESTORE, lookup
 from live_runtime.loop import DecidedSet, LiveLoop
 from live_runtime.records import LiveConfig
 from live_runtime.topics import (
+    DETECTIONS_OUT,
     GRID_OUT,
     GT_TOPIC,
     HEATMAP_OUT,
     LIDAR_TOPIC,
+    OBJECTS_OUT,
     TF_STATIC_TOPIC,
     TF_TOPIC,
     LiveTopics,
@@ -52,8 +56,10 @@ from msg_adapters.grid import (
     occupancy_to_array,
     probability_to_occupancy,
 )
+from msg_adapters.objects import T_DETECTIONS, T_MARKERS, detection_array, marker_array
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
 from oebevseg_core.grid import BevGrid
+from oebevseg_core.instances import InstanceConfig, Vehicle
 from oebevseg_core.rig_yaml import check_rig_grid, load_rig
 from oebevseg_core.types import RADAR_CHANNELS, BevPrediction
 from oebevseg_core.util.safety import RefusedPath, check_output_path
@@ -76,6 +82,7 @@ class BagEvalResult:
     unscored: list[Unscored] = field(default_factory=list)
     motion: Counter = field(default_factory=Counter)  # pose kind -> messages placed with it
     predictions: dict[tuple[str, int], BevPrediction] | None = None
+    objects: dict[tuple[str, int], list[Vehicle]] | None = None  # with the predictions
     seconds: float = 0.0
 
     def summary(self) -> str:
@@ -120,13 +127,16 @@ class _Output(StagedBag):
     def __init__(self, out: Path, force: bool = False) -> None:
         super().__init__(out, force, writer="eval-bag")
 
-    def write_prediction(self, pred: BevPrediction, grid: BevGrid, gt_raw: bytes) -> None:
+    def write_prediction(self, pred: BevPrediction, grid: BevGrid, gt_raw: bytes,
+                         found: list[Vehicle]) -> None:
         stamp = pred.stamp_ns
         info = GridInfo(grid.xmin, grid.ymin, grid.resolution, grid.nx, grid.ny)
         self.write(GRID_OUT, T_GRID, stamp,
                    occupancy_grid(lookup, probability_to_occupancy(pred.vehicle_prob), info,
                                   stamp, "base_link"))
         self.write(HEATMAP_OUT, T_IMAGE32, stamp, bev_to_image32(lookup, pred.center, stamp))
+        self.write(OBJECTS_OUT, T_MARKERS, stamp, marker_array(lookup, found, stamp))
+        self.write(DETECTIONS_OUT, T_DETECTIONS, stamp, detection_array(lookup, found, stamp))
         self.write_raw(GT_TOPIC, T_GRID, stamp, gt_raw)  # the bytes as they were
 
 
@@ -162,7 +172,8 @@ class BagEvaluator:
 
     def __init__(self, model, slop_ns: int = 60_000_000, workers: int = 2, bf16: bool = False,
                  keep_predictions: bool = False, progress: bool = True,
-                 calibration: str = "tf", allow_count_mismatch: bool = False) -> None:
+                 calibration: str = "tf", allow_count_mismatch: bool = False,
+                 instances: InstanceConfig = InstanceConfig()) -> None:
         from live_runtime.loop import in_thread_predictor
 
         if workers < 0:
@@ -171,6 +182,7 @@ class BagEvaluator:
             raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
         self.calibration = calibration
         self.allow_count_mismatch = allow_count_mismatch
+        self.instances = instances
         self.model, self.cfg = model, model.cfg
         self.predictor = in_thread_predictor(model, bf16)
         self.slop_ns, self.workers = slop_ns, workers
@@ -201,7 +213,8 @@ class BagEvaluator:
             raise BagError(f"the checkpoint is a {self.cfg.modality.label} model but bag {bag} "
                            "has no radar topics (/RADAR_*)" +
                            (" its rig calibrates" if rig is not None else ""))
-        cfg = LiveConfig(reference=LIDAR_TOPIC, slop_ns=self.slop_ns, queue_size=100)
+        cfg = LiveConfig(reference=LIDAR_TOPIC, slop_ns=self.slop_ns, queue_size=100,
+                         instances=self.instances)
         return LiveLoop(self.cfg, rig, topics, cfg, self.predictor)
 
     # -- the run ---------------------------------------------------------------------------
@@ -214,7 +227,8 @@ class BagEvaluator:
 
         t0 = time.perf_counter()
         result = BagEvalResult(IoUCounts(self.cfg.grid),
-                               predictions={} if self.keep_predictions else None)
+                               predictions={} if self.keep_predictions else None,
+                               objects={} if self.keep_predictions else None)
         output = None
         pool_cm = ThreadPoolExecutor(self.workers) if self.workers else _Inline()
         with signals_raise(), pool_cm as pool:
@@ -254,12 +268,14 @@ class BagEvaluator:
             result.unscored.append(Unscored(kf.bag, kf.stamp_ns, str(e)))
             return
         pred = loop.predict([prepared])[0]
+        found = loop.objects(pred)
         result.counts.update(predicted_cells(pred.vehicle_prob), vehicle, visibility)
         result.motion.update(prepared.report.poses)
         result.scored.append((kf.bag, kf.stamp_ns))
         if result.predictions is not None:
             result.predictions[(kf.bag, kf.stamp_ns)] = pred
-        output.write_prediction(pred, self.cfg.grid, kf.gt_raw)
+            result.objects[(kf.bag, kf.stamp_ns)] = found
+        output.write_prediction(pred, self.cfg.grid, kf.gt_raw, found)
 
 
 class _BagRun:
@@ -365,7 +381,8 @@ def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Pat
                   device: str = "auto", force: bool = False, workers: int | None = None,
                   bf16: bool = False, slop_ms: float = 60.0, rigs: list[str | Path] | None = None,
                   keep_predictions: bool = False, progress: bool = True,
-                  calibration: str | None = None, allow_count_mismatch: bool = False
+                  calibration: str | None = None, allow_count_mismatch: bool = False,
+                  instances: InstanceConfig = InstanceConfig()
                   ) -> tuple[BagEvalResult, dict]:
     """Score ``bags`` with ``checkpoint``; returns (result, the checkpoint's extra payload).
     ``calibration``: "tf" (each bag's /tf_static and /tf; the default without ``rigs``) or
@@ -396,6 +413,7 @@ def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Pat
     workers = auto_workers(dev) if workers is None else workers
     ev = BagEvaluator(model, slop_ns=int(slop_ms * 1e6), workers=workers, bf16=bf16,
                       keep_predictions=keep_predictions, progress=progress,
-                      calibration=calibration, allow_count_mismatch=allow_count_mismatch)
+                      calibration=calibration, allow_count_mismatch=allow_count_mismatch,
+                      instances=instances)
     return ev.run(bags, out, force=force,
                   rigs=[Path(r) for r in rigs] if rigs else None), extra

@@ -29,6 +29,10 @@
     grid_topic: bev/vehicle_grid
     heatmap_topic: bev/center_heatmap
     publish_heatmap: true                   # settable
+    objects_topic: ~/output/objects
+    detections_topic: ~/output/detections
+    peak_kernel: 5                          # [1, 99]
+    peak_threshold: 0.2                     # [0, 0.99]
     frame_id: base_link
     threshold: 0.0                          # [0, 1], settable
     bf16: false

@@ -23,6 +23,7 @@ from live_runtime.topics import LiveTopics
 from msg_adapters.common import LazyMessage, loaded, message_stamp_ns, odometry_pose
 from msg_adapters.errors import MessageError
 from msg_adapters.pointcloud2 import cloud_points
+from oebevseg_core.instances import Vehicle, vehicles
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.poses import PoseBuffer
 from oebevseg_core.preprocess import prepare_frame
@@ -231,6 +232,12 @@ class LiveLoop:
 
     def predict(self, frames: list[PreparedFrame]) -> list[BevPrediction]:
         return self.predictor([f.inputs for f in frames], [f.stamp_ns for f in frames])
+
+    def objects(self, pred: BevPrediction) -> list[Vehicle]:
+        """The vehicles of a prediction (``oebevseg_core.instances``), strongest first: what
+        the node and eval-bag publish beside the grid."""
+        return vehicles(pred.vehicle_prob, pred.center, pred.offset, self.model_cfg.grid,
+                        self.cfg.instances)[0]
 
     def blame(self, error: Exception) -> str:
         """The input topic a ``prepare`` error names (its camera's image topic), else

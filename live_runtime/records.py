@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 from live_runtime.frame import FrameReport
 from live_runtime.sync import SyncedSet
+from oebevseg_core.instances import InstanceConfig, Vehicle
 from oebevseg_core.types import BevPrediction
 
 
@@ -41,6 +42,7 @@ class LiveConfig:
     # replays slower than real time; without this margin the last set of a burst was decided
     # before its late cameras were taken (seen in the demo: a keyframe lost as "no partner").
     tick_grace_ns: int = 300_000_000
+    instances: InstanceConfig = field(default_factory=InstanceConfig)  # vehicles from heads
 
 
 @dataclass
@@ -52,6 +54,7 @@ class LiveOutput:
     report: FrameReport
     masked: tuple[str, ...] = ()
     model_started_ns: int = 0  # by the pipeline's clock
+    vehicles: list[Vehicle] = field(default_factory=list)  # grouped from the prediction
     model_ms: float = 0.0  # inference
     prepare_ms: float = 0.0  # decoding and preprocessing the frame
     sync_wait_ms: float = 0.0  # reference message received -> its set decided

@@ -36,6 +36,7 @@ from rclpy.serialization import deserialize_message
 from live_runtime.runner import LiveRunner
 from msg_adapters.common import LazyMessage, rclpy_lookup
 from msg_adapters.grid import GridInfo, bev_to_image32, occupancy_grid, probability_to_occupancy
+from msg_adapters.objects import T_DETECTIONS, T_MARKERS, detection_array, marker_array
 from oebevseg_core.types import CAMERA_ORDER
 from oebevseg_ros.live_setup import StartupError, open_pipeline
 from oebevseg_ros.params import BY_NAME, PARAMS, check_values
@@ -144,14 +145,23 @@ class BevParts:
         v = self.values
         self.grid_pub = create(L("nav_msgs/msg/OccupancyGrid"), v["grid_topic"], 10)
         self.heat_pub = create(L("sensor_msgs/msg/Image"), v["heatmap_topic"], 10)
+        self.objects_pub = create(L(T_MARKERS), v["objects_topic"], 10)
+        self.detections_pub = None
+        try:
+            self.detections_pub = create(L(T_DETECTIONS), v["detections_topic"], 10)
+        except (ImportError, AttributeError):  # no vision_msgs: built by `make venv`
+            self.get_logger().warning(
+                f"vision_msgs does not import here: no {v['detections_topic']} "
+                "(python -m oebevseg_ros.build_interfaces builds it)")
         F = L("std_msgs/msg/Float64")
         self.proc_pub = create(F, "~/debug/processing_time_ms", 10)
         self.stage_pubs = {s: create(F, f"~/debug/processing_time/{s}_ms", 10) for s in STAGES}
         self.lat_pub = create(F, "~/debug/pipeline_latency_ms", 10)
         self._publish_ms = 0.0  # the previous output's publishing time
         self.diag_pub = create(L("diagnostic_msgs/msg/DiagnosticArray"), "/diagnostics", 10)
-        return [self.grid_pub, self.heat_pub, self.proc_pub, *self.stage_pubs.values(),
-                self.lat_pub, self.diag_pub]
+        return [p for p in (self.grid_pub, self.heat_pub, self.objects_pub,
+                            self.detections_pub, self.proc_pub, *self.stage_pubs.values(),
+                            self.lat_pub, self.diag_pub) if p is not None]
 
     def _make_subscriptions(self) -> None:
         pl, t = self.pipeline, self.pipeline.topics
@@ -226,6 +236,9 @@ class BevParts:
             L, probability_to_occupancy(out.prediction.vehicle_prob), info, out.stamp_ns, fid))
         if self.values["publish_heatmap"]:
             self.heat_pub.publish(bev_to_image32(L, out.prediction.center, out.stamp_ns, fid))
+        self.objects_pub.publish(marker_array(L, out.vehicles, out.stamp_ns, fid))
+        if self.detections_pub is not None:
+            self.detections_pub.publish(detection_array(L, out.vehicles, out.stamp_ns, fid))
         F = L("std_msgs/msg/Float64")
         # Autoware's debug topics; publish is the previous output's (this one's is not done).
         stages = {"sync_wait": out.sync_wait_ms, "prepare": out.prepare_ms,

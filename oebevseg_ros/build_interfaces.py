@@ -1,5 +1,6 @@
 """The set-up step that builds the ROS interface packages the PyPI wheels lack (``tf2_msgs``,
-for /tf and /tf_static) into this environment: ``python -m oebevseg_ros.build_interfaces``
+for /tf and /tf_static; ``vision_msgs``' 3-D detections, for the objects) into this
+environment: ``python -m oebevseg_ros.build_interfaces``
 (``make venv`` runs it).
 
 Where ``tf2_msgs`` already imports (a ROS install, or an earlier build of the same sources)
@@ -24,13 +25,16 @@ import tempfile
 from pathlib import Path
 
 SOURCES = Path(__file__).resolve().parent.parent / "interfaces"
-PACKAGES = ("tf2_msgs",)
+PACKAGES = ("tf2_msgs", "vision_msgs")
+SHARED = ("pypi_wheels.cmake",)  # included by every package's CMakeLists.txt
 
 
 def _digest(package: Path) -> str:
     h = hashlib.sha256()
-    for f in sorted(p for p in package.rglob("*") if p.is_file()):
-        h.update(f.relative_to(package).as_posix().encode() + b"\0" + f.read_bytes())
+    files = sorted(p for p in package.rglob("*") if p.is_file()) + \
+        [package.parent / name for name in SHARED]
+    for f in files:
+        h.update(f.relative_to(package.parent).as_posix().encode() + b"\0" + f.read_bytes())
     return h.hexdigest()
 
 

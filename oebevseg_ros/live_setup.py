@@ -8,6 +8,7 @@ import os
 
 from live_runtime.pipeline import LiveConfig, LivePipeline
 from live_runtime.topics import TF_STATIC_TOPIC, TF_TOPIC, LiveTopics
+from oebevseg_core.instances import InstanceConfig
 from oebevseg_core.types import RADAR_CHANNELS
 from oebevseg_ros.package_files import resolve_package_url
 from oebevseg_ros.params import model_layout
@@ -89,7 +90,9 @@ def live_config(v: dict, topics: LiveTopics) -> LiveConfig:
                       degraded_mode=v["degraded_mode"], threshold=v["threshold"],
                       bf16=v["bf16"], world_frame=v["world_frame"], base_frame=v["frame_id"],
                       max_cloud_points=v["max_cloud_points"],
-                      output_timeout_ns=int(v["output_timeout_s"] * 1e9))
+                      output_timeout_ns=int(v["output_timeout_s"] * 1e9),
+                      instances=InstanceConfig(kernel=v["peak_kernel"],
+                                               threshold=v["peak_threshold"]))
 
 
 def open_pipeline(v: dict):

@@ -102,6 +102,15 @@ PARAMS = (
     Param("heatmap_topic", "bev/center_heatmap", "32FC1 center heatmap output, forward up and "
                                                  "left on the left as in the project's pictures"),
     Param("publish_heatmap", True, "publish the center heatmap", read_only=False),
+    Param("objects_topic", "~/output/objects", "visualization_msgs/MarkerArray of the "
+                                               "vehicles: one box each, the last frame's "
+                                               "cleared"),
+    Param("detections_topic", "~/output/detections", "vision_msgs/Detection3DArray of the "
+                                                     "vehicles (class_id vehicle, score, "
+                                                     "pose, size)"),
+    Param("peak_kernel", 5, "vehicle centres: maxima of the center heatmap over this odd "
+                            "square of cells", range=(1, 99)),
+    Param("peak_threshold", 0.2, "vehicle centres: heat above this", range=(0.0, 0.99)),
     Param("frame_id", "base_link", "the ego frame: of the outputs, and the parent of the "
                                    "sensor mountings on /tf_static"),
     Param("threshold", 0.0, "probabilities below it are published as 0 (0: all)",
@@ -126,6 +135,9 @@ def check_values(values: dict) -> str | None:
             not values["rig_calibration"]:
         problem = "parameter rig_calibration is required with extrinsics_source rig (a file " \
                   "path)"
+    if problem is None and values["peak_kernel"] % 2 == 0:
+        problem = f"peak_kernel must be odd (a square centred on its cell), got " \
+                  f"{values['peak_kernel']}"
     if problem is None and values["ego_motion_source"] == "odom" and not values["odom_topic"]:
         problem = "ego_motion_source odom needs an odom_topic"
     return problem

@@ -3,7 +3,7 @@
   <name>tf2_msgs</name>
   <version>0.36.0</version>
   <description>tf2_msgs/msg/TFMessage only, for a ROS 2 from PyPI wheels that lacks tf2_msgs
-    (built by tools/build_interfaces.py; a ROS install's own tf2_msgs is used instead).</description>
+    (built by oebevseg_ros/build_interfaces.py; a ROS install's own tf2_msgs is used instead).</description>
   <maintainer email="oebevseg@users.noreply.github.com">OE-BevSeg ROS developers</maintainer>
   <license>Apache-2.0</license>
   <buildtool_depend>ament_cmake</buildtool_depend>

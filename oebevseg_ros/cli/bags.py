@@ -10,9 +10,11 @@ from oebevseg_ros.cli.common import (
     add_bool,
     add_dataset,
     add_force,
+    add_instance_args,
     add_json,
     add_parser,
     add_quiet,
+    instance_config,
     out_dir,
     version_of,
     write_json,
@@ -39,7 +41,8 @@ def _cmd_eval_bag(args: argparse.Namespace) -> int:
                               force=args.force, workers=args.workers, bf16=args.bf16,
                               slop_ms=args.slop_ms, rigs=args.rig, progress=not args.quiet,
                               calibration=args.calibration,
-                              allow_count_mismatch=args.allow_count_mismatch)
+                              allow_count_mismatch=args.allow_count_mismatch,
+                              instances=instance_config(args))
     print(f"bags {', '.join(map(str, args.bag))}")
     print(format_iou_table({str(args.checkpoint): result.counts}, "center"))
     print(result.summary())
@@ -82,6 +85,7 @@ def register(sub) -> None:
     b.add_argument("--slop-ms", type=float_in(0.0), default=60.0,
                    help="sync window around each LIDAR_TOP keyframe")
     add_bool(b, "--bf16", "bf16 autocast")
+    add_instance_args(b)
     b.add_argument("--allow-count-mismatch", action="store_true",
                    help="score a bag whose MCAP files hold another number of messages than "
                         "its metadata.yaml lists (refused otherwise)")

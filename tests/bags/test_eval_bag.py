@@ -15,9 +15,17 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from bags.eval_bag import evaluate_bags, rig_path_for
 from bags.typestore import TYPESTORE
-from live_runtime.topics import GRID_OUT, GT_TOPIC, HEATMAP_OUT, image_topic
+from live_runtime.topics import (
+    DETECTIONS_OUT,
+    GRID_OUT,
+    GT_TOPIC,
+    HEATMAP_OUT,
+    OBJECTS_OUT,
+    image_topic,
+)
 from msg_adapters.common import stamp_to_ns
 from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
+from msg_adapters.objects import detections_to_boxes
 from oebevseg_core.data import NuScenesBevDataset
 from oebevseg_core.engine.batch import predict
 from oebevseg_core.engine.checkpoint import save_checkpoint
@@ -94,11 +102,17 @@ def test_output_bag_reads_back_with_rosbags_and_mcap(demo_eval_bag, bags_dir):
         msgs = [(c.topic, t, r.deserialize(raw, c.msgtype), raw) for c, t, raw in r.messages()]
     by_topic = {}
     for topic, t, msg, raw in msgs:
-        assert stamp_to_ns(msg.header.stamp) == t
+        header = msg.markers[0].header if topic == OBJECTS_OUT else msg.header
+        assert stamp_to_ns(header.stamp) == t
         by_topic.setdefault(topic, {})[t] = (msg, raw)
     stamps = sorted(s for _, s in result.scored)
-    for topic in (GRID_OUT, HEATMAP_OUT, GT_TOPIC):
+    for topic in (GRID_OUT, HEATMAP_OUT, OBJECTS_OUT, DETECTIONS_OUT, GT_TOPIC):
         assert sorted(by_topic[topic]) == stamps, topic
+    for key, found in result.objects.items():
+        dets = detections_to_boxes(by_topic[DETECTIONS_OUT][key[1]][0])
+        assert dets == [pytest.approx((v.x, v.y, v.yaw, v.length, v.width, v.score))
+                        for v in found]
+        assert len(by_topic[OBJECTS_OUT][key[1]][0].markers) == len(found) + 1
     gt_in = {}
     for scene in SCENES:
         with AnyReader([bags_dir / scene], default_typestore=TYPESTORE) as r:

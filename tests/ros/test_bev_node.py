@@ -15,6 +15,7 @@ import yaml
 from bags.eval_bag import evaluate_bags, rig_path_for
 from msg_adapters.common import rclpy_lookup, stamp_to_ns
 from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
+from msg_adapters.objects import detections_to_boxes
 from oebevseg_ros.listener import Listener
 from oebevseg_ros.params import model_layout
 
@@ -64,6 +65,8 @@ def replay(bag, env, *args, timeout=120):
 
 TOPICS = {"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
           "/bev/center_heatmap": "sensor_msgs/msg/Image",
+          "/bev_node/output/objects": "visualization_msgs/msg/MarkerArray",
+          "/bev_node/output/detections": "vision_msgs/msg/Detection3DArray",
           "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
           "/bev_node/debug/processing_time_ms": "std_msgs/msg/Float64"}
 
@@ -119,6 +122,21 @@ def test_replayed_bag_gives_eval_bag_s_grids(live, ros_env):
         assert (values == expected).mean() > 0.999
     h = heat[0]
     assert (h.encoding, h.width, h.height) == ("32FC1", 200, 200)
+    # The vehicles: eval-bag's boxes, for every grid.
+    markers = listener.wait_for("/bev_node/output/objects", n=3, proc=proc)
+    dets = listener.wait_for("/bev_node/output/detections", n=3, proc=proc)
+    objects = {stamp: found for (_, stamp), found in result.objects.items()}
+    assert {stamp_to_ns(m.markers[0].header.stamp) for m in markers} == set(want)
+    assert all(m.markers[0].action == 3 for m in markers)  # the last frame's cleared first
+    total = 0
+    for d in dets:
+        stamp = stamp_to_ns(d.header.stamp)
+        got, theirs = detections_to_boxes(d), objects[stamp]
+        assert len(got) == len(theirs), stamp
+        for g, v in zip(got, theirs):
+            assert g == pytest.approx((v.x, v.y, v.yaw, v.length, v.width, v.score), abs=0.02)
+        total += len(got)
+    assert total >= 3  # the demo checkpoint finds vehicles in these keyframes
 
 
 def test_two_bags_of_different_calibrations_are_each_run_on_their_own(live, ros_env, bags_dir,

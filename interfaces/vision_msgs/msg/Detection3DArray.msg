@@ -1,0 +1,3 @@
+# The objects detected in one frame.
+std_msgs/Header header
+Detection3D[] detections

@@ -1,0 +1,108 @@
+"""Vehicles <-> visualization_msgs/MarkerArray and vision_msgs/Detection3DArray.
+
+Both are in the grid's frame and stamp. A vehicle is a box on the ground: centre (x, y) at
+half the assumed height above base_link's z = 0 (a BEV grid says nothing of height),
+heading yaw about z, size (length, width, VEHICLE_HEIGHT_M).
+
+MarkerArray: a DELETEALL marker first (the previous frame's boxes go, however many there
+were), then one CUBE per vehicle in namespace ``vehicles`` with ids 0, 1, ... in the order
+given (strongest first), so RViz and Foxglove draw them with no plugin. Detection3DArray:
+one Detection3D per vehicle, one hypothesis (class_id ``vehicle``, the vehicle's score, its
+pose), the box, an empty id (no tracking here).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from msg_adapters.common import Lookup, byte_field, make_header
+from msg_adapters.errors import MessageError
+from oebevseg_core.instances import Vehicle
+
+VEHICLE_HEIGHT_M = 1.6
+CLASS_ID = "vehicle"
+NAMESPACE = "vehicles"
+T_MARKERS = "visualization_msgs/msg/MarkerArray"
+T_DETECTIONS = "vision_msgs/msg/Detection3DArray"
+ADD, DELETEALL, CUBE = 0, 3, 1
+COLOUR = (1.0, 0.55, 0.0, 0.6)  # orange, see-through
+
+
+def _pose(lookup: Lookup, v: Vehicle):
+    return lookup("geometry_msgs/msg/Pose")(
+        position=lookup("geometry_msgs/msg/Point")(x=float(v.x), y=float(v.y),
+                                                   z=VEHICLE_HEIGHT_M / 2),
+        orientation=lookup("geometry_msgs/msg/Quaternion")(
+            x=0.0, y=0.0, z=math.sin(v.yaw / 2), w=math.cos(v.yaw / 2)))
+
+
+def _size(lookup: Lookup, v: Vehicle):
+    return lookup("geometry_msgs/msg/Vector3")(x=float(v.length), y=float(v.width),
+                                              z=VEHICLE_HEIGHT_M)
+
+
+def _marker(lookup: Lookup, header, marker_id: int, action: int, v: Vehicle | None):
+    cls = lookup("visualization_msgs/msg/Marker")
+    image = lookup("sensor_msgs/msg/CompressedImage")
+    mesh = lookup("visualization_msgs/msg/MeshFile")
+    blank = Vehicle(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, (0, 0))
+    empty = np.zeros(0, dtype=np.uint8)
+    return cls(
+        header=header, ns=NAMESPACE, id=int(marker_id), type=CUBE, action=action,
+        pose=_pose(lookup, v or blank),
+        scale=_size(lookup, v) if v else lookup("geometry_msgs/msg/Vector3")(x=0.0, y=0.0,
+                                                                               z=0.0),
+        color=lookup("std_msgs/msg/ColorRGBA")(r=COLOUR[0], g=COLOUR[1], b=COLOUR[2],
+                                               a=COLOUR[3]),
+        lifetime=lookup("builtin_interfaces/msg/Duration")(sec=0, nanosec=0),
+        frame_locked=False, points=[], colors=[], texture_resource="",
+        texture=image(header=header, format="", data=byte_field(image, empty)),
+        uv_coordinates=[], text="",
+        mesh_resource="", mesh_file=mesh(filename="", data=byte_field(mesh, empty)),
+        mesh_use_embedded_materials=False)
+
+
+def marker_array(lookup: Lookup, vehicles: list[Vehicle], stamp_ns: int,
+                 frame_id: str = "base_link"):
+    """Vehicles -> MarkerArray: DELETEALL, then one CUBE per vehicle (ids 0, 1, ...)."""
+    header = make_header(lookup, stamp_ns, frame_id)
+    markers = [_marker(lookup, header, 0, DELETEALL, None)]
+    markers += [_marker(lookup, header, i, ADD, v) for i, v in enumerate(vehicles)]
+    return lookup(T_MARKERS)(markers=markers)
+
+
+def detection_array(lookup: Lookup, vehicles: list[Vehicle], stamp_ns: int,
+                    frame_id: str = "base_link"):
+    """Vehicles -> Detection3DArray (class_id ``vehicle``, score, pose with yaw, size)."""
+    header = make_header(lookup, stamp_ns, frame_id)
+    cov = np.zeros(36, dtype=np.float64)
+    dets = []
+    for v in vehicles:
+        pose = _pose(lookup, v)
+        hyp = lookup("vision_msgs/msg/ObjectHypothesisWithPose")(
+            hypothesis=lookup("vision_msgs/msg/ObjectHypothesis")(class_id=CLASS_ID,
+                                                                  score=float(v.score)),
+            pose=lookup("geometry_msgs/msg/PoseWithCovariance")(pose=pose, covariance=cov))
+        box = lookup("vision_msgs/msg/BoundingBox3D")(center=pose, size=_size(lookup, v))
+        dets.append(lookup("vision_msgs/msg/Detection3D")(header=header, results=[hyp],
+                                                          bbox=box, id=""))
+    return lookup(T_DETECTIONS)(header=header, detections=dets)
+
+
+def detections_to_boxes(msg) -> list[tuple[float, float, float, float, float, float]]:
+    """Detection3DArray -> (x, y, yaw, length, width, score) per detection; the yaw from the
+    box's quaternion (about z). MessageError for a box that is not upright."""
+    out = []
+    for d in msg.detections:
+        q = d.bbox.center.orientation
+        if abs(q.x) > 1e-6 or abs(q.y) > 1e-6:
+            raise MessageError("a detection's box is tilted; only boxes turned about z are "
+                               "read")
+        yaw = 2.0 * math.atan2(q.z, q.w)
+        score = float(d.results[0].hypothesis.score) if len(d.results) else float("nan")
+        out.append((float(d.bbox.center.position.x), float(d.bbox.center.position.y),
+                    (yaw + math.pi / 2) % math.pi - math.pi / 2, float(d.bbox.size.x),
+                    float(d.bbox.size.y), score))
+    return out
