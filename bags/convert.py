@@ -21,8 +21,15 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from bags import scene_messages as sm
 from bags.crc import add_chunk_crcs
-from bags.typestore import TYPESTORE
-from live_runtime.topics import GT_TOPIC, ODOM_TOPIC, image_topic, info_topic
+from bags.typestore import TYPESTORE, lookup
+from live_runtime.topics import (
+    GT_OBJECTS_TOPIC,
+    GT_TOPIC,
+    ODOM_TOPIC,
+    image_topic,
+    info_topic,
+)
+from msg_adapters.objects import T_DETECTIONS, ground_truth_array
 from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset, load_nuscenes
 from oebevseg_core.data.targets import make_target
 from oebevseg_core.geometry import make_transform
@@ -255,6 +262,8 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
                         boxes = ds.vehicle_boxes(sample, ds.ego_T_global(sample))
                         bag.write(GT_TOPIC, T_GRID, stamp,
                                   sm.gt_grid_message(make_target(grid, boxes), grid, stamp))
+                        bag.write(GT_OBJECTS_TOPIC, T_DETECTIONS, stamp,
+                                  ground_truth_array(lookup, boxes, stamp))
                         keyframes += 1
                 else:
                     bag.write(f"/{ch}", T_CLOUD, stamp, sm.radar_message(dataroot, sd))

@@ -38,6 +38,7 @@ from live_runtime.records import LiveConfig
 from live_runtime.topics import (
     DETECTIONS_OUT,
     GRID_OUT,
+    GT_OBJECTS_TOPIC,
     GT_TOPIC,
     HEATMAP_OUT,
     LIDAR_TOPIC,
@@ -56,7 +57,16 @@ from msg_adapters.grid import (
     occupancy_to_array,
     probability_to_occupancy,
 )
-from msg_adapters.objects import T_DETECTIONS, T_MARKERS, detection_array, marker_array
+from msg_adapters.objects import (
+    T_DETECTIONS,
+    T_MARKERS,
+    detection_array,
+    detections_to_boxes,
+    marker_array,
+)
+from oebevseg_core.data.targets import EgoBox, footprint_mask, make_target
+from oebevseg_core.engine.evaluate import Scores
+from oebevseg_core.engine.instance_metric import InstanceCounts
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.instances import InstanceConfig, Vehicle
@@ -78,6 +88,7 @@ class Unscored:
 @dataclass
 class BagEvalResult:
     counts: IoUCounts
+    instances: InstanceCounts  # the keyframes whose bag has /gt/objects
     scored: list[tuple[str, int]] = field(default_factory=list)  # (bag, keyframe stamp)
     unscored: list[Unscored] = field(default_factory=list)
     motion: Counter = field(default_factory=Counter)  # pose kind -> messages placed with it
@@ -95,6 +106,10 @@ class BagEvalResult:
             lines.append(f"could not score {len(self.unscored)} keyframes:")
             lines += [f"  {u.bag} @ {u.stamp_ns}: {u.reason}" for u in self.unscored]
         return "\n".join(lines)
+
+    def scores(self) -> Scores | IoUCounts:
+        """Both metrics where the bags carried /gt/objects, else the IoU counts alone."""
+        return Scores(self.counts, self.instances) if self.instances.frames else self.counts
 
     def to_dict(self) -> dict:
         return {"scored": len(self.scored),
@@ -119,6 +134,21 @@ def ground_truth(msg, grid: BevGrid, bag: Path) -> tuple[np.ndarray, np.ndarray]
         raise BagError(f"bag {bag}: {GT_TOPIC} holds values other than 0, 25, 50, 75, 100 "
                        "(not written by oebevseg convert)")
     return (v > 0).astype(np.float32), (v // GT_SCALE).astype(np.int64)
+
+
+def ground_truth_instances(msg, visibility: np.ndarray, grid: BevGrid
+                           ) -> tuple[list[EgoBox], np.ndarray]:
+    """/gt/objects (and /gt/vehicle_grid's visibility) -> the boxes with their visibility
+    levels and the instance map, as the dataset's targets have them: a box's level is that of
+    its cells in the grid (4 for a box with no cell), and the map is drawn from the boxes by
+    the same rasterisation in the same order."""
+    boxes = []
+    for x, y, yaw, length, width, _ in detections_to_boxes(msg):
+        box = EgoBox((x, y, 0.0), (width, length, 0.0), yaw, 4)
+        cells = visibility[footprint_mask(grid, box)]
+        level = int(cells.max()) if cells.size else 0
+        boxes.append(EgoBox(box.center, box.size, yaw, level if level > 0 else 4))
+    return boxes, make_target(grid, boxes).instance
 
 
 class _Output(StagedBag):
@@ -165,6 +195,7 @@ class _Keyframe:
     stamp_ns: int
     gt_raw: bytes
     future: Future  # of its PreparedFrame
+    objects_raw: bytes | None = None  # its /gt/objects, where the bag has them
 
 
 class BagEvaluator:
@@ -226,7 +257,7 @@ class BagEvaluator:
         from oebevseg_core.util.interrupt import signals_raise
 
         t0 = time.perf_counter()
-        result = BagEvalResult(IoUCounts(self.cfg.grid),
+        result = BagEvalResult(IoUCounts(self.cfg.grid), InstanceCounts(self.cfg.grid),
                                predictions={} if self.keep_predictions else None,
                                objects={} if self.keep_predictions else None)
         output = None
@@ -268,8 +299,13 @@ class BagEvaluator:
             result.unscored.append(Unscored(kf.bag, kf.stamp_ns, str(e)))
             return
         pred = loop.predict([prepared])[0]
-        found = loop.objects(pred)
+        found, labels = loop.instances(pred)
         result.counts.update(predicted_cells(pred.vehicle_prob), vehicle, visibility)
+        if kf.objects_raw is not None:
+            boxes, true_map = ground_truth_instances(
+                TYPESTORE.deserialize_cdr(kf.objects_raw, T_DETECTIONS), visibility,
+                self.cfg.grid)
+            result.instances.update(found, labels, boxes, true_map, visibility)
         result.motion.update(prepared.report.poses)
         result.scored.append((kf.bag, kf.stamp_ns))
         if result.predictions is not None:
@@ -286,6 +322,7 @@ class _BagRun:
         self.ev, self.bag, self.rig, self.pool = ev, bag, rig, pool
         self.output, self.result, self.bar = output, result, bar
         self.gt: dict[int, bytes] = {}  # keyframe stamp -> its /gt/vehicle_grid, as read
+        self.gt_objects: dict[int, bytes] = {}  # keyframe stamp -> its /gt/objects
         self.submitted: set[int] = set()
         self.loop: LiveLoop | None = None
         self.inflight: deque[_Keyframe] = deque()
@@ -307,7 +344,8 @@ class _BagRun:
             loop = self.loop = self.ev.loop_for(self.bag, self.rig, set(conns))
             topics = loop.topics
             wanted = [conns[t] for t in set(loop.sync_topics()) | set(topics.infos.values())
-                      | {GT_TOPIC} | {t for t in (topics.odom, topics.tf, topics.tf_static)
+                      | {GT_TOPIC} | ({GT_OBJECTS_TOPIC} & set(conns))
+                      | {t for t in (topics.odom, topics.tf, topics.tf_static)
                                      if t}]
             seen: dict[str, list[int]] = {t: [] for t in loop.sync_topics()}
             waiting: deque[DecidedSet] = deque()  # sets waiting for the odometry to catch up
@@ -320,6 +358,9 @@ class _BagRun:
                     stamp = message_stamp_ns(lazy)
                     if conn.topic == GT_TOPIC:  # read before any set it scores is submitted
                         self.gt[stamp] = raw
+                        continue
+                    if conn.topic == GT_OBJECTS_TOPIC:  # written beside /gt/vehicle_grid
+                        self.gt_objects[stamp] = raw
                         continue
                     waiting.extend(loop.feed(conn.topic, lazy, stamp))
                 except MessageError:
@@ -345,7 +386,8 @@ class _BagRun:
         self.submitted.add(stamp)
         self.inflight.append(_Keyframe(str(self.bag), stamp, self.gt[stamp],
                                        self.pool.submit(functools.partial(loop.prepare,
-                                                                          decided))))
+                                                                          decided)),
+                                       self.gt_objects.get(stamp)))
         while len(self.inflight) > self.ev.workers:
             self._finish_one()
 

@@ -233,11 +233,14 @@ class LiveLoop:
     def predict(self, frames: list[PreparedFrame]) -> list[BevPrediction]:
         return self.predictor([f.inputs for f in frames], [f.stamp_ns for f in frames])
 
-    def objects(self, pred: BevPrediction) -> list[Vehicle]:
-        """The vehicles of a prediction (``oebevseg_core.instances``), strongest first: what
-        the node and eval-bag publish beside the grid."""
+    def instances(self, pred: BevPrediction) -> tuple[list[Vehicle], np.ndarray]:
+        """The vehicles of a prediction (``oebevseg_core.instances``), strongest first, and
+        their instance map: what the node and eval-bag publish beside the grid."""
         return vehicles(pred.vehicle_prob, pred.center, pred.offset, self.model_cfg.grid,
-                        self.cfg.instances)[0]
+                        self.cfg.instances)
+
+    def objects(self, pred: BevPrediction) -> list[Vehicle]:
+        return self.instances(pred)[0]
 
     def blame(self, error: Exception) -> str:
         """The input topic a ``prepare`` error names (its camera's image topic), else

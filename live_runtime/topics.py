@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from oebevseg_core.types import CAMERA_ORDER, RADAR_CHANNELS
 
 GT_TOPIC = "/gt/vehicle_grid"
+GT_OBJECTS_TOPIC = "/gt/objects"  # the keyframe's vehicle boxes (vision_msgs/Detection3DArray)
 ODOM_TOPIC = "/odom"
 TF_TOPIC = "/tf"
 TF_STATIC_TOPIC = "/tf_static"

@@ -30,17 +30,16 @@ ADD, DELETEALL, CUBE = 0, 3, 1
 COLOUR = (1.0, 0.55, 0.0, 0.6)  # orange, see-through
 
 
-def _pose(lookup: Lookup, v: Vehicle):
+def _pose(lookup: Lookup, v: Vehicle, z: float = VEHICLE_HEIGHT_M / 2):
     return lookup("geometry_msgs/msg/Pose")(
-        position=lookup("geometry_msgs/msg/Point")(x=float(v.x), y=float(v.y),
-                                                   z=VEHICLE_HEIGHT_M / 2),
+        position=lookup("geometry_msgs/msg/Point")(x=float(v.x), y=float(v.y), z=float(z)),
         orientation=lookup("geometry_msgs/msg/Quaternion")(
             x=0.0, y=0.0, z=math.sin(v.yaw / 2), w=math.cos(v.yaw / 2)))
 
 
-def _size(lookup: Lookup, v: Vehicle):
+def _size(lookup: Lookup, v: Vehicle, height: float = VEHICLE_HEIGHT_M):
     return lookup("geometry_msgs/msg/Vector3")(x=float(v.length), y=float(v.width),
-                                              z=VEHICLE_HEIGHT_M)
+                                              z=float(height))
 
 
 def _marker(lookup: Lookup, header, marker_id: int, action: int, v: Vehicle | None):
@@ -74,18 +73,22 @@ def marker_array(lookup: Lookup, vehicles: list[Vehicle], stamp_ns: int,
 
 
 def detection_array(lookup: Lookup, vehicles: list[Vehicle], stamp_ns: int,
-                    frame_id: str = "base_link"):
-    """Vehicles -> Detection3DArray (class_id ``vehicle``, score, pose with yaw, size)."""
+                    frame_id: str = "base_link",
+                    heights: list[tuple[float, float]] | None = None):
+    """Vehicles -> Detection3DArray (class_id ``vehicle``, score, pose with yaw, size);
+    ``heights`` gives each box's (centre z, height) where known (ground truth), else the
+    assumed ones."""
     header = make_header(lookup, stamp_ns, frame_id)
     cov = np.zeros(36, dtype=np.float64)
     dets = []
-    for v in vehicles:
-        pose = _pose(lookup, v)
+    zh = heights or [(VEHICLE_HEIGHT_M / 2, VEHICLE_HEIGHT_M)] * len(vehicles)
+    for v, (z, height) in zip(vehicles, zh):
+        pose = _pose(lookup, v, z)
         hyp = lookup("vision_msgs/msg/ObjectHypothesisWithPose")(
             hypothesis=lookup("vision_msgs/msg/ObjectHypothesis")(class_id=CLASS_ID,
                                                                   score=float(v.score)),
             pose=lookup("geometry_msgs/msg/PoseWithCovariance")(pose=pose, covariance=cov))
-        box = lookup("vision_msgs/msg/BoundingBox3D")(center=pose, size=_size(lookup, v))
+        box = lookup("vision_msgs/msg/BoundingBox3D")(center=pose, size=_size(lookup, v, height))
         dets.append(lookup("vision_msgs/msg/Detection3D")(header=header, results=[hyp],
                                                           bbox=box, id=""))
     return lookup(T_DETECTIONS)(header=header, detections=dets)
@@ -106,3 +109,12 @@ def detections_to_boxes(msg) -> list[tuple[float, float, float, float, float, fl
                     (yaw + math.pi / 2) % math.pi - math.pi / 2, float(d.bbox.size.x),
                     float(d.bbox.size.y), score))
     return out
+
+
+def ground_truth_array(lookup: Lookup, boxes, stamp_ns: int, frame_id: str = "base_link"):
+    """/gt/objects: the keyframe's vehicle boxes (``EgoBox``) as a Detection3DArray, score 1,
+    their own centre height and height."""
+    cars = [Vehicle(float(b.center[0]), float(b.center[1]), float(b.yaw), float(b.size[1]),
+                    float(b.size[0]), 1.0, 0, (0, 0)) for b in boxes]
+    return detection_array(lookup, cars, stamp_ns, frame_id,
+                           heights=[(float(b.center[2]), float(b.size[2])) for b in boxes])

@@ -35,7 +35,9 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 def _cmd_eval_bag(args: argparse.Namespace) -> int:
     from bags.eval_bag import evaluate_bags
+    from live_runtime.topics import GT_OBJECTS_TOPIC
     from oebevseg_core.engine.evaluate import format_iou_table, results_json
+    from oebevseg_core.engine.instance_metric import format_instance_table
 
     result, _ = evaluate_bags(args.checkpoint, args.bag, args.out, device=args.device,
                               force=args.force, workers=args.workers, bf16=args.bf16,
@@ -45,10 +47,16 @@ def _cmd_eval_bag(args: argparse.Namespace) -> int:
                               instances=instance_config(args))
     print(f"bags {', '.join(map(str, args.bag))}")
     print(format_iou_table({str(args.checkpoint): result.counts}, "center"))
+    if result.instances.frames:
+        print()
+        print(format_instance_table({str(args.checkpoint): result.instances}))
+    else:
+        print(f"no {GT_OBJECTS_TOPIC} in the bags: vehicle instances not scored (bags "
+              "converted before it was written; convert them again to score them)")
     print(result.summary())
     print(f"wrote {args.out}")
     if args.json:
-        write_json(args.json, results_json({str(args.checkpoint): result.counts}, "center",
+        write_json(args.json, results_json({str(args.checkpoint): result.scores()}, "center",
                                            bags=[str(b) for b in args.bag],
                                            **result.to_dict()))
     return 0

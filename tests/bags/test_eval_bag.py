@@ -60,6 +60,15 @@ def test_same_iou_and_predictions_as_eval_on_the_dataset(demo_eval_bag, synth_ro
     for p in ("filtered", "unfiltered"):
         for z, v in ev.iou.iou()[p].items():
             assert result.counts.iou()[p][z] == pytest.approx(v, abs=1e-6, nan_ok=True)
+    # The vehicles too: the bags' /gt/objects give the dataset's boxes and instance maps.
+    got, want = result.instances.result(), ev.instances.result()
+    assert result.instances.frames == 6 and want["unfiltered"]["true_boxes"] > 0
+    for p in ("filtered", "unfiltered"):
+        assert got[p]["panoptic"] == want[p]["panoptic"]
+        assert (got[p]["true_boxes"], got[p]["detections"]) == \
+            (want[p]["true_boxes"], want[p]["detections"])
+        for k in ("map", "translation_error_m", "scale_error", "orientation_error_rad", "pq"):
+            assert got[p][k] == pytest.approx(want[p][k], abs=1e-6, nan_ok=True), (p, k)
     from oebevseg_core.engine.checkpoint import load_checkpoint
 
     model, _ = load_checkpoint(DEMO)
