@@ -83,6 +83,34 @@ def bev_picture(rgb: np.ndarray, grid: BevGrid, scale: int = 3) -> np.ndarray:
     return pic
 
 
+TRUTH_COLOUR = (60, 220, 60)  # green
+PREDICTION_COLOUR = (255, 150, 0)  # orange
+
+
+def draw_boxes(pic: np.ndarray, boxes, grid: BevGrid, scale: int, colour) -> np.ndarray:
+    """Oriented boxes ``(x, y, yaw, length, width)`` in base_link drawn onto a ``bev_picture``
+    of ``scale`` pixels per cell (forward up, left on the left), each with a tick from its
+    centre along its heading axis."""
+    pic = pic.copy()
+    k = scale / grid.resolution
+
+    def px(x, y):
+        return np.stack([(grid.ymax - y) * k, (grid.xmax - x) * k], axis=-1)
+
+    for x, y, yaw, length, width in boxes:
+        c, s = np.cos(yaw), np.sin(yaw)
+        local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]
+        cx = x + local[:, 0] * c - local[:, 1] * s
+        cy = y + local[:, 0] * s + local[:, 1] * c
+        cv2.polylines(pic, [np.round(px(cx, cy)).astype(np.int32)], True, colour, 1,
+                      cv2.LINE_AA)
+        tip = np.round(px(np.array([x, x + c * length / 2]),
+                          np.array([y, y + s * length / 2]))).astype(np.int32)
+        cv2.line(pic, tuple(int(v) for v in tip[0]), tuple(int(v) for v in tip[1]), colour, 1,
+                 cv2.LINE_AA)
+    return pic
+
+
 def cameras_picture(images: np.ndarray, width: int = 480) -> np.ndarray:
     """The six cameras as a 2 x 3 mosaic (front row, back row), labelled."""
     tiles = []

@@ -7,10 +7,11 @@ saw, through the real node.
 4. `bev_node` started as a ROS 2 process, the bags replayed into it by `oebevseg replay` (another
    process), its /bev outputs and /diagnostics recorded into an MCAP bag
    (``oebevseg_ros.live_run``);
-5. the recorded grids scored against the bags' ground truth with the one metric, and compared,
-   keyframe by keyframe, with `oebevseg eval-bag` on the same bags and checkpoint (the
-   published grid's cells above 50 are exactly the metric's decision, so the two must agree
-   cell for cell); the IoU table and PNGs (cameras, prediction vs truth, center heatmap);
+5. the recorded grids and vehicles scored against the bags' ground truth with the metrics,
+   and compared, keyframe by keyframe, with `oebevseg eval-bag` on the same bags and
+   checkpoint (the published grid's cells above 50 are exactly the metric's decision, so the
+   two must agree cell for cell, and the boxes box for box); the IoU and instance tables and
+   PNGs (cameras, prediction and boxes vs truth, center heatmap);
 6. everything shut down (the node must exit 0) and where each output is printed.
 
 The ROS processes run on their own domain, discovery limited to this host, so the demo never
@@ -28,20 +29,30 @@ from pathlib import Path
 import numpy as np
 
 from bags.convert import T_GRID
-from bags.eval_bag import T_IMAGE32, ground_truth
+from bags.eval_bag import T_IMAGE32, ground_truth, ground_truth_instances
 from bags.reading import checked_messages, open_bag
 from bags.typestore import TYPESTORE
-from live_runtime.topics import GRID_OUT, GT_TOPIC, HEATMAP_OUT, image_topic
+from live_runtime.topics import (
+    DETECTIONS_OUT,
+    GRID_OUT,
+    GT_OBJECTS_TOPIC,
+    GT_TOPIC,
+    HEATMAP_OUT,
+    OBJECTS_OUT,
+    image_topic,
+)
 from msg_adapters.common import header_stamp_ns
 from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
 from msg_adapters.image import compressed_to_rgb
+from msg_adapters.objects import T_DETECTIONS, T_MARKERS, detections_to_boxes
 from oebevseg_core.types import CAMERA_ORDER
 from oebevseg_ros.live_run import LiveRunError, run_live
 from oebevseg_ros.package_files import DEMO_CHECKPOINT
 
 T_FLOAT = "std_msgs/msg/Float64"
 T_DIAG = "diagnostic_msgs/msg/DiagnosticArray"
-RECORDED = {GRID_OUT: T_GRID, HEATMAP_OUT: T_IMAGE32, "/diagnostics": T_DIAG,
+RECORDED = {GRID_OUT: T_GRID, HEATMAP_OUT: T_IMAGE32, OBJECTS_OUT: T_MARKERS,
+            DETECTIONS_OUT: T_DETECTIONS, "/diagnostics": T_DIAG,
             "/bev_node/debug/processing_time_ms": T_FLOAT,
             "/bev_node/debug/pipeline_latency_ms": T_FLOAT}
 
@@ -78,6 +89,8 @@ class DemoResult:
     dropped: int = 0  # keyframes it did not publish
     equal_to_eval_bag: bool = False
     differing_cells: int = 0
+    objects_equal_to_eval_bag: bool = False
+    differing_object_frames: int = 0  # published keyframes whose boxes differ from eval-bag's
     node_exit: int | None = None
     node_counters: dict = field(default_factory=dict)
     paths: dict = field(default_factory=dict)
@@ -162,23 +175,33 @@ def _live(opts: DemoOptions, bags: list[Path], keyframes: int, stage, log,
     return live
 
 
-def _read_gt(bags: list[Path], grid) -> dict[int, tuple[str, np.ndarray, np.ndarray]]:
-    """Keyframe stamp -> (bag, vehicle, visibility) from each bag's /gt/vehicle_grid."""
-    out = {}
+def _read_gt(bags: list[Path], grid) -> tuple[dict[int, tuple[str, np.ndarray, np.ndarray]],
+                                              dict[int, tuple[list, np.ndarray]]]:
+    """(keyframe stamp -> (bag, vehicle, visibility) from each bag's /gt/vehicle_grid,
+    keyframe stamp -> (boxes, instance map) from its /gt/objects)."""
+    out, objects, raw_objects = {}, {}, {}
     for bag in bags:
         reader = open_bag(bag, verify=False)
         with contextlib.closing(reader):
-            conns = [c for c in reader.connections if c.topic == GT_TOPIC]
+            conns = [c for c in reader.connections if c.topic in (GT_TOPIC, GT_OBJECTS_TOPIC)]
             for c, _, raw in checked_messages(reader, bag, connections=conns):
                 msg = TYPESTORE.deserialize_cdr(raw, c.msgtype)
+                if c.topic == GT_OBJECTS_TOPIC:
+                    raw_objects[header_stamp_ns(msg)] = msg
+                    continue
                 vehicle, vis = ground_truth(msg, grid, bag)
                 out[header_stamp_ns(msg)] = (str(bag), vehicle, vis)
-    return out
+    for stamp, msg in raw_objects.items():
+        if stamp in out:
+            objects[stamp] = ground_truth_instances(msg, out[stamp][2], grid)
+    return out, objects
 
 
-def _read_live(live: Path) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict]:
-    """(stamp -> grid values, stamp -> heatmap, the last diagnostics' values)."""
-    grids, heat, diag = {}, {}, {}
+def _read_live(live: Path) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict,
+                                    dict[int, list]]:
+    """(stamp -> grid values, stamp -> heatmap, the last diagnostics' values, stamp -> the
+    detections' boxes (x, y, yaw, length, width, score))."""
+    grids, heat, diag, boxes = {}, {}, {}, {}
     reader = open_bag(live)
     with contextlib.closing(reader):
         for c, _, raw in checked_messages(reader, live):
@@ -187,9 +210,18 @@ def _read_live(live: Path) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]
                 grids[header_stamp_ns(msg)] = occupancy_to_array(msg)[0]
             elif c.topic == HEATMAP_OUT:
                 heat[header_stamp_ns(msg)] = image32_to_bev(msg)
+            elif c.topic == DETECTIONS_OUT:
+                boxes[header_stamp_ns(msg)] = detections_to_boxes(msg)
             elif c.topic == "/diagnostics" and msg.status:
                 diag = {kv.key: kv.value for kv in msg.status[0].values}
-    return grids, heat, diag
+    return grids, heat, diag, boxes
+
+
+def _same_boxes(a: list, vehicles: list, tol: float = 0.02) -> bool:
+    """Recorded detections ``a`` against eval-bag's vehicles: the same boxes in order."""
+    return len(a) == len(vehicles) and all(
+        np.allclose(box, (v.x, v.y, v.yaw, v.length, v.width, v.score), atol=tol)
+        for box, v in zip(a, vehicles))
 
 
 def _camera_images(bag: Path, stamp: int, slop_ns: int = 60_000_000) -> np.ndarray:
@@ -220,14 +252,15 @@ def clear_pictures(pics: Path) -> None:
 def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
            result: DemoResult) -> None:
     from bags.eval_bag import evaluate_bags
-    from oebevseg_core.engine.evaluate import results_json
-    from oebevseg_core.engine.metric import IoUCounts, format_iou_table, predicted_cells
+    from oebevseg_core.engine.evaluate import Scores, format_tables, results_json
+    from oebevseg_core.engine.metric import predicted_cells
     from oebevseg_core.engine.pictures import prediction_sheet
+    from oebevseg_core.instances import Vehicle
     from oebevseg_core.util.files import write_png, write_text_atomic
 
     stage("scoring the recorded outputs against the bags' ground truth, beside eval-bag")
-    gt = _read_gt(bags, grid)
-    grids, heat, diag = _read_live(live)
+    gt, gt_objects = _read_gt(bags, grid)
+    grids, heat, diag, live_boxes = _read_live(live)
     scored = sorted(s for s in grids if s in gt)
     result.keyframes, result.scored = len(gt), len(scored)
     result.dropped = len(gt) - len(scored)
@@ -239,39 +272,57 @@ def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
     ev, _ = evaluate_bags(opts.checkpoint, bags, opts.out / "eval_bag", device="cpu",
                           force=True, keep_predictions=True, progress=opts.progress)
     preds = {stamp: p for (_, stamp), p in ev.predictions.items()}
-    live_counts, same_counts = IoUCounts(grid), IoUCounts(grid)
-    differing = 0
+    objects = {stamp: v for (_, stamp), v in ev.objects.items()}
+    live_counts, same_counts = Scores.empty(grid), Scores.empty(grid)
+    differing = differing_frames = 0
     for s in scored:
         _, vehicle, vis = gt[s]
         cells = occupied_cells(grids[s])
-        live_counts.update(cells, vehicle, vis)
+        live_counts.iou.update(cells, vehicle, vis)
+        mine = live_boxes.get(s, [])
+        if s in gt_objects:  # the recorded boxes: detection only (no instance map published)
+            boxes, true_map = gt_objects[s]
+            found = [Vehicle(x, y, yaw, length, width, score, 0, (0, 0))
+                     for x, y, yaw, length, width, score in mine]
+            live_counts.instances.update(found, None, boxes, true_map, vis)
         if s in preds:
             theirs = predicted_cells(preds[s].vehicle_prob)
-            same_counts.update(theirs, vehicle, vis)
+            same_counts.iou.update(theirs, vehicle, vis)
+            if s in gt_objects:
+                same_counts.add_instances(preds[s], *gt_objects[s], vis)
             differing += int((theirs != cells).sum())
+            differing_frames += not _same_boxes(mine, objects[s])
         else:
             differing += cells.size  # eval-bag could not score what the node published
+            differing_frames += 1
     result.differing_cells = differing
+    result.differing_object_frames = differing_frames
     # Equal cells on every keyframe (one eval-bag did not score counts all its cells) imply
     # equal integer counts.
     result.equal_to_eval_bag = differing == 0
+    result.objects_equal_to_eval_bag = differing_frames == 0
     rows = {"bev_node (recorded live)": live_counts, "eval-bag, same keyframes": same_counts}
     if result.dropped:
-        rows["eval-bag, every keyframe"] = ev.counts
-    result.table = format_iou_table(rows, "center")
+        rows["eval-bag, every keyframe"] = Scores(ev.counts, ev.instances)
+    result.table = format_tables(rows, "center")
     log(result.table)
+    log("  (the node publishes boxes, not instance masks: its PQ is eval-bag's, same keyframes)")
     log(f"  the node published {result.scored} of {result.keyframes} keyframes"
         + (f" ({result.dropped} dropped)" if result.dropped else " (none dropped)"))
     log("  live = eval-bag: " + ("the same cells on every published keyframe, so the same "
                                  "integer counts" if result.equal_to_eval_bag else
                                  f"NO, {differing} cells differ"))
+    log("  live = eval-bag, vehicles: " + (
+        "the same boxes on every published keyframe" if result.objects_equal_to_eval_bag
+        else f"NO, {differing_frames} keyframes' boxes differ"))
     for k, v in result.node_counters.items():
         log(f"  node: {k} = {v}")
     write_text_atomic(opts.out / "results.json", results_json(
         rows, "center", bags=[str(b) for b in bags], checkpoint=str(opts.checkpoint),
         keyframes=result.keyframes, published=result.scored, dropped=result.dropped,
         live_equals_eval_bag=result.equal_to_eval_bag, differing_cells=differing,
-        node=result.node_counters))
+        live_objects_equal_eval_bag=result.objects_equal_to_eval_bag,
+        differing_object_frames=differing_frames, node=result.node_counters))
 
     pics = opts.out / "pictures"
     clear_pictures(pics)
@@ -283,9 +334,13 @@ def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
         values = grids[s]
         prob = np.where(values >= 0, values, 0).astype(np.float32) / 100
         center = heat.get(s, np.zeros_like(prob))
+        true_boxes = [(b.center[0], b.center[1], b.yaw, b.size[1], b.size[0])
+                      for b in gt_objects.get(s, ([], None))[0]]
         sheet = prediction_sheet(_camera_images(Path(bag), s), prob, center, grid, vis,
                                  title=f"{Path(bag).name} @ {s} ns: bev_node output as "
-                                       "recorded", what="published grid / 100")
+                                       "recorded", what="published grid / 100",
+                                 predicted_boxes=[b[:5] for b in live_boxes.get(s, [])],
+                                 true_boxes=true_boxes)
         written.append(write_png(pics / f"{Path(bag).name}_{s}.png", sheet))
     log(f"  {len(written)} pictures in {pics}")
     result.paths.update(results=opts.out / "results.json", pictures=pics,

@@ -122,11 +122,13 @@ class InstanceCounts:
         self.panoptic = {p: _Panoptic() for p in PROTOCOLS}
         self.frames = 0
 
-    def update(self, predicted: list[Vehicle], predicted_map: np.ndarray,
+    def update(self, predicted: list[Vehicle], predicted_map: np.ndarray | None,
                boxes: list[EgoBox], true_map: np.ndarray, true_visibility: np.ndarray
                ) -> None:
         """One frame: its predicted vehicles and instance map (Y, X; vehicle k has label
-        k + 1), its ground-truth boxes and instance map with the visibility map (Y, X)."""
+        k + 1), its ground-truth boxes and instance map with the visibility map (Y, X).
+        ``predicted_map`` None (boxes only, as a recorded Detection3DArray holds): the frame
+        counts for detection only."""
         g = self.grid
         truths = [box_params(b) + (int(b.visibility),) for b in boxes
                   if g.xmin <= b.center[0] < g.xmax and g.ymin <= b.center[1] < g.ymax]
@@ -147,7 +149,8 @@ class InstanceCounts:
                     det.errors.append((math.hypot(p.x - x, p.y - y),
                                        1.0 - aligned_iou(p.length, p.width, length, width),
                                        yaw_error(p.yaw, yaw)))
-            self._panoptic(proto, predicted_map, true_map, true_visibility)
+            if predicted_map is not None:
+                self._panoptic(proto, predicted_map, true_map, true_visibility)
         self.frames += 1
 
     def _panoptic(self, proto: str, pred: np.ndarray, true: np.ndarray, vis: np.ndarray

@@ -12,7 +12,10 @@ import numpy as np
 from oebevseg_core.engine.metric import predicted_cells
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.viz import (
+    PREDICTION_COLOUR,
+    TRUTH_COLOUR,
     cameras_picture,
+    draw_boxes,
     heatmap_picture,
     label,
     outcome_picture,
@@ -23,11 +26,18 @@ from oebevseg_core.viz import (
 def prediction_sheet(images: np.ndarray, vehicle_prob: np.ndarray, center: np.ndarray,
                      grid: BevGrid, visibility: np.ndarray | None = None,
                      target_center: np.ndarray | None = None, title: str = "",
-                     what: str = "vehicle probability") -> np.ndarray:
-    """One RGB sheet: the six cameras on top; below, the prediction, the ground truth (by
-    visibility level, when given), per-cell errors and the center heatmap."""
+                     what: str = "vehicle probability", predicted_boxes=(),
+                     true_boxes=()) -> np.ndarray:
+    """One RGB sheet: the six cameras on top; below, the prediction (with the vehicle boxes,
+    ``(x, y, yaw, length, width)``, predicted in orange and true in green, when given), the
+    ground truth (by visibility level, when given), per-cell errors and the center
+    heatmap."""
     cams = cameras_picture(images, width=400)
-    tiles = [label(heatmap_picture(vehicle_prob, grid, 2), what)]
+    first = heatmap_picture(vehicle_prob, grid, 2)
+    first = draw_boxes(first, true_boxes, grid, 2, TRUTH_COLOUR)
+    first = draw_boxes(first, predicted_boxes, grid, 2, PREDICTION_COLOUR)
+    tiles = [label(first, what + (" + boxes: predicted, true" if len(predicted_boxes) or
+                                   len(true_boxes) else ""))]
     if visibility is not None:
         tiles.append(label(truth_picture(visibility, grid, target_center, 2),
                            "ground truth (by visibility)"))

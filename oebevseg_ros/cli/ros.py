@@ -46,6 +46,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         print("oebevseg demo: failed: the recorded live grids differ from eval-bag's",
               file=sys.stderr)
         return 1
+    if not result.objects_equal_to_eval_bag:
+        print("oebevseg demo: failed: the recorded live vehicles differ from eval-bag's on "
+              f"{result.differing_object_frames} keyframes", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -13,7 +13,7 @@ import pytest
 
 from bags.reading import open_bag
 from bags.typestore import TYPESTORE
-from live_runtime.topics import GRID_OUT, GT_TOPIC, HEATMAP_OUT
+from live_runtime.topics import DETECTIONS_OUT, GRID_OUT, GT_TOPIC, HEATMAP_OUT, OBJECTS_OUT
 from msg_adapters.common import header_stamp_ns
 from msg_adapters.grid import occupancy_to_array
 
@@ -50,9 +50,15 @@ def test_the_demo_runs_every_stage_and_says_what_it_did(demo):
         assert f"[{n}/6]" in text
     assert "bev_node stopped on SIGINT, exit 0" in text
     assert "live = eval-bag: the same cells on every published keyframe" in text
+    assert "live = eval-bag, vehicles: the same boxes on every published keyframe" in text
     table = [line for line in text.splitlines() if line.startswith(("bev_node (recorded",
                                                                     "eval-bag, same"))]
-    assert len(table) == 2
+    assert len(table) == 4  # the IoU rows, then the instance rows (filtered first)
+    live_inst, eval_inst = (line.split()[-11:-3] for line in table[2:])
+    # mAP, AP at each distance and the 2 m errors, filtered: the same boxes to within 0.02
+    assert all(abs(float(a) - float(b)) <= 0.3 for a, b in zip(live_inst, eval_inst))
+    assert "mAP" in text and "PQ" in text
+    table = table[:2]
     live_row, eval_row = (line.split()[-8:] for line in table)
     assert live_row == eval_row  # the same IoU, both protocols, every zone
     assert all(0.0 <= float(v) <= 100.0 for v in live_row if v != "nan")
@@ -68,6 +74,8 @@ def test_the_recorded_bag_holds_the_node_s_grids_at_keyframe_stamps(demo):
     assert results["published"] + results["dropped"] == 3 and results["published"] >= 1
     assert f"published {results['published']} of 3 keyframes" in res.stdout
     assert results["live_equals_eval_bag"] is True and results["differing_cells"] == 0
+    assert results["live_objects_equal_eval_bag"] is True
+    assert results["differing_object_frames"] == 0
     live = out / "live"
     grid_stamps = stamps(live, GRID_OUT)
     assert set(grid_stamps) <= set(keyframes) and len(set(grid_stamps)) == results["published"]
@@ -85,6 +93,14 @@ def test_the_recorded_bag_holds_the_node_s_grids_at_keyframe_stamps(demo):
     counts = results["checkpoints"]["bev_node (recorded live)"]
     same = results["checkpoints"]["eval-bag, same keyframes"]
     assert counts["intersection"] == same["intersection"] and counts["union"] == same["union"]
+    for p in ("filtered", "unfiltered"):
+        # The same boxes to within 0.02 (the node's model process runs one thread, eval-bag's
+        # more: their floats differ in the last bits), so the APs to within a hair.
+        assert counts["instances"][p]["ap"] == pytest.approx(same["instances"][p]["ap"],
+                                                             abs=2e-3)
+        assert counts["instances"][p]["true_boxes"] == same["instances"][p]["true_boxes"] > 0
+    assert sorted(stamps(live, DETECTIONS_OUT)) == sorted(grid_stamps)
+    assert len(stamps(live, OBJECTS_OUT)) == len(grid_stamps)  # a MarkerArray has no header
     assert counts["frames"] == results["published"]
 
 
