@@ -69,3 +69,22 @@ def peak_extra_mib(setup: Callable[[], object], run: Callable[[object], None]) -
     value = q.get(timeout=600)
     p.join()
     return value
+
+
+def host_line() -> str:
+    """The CPU's model name, cores and vector flags (what a timing needs beside it)."""
+    import os
+
+    name, flags = "unknown CPU", set()
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name") and name == "unknown CPU":
+                    name = line.partition(":")[2].strip()
+                elif line.startswith("flags"):
+                    flags = set(line.partition(":")[2].split())
+                    break
+    except OSError:
+        pass
+    vector = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    return f"host: {name}, {os.cpu_count()} cores, {' '.join(vector) or 'no AVX2'}"

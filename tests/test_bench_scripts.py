@@ -165,3 +165,13 @@ def test_frame_transport_benchmark_checks_what_the_child_got():
     for name in ("pipe", "shared memory"):
         row = next(line for line in lines if line.strip().startswith(name + ":"))
         assert float(row.split("wall")[1].split("ms")[0]) > 0, row
+
+
+def test_instance_benchmark_times_the_forward_and_the_grouping(synth_root):
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_instances.py"),
+                          "--dataroot", str(synth_root), "--frames", "1"],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("host: ")
+    line = next(ln for ln in out.stdout.splitlines() if ln.startswith("grouping / forward"))
+    assert 0.0 < float(line.split(":")[1].split("%")[0]) < 100.0
