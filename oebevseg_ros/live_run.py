@@ -139,6 +139,27 @@ class _Session:
         return _tail(self.logs["node"][0])
 
 
+def forget_unmarked_recording(live: Path, topics: set[str]) -> None:
+    """An earlier run's recording from before bags carried their writer's mark: a bag with
+    no mark whose topics are all among ``topics`` (the demo's own set) is removed, so the
+    recorder may replace it; anything else stays for the recorder to refuse."""
+    import shutil
+
+    import yaml
+
+    from bags.convert import bag_writer, is_bag
+
+    if not (live.is_dir() and is_bag(live)) or bag_writer(live) is not None:
+        return
+    try:
+        info = yaml.safe_load((live / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        held = {t["topic_metadata"]["name"] for t in info["topics_with_message_count"]}
+    except (OSError, yaml.YAMLError, KeyError, TypeError):
+        return
+    if held <= topics:
+        shutil.rmtree(live)
+
+
 def run_live(bags: list[Path], checkpoint: Path, out: Path, topics: dict[str, str],
              rate: float, domain_id: int | None = None, expected_grids: int = 0,
              progress: bool = True, log=print) -> tuple[Path, int]:
@@ -160,6 +181,7 @@ def run_live(bags: list[Path], checkpoint: Path, out: Path, topics: dict[str, st
         use_large_data_transport()
         env = dict(os.environ)
         logs = {"node": (paths["node"], nlog), "replay": (paths["replay"], rlog)}
+        forget_unmarked_recording(live, set(topics))
         recorder = Recorder(live, topics, force=True, node_name="oebevseg_demo_record")
         bar = None  # made once the node is up, so that it does not split the log lines
         try:

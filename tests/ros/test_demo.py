@@ -134,3 +134,24 @@ def test_an_earlier_run_s_pictures_are_replaced_but_nothing_else_is_touched(tmp_
     with pytest.raises(DemoError, match="other than the demo's pictures"):
         clear_pictures(pics)
     assert sorted(p.name for p in pics.iterdir()) == ["a.png", "notes.txt"]
+
+
+def test_an_earlier_demo_recording_without_the_mark_is_replaced_and_nothing_else(tmp_path):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from bags.convert import T_GRID
+    from oebevseg_ros.demo import RECORDED
+    from oebevseg_ros.live_run import forget_unmarked_recording
+
+    def unmarked(path, topics):
+        with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+            for t in topics:
+                w.add_connection(t, T_GRID, typestore=TYPESTORE)
+        return path
+
+    old = unmarked(tmp_path / "live", [GRID_OUT, "/diagnostics"])
+    forget_unmarked_recording(old, set(RECORDED))
+    assert not old.exists()  # the demo's own topics only: an earlier demo's recording
+    theirs = unmarked(tmp_path / "theirs", [GRID_OUT, "/LIDAR_TOP"])
+    forget_unmarked_recording(theirs, set(RECORDED))
+    assert (theirs / "metadata.yaml").is_file()  # another topic: not ours to remove

@@ -30,11 +30,12 @@ def test_the_yaml_is_the_table_written_out():
         assert type(values[p.name]) is type(p.default), p.name
 
 
-def test_the_readme_parameter_table_is_the_table_written_out():
-    readme = (ROOT / "README.md").read_text()
-    assert param_markdown() in readme, "regenerate: python -m oebevseg_ros.params markdown"
+def test_the_documented_parameter_table_is_the_table_written_out():
+    doc = (ROOT / "docs" / "parameters.md").read_text()
+    assert param_markdown() in doc, "regenerate: python -m oebevseg_ros.params markdown"
     for p in PARAMS:
-        assert f"| `{p.name}` |" in readme
+        assert f"| `{p.name}` |" in doc
+    assert "docs/parameters.md" in (ROOT / "README.md").read_text()
 
 
 def test_the_defaults_pass_their_own_checks_but_the_required_ones():
