@@ -46,7 +46,7 @@ from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
 from msg_adapters.image import compressed_to_rgb
 from msg_adapters.objects import T_DETECTIONS, T_MARKERS, detections_to_boxes
 from oebevseg_core.types import CAMERA_ORDER
-from oebevseg_ros.live_run import LiveRunError, run_live
+from oebevseg_ros.live_run import LiveRunError, forget_unmarked_recording, run_live
 from oebevseg_ros.package_files import DEMO_CHECKPOINT
 
 T_FLOAT = "std_msgs/msg/Float64"
@@ -56,6 +56,9 @@ RECORDED = {GRID_OUT: T_GRID, HEATMAP_OUT: T_IMAGE32, OBJECTS_OUT: T_MARKERS,
             "/bev_node/debug/processing_time_ms": T_FLOAT,
             "/bev_node/debug/pipeline_latency_ms": T_FLOAT}
 
+
+# What eval-bag writes into its output bag (an earlier demo's, unmarked, is replaced).
+EVAL_BAG_TOPICS = {GRID_OUT, HEATMAP_OUT, OBJECTS_OUT, DETECTIONS_OUT, GT_TOPIC}
 
 # What the demo writes under --out (sample.png: what an earlier `make demo` drew); anything else
 # there makes it refuse the directory, so it never replaces a user's data.
@@ -269,6 +272,7 @@ def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
     if not scored:
         raise DemoError(f"the node published no grid at a keyframe stamp ({len(grids)} grids "
                         f"recorded in {live}); see {opts.out / 'bev_node.log'}")
+    forget_unmarked_recording(opts.out / "eval_bag", EVAL_BAG_TOPICS)
     ev, _ = evaluate_bags(opts.checkpoint, bags, opts.out / "eval_bag", device="cpu",
                           force=True, keep_predictions=True, progress=opts.progress)
     preds = {stamp: p for (_, stamp), p in ev.predictions.items()}

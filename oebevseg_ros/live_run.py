@@ -140,9 +140,9 @@ class _Session:
 
 
 def forget_unmarked_recording(live: Path, topics: set[str]) -> None:
-    """An earlier run's recording from before bags carried their writer's mark: a bag with
-    no mark whose topics are all among ``topics`` (the demo's own set) is removed, so the
-    recorder may replace it; anything else stays for the recorder to refuse."""
+    """An earlier demo's output bag from before bags carried their writer's mark: a bag with
+    no mark whose topics are all among ``topics`` (what the demo writes there) is removed, so
+    the writer may replace it; anything else stays for the writer to refuse."""
     import shutil
 
     import yaml
