@@ -49,6 +49,9 @@ def test_the_defaults_pass_their_own_checks_but_the_required_ones():
     assert check_values(rig | {"rig_calibration": "r.yaml"}) is None
     assert "odom_topic" in check_values(values | {"ego_motion_source": "odom",
                                                   "odom_topic": ""})
+    assert check_values(values | {"peak_kernel": 4}) == (
+        "peak_kernel must be odd (a square centred on its cell), got 4")
+    assert "peak_threshold must be in [0, 0.99]" in check_values(values | {"peak_threshold": 1.0})
 
 
 @pytest.mark.parametrize("name, value, message", [
