@@ -51,7 +51,8 @@ _DD3D_CONCAT = re.compile(r"^(?:.*\.)?stage([2-4])\.OSA\1_(\d+)\.concat\.OSA\1_\
                           r"(conv|norm)\.(\w+)$")
 _DD3D_ESE = re.compile(r"^(?:.*\.)?stage([2-4])\.OSA\1_(\d+)\.ese\.fc\.(\w+)$")
 _DD3D_FIRST_CONV = "stem.0.0.weight"
-LAYOUTS = ("timm", "dd3d")
+LAYOUTS = ("timm", "dd3d", "oebevseg")
+_OURS = "encoder."  # an oebevseg checkpoint's encoder, under the network's own names
 
 
 @dataclass
@@ -64,7 +65,8 @@ class LoadReport:
     bgr_to_rgb: bool = False  # the first convolution's input channels were reversed
 
     def summary(self) -> str:
-        name = {"timm": "timm ese_vovnet99b", "dd3d": "DD3D V2-99"}[self.layout]
+        name = {"timm": "timm ese_vovnet99b", "dd3d": "DD3D V2-99",
+                "oebevseg": "oebevseg checkpoint"}[self.layout]
         text = (f"{name} layout: {len(self.loaded)} tensors loaded, {len(self.skipped)} "
                 f"skipped (no counterpart here: the 1024-channel stage, necks, heads)")
         if self.random_ese:
@@ -95,16 +97,23 @@ def map_dd3d_key(key: str) -> str | None:
     return None
 
 
+def map_own_key(key: str) -> str | None:
+    return key[len(_OURS):] if key.startswith(_OURS) else None
+
+
 def detect_layout(keys) -> str:
-    """'timm' or 'dd3d' from a state dict's keys; ValueError when it is neither."""
+    """'timm', 'dd3d' or 'oebevseg' (a checkpoint of ours) from a state dict's keys;
+    ValueError when it is none of them."""
     keys = list(keys)
+    if any(k.startswith(_OURS + "stem.") for k in keys):
+        return "oebevseg"
     if any(_DD3D_STEM.match(k) for k in keys):
         return "dd3d"
     if any(k.startswith("stem.0.conv.") for k in keys):
         return "timm"
     shown = ", ".join(keys[:3]) or "no keys at all"
-    raise ValueError(f"neither timm's ese_vovnet99b nor DD3D's V2-99 key layout (it begins "
-                     f"{shown})")
+    raise ValueError(f"neither timm's ese_vovnet99b, DD3D's V2-99 nor an oebevseg checkpoint's "
+                     f"key layout (it begins {shown})")
 
 
 def _extra_ese(encoder: nn.Module) -> set[str]:
@@ -125,7 +134,7 @@ def load_timm_vovnet(encoder: nn.Module, state_dict: dict[str, torch.Tensor],
     is refused for being incomplete here; ``load_encoder_weights`` is the strict entry."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
-    mapper = map_dd3d_key if layout == "dd3d" else map_timm_key
+    mapper = {"dd3d": map_dd3d_key, "timm": map_timm_key, "oebevseg": map_own_key}[layout]
     ours = encoder.state_dict()
     report = LoadReport(layout=layout)
     new = {}
@@ -207,9 +216,10 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
 
 
 def load_encoder_weights(encoder: nn.Module, path: str | Path) -> LoadReport:
-    """Fill ``encoder`` from a timm or DD3D V2-99 weights file; refuse a file that fills less
-    than every stem and stage tensor V2-99 has (the extra eSE layers of the paper's encoder
-    stay at their initialisation and are reported)."""
+    """Fill ``encoder`` from a timm or DD3D V2-99 weights file, or from an oebevseg
+    checkpoint of the same preset (its whole encoder); refuse a file that fills less than
+    every stem and stage tensor V2-99 has (the extra eSE layers of the paper's encoder stay at
+    their initialisation and are reported)."""
     sd = read_state_dict(path)
     try:
         report = load_timm_vovnet(encoder, sd, detect_layout(sd))

@@ -63,7 +63,8 @@ HELP = {
                     "code's) or their mean",
     "seed": "seed of weights, data order and augmentation",
     "encoder_weights": "start the encoder from a V2-99 weights file: timm's ese_vovnet99b or "
-                       "DD3D's (a .pt/.pth state dict or checkpoint, or .safetensors)",
+                       "DD3D's (a .pt/.pth state dict or checkpoint, or .safetensors), or "
+                       "from an oebevseg checkpoint of the same preset",
     "workers": "DataLoader processes", "bf16": "bf16 autocast (CUDA, or CPUs with AMX)",
     "visibility_filter": "ignore cells of visibility-1 vehicles in the training target",
     "rasterization": "ground truth: center (cell centre in footprint) or simplebev (fillPoly)",
@@ -210,6 +211,9 @@ def run_configs(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig, str
     if args.out is None:
         raise ValueError("--out is required (a run directory), unless --resume names a run's "
                          "checkpoint")
+    if args.encoder_weights is not None and not args.encoder_weights.strip():
+        raise ValueError("--encoder-weights is empty; name a weights file or leave the flag "
+                         "out")
     cfg = train_config_from(args)
     if args.version is None:
         cfg = replace(cfg, version=dataset_version(cfg.dataroot))

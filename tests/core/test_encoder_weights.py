@@ -188,7 +188,7 @@ def test_bad_weight_files_are_refused_with_the_reason(tmp_path):
     with pytest.raises(ValueError, match="holds no state dict"):
         read_state_dict(tmp_path / "config.pt")
     torch.save({"fc.weight": torch.zeros(2, 2)}, tmp_path / "other.pt")
-    with pytest.raises(ValueError, match="neither timm's ese_vovnet99b nor DD3D's"):
+    with pytest.raises(ValueError, match="neither timm's ese_vovnet99b, DD3D's V2-99 nor"):
         load_encoder_weights(enc, tmp_path / "other.pt")
     good = (tmp_path / "w.safetensors")
     good.write_bytes(safetensors_bytes(sd))
@@ -212,3 +212,19 @@ def test_the_paper_encoder_is_v2_99():
 def test_layout_detection():
     assert detect_layout(timm_state_dict(preset("tiny"))) == "timm"
     assert detect_layout(dd3d_state_dict(preset("tiny"))) == "dd3d"
+
+
+def test_an_oebevseg_checkpoint_of_the_preset_gives_its_whole_encoder(tmp_path):
+    from oebevseg_core.engine.checkpoint import save_checkpoint
+    from oebevseg_core.models import OEBevSeg
+
+    torch.manual_seed(3)
+    donor = OEBevSeg(preset("tiny", modality="c"))
+    path = save_checkpoint(tmp_path / "donor.pt", donor)
+    enc = VoVNetEncoder(preset("tiny", modality="cl"))  # another modality, the same encoder
+    report = load_encoder_weights(enc, path)
+    assert report.layout == "oebevseg" and report.missing == [] and report.random_ese == []
+    for k, v in donor.encoder.state_dict().items():
+        assert torch.equal(enc.state_dict()[k], v), k
+    with pytest.raises(ValueError, match="has shape"):
+        load_encoder_weights(VoVNetEncoder(preset("cpu")), path)
