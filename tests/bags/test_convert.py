@@ -147,23 +147,22 @@ def test_mcap_library_decodes_every_message(bags_dir):
 
 
 def test_rclpy_deserialises_every_message_type_it_has(bags_dir):
-    """rclpy reads every type of the bag whose Python package the ROS wheels ship.
-
-    tf2_msgs is not among them here; /tf and /tf_static are checked by rosbags and mcap above.
-    """
+    """rclpy reads every type of the bag: those the ROS wheels ship, and tf2_msgs and
+    vision_msgs as the set-up step built them."""
     types_checked = set()
     for _, msgtype, t, msg, raw in read_all(bags_dir / "scene-0001"):
-        if msgtype.startswith("tf2_msgs/"):
-            continue
         out = deserialize_message(bytes(raw), rclpy_lookup(msgtype))
-        assert stamp_to_ns(out.header.stamp) == t
+        header = out.transforms[0].header if msgtype.startswith("tf2_msgs/") else out.header
+        if msgtype != "tf2_msgs/msg/TFMessage" or header.frame_id == "map":  # /tf: the pose
+            assert stamp_to_ns(header.stamp) == t
         if msgtype == "sensor_msgs/msg/PointCloud2":
             np.testing.assert_array_equal(pointcloud2_to_array(out)["x"],
                                           pointcloud2_to_array(msg)["x"])
         types_checked.add(msgtype)
     assert types_checked == {"sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo",
                              "sensor_msgs/msg/PointCloud2", "nav_msgs/msg/OccupancyGrid",
-                             "nav_msgs/msg/Odometry"}
+                             "nav_msgs/msg/Odometry", "tf2_msgs/msg/TFMessage",
+                             "vision_msgs/msg/Detection3DArray"}
 
 
 def test_rig_yaml_beside_each_bag(bags_dir, nusc, tmp_path):
