@@ -26,11 +26,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from bags.convert import T_GRID, rig_path_for
+from bags.ground_truth import ground_truth, ground_truth_instances
 from bags.reading import BagError, checked_messages, count_mismatch, open_bag
-from bags.scene_messages import GT_SCALE
 from bags.staged import StagedBag
 from bags.typestore import TYPESTORE, lookup
 from live_runtime.loop import DecidedSet, LiveLoop
@@ -54,17 +52,14 @@ from msg_adapters.grid import (
     GridInfo,
     bev_to_image32,
     occupancy_grid,
-    occupancy_to_array,
     probability_to_occupancy,
 )
 from msg_adapters.objects import (
     T_DETECTIONS,
     T_MARKERS,
     detection_array,
-    detections_to_boxes,
     marker_array,
 )
-from oebevseg_core.data.targets import EgoBox, footprint_mask, make_target
 from oebevseg_core.engine.evaluate import Scores
 from oebevseg_core.engine.instance_metric import InstanceCounts
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
@@ -116,39 +111,6 @@ class BagEvalResult:
                 "unscored": [{"bag": u.bag, "stamp_ns": u.stamp_ns, "reason": u.reason}
                              for u in self.unscored],
                 "motion_compensation": dict(self.motion)}
-
-
-def ground_truth(msg, grid: BevGrid, bag: Path) -> tuple[np.ndarray, np.ndarray]:
-    """/gt/vehicle_grid -> (vehicle {0, 1}, visibility 0..4), both (Y, X), checked against the
-    model's grid."""
-    values, info = occupancy_to_array(msg)
-    want = GridInfo(grid.xmin, grid.ymin, grid.resolution, grid.nx, grid.ny)
-    if (info.width, info.height) != (want.width, want.height) or not np.allclose(
-            (info.xmin, info.ymin, info.resolution), (want.xmin, want.ymin, want.resolution)):
-        raise BagError(f"bag {bag}: its ground truth grid ({info.width}x{info.height} cells of "
-                       f"{info.resolution} m from ({info.xmin}, {info.ymin})) is not the "
-                       f"checkpoint's ({want.width}x{want.height} of {want.resolution} m from "
-                       f"({want.xmin}, {want.ymin}))")
-    v = values.astype(np.int16)
-    if np.any((v < 0) | (v > 4 * GT_SCALE) | (v % GT_SCALE != 0)):
-        raise BagError(f"bag {bag}: {GT_TOPIC} holds values other than 0, 25, 50, 75, 100 "
-                       "(not written by oebevseg convert)")
-    return (v > 0).astype(np.float32), (v // GT_SCALE).astype(np.int64)
-
-
-def ground_truth_instances(msg, visibility: np.ndarray, grid: BevGrid
-                           ) -> tuple[list[EgoBox], np.ndarray]:
-    """/gt/objects (and /gt/vehicle_grid's visibility) -> the boxes with their visibility
-    levels and the instance map, as the dataset's targets have them: a box's level is that of
-    its cells in the grid (4 for a box with no cell), and the map is drawn from the boxes by
-    the same rasterisation in the same order."""
-    boxes = []
-    for x, y, yaw, length, width, _ in detections_to_boxes(msg):
-        box = EgoBox((x, y, 0.0), (width, length, 0.0), yaw, 4)
-        cells = visibility[footprint_mask(grid, box)]
-        level = int(cells.max()) if cells.size else 0
-        boxes.append(EgoBox(box.center, box.size, yaw, level if level > 0 else 4))
-    return boxes, make_target(grid, boxes).instance
 
 
 class _Output(StagedBag):

@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from bags.convert import T_GRID
-from bags.eval_bag import T_IMAGE32, ground_truth, ground_truth_instances
+from bags.eval_bag import T_IMAGE32
+from bags.ground_truth import ground_truth, ground_truth_instances
 from bags.reading import checked_messages, open_bag
 from bags.typestore import TYPESTORE
 from live_runtime.topics import (
