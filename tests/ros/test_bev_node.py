@@ -336,11 +336,9 @@ def test_sigterm_exits_zero_quickly_without_a_traceback_or_a_child_left(live):
     assert len(children) >= workers  # the model processes (and the resource tracker)
     t0 = time.monotonic()
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=15)
+    out, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
-    # Quickly: the node stops its model processes and exits, it does not wait out a timeout
-    # (a host short of CPU took 5.1 s once; a hang would take the 15 s above).
-    assert time.monotonic() - t0 < 10.0
+    assert time.monotonic() - t0 < 5.0
     assert "Traceback" not in err
     t0 = time.monotonic()  # the model process and multiprocessing's resource tracker
     while [c for c in children if Path(f"/proc/{c}").exists()] and time.monotonic() - t0 < 5:
