@@ -252,13 +252,14 @@ class LivePipeline:
         does that once the caller knows whether the output goes out)."""
         t0 = self.clock()
         pred = self.loop.predict([built])[0]
+        inferred = self.clock()
         pred.vehicle_prob = threshold(pred.vehicle_prob, self.cfg.threshold)
-        found = self.loop.objects(pred)
+        found = self.loop.objects(pred)  # in the latency, not in the inference stage
         done = self.clock()
         return LiveOutput(pred, built.stamp_ns, (done - built.started_ns) / 1e6,
                           (done - built.decided.received_ns) / 1e6, built.report,
                           built.decided.masked, model_started_ns=t0, vehicles=found,
-                          model_ms=(done - t0) / 1e6,
+                          model_ms=(inferred - t0) / 1e6,
                           prepare_ms=(built.prepared_ns - built.started_ns) / 1e6,
                           sync_wait_ms=(built.decided.decided_ns
                                         - built.decided.received_ns) / 1e6)
