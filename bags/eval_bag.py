@@ -386,12 +386,13 @@ def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Pat
                   bf16: bool = False, slop_ms: float = 60.0, rigs: list[str | Path] | None = None,
                   keep_predictions: bool = False, progress: bool = True,
                   calibration: str | None = None, allow_count_mismatch: bool = False,
-                  instances: InstanceConfig = InstanceConfig()
+                  instances: InstanceConfig = InstanceConfig(), backend: str = "auto"
                   ) -> tuple[BagEvalResult, dict]:
-    """Score ``bags`` with ``checkpoint``; returns (result, the checkpoint's extra payload).
+    """Score ``bags`` with ``checkpoint`` (or an exported model, through ``backend``:
+    ``deploy.backends``); returns (result, the checkpoint's extra payload).
     ``calibration``: "tf" (each bag's /tf_static and /tf; the default without ``rigs``) or
     "rig" (``rigs``, default each bag's ``<bag>.rig.yaml``, and /odom)."""
-    from oebevseg_core.engine.checkpoint import load_checkpoint
+    from oebevseg_core.deploy.backends import load_model
     from oebevseg_core.engine.device import resolve_device
 
     if not bags:
@@ -413,7 +414,7 @@ def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Pat
     if rigs is not None and len(rigs) != len(bags):
         raise ValueError(f"--rig names {len(rigs)} files for {len(bags)} bags")
     dev = resolve_device(device)
-    model, extra = load_checkpoint(checkpoint, map_location=dev)
+    model, extra = load_model(checkpoint, dev, backend, bf16=bf16)
     workers = auto_workers(dev) if workers is None else workers
     ev = BagEvaluator(model, slop_ns=int(slop_ms * 1e6), workers=workers, bf16=bf16,
                       keep_predictions=keep_predictions, progress=progress,

@@ -4,16 +4,17 @@
         [--camera-hz 12]
 
 Generates a world (six 1600x900 JPEG cameras, LiDAR at 20 Hz, five radars), converts it,
-starts bev_node on the demo checkpoint and replays the bag at 1x (``--rate``) with
-`oebevseg replay`, all on the same cores. Prints the sustained output rate, the node's
-pipeline latency (the reference LiDAR message's arrival -> grid published; replay publishes
-each message within a few ms of its recorded time, so this is input stamp -> publish) p50 /
-p95, where it went, the drops by reason from /diagnostics and each process's CPU time.
-With ``--minutes M`` the bag loops for M minutes (a soak) and the node's resident memory
-(with its model process) is sampled every 10 s: growth after a 2-minute warm-up. With
-``--camera-hz 12`` the cameras fire between keyframes as nuScenes' do (12 Hz; LiDAR 20 Hz,
-radar 13 Hz), so sets come far faster than the model runs: the newest wins, and every
-keyframe the node publishes is checked against eval-bag's grid for it.
+starts bev_node on the demo checkpoint (or ``--checkpoint``: another, or a model written by
+`oebevseg export`, which the node runs with onnxruntime) and replays the bag at 1x
+(``--rate``) with `oebevseg replay`, all on the same cores. Prints the sustained output
+rate, the node's pipeline latency (the reference LiDAR message's arrival -> grid published;
+replay publishes each message within a few ms of its recorded time, so this is input stamp
+-> publish) p50 / p95, where it went, the drops by reason from /diagnostics and each
+process's CPU time. With ``--minutes M`` the bag loops for M minutes (a soak) and the node's
+resident memory (with its model process) is sampled every 10 s: growth after a 2-minute
+warm-up. With ``--camera-hz 12`` the cameras fire between keyframes as nuScenes' do (12 Hz;
+LiDAR 20 Hz, radar 13 Hz), so sets come far faster than the model runs: the newest wins, and
+every keyframe the node publishes is checked against eval-bag's grid for it.
 """
 
 from __future__ import annotations
@@ -71,13 +72,13 @@ def forward_alone_ms(checkpoint: Path, rounds: int = 3) -> float:
     else running: how fast the host is now (it varied by 40-80 % within an hour here)."""
     import torch
 
-    from oebevseg_core.engine.checkpoint import load_checkpoint
+    from oebevseg_core.deploy.backends import load_model
     from oebevseg_core.engine.examples import random_inputs as inputs
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        model, _ = load_checkpoint(checkpoint)
+        model, _ = load_model(checkpoint, threads=1)
         model.eval()
         x = inputs(model.cfg)
         with torch.inference_mode():

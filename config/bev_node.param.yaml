@@ -5,6 +5,7 @@
 /**:
   ros__parameters:
     checkpoint: package://oebevseg_ros/models/demo_cl.pt # required
+    backend: auto
     extrinsics_source: tf
     rig_calibration: ""
     ego_motion_source: tf

@@ -19,7 +19,9 @@ from launch import LaunchDescription
 
 # (argument, description); each, when given, sets the node parameter of the same name.
 OVERRIDES = (
-    ("checkpoint", "checkpoint file or package://<package>/<path> (default: the file's)"),
+    ("checkpoint", "checkpoint (.pt) or exported model (.onnx), a file or "
+                   "package://<package>/<path> (default: the file's)"),
+    ("backend", "pytorch, onnxruntime or auto (by the model's suffix)"),
     ("extrinsics_source", "tf (/tf_static) or rig (rig_calibration)"),
     ("rig_calibration", "rig YAML, for extrinsics_source rig"),
     ("ego_motion_source", "tf, odom or none"),

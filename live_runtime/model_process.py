@@ -32,18 +32,19 @@ class ModelProcessError(RuntimeError):
     """The model process failed to start or died; the message says how."""
 
 
-def _serve(conn, checkpoint: str, device: str, threads: int, bf16: bool) -> None:
+def _serve(conn, checkpoint: str, device: str, threads: int, bf16: bool,
+           backend: str = "auto") -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         import torch
 
+        from oebevseg_core.deploy.backends import load_model
         from oebevseg_core.engine.batch import predict_prepared, warm_up
-        from oebevseg_core.engine.checkpoint import load_checkpoint
         from oebevseg_core.engine.device import resolve_device
 
         if threads:
             torch.set_num_threads(threads)
-        model, _ = load_checkpoint(checkpoint, map_location=resolve_device(device))
+        model, _ = load_model(checkpoint, resolve_device(device), backend, threads, bf16)
         model.eval()
     except Exception as e:  # noqa: BLE001 - reported to the parent, which raises it
         conn.send(("error", f"could not load {checkpoint}: {type(e).__name__}: {e}"))
@@ -106,8 +107,8 @@ class ModelProcess:
 
     def __init__(self, checkpoint: str | Path, device: str = "cpu", threads: int = 0,
                  bf16: bool = False, start_timeout_s: float = 300.0,
-                 reply_timeout_s: float | None = None) -> None:
-        self.args = (str(checkpoint), device, int(threads), bool(bf16))
+                 reply_timeout_s: float | None = None, backend: str = "auto") -> None:
+        self.args = (str(checkpoint), device, int(threads), bool(bf16), backend)
         self.start_timeout_s = start_timeout_s
         self._reply_timeout_s = reply_timeout_s
         self.restarts = 0
@@ -227,13 +228,14 @@ class ModelPool:
 
     def __init__(self, checkpoint: str | Path, device: str = "cpu", threads: int = 0,
                  bf16: bool = False, workers: int = 1,
-                 reply_timeout_s: float | None = None) -> None:
+                 reply_timeout_s: float | None = None, backend: str = "auto") -> None:
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         # They start side by side: each imports torch and reads the checkpoint.
         with ThreadPoolExecutor(workers) as ex:
             futures = [ex.submit(ModelProcess, checkpoint, device, threads, bf16,
-                                 reply_timeout_s=reply_timeout_s) for _ in range(workers)]
+                                 reply_timeout_s=reply_timeout_s, backend=backend)
+                       for _ in range(workers)]
         started = [f.result() for f in futures if f.exception() is None]
         failed = [f.exception() for f in futures if f.exception() is not None]
         if failed:
@@ -286,12 +288,13 @@ class InThreadModel:
 
     processes: tuple = ()
 
-    def __init__(self, checkpoint: str | Path, device: str = "cpu", bf16: bool = False) -> None:
+    def __init__(self, checkpoint: str | Path, device: str = "cpu", bf16: bool = False,
+                 backend: str = "auto") -> None:
         from live_runtime.loop import in_thread_predictor
+        from oebevseg_core.deploy.backends import load_model
         from oebevseg_core.engine.batch import warm_up
-        from oebevseg_core.engine.checkpoint import load_checkpoint
 
-        model, _ = load_checkpoint(checkpoint, map_location=device)
+        model, _ = load_model(checkpoint, device, backend, bf16=bf16)
         model.eval()
         self.model_config = model.cfg
         self.warm_up_s = warm_up(model, bf16)  # the first frame then runs at speed

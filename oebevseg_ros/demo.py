@@ -14,6 +14,12 @@ saw, through the real node.
    PNGs (cameras, prediction and boxes vs truth, center heatmap);
 6. everything shut down (the node must exit 0) and where each output is printed.
 
+With ``--backend onnxruntime`` the checkpoint is first exported (`oebevseg export`) and the
+node and eval-bag both run the ONNX model; eval-bag then also runs the checkpoint with
+PyTorch, and the two backends must agree on every keyframe: probabilities within
+BACKEND_TOLERANCE, and the same occupied cells except where PyTorch's probability lies within
+it of 0.5 (those are counted).
+
 The ROS processes run on their own domain, discovery limited to this host, so the demo never
 publishes into a graph the user has running.
 """
@@ -63,8 +69,9 @@ EVAL_BAG_TOPICS = {GRID_OUT, HEATMAP_OUT, OBJECTS_OUT, DETECTIONS_OUT, GT_TOPIC}
 
 # What the demo writes under --out (sample.png: what an earlier `make demo` drew); anything else
 # there makes it refuse the directory, so it never replaces a user's data.
-DEMO_ENTRIES = {"nuscenes", "bags", "live", "eval_bag", "pictures", "results.json",
-                "bev_node.log", "replay.log", "sample.png"}
+DEMO_ENTRIES = {"nuscenes", "bags", "live", "eval_bag", "eval_bag_pytorch", "pictures",
+                "results.json", "bev_node.log", "replay.log", "sample.png", "model.onnx"}
+BACKEND_TOLERANCE = 1e-4  # probability, onnxruntime against PyTorch
 
 
 class DemoError(RuntimeError):
@@ -83,6 +90,7 @@ class DemoOptions:
     pictures: int = 4
     domain_id: int | None = None  # None: one of our own, from the process id
     progress: bool = True
+    backend: str = "auto"  # onnxruntime: export the checkpoint and run the ONNX model
 
 
 @dataclass
@@ -97,6 +105,7 @@ class DemoResult:
     differing_object_frames: int = 0  # published keyframes whose boxes differ from eval-bag's
     node_exit: int | None = None
     node_counters: dict = field(default_factory=dict)
+    backends: dict | None = None  # onnxruntime against PyTorch (``_compare_backends``)
     paths: dict = field(default_factory=dict)
 
 
@@ -150,9 +159,20 @@ def _bags(opts: DemoOptions, world: Path, stage, log) -> list[Path]:
 
 
 def _checkpoint(opts: DemoOptions, stage, log) -> dict:
+    """The checkpoint's configs; with the onnxruntime backend, its export (``model``: the file
+    the node and eval-bag run)."""
+    from oebevseg_core.deploy.backends import read_metadata
     from oebevseg_core.engine.checkpoint import load_checkpoint
 
-    stage(f"checkpoint {opts.checkpoint}")
+    backend, export = _plan(opts)
+    if backend == "onnxruntime" and not export:
+        stage(f"exported model {opts.checkpoint} (no checkpoint to compare PyTorch with)")
+        cfg, _, scan = read_metadata(opts.checkpoint)
+        log(f"  modality {cfg.modality}, input {cfg.image_hw[0]}x{cfg.image_hw[1]}, scan {scan}")
+        return {"modality": cfg.modality, "grid": cfg.grid, "model": Path(opts.checkpoint),
+                "reference": None}
+    stage(f"checkpoint {opts.checkpoint}" + (", exported to ONNX" if backend == "onnxruntime"
+                                             else ""))
     model, extra = load_checkpoint(opts.checkpoint, map_location="cpu")
     cfg = model.cfg
     n = sum(p.numel() for p in model.parameters())
@@ -161,17 +181,26 @@ def _checkpoint(opts: DemoOptions, stage, log) -> dict:
         f"{n / 1e6:.2f} M parameters; {extra.get('step', '?')} steps of `oebevseg train` on "
         f"{train.get('dataroot', '?')} (command and seed: "
         f"{Path(opts.checkpoint).parent / 'README.md'})")
-    return {"modality": cfg.modality, "grid": cfg.grid}
+    if backend != "onnxruntime":
+        return {"modality": cfg.modality, "grid": cfg.grid, "model": Path(opts.checkpoint),
+                "reference": None}
+    from oebevseg_core.deploy.onnx_export import export_onnx
+
+    report = export_onnx(model, opts.out / "model.onnx", extra=extra)
+    log(f"  exported to {report.path} ({report.bytes / 2**20:.1f} MiB, {report.nodes} ONNX "
+        f"nodes) in {report.seconds:.0f} s; the node and eval-bag run it with onnxruntime")
+    return {"modality": cfg.modality, "grid": cfg.grid, "model": report.path,
+            "reference": Path(opts.checkpoint)}
 
 
-def _live(opts: DemoOptions, bags: list[Path], keyframes: int, stage, log,
+def _live(opts: DemoOptions, model: Path, bags: list[Path], keyframes: int, stage, log,
           result: DemoResult) -> Path:
     """Node + replay + recorder (``oebevseg_ros.live_run``); returns the recorded bag."""
     stage(f"live: bev_node as a ROS 2 process, the bags replayed into it at {opts.rate:g}x, "
           "its outputs recorded")
     try:
         live, result.node_exit = run_live(
-            bags, opts.checkpoint, opts.out, RECORDED, rate=opts.rate,
+            bags, model, opts.out, RECORDED, rate=opts.rate,
             domain_id=opts.domain_id, expected_grids=keyframes, progress=opts.progress,
             log=log)
     except LiveRunError as e:
@@ -253,8 +282,8 @@ def clear_pictures(pics: Path) -> None:
         f.unlink()
 
 
-def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
-           result: DemoResult) -> None:
+def _score(opts: DemoOptions, model: Path, bags: list[Path], live: Path, grid, stage, log,
+           result: DemoResult) -> dict:
     from bags.eval_bag import evaluate_bags
     from oebevseg_core.engine.evaluate import Scores, format_tables, results_json
     from oebevseg_core.engine.metric import predicted_cells
@@ -274,7 +303,7 @@ def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
         raise DemoError(f"the node published no grid at a keyframe stamp ({len(grids)} grids "
                         f"recorded in {live}); see {opts.out / 'bev_node.log'}")
     forget_unmarked_recording(opts.out / "eval_bag", EVAL_BAG_TOPICS)
-    ev, _ = evaluate_bags(opts.checkpoint, bags, opts.out / "eval_bag", device="cpu",
+    ev, _ = evaluate_bags(model, bags, opts.out / "eval_bag", device="cpu",
                           force=True, keep_predictions=True, progress=opts.progress)
     preds = {stamp: p for (_, stamp), p in ev.predictions.items()}
     objects = {stamp: v for (_, stamp), v in ev.objects.items()}
@@ -323,7 +352,7 @@ def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
     for k, v in result.node_counters.items():
         log(f"  node: {k} = {v}")
     write_text_atomic(opts.out / "results.json", results_json(
-        rows, "center", bags=[str(b) for b in bags], checkpoint=str(opts.checkpoint),
+        rows, "center", bags=[str(b) for b in bags], checkpoint=str(model),
         keyframes=result.keyframes, published=result.scored, dropped=result.dropped,
         live_equals_eval_bag=result.equal_to_eval_bag, differing_cells=differing,
         live_objects_equal_eval_bag=result.objects_equal_to_eval_bag,
@@ -350,9 +379,70 @@ def _score(opts: DemoOptions, bags: list[Path], live: Path, grid, stage, log,
     log(f"  {len(written)} pictures in {pics}")
     result.paths.update(results=opts.out / "results.json", pictures=pics,
                         eval_bag=opts.out / "eval_bag")
+    return preds
+
+
+def _plan(opts: DemoOptions) -> tuple[str, bool]:
+    """(the backend the node runs, whether the checkpoint is exported for it first): an .onnx
+    model runs on onnxruntime; a checkpoint with ``--backend onnxruntime`` is exported."""
+    from oebevseg_core.deploy.backends import backend_for
+
+    if opts.backend == "onnxruntime" and Path(opts.checkpoint).suffix.lower() != ".onnx":
+        return "onnxruntime", True
+    return backend_for(opts.checkpoint, opts.backend), False
+
+
+def _compare_backends(opts: DemoOptions, checkpoint: Path, bags: list[Path], onnx_preds: dict,
+                      stage, log) -> dict:
+    """eval-bag with PyTorch on ``checkpoint`` against the onnxruntime predictions, keyframe
+    by keyframe (``backend_agreement``)."""
+    from bags.eval_bag import evaluate_bags
+
+    stage("the same bags through eval-bag with PyTorch, against onnxruntime")
+    forget_unmarked_recording(opts.out / "eval_bag_pytorch", EVAL_BAG_TOPICS)
+    ev, _ = evaluate_bags(checkpoint, bags, opts.out / "eval_bag_pytorch", device="cpu",
+                          force=True, keep_predictions=True, progress=opts.progress)
+    torch_preds = {stamp: p for (_, stamp), p in ev.predictions.items()}
+    report = backend_agreement(torch_preds, onnx_preds)
+    log(f"  {report['keyframes']} keyframes; largest probability difference "
+        f"{report['max_prob_diff']:.2e} (vehicle) and {report['max_center_diff']:.2e} (center), "
+        f"tolerance {BACKEND_TOLERANCE:g}")
+    log(f"  occupied cells that differ: {report['differing_cells']}, of which "
+        f"{report['differing_near_half']} where PyTorch's probability is within "
+        f"{BACKEND_TOLERANCE:g} of 0.5 (such cells: {report['cells_near_half']})")
+    log("  onnxruntime = PyTorch: " + ("yes, within the tolerance on every keyframe"
+                                       if report["agree"] else "NO"))
+    return report
+
+
+def backend_agreement(reference: dict, other: dict, tol: float = BACKEND_TOLERANCE) -> dict:
+    """Predictions by stamp of two backends compared: the largest probability differences,
+    the occupied cells that differ and how many of those lie where the reference's
+    probability is within ``tol`` of 0.5. ``agree``: every keyframe in both, every difference
+    within ``tol``, and no other cell differs."""
+    from oebevseg_core.engine.metric import predicted_cells
+
+    stamps = sorted(set(reference) & set(other))
+    max_p = max_c = 0.0
+    differing = near_differing = near = 0
+    for s in stamps:
+        a, b = reference[s], other[s]
+        max_p = max(max_p, float(np.abs(a.vehicle_prob - b.vehicle_prob).max()))
+        max_c = max(max_c, float(np.abs(a.center - b.center).max()))
+        close = np.abs(a.vehicle_prob - 0.5) <= tol
+        diff = predicted_cells(a.vehicle_prob) != predicted_cells(b.vehicle_prob)
+        differing += int(diff.sum())
+        near_differing += int((diff & close).sum())
+        near += int(close.sum())
+    agree = (len(stamps) == len(reference) == len(other) and max(max_p, max_c) <= tol
+             and differing == near_differing)
+    return {"keyframes": len(stamps), "max_prob_diff": max_p, "max_center_diff": max_c,
+            "differing_cells": differing, "differing_near_half": near_differing,
+            "cells_near_half": near, "agree": agree}
 
 
 def run_demo(opts: DemoOptions, log=print) -> DemoResult:
+    from oebevseg_core.util.files import write_text_atomic
     from oebevseg_core.util.interrupt import signals_raise
     from oebevseg_core.util.safety import check_output_path
 
@@ -370,15 +460,21 @@ def run_demo(opts: DemoOptions, log=print) -> DemoResult:
                             "there on every run)")
     opts.out.mkdir(parents=True, exist_ok=True)
     result = DemoResult()
-    stage = _Stages(6, log)
+    stage = _Stages(7 if _plan(opts)[1] else 6, log)
     t0 = time.perf_counter()
     with signals_raise():
         world = _world(opts, stage, log)
         bags = _bags(opts, world, stage, log)
         info = _checkpoint(opts, stage, log)
         keyframes = opts.scenes * opts.samples_per_scene
-        live = _live(opts, bags, keyframes, stage, log, result)
-        _score(opts, bags, live, info["grid"], stage, log, result)
+        live = _live(opts, info["model"], bags, keyframes, stage, log, result)
+        preds = _score(opts, info["model"], bags, live, info["grid"], stage, log, result)
+        if info["reference"] is not None:
+            result.backends = _compare_backends(opts, info["reference"], bags, preds, stage,
+                                                log)
+            results = json.loads((opts.out / "results.json").read_text())
+            write_text_atomic(opts.out / "results.json", json.dumps(
+                results | {"backends": result.backends}, indent=1))
     stage("done: everything is shut down")
     result.paths.update(world=world, bags=opts.out / "bags", live=live,
                         node_log=opts.out / "bev_node.log")

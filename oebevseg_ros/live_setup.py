@@ -21,11 +21,13 @@ class StartupError(Exception):
 
 
 def open_model(v: dict):
-    """The checkpoint in model processes (``ModelPool``) or in the node (``InThreadModel``)
-    on ``device``, with torch's threads set as the parameters say."""
+    """The checkpoint or exported model in model processes (``ModelPool``) or in the node
+    (``InThreadModel``) on ``device`` through ``backend``, with the threads set as the
+    parameters say."""
     import torch
 
     from live_runtime.model_process import InThreadModel, ModelPool, ModelProcessError
+    from oebevseg_core.deploy.backends import backend_for
     from oebevseg_core.engine.device import resolve_device
 
     try:
@@ -42,12 +44,19 @@ def open_model(v: dict):
         raise StartupError(f"checkpoint {checkpoint} does not exist" if not
                            os.path.exists(checkpoint) else
                            f"checkpoint {checkpoint} is not a file")
+    try:
+        backend = backend_for(checkpoint, v["backend"])
+    except ValueError as e:
+        raise StartupError(str(e)) from None
+    if backend == "onnxruntime" and v["bf16"]:
+        raise StartupError("bf16 applies to the pytorch backend; an exported model runs in "
+                           "float32")
     torch.set_num_threads(threads)
     if not v["model_process"]:
-        return InThreadModel(checkpoint, device, v["bf16"])
+        return InThreadModel(checkpoint, device, v["bf16"], backend)
     try:  # the children load the checkpoint and send its config; this process needs no model
         return ModelPool(checkpoint, str(device), threads, v["bf16"], workers,
-                         reply_timeout_s=v["model_timeout_s"] or None)
+                         reply_timeout_s=v["model_timeout_s"] or None, backend=backend)
     except ModelProcessError as e:
         raise StartupError(str(e)) from None
 

@@ -55,9 +55,13 @@ def _num(v: float) -> str:
 
 
 PARAMS = (
-    Param("checkpoint", "", "checkpoint written by `oebevseg train`, a path or "
+    Param("checkpoint", "", "the model: a checkpoint written by `oebevseg train` (.pt) or a "
+                            "model written by `oebevseg export` (.onnx), a path or "
                             "package://<package>/<path>", required=True,
           example="package://oebevseg_ros/models/demo_cl.pt"),
+    Param("backend", "auto", "pytorch, onnxruntime, or auto: by the model's suffix (.pt: "
+                             "pytorch, .onnx: onnxruntime on the providers `device` names)",
+          choices=("auto", "pytorch", "onnxruntime")),
     Param("extrinsics_source", "tf", "tf: each sensor's mounting is base frame <- its "
                                      "header.frame_id from /tf_static, intrinsics from "
                                      "camera_info; rig: the rig_calibration file",

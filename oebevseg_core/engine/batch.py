@@ -128,6 +128,14 @@ def run_batch(model: nn.Module, batch: dict[str, torch.Tensor],
     return BatchResult(out, loss, losses, metrics)
 
 
+def model_device(model) -> torch.device:
+    """The device a model runs on: its parameters', or a backend's ``device`` (``deploy``)."""
+    device = getattr(model, "device", None)
+    if isinstance(device, torch.device):
+        return device
+    return next(model.parameters()).device
+
+
 def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     nb = device.type == "cuda"
     return {k: v.to(device, non_blocking=nb) for k, v in batch.items()}
@@ -138,11 +146,11 @@ def predict_prepared(model: OEBevSeg, prepared: list[dict[str, np.ndarray]],
                      stamps_ns: list[int], bf16: bool = False) -> list[BevPrediction]:
     """``prepare_frame`` outputs -> BevPredictions through ``run_batch`` (for callers that
     prepare frames elsewhere, e.g. in decoding threads). The model must be in eval mode; it
-    runs on the device its parameters are on."""
+    runs on the device its parameters are on (an exported model's: its session's device)."""
     if model.training:
         raise ValueError("predict() needs model.eval() (training-mode norms would use the "
                          "batch's statistics)")
-    device = next(model.parameters()).device
+    device = model_device(model)
     out = run_batch(model, collate(prepared, device), bf16=bf16).outputs
     prob = torch.sigmoid(out["seg"][:, 0]).cpu().numpy()
     center, offset = out["center"][:, 0].cpu().numpy(), out["offset"].cpu().numpy()

@@ -103,17 +103,19 @@ def evaluate_checkpoints(checkpoints: list[Path], dataroot: str, version: str, s
                          rasterization: str = "center", device: str = "auto",
                          batch_size: int = 1, workers: int = 0, bf16: bool = False,
                          progress: bool = True,
-                         instances: InstanceConfig = InstanceConfig()) -> dict[str, Scores]:
-    """Both metrics of each checkpoint over ``split``; the devkit is loaded once."""
+                         instances: InstanceConfig = InstanceConfig(),
+                         backend: str = "auto") -> dict[str, Scores]:
+    """Both metrics of each checkpoint (or exported model, through ``backend``:
+    ``deploy.backends``) over ``split``; the devkit is loaded once."""
     from oebevseg_core.data.nuscenes_dataset import load_nuscenes
-    from oebevseg_core.engine.checkpoint import load_checkpoint
+    from oebevseg_core.deploy.backends import load_model
     from oebevseg_core.engine.device import resolve_device
 
     dev = resolve_device(device)
     nusc = load_nuscenes(dataroot, version)
     results = {}
     for path in checkpoints:
-        model, _ = load_checkpoint(path, map_location=dev)
+        model, _ = load_model(path, dev, backend, bf16=bf16)
         cfg = eval_config(dataroot, version, rasterization)
         loader = eval_loader(model, cfg, split, batch_size, workers, nusc=nusc)
         if len(loader.dataset) == 0:

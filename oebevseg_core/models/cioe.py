@@ -36,11 +36,14 @@ from oebevseg_core.grid import BevGrid
 from oebevseg_core.models.layers import ConvNormAct, NormFn, instance_norm
 from oebevseg_core.models.lifting import (
     feature_projections,
+    masked_mean,
     mean_over_cameras,
     normalised,
     project_all,
+    project_planes,
     visible,
 )
+from oebevseg_core.ops.graph_mode import in_graph_mode
 
 
 class BEVEnhance(nn.Module):
@@ -118,6 +121,8 @@ class PVEnhance(nn.Module):
         weights = _head_major(self.weights, query, h).transpose(2, 3).softmax(2)
         value = self.value(img_feats.flatten(3).transpose(2, 3))  # (B, S, Hf*Wf, dim)
         value = value.transpose(2, 3).reshape(b, s, h, -1, hf, wf)  # (B, S, h, dim/h, Hf, Wf)
+        if in_graph_mode():
+            return self._dense(query, off, weights, value, P, (ny, nx))
         out = []
         for bi in range(b):
             gz = project_all(P[bi], self.pillars).view(q_count, a, s, 3)
@@ -134,6 +139,21 @@ class PVEnhance(nn.Module):
             # result; out(attended + query) as out(query) + attended^T W, without the add.
             out.append(torch.addmm(self.out(query[bi]), attended.t(), self.out.weight.t()))
         return torch.stack(out).transpose(1, 2).reshape(b, -1, ny, nx)  # (B, C_bev, Y, X)
+
+    def _dense(self, query, off, weights, value, P, grid_shape) -> torch.Tensor:
+        """Graph mode: every camera attends for every query, masked by what it sees."""
+        b, s = value.shape[:2]
+        q_count, a, p, h = query.shape[1], self.anchors, self.points, self.heads
+        seen, coords = project_planes(P, self.pillars)  # (B, S, Q*A), (B, S, Q*A, 2)
+        out = []
+        for bi in range(b):
+            off_b = off[bi].view(h, q_count, a, p, 2)
+            valid = seen[bi].view(s, q_count, a)
+            per_camera = [self._attend(value[bi, si], coords[bi, si].view(q_count, a, 2),
+                                       valid[si], off_b, weights[bi]) for si in range(s)]
+            attended = masked_mean(per_camera, valid.any(2))
+            out.append(torch.addmm(self.out(query[bi]), attended.t(), self.out.weight.t()))
+        return torch.stack(out).transpose(1, 2).reshape(b, -1, *grid_shape)
 
     def _attend(self, value, coords, valid, off, weights):
         """One camera, the n queries it sees: value (h, ch, Hf, Wf), coords (n, A, 2), valid

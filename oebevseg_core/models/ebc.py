@@ -22,7 +22,7 @@ from torch import nn
 
 from oebevseg_core.ops.causal_conv import causal_conv_silu
 from oebevseg_core.ops.gather import gather_sum
-from oebevseg_core.ops.selective_scan import selective_scan_merged
+from oebevseg_core.ops.selective_scan import raster_rows, selective_scan_merged
 
 SCAN_BRANCHES = ("forward", "forward_surround", "backward_surround")
 
@@ -99,6 +99,7 @@ class EBC(nn.Module):
         order = torch.stack([orders[n] for n in self.branch_names], 1)  # (L, G)
         self.register_buffer("order", order.flatten()[None], persistent=False)  # (1, L * G)
         self.register_buffer("orders", order.t().contiguous(), persistent=False)  # (G, L)
+        self.register_buffer("raster_rows", raster_rows(self.orders), persistent=False)
         # The input gather's adjoint (its backward, as a gather too).
         argsorts = torch.stack([torch.argsort(orders[n]) for n in self.branch_names])  # (G, L)
         self.register_buffer("order_adjoint", argsorts * G + torch.arange(G)[:, None],
@@ -146,5 +147,6 @@ class EBC(nn.Module):
         y = selective_scan_merged(
             flat(xc.transpose(1, 2)), flat(delta), flat(A.expand(b, -1, -1, -1)),
             flat(dbc[..., r:r + n]), flat(dbc[..., r + n:]), flat(D.expand(b, -1, -1)),
-            flat(bias.expand(b, -1, -1)), self.orders, chunk=self.scan_chunk)
+            flat(bias.expand(b, -1, -1)), self.orders, chunk=self.scan_chunk,
+            inverse=self.raster_rows)
         return y.to(xs.dtype)

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from oebevseg_core.grid import BevGrid
+from oebevseg_core.ops.graph_mode import in_graph_mode
 
 MIN_DEPTH = 0.1  # metres in front of a camera for a point to count as seen
 
@@ -36,7 +37,17 @@ def feature_projections(pix_T_cams: torch.Tensor, ego_T_cams: torch.Tensor,
     to_grid = torch.tensor([[2 / wf, 0, 1 / wf - 1], [0, 2 / hf, 1 / hf - 1], [0, 0, 1]],
                            dtype=K.dtype, device=K.device)
     with torch.autocast(K.device.type, enabled=False):  # geometry in float32
-        return to_grid @ K @ torch.linalg.inv(ego_T_cams)[..., :3, :]
+        return to_grid @ K @ cams_T_ego(ego_T_cams)
+
+
+def cams_T_ego(ego_T_cams: torch.Tensor) -> torch.Tensor:
+    """The top three rows of each mounting's inverse, (..., 3, 4). In graph mode the rigid
+    inverse [R^T | -R^T t] (ONNX has no matrix inverse; mountings are rigid), else
+    ``torch.linalg.inv``."""
+    if not in_graph_mode():
+        return torch.linalg.inv(ego_T_cams)[..., :3, :]
+    rt = ego_T_cams[..., :3, :3].transpose(-1, -2)
+    return torch.cat([rt, -(rt @ ego_T_cams[..., :3, 3:])], -1)
 
 
 def project_all(P: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
@@ -85,12 +96,32 @@ def mean_over_cameras(seen: torch.Tensor, width: int, dtype: torch.dtype,
     grid_sample writes that layout, and accumulating along contiguous rows measured several
     times faster than scattering rows of a transposed (N, width) view.
     """
+    count = seen.sum(0).clamp(min=1).to(dtype)
     total = torch.zeros(width, seen.shape[1], dtype=dtype, device=seen.device)
     for s in range(seen.shape[0]):
         idx = torch.nonzero(seen[s]).squeeze(1)
         if idx.numel():
             total.index_add_(1, idx, per_camera(s, idx).to(dtype))
-    return total / seen.sum(0).clamp(min=1).to(dtype)
+    return total / count
+
+
+def project_planes(P: torch.Tensor, xyz: torch.Tensor, min_depth: float = MIN_DEPTH):
+    """Graph mode's ``project_all`` + ``visible`` + ``normalised``, component-major so that
+    no operator picks a coordinate out of an innermost axis: P (..., S, 3, 4), xyz (N, 3) ->
+    ``seen`` (..., S, N) bool and ``grid`` (..., S, N, 2)."""
+    with torch.autocast(xyz.device.type, enabled=False):
+        gx, gy, z = (torch.matmul(P[..., :3], xyz.t().to(P.dtype)) + P[..., 3:]).unbind(-2)
+    seen = (z > min_depth) & (gx.abs() < z) & (gy.abs() < z)
+    z = z.clamp(min=min_depth)
+    return seen, torch.stack([gx / z, gy / z], -1)
+
+
+def masked_mean(values: list[torch.Tensor], seen: torch.Tensor) -> torch.Tensor:
+    """Graph mode's ``mean_over_cameras``: each camera's (width, N) result for every point,
+    averaged over the cameras that see it (seen (S, N)); zero where none does."""
+    w = seen.to(values[0].dtype)
+    total = sum(v * w[s] for s, v in enumerate(values))
+    return total / w.sum(0).clamp(min=1)
 
 
 class BilinearLifting(nn.Module):
@@ -116,6 +147,8 @@ class BilinearLifting(nn.Module):
         P = feature_projections(pix_T_cams.float(), ego_T_cams.float(), (hf, wf), image_hw)
         # Sampling and accumulation in at least float32, as grid_sample runs under autocast.
         acc = torch.promote_types(feats.dtype, torch.float32)
+        if in_graph_mode():
+            return self._dense(feats.to(acc), P)
         out = []
         for bi in range(b):
             gz = project_all(P[bi], self.voxels)  # (N, S, 3)
@@ -128,5 +161,18 @@ class BilinearLifting(nn.Module):
                                      padding_mode="zeros", align_corners=False)[0, :, :, 0]
             out.append(mean_over_cameras(seen, c, acc, sample))  # (C, Z*Y*X)
         # (B, C, Z*Y*X) is (B, C*Z, Y, X) with channel c * Z + z, a view.
+        ny, nx = self.grid.shape
+        return torch.stack(out).view(b, -1, ny, nx)
+
+    def _dense(self, feats: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
+        """Graph mode: every camera samples every voxel, masked by what it sees."""
+        b, s, c, hf, wf = feats.shape
+        seen, grid = project_planes(P, self.voxels, self.min_depth)  # (B, S, N), (B, S, N, 2)
+        out = []
+        for fb, sb, gb in zip(feats.unbind(0), seen.unbind(0), grid.unbind(0)):
+            samples = [F.grid_sample(f[None], g[None, :, None], mode="bilinear",
+                                     padding_mode="zeros", align_corners=False).view(c, -1)
+                       for f, g in zip(fb.unbind(0), gb.unbind(0))]
+            out.append(masked_mean(samples, sb))
         ny, nx = self.grid.shape
         return torch.stack(out).view(b, -1, ny, nx)

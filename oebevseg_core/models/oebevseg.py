@@ -13,12 +13,16 @@ from oebevseg_core.models.ebc import EBC
 from oebevseg_core.models.layers import ConvNormAct, Head, instance_norm
 from oebevseg_core.models.lifting import BilinearLifting
 from oebevseg_core.models.vovnet import VoVNetEncoder
+from oebevseg_core.ops.graph_mode import in_graph_mode
 
 
 def fuse_channels_last(parts: list[torch.Tensor]) -> torch.Tensor:
     """Concatenate (B, Ci, Y, X) maps along channels into one channels-last tensor in one
     pass, in the first part's dtype (``torch.cat`` then ``.contiguous(channels_last)`` reads
-    and writes the whole BEV twice: 2 x 22 MB on the demo grid)."""
+    and writes the whole BEV twice: 2 x 22 MB on the demo grid). In graph mode, a
+    concatenation."""
+    if in_graph_mode():
+        return torch.cat(parts, 1)
     first = parts[0]
     b, _, ny, nx = first.shape
     out = torch.empty(b, sum(p.shape[1] for p in parts), ny, nx, dtype=first.dtype,
@@ -28,6 +32,20 @@ def fuse_channels_last(parts: list[torch.Tensor]) -> torch.Tensor:
         out[:, c0:c0 + p.shape[1]].copy_(p)
         c0 += p.shape[1]
     return out
+
+
+def check_inputs(cfg: ModelConfig, images: torch.Tensor, points_bev: torch.Tensor | None
+                 ) -> None:
+    """ValueError unless the images are at the model's input size and ``points_bev`` is
+    there, with the modality's channels, exactly when the model takes points."""
+    h, w = images.shape[-2:]
+    if (h, w) != tuple(cfg.image_hw):
+        raise ValueError(f"images are {h}x{w} but the model was built for "
+                         f"{cfg.image_hw[0]}x{cfg.image_hw[1]}; preprocess them first")
+    if cfg.point_channels and (points_bev is None or points_bev.shape[1] != cfg.point_channels):
+        got = None if points_bev is None else tuple(points_bev.shape)
+        raise ValueError(f"modality {cfg.modality!r} needs points_bev with "
+                         f"{cfg.point_channels} channels, got {got}")
 
 
 class OEBevSeg(nn.Module):
@@ -68,18 +86,12 @@ class OEBevSeg(nn.Module):
                 points_bev: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         b, s, _, h, w = images.shape
-        if (h, w) != tuple(cfg.image_hw):
-            raise ValueError(f"images are {h}x{w} but the model was built for "
-                             f"{cfg.image_hw[0]}x{cfg.image_hw[1]}; preprocess them first")
+        check_inputs(cfg, images, points_bev)
         feats = self.encoder(images.flatten(0, 1))
         feats = feats.view(b, s, *feats.shape[1:])  # (B, S, C, H/8, W/8)
         bev = self.lifting(feats, pix_T_cams, ego_T_cams, (h, w))  # (B, C*Z, Y, X)
         parts = [bev]
         if cfg.point_channels:
-            if points_bev is None or points_bev.shape[1] != cfg.point_channels:
-                got = None if points_bev is None else tuple(points_bev.shape)
-                raise ValueError(f"modality {cfg.modality!r} needs points_bev with "
-                                 f"{cfg.point_channels} channels, got {got}")
             parts.append(points_bev)
         bev = fuse_channels_last(parts)  # EBC and the compressor want channels-last
         if self.ebc is not None:

@@ -32,6 +32,8 @@ from pathlib import Path
 
 import torch
 
+from oebevseg_core.ops.graph_mode import in_graph_mode
+
 KERNELS = Path(__file__).with_name("kernels")
 SOURCES = (KERNELS / "scan.cpp", KERNELS / "causal_conv.cpp")
 HEADERS = (KERNELS / "vec.h",)
@@ -173,8 +175,9 @@ def library():
 
 
 def available(x: torch.Tensor) -> bool:
-    """Whether the ops run their C++ kernels on x's device now."""
-    return x.device.type == "cpu" and not _state.get("off") and library() is not None
+    """Whether the ops run their C++ kernels on x's device now (never in graph mode)."""
+    return (x.device.type == "cpu" and not _state.get("off") and not in_graph_mode()
+            and library() is not None)
 
 
 @contextlib.contextmanager

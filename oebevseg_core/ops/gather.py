@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from oebevseg_core.ops.graph_mode import in_graph_mode
+
 
 class _GatherSum(torch.autograd.Function):
     @staticmethod
@@ -31,4 +33,6 @@ def gather_sum(x: torch.Tensor, index: torch.Tensor, adjoint: torch.Tensor) -> t
     index_add_ scatter. ``adjoint`` must be index's transpose as a 0/1 matrix: every (r, m)
     of index pointing at n appears once as adjoint[r', n] = m (EBC's orders are
     permutations, so it is a gather too). The EBC tests hold the gradients to autograd's."""
+    if in_graph_mode():
+        return _gathered(x, index)
     return _GatherSum.apply(x, index, adjoint)

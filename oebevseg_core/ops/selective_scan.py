@@ -23,6 +23,8 @@ import torch.nn.functional as F
 from oebevseg_core.ops import cpu_kernels, fused_scan
 from oebevseg_core.ops.chunked_scan import chunked_scan
 from oebevseg_core.ops.gather import gather_sum
+from oebevseg_core.ops.graph_mode import in_graph_mode, scan_formulation
+from oebevseg_core.ops.graph_scan import graph_scan
 
 try:  # optional fast path
     from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _mamba_scan_fn
@@ -79,8 +81,11 @@ def selective_scan_batched(u, delta, A, B, C, D, delta_bias, chunk: int = DEFAUL
     per-step cost of the chunked algorithm, and its tensors are token-major already (the
     layout of its linear layers), so no transposes. Pure PyTorch on CPU; on CUDA with
     mamba_ssm, its kernel once per element. The reference is one ``selective_scan`` per
-    element.
+    element. In graph mode, ``graph_scan``.
     """
+    if in_graph_mode():
+        return graph_scan(u.float(), delta.float(), A.float(), B.float(), C.float(), D.float(),
+                          delta_bias.float(), scan_formulation()).to(u.dtype)
     if _use_kernel(u):
         # mamba_ssm's kernel takes one A for its whole batch: one call per element.
         t = lambda x, e: x[e:e + 1].transpose(1, 2)  # noqa: E731 - (1, k, l) view
@@ -95,8 +100,15 @@ def selective_scan_batched(u, delta, A, B, C, D, delta_bias, chunk: int = DEFAUL
     return out.to(dtype_in)
 
 
+def raster_rows(orders: torch.Tensor) -> torch.Tensor:
+    """(G, L) rows of the (G * L) branch-major scan outputs that hold raster token l of branch
+    g: orders' inverse permutations, offset by branch."""
+    g, length = orders.shape
+    return torch.argsort(orders, dim=1) + torch.arange(g, device=orders.device)[:, None] * length
+
+
 def selective_scan_merged(u, delta, A, B, C, D, delta_bias, orders: torch.Tensor,
-                          chunk: int = DEFAULT_CHUNK):
+                          chunk: int = DEFAULT_CHUNK, inverse: torch.Tensor | None = None):
     """``selective_scan_batched`` over G branches per batch element, each branch's output put
     back in raster order and the branches summed: EBC's scan.
 
@@ -104,7 +116,8 @@ def selective_scan_merged(u, delta, A, B, C, D, delta_bias, orders: torch.Tensor
     orders (G, L): token t of branch g is raster token orders[g, t]. Returns (b, L, d). On CPU
     with the C++ kernels, the scan writes each output row at its raster row and adds the
     branches there (no gather of (b * G, L, d) outputs, and the backward reads the merged
-    gradient through the same rows); elsewhere a gather per branch and a sum.
+    gradient through the same rows); elsewhere a gather per branch and a sum (``inverse``:
+    ``raster_rows(orders)``, when the caller keeps it).
     """
     g, length = orders.shape
     e = u.shape[0]
@@ -117,14 +130,15 @@ def selective_scan_merged(u, delta, A, B, C, D, delta_bias, orders: torch.Tensor
                                              rows, g)
         return out.to(dtype_in)
     ys = selective_scan_batched(u, delta, A, B, C, D, delta_bias, chunk=chunk)
-    inverse = (torch.argsort(orders, dim=1)
-               + torch.arange(g, device=orders.device)[:, None] * length)
+    if inverse is None:
+        inverse = raster_rows(orders)
     return gather_sum(ys.reshape(e // g, g * length, -1), inverse, orders.reshape(1, -1))
 
 
 def _use_kernel(u: torch.Tensor) -> bool:
-    """mamba_ssm's CUDA kernel when it imported and the tensors are on CUDA."""
-    return _mamba_scan_fn is not None and u.is_cuda
+    """mamba_ssm's CUDA kernel when it imported and the tensors are on CUDA (not in graph
+    mode)."""
+    return _mamba_scan_fn is not None and u.is_cuda and not in_graph_mode()
 
 
 def _scan_padded(uf, df, Af, Bf, Cf, Df, biasf, softplus: bool, chunk: int) -> torch.Tensor:

@@ -1,18 +1,18 @@
 """The `oebevseg` command line: one module per command group (``data``, ``training``,
-``bags``, ``ros``), each importing what a command needs only when it runs."""
+``bags``, ``ros``, ``deploy``), each importing what a command needs only when it runs."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from oebevseg_ros.cli import bags, data, ros, training
+from oebevseg_ros.cli import bags, data, deploy, ros, training
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="oebevseg", description="OE-BevSeg for ROS 2: tools.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for group in (data, bags, ros, training):
+    for group in (data, bags, ros, training, deploy):
         group.register(sub)
     return p
 

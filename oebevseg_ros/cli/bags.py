@@ -7,6 +7,7 @@ from pathlib import Path
 
 from oebevseg_core.util.argtypes import float_in, non_negative_int
 from oebevseg_ros.cli.common import (
+    add_backend,
     add_bool,
     add_dataset,
     add_force,
@@ -44,7 +45,7 @@ def _cmd_eval_bag(args: argparse.Namespace) -> int:
                               slop_ms=args.slop_ms, rigs=args.rig, progress=not args.quiet,
                               calibration=args.calibration,
                               allow_count_mismatch=args.allow_count_mismatch,
-                              instances=instance_config(args))
+                              instances=instance_config(args), backend=args.backend)
     print(f"bags {', '.join(map(str, args.bag))}")
     print(format_iou_table({str(args.checkpoint): result.counts}, "center"))
     if result.instances.frames:
@@ -76,7 +77,8 @@ def register(sub) -> None:
     b = add_parser(sub, "eval-bag", "score converted bags offline through the node's path and "
                                     "write the predictions as a bag", _cmd_eval_bag,
                                     writes=out_dir)
-    b.add_argument("--checkpoint", required=True, help="checkpoint written by `oebevseg train`")
+    b.add_argument("--checkpoint", required=True, help="checkpoint written by `oebevseg train` "
+                                                       "or model by `oebevseg export`")
     b.add_argument("--bag", nargs="+", required=True,
                    help="rosbag2 directories (with /gt/vehicle_grid)")
     b.add_argument("--out", required=True, help="output rosbag2 directory (MCAP)")
@@ -93,6 +95,7 @@ def register(sub) -> None:
     b.add_argument("--slop-ms", type=float_in(0.0), default=60.0,
                    help="sync window around each LIDAR_TOP keyframe")
     add_bool(b, "--bf16", "bf16 autocast")
+    add_backend(b)
     add_instance_args(b)
     b.add_argument("--allow-count-mismatch", action="store_true",
                    help="score a bag whose MCAP files hold another number of messages than "

@@ -73,6 +73,13 @@ def add_bool(p: argparse.ArgumentParser, flag: str, help: str, default=False) ->
     p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help)
 
 
+def add_backend(p: argparse.ArgumentParser) -> None:
+    """--backend: which runtime runs the model (``oebevseg_core.deploy.backends``)."""
+    p.add_argument("--backend", choices=("auto", "pytorch", "onnxruntime"), default="auto",
+                   help="pytorch runs checkpoints (.pt), onnxruntime models written by "
+                        "`oebevseg export` (.onnx); auto: by the suffix")
+
+
 def version_of(args: argparse.Namespace) -> str:
     from oebevseg_core.data.nuscenes_dataset import dataset_version
 

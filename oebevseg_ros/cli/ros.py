@@ -36,7 +36,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     opts = DemoOptions(out=args.out, checkpoint=Path(args.checkpoint), scenes=args.scenes,
                        samples_per_scene=args.samples_per_scene, seed=args.seed,
                        image_size=args.image_size, rate=args.rate, pictures=args.pictures,
-                       domain_id=args.ros_domain_id, progress=not args.quiet)
+                       domain_id=args.ros_domain_id, progress=not args.quiet,
+                       backend=args.backend)
     try:
         result = run_demo(opts)
     except DemoError as e:
@@ -49,6 +50,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if not result.objects_equal_to_eval_bag:
         print("oebevseg demo: failed: the recorded live vehicles differ from eval-bag's on "
               f"{result.differing_object_frames} keyframes", file=sys.stderr)
+        return 1
+    if result.backends is not None and not result.backends["agree"]:
+        print("oebevseg demo: failed: onnxruntime's predictions differ from PyTorch's beyond "
+              "the tolerance", file=sys.stderr)
         return 1
     return 0
 
@@ -74,7 +79,11 @@ def register(sub) -> None:
                                 writes=out_dir)
     d.add_argument("--out", default="out/demo", help="directory for everything it writes")
     d.add_argument("--checkpoint", default=str(DEMO_CHECKPOINT),
-                   help="checkpoint (the committed demo checkpoint by default)")
+                   help="checkpoint (the committed demo checkpoint by default), or a model "
+                        "written by `oebevseg export`")
+    d.add_argument("--backend", choices=("auto", "pytorch", "onnxruntime"), default="auto",
+                   help="onnxruntime: export the checkpoint, run the node and eval-bag on the "
+                        "ONNX model, and compare it with PyTorch on every keyframe")
     add_world(d, "world seed (the demo checkpoint trained on 101)")
     d.add_argument("--rate", type=float_in(0.0, 100.0, lo_open=True), default=0.5,
                    help="replay speed factor (0.5: keyframes at 1 Hz)")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from oebevseg_core.util.argtypes import non_negative_int, positive_int
 from oebevseg_ros.cli.common import (
+    add_backend,
     add_bool,
     add_dataset,
     add_instance_args,
@@ -45,7 +46,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                                    rasterization=args.rasterization, device=args.device,
                                    batch_size=args.batch_size, workers=args.workers,
                                    bf16=args.bf16, progress=not args.quiet,
-                                   instances=instance_config(args))
+                                   instances=instance_config(args), backend=args.backend)
     print(f"split {args.split} of {args.dataroot} ({version})")
     print(format_tables(results, args.rasterization))
     write_json(args.json, results_json(results, args.rasterization, split=args.split))
@@ -88,7 +89,8 @@ def register(sub) -> None:
     e = add_parser(sub, "eval", "IoU and vehicle instances (AP, PQ) over a split, both "
                                 "protocols", _cmd_eval)
     e.add_argument("--checkpoint", nargs="+", action="extend", required=True,
-                   help="one or more checkpoints (--checkpoint A B, or the flag repeated)")
+                   help="one or more checkpoints or exported models (--checkpoint A B, or the "
+                        "flag repeated)")
     add_dataset(e)
     e.add_argument("--split", default="val", help="split to score")
     e.add_argument("--rasterization", default="center", choices=("center", "simplebev"),
@@ -97,6 +99,7 @@ def register(sub) -> None:
     e.add_argument("--batch-size", type=positive_int, default=1, help="keyframes per forward")
     e.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader processes")
     add_bool(e, "--bf16", "bf16 autocast")
+    add_backend(e)
     add_instance_args(e)
     add_json(e)
     add_quiet(e)

@@ -364,6 +364,10 @@ def test_bad_start_up_is_one_line_and_a_non_zero_exit(bags_dir, ros_env, tmp_pat
               model_process=False), "model_workers 2 needs model_process true"),
         (dict(checkpoint=str(DEMO), rig_calibration=str(rig), model_workers=17),
          "model_workers"),
+        (dict(checkpoint=str(DEMO), rig_calibration=str(rig), backend="onnxruntime"),
+         "backend onnxruntime runs an exported model (.onnx)"),
+        (dict(checkpoint=str(tmp_path / "foreign.pt"), rig_calibration=str(rig),
+              backend="tensorrt"), "backend"),
     ]
     for values, expect in cases:
         proc = start_node(params_file(tmp_path, **values), ros_env)

@@ -1,0 +1,72 @@
+"""`oebevseg export`: a checkpoint's network as an ONNX model for onnxruntime, TensorRT and
+other runtimes (``oebevseg_core.deploy``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from oebevseg_core.util.argtypes import int_at_least
+from oebevseg_ros.cli.common import add_force, add_parser
+
+
+def _export_out(args: argparse.Namespace) -> Path:
+    """--out checked: an .onnx file name, not a directory; an existing file only with --force
+    and only when this command wrote it."""
+    from oebevseg_core.util.safety import RefusedPath
+
+    if str(args.out).strip() == "":
+        raise RefusedPath("--out is empty; name the .onnx file to write")
+    out = Path(args.out).expanduser()
+    if out.is_dir():
+        raise RefusedPath(f"--out {args.out} is a directory; name the .onnx file to write")
+    if out.suffix.lower() != ".onnx":
+        raise RefusedPath(f"--out {args.out} must end in .onnx (the backends pick the runtime "
+                          "by the suffix)")
+    if out.exists():
+        if not args.force:
+            raise FileExistsError(f"--out {args.out} exists (pass --force to replace a model "
+                                  "this command wrote)")
+        from oebevseg_core.deploy.backends import read_metadata
+
+        try:
+            read_metadata(out)
+        except ValueError:
+            raise RefusedPath(f"--out {args.out} is not a model `oebevseg export` wrote; "
+                              "--force only replaces those, so remove it yourself if you "
+                              "mean it") from None
+    return out
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from oebevseg_core.deploy.onnx_export import export_onnx
+    from oebevseg_core.engine.checkpoint import load_checkpoint
+
+    out = _export_out(args)
+    model, extra = load_checkpoint(args.checkpoint, map_location="cpu")
+    report = export_onnx(model, out, extra=extra, opset=args.opset, batch=args.batch,
+                         scan=args.scan)
+    cfg = model.cfg
+    print(f"wrote {report.path}: {report.bytes / 2**20:.1f} MiB, {report.nodes} nodes, opset "
+          f"{report.opset}, batch {args.batch}, {cfg.modality.label} at "
+          f"{cfg.image_hw[1]}x{cfg.image_hw[0]}, exported in {report.seconds:.1f} s")
+    return 0
+
+
+def register(sub) -> None:
+    from oebevseg_core.deploy.onnx_export import DEFAULT_OPSET, MIN_OPSET
+    from oebevseg_core.ops.graph_mode import SCAN_FORMULATIONS
+
+    x = add_parser(sub, "export", "a checkpoint's network as ONNX (standard operators) for "
+                                  "onnxruntime, TensorRT and other runtimes", _cmd_export,
+                   writes=lambda args: args.out or None)
+    x.add_argument("--checkpoint", required=True, help="checkpoint written by `oebevseg train`")
+    x.add_argument("--out", required=True, help="the .onnx file to write")
+    x.add_argument("--opset", type=int_at_least(MIN_OPSET), default=DEFAULT_OPSET,
+                   help=f"ONNX opset (GridSample needs {MIN_OPSET} or later)")
+    x.add_argument("--batch", type=int_at_least(1), default=1,
+                   help="frames per forward, fixed in the graph")
+    x.add_argument("--scan", choices=SCAN_FORMULATIONS, default="unrolled",
+                   help="the selective scan's graph: unrolled steps, or ONNX Scan loops "
+                        "(a smaller file)")
+    add_force(x, "a model")
