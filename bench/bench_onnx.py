@@ -55,8 +55,9 @@ def op_profile(path: Path, feeds: dict, runs: int = 2) -> list[tuple[str, float,
     s.run(None, feeds)
     for _ in range(runs):
         s.run(None, feeds)
-    events = json.loads(Path(s.end_profiling()).read_text())
-    Path(s.end_profiling()).unlink(missing_ok=True)
+    trace = Path(s.end_profiling())
+    events = json.loads(trace.read_text())
+    trace.unlink()
     total, count = collections.Counter(), collections.Counter()
     for e in events:
         if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):

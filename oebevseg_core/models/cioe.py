@@ -35,8 +35,8 @@ from torch.utils.checkpoint import checkpoint
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.models.layers import ConvNormAct, NormFn, instance_norm
 from oebevseg_core.models.lifting import (
+    camera_mean,
     feature_projections,
-    masked_mean,
     mean_over_cameras,
     normalised,
     project_all,
@@ -151,7 +151,7 @@ class PVEnhance(nn.Module):
             valid = seen[bi].view(s, q_count, a)
             per_camera = [self._attend(value[bi, si], coords[bi, si].view(q_count, a, 2),
                                        valid[si], off_b, weights[bi]) for si in range(s)]
-            attended = masked_mean(per_camera, valid.any(2))
+            attended = camera_mean(per_camera, valid.any(2))  # 0 where a camera sees none
             out.append(torch.addmm(self.out(query[bi]), attended.t(), self.out.weight.t()))
         return torch.stack(out).transpose(1, 2).reshape(b, -1, *grid_shape)
 

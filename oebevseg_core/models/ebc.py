@@ -22,6 +22,7 @@ from torch import nn
 
 from oebevseg_core.ops.causal_conv import causal_conv_silu
 from oebevseg_core.ops.gather import gather_sum
+from oebevseg_core.ops.graph_mode import in_graph_mode
 from oebevseg_core.ops.selective_scan import raster_rows, selective_scan_merged
 
 SCAN_BRANCHES = ("forward", "forward_surround", "backward_surround")
@@ -135,7 +136,10 @@ class EBC(nn.Module):
             torch.stack([m.conv1d.weight[:, 0] for m in br]).flatten(0, 1),  # (G * d, k)
             torch.stack([m.conv1d.bias for m in br]).flatten()).view(b, length, g, di)
         wx = torch.stack([m.x_proj.weight for m in br])  # (G, R + 2n, d)
-        dbc = torch.einsum("blgd,god->bglo", xc, wx)  # (B, G, L, R + 2n)
+        if in_graph_mode():  # the same contraction as a batched matmul (runtimes' Einsum is slow)
+            dbc = torch.matmul(xc.transpose(1, 2), wx.transpose(1, 2))  # (B, G, L, R + 2n)
+        else:
+            dbc = torch.einsum("blgd,god->bglo", xc, wx)  # (B, G, L, R + 2n)
         r, n = br[0].dt_rank, br[0].d_state
         wdt = torch.stack([m.dt_proj.weight for m in br])  # (G, d, R)
         delta = torch.matmul(dbc[..., :r], wdt.transpose(1, 2))  # (B, G, L, d)

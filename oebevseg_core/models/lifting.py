@@ -105,23 +105,35 @@ def mean_over_cameras(seen: torch.Tensor, width: int, dtype: torch.dtype,
     return total / count
 
 
-def project_planes(P: torch.Tensor, xyz: torch.Tensor, min_depth: float = MIN_DEPTH):
+# A normalised coordinate whose bilinear taps all lie outside the image, so that grid_sample's
+# zero padding gives exactly 0 there.
+OUTSIDE = 3.0
+# Elements of one graph-mode grid_sample output (cameras sampled together up to it).
+_GRAPH_SAMPLE_ELEMENTS = 32_000_000
+
+
+def project_planes(P: torch.Tensor, xyz: torch.Tensor, min_depth: float = MIN_DEPTH,
+                   unseen_outside: bool = False):
     """Graph mode's ``project_all`` + ``visible`` + ``normalised``, component-major so that
     no operator picks a coordinate out of an innermost axis: P (..., S, 3, 4), xyz (N, 3) ->
-    ``seen`` (..., S, N) bool and ``grid`` (..., S, N, 2)."""
+    ``seen`` (..., S, N) bool and ``grid`` (..., S, N, 2); with ``unseen_outside`` the points
+    a camera does not see are moved OUTSIDE its image, so sampling them gives 0."""
     with torch.autocast(xyz.device.type, enabled=False):
         gx, gy, z = (torch.matmul(P[..., :3], xyz.t().to(P.dtype)) + P[..., 3:]).unbind(-2)
     seen = (z > min_depth) & (gx.abs() < z) & (gy.abs() < z)
     z = z.clamp(min=min_depth)
-    return seen, torch.stack([gx / z, gy / z], -1)
+    gx, gy = gx / z, gy / z
+    if unseen_outside:  # g f + OUTSIDE (1 - f) for f in {0, 1}: exact, and no broadcast
+        f = seen.to(gx.dtype)
+        gx, gy = gx * f + (1 - f) * OUTSIDE, gy * f + (1 - f) * OUTSIDE
+    return seen, torch.stack([gx, gy], -1)
 
 
-def masked_mean(values: list[torch.Tensor], seen: torch.Tensor) -> torch.Tensor:
-    """Graph mode's ``mean_over_cameras``: each camera's (width, N) result for every point,
-    averaged over the cameras that see it (seen (S, N)); zero where none does."""
-    w = seen.to(values[0].dtype)
-    total = sum(v * w[s] for s, v in enumerate(values))
-    return total / w.sum(0).clamp(min=1)
+def camera_mean(values: list[torch.Tensor], seen: torch.Tensor) -> torch.Tensor:
+    """Graph mode's ``mean_over_cameras``: (width, N) results that are already 0 where their
+    camera does not see a point, averaged over the cameras that see it (seen (S, N)); zero
+    where none does."""
+    return sum(values) / seen.sum(0).clamp(min=1).to(values[0].dtype)
 
 
 class BilinearLifting(nn.Module):
@@ -165,14 +177,19 @@ class BilinearLifting(nn.Module):
         return torch.stack(out).view(b, -1, ny, nx)
 
     def _dense(self, feats: torch.Tensor, P: torch.Tensor) -> torch.Tensor:
-        """Graph mode: every camera samples every voxel, masked by what it sees."""
+        """Graph mode: every camera samples every voxel, those it does not see at a point
+        outside its image (so they give 0); cameras are sampled together in as few
+        grid_sample calls as keep each output under _GRAPH_SAMPLE_ELEMENTS."""
         b, s, c, hf, wf = feats.shape
-        seen, grid = project_planes(P, self.voxels, self.min_depth)  # (B, S, N), (B, S, N, 2)
+        seen, grid = project_planes(P, self.voxels, self.min_depth, unseen_outside=True)
+        n = grid.shape[2]
+        group = max(1, min(s, _GRAPH_SAMPLE_ELEMENTS // (c * n)))
         out = []
-        for fb, sb, gb in zip(feats.unbind(0), seen.unbind(0), grid.unbind(0)):
-            samples = [F.grid_sample(f[None], g[None, :, None], mode="bilinear",
-                                     padding_mode="zeros", align_corners=False).view(c, -1)
-                       for f, g in zip(fb.unbind(0), gb.unbind(0))]
-            out.append(masked_mean(samples, sb))
+        for bi in range(b):
+            sums = [F.grid_sample(feats[bi, i:i + group], grid[bi, i:i + group, :, None],
+                                  mode="bilinear", padding_mode="zeros",
+                                  align_corners=False).sum(0).view(c, n)
+                    for i in range(0, s, group)]
+            out.append(camera_mean(sums, seen[bi]))
         ny, nx = self.grid.shape
         return torch.stack(out).view(b, -1, ny, nx)

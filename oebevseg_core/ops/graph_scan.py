@@ -37,7 +37,7 @@ def graph_scan(u, delta, A, B, C, D, delta_bias, formulation: str = "unrolled",
     T = chunk or chunk_steps(length)
     nc = -(-length // T)
     pad = nc * T - length
-    dt = F.softplus(delta + delta_bias[:, None])
+    dt = _softplus(delta + delta_bias[:, None])
     du = dt * u
     if pad:  # padded steps come last and their outputs are dropped
         dt, du, B, C = (F.pad(t, (0, 0, 0, pad)) for t in (dt, du, B, C))
@@ -104,3 +104,9 @@ def _dense(t: torch.Tensor) -> torch.Tensor:
     """A copy with row-major strides, unit axes included (a scan's carry must keep its
     metadata from step to step, and ``contiguous`` leaves a unit axis's stride as it was)."""
     return t.clone(memory_format=torch.contiguous_format)
+
+
+def _softplus(x: torch.Tensor) -> torch.Tensor:
+    """log(1 + e^x) as max(x, 0) + log(1 + e^-|x|): the same function in operators that
+    runtimes vectorise (onnxruntime's Softplus measured tens of times slower per element)."""
+    return torch.relu(x) + torch.log(1 + torch.exp(-x.abs()))
