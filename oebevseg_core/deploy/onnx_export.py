@@ -1,13 +1,14 @@
 """A checkpoint's network as one ONNX file: camera images, pix_T_cams, ego_T_cams (and the
 points' BEV input for fusion models) in; segmentation logits, center heatmap and offsets out.
 
-The model is traced in graph mode (``ops.graph_mode``: dense camera sampling, the selective scan
-in standard operators) by ``torch.onnx.export``'s torch.export-based exporter, at the
-checkpoint's input size and a fixed batch. The graph holds operators of the default ONNX domain
-only (checked after export); the deformable PV attention is ``GridSample``, which needs opset
-16 or later, and the default 18 is the exporter's own opset. The model's config and the
-checkpoint's other plain-data entries travel in the file's metadata, so the file alone
-rebuilds what a checkpoint would tell (``read_metadata``).
+The model is traced in graph mode (``ops.graph_mode``: dense camera sampling, the selective
+scan in standard operators, by default as ONNX ``Scan`` loops) by ``torch.onnx.export``'s
+torch.export-based exporter, at the checkpoint's input size and a fixed batch. The graph
+holds operators of the default ONNX domain only (checked after export); the deformable PV
+attention is ``GridSample``, which needs opset 16 or later, and the default 18 is the
+exporter's own opset. The model's config and the checkpoint's other plain-data entries
+travel in the file's metadata, so the file alone rebuilds what a checkpoint would tell
+(``read_metadata``).
 """
 
 from __future__ import annotations
@@ -31,6 +32,10 @@ from oebevseg_core.util.files import atomic_output
 OUTPUT_NAMES = ("seg", "center", "offset")
 MIN_OPSET = 16  # GridSample
 DEFAULT_OPSET = 18
+# The selective scan as ONNX Scan loops: under onnxruntime as fast as the unrolled steps or
+# faster, a graph of a third to a fifth the nodes, and two to three times quicker to export
+# (bench/bench_onnx.py).
+DEFAULT_SCAN = "loop"
 METADATA_FORMAT = "1"
 # Metadata keys of an exported model.
 META_FORMAT, META_MODEL, META_EXTRA, META_SCAN = (
@@ -78,7 +83,7 @@ class ExportReport:
 
 
 def export_onnx(model: OEBevSeg, out: str | Path, *, extra: dict | None = None,
-                opset: int = DEFAULT_OPSET, batch: int = 1, scan: str = "unrolled"
+                opset: int = DEFAULT_OPSET, batch: int = 1, scan: str = DEFAULT_SCAN
                 ) -> ExportReport:
     """Write ``model`` (on the CPU, float32) as ONNX to ``out``; ``extra``: the checkpoint's
     plain-data entries for the metadata. The file appears only once it is whole."""

@@ -54,7 +54,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    from oebevseg_core.deploy.onnx_export import DEFAULT_OPSET, MIN_OPSET
+    from oebevseg_core.deploy.onnx_export import DEFAULT_OPSET, DEFAULT_SCAN, MIN_OPSET
     from oebevseg_core.ops.graph_mode import SCAN_FORMULATIONS
 
     x = add_parser(sub, "export", "a checkpoint's network as ONNX (standard operators) for "
@@ -66,7 +66,7 @@ def register(sub) -> None:
                    help=f"ONNX opset (GridSample needs {MIN_OPSET} or later)")
     x.add_argument("--batch", type=int_at_least(1), default=1,
                    help="frames per forward, fixed in the graph")
-    x.add_argument("--scan", choices=SCAN_FORMULATIONS, default="unrolled",
-                   help="the selective scan's graph: unrolled steps, or ONNX Scan loops "
-                        "(a smaller file)")
+    x.add_argument("--scan", choices=SCAN_FORMULATIONS, default=DEFAULT_SCAN,
+                   help="the selective scan's graph: ONNX Scan loops, or every step unrolled "
+                        "(for a runtime without Scan)")
     add_force(x, "a model")

@@ -71,7 +71,8 @@ def test_the_file_holds_standard_operators_and_the_configs(exported):
     ops = {n.op_type for n in proto.graph.node}
     assert "GridSample" in ops
     cfg, extra, scan = read_metadata(path)
-    assert cfg == model.cfg and scan == "unrolled"
+    assert cfg == model.cfg and scan == "loop"
+    assert "Scan" in ops
     assert extra == {"step": 7, "train_config": {"lr": 1e-3}}
     names = [i.name for i in proto.graph.input]
     want = ["images", "pix_T_cams", "ego_T_cams"] + (["points_bev"] if cfg.point_channels
@@ -156,10 +157,10 @@ def run_cli(*args, cwd, capsys, monkeypatch):
     return code, out, err
 
 
-def test_the_export_command_writes_a_loop_model_and_refuses_careless_calls(
+def test_the_export_command_writes_an_unrolled_model_and_refuses_careless_calls(
         tmp_path, capsys, monkeypatch):
-    """One real export (the ONNX Scan formulation, held to PyTorch), then every refusal: one
-    line, exit 2, nothing written or replaced."""
+    """One real export (the unrolled scan, held to PyTorch), then every refusal: one line,
+    exit 2, nothing written or replaced."""
     from argparse import Namespace
 
     from oebevseg_ros.cli.deploy import _export_out
@@ -168,15 +169,15 @@ def test_the_export_command_writes_a_loop_model_and_refuses_careless_calls(
     model = OEBevSeg(small_config("c")).eval()
     ckpt = save_checkpoint(tmp_path / "small.pt", model, step=3)
     code, out, err = run_cli("export", "--checkpoint", str(ckpt), "--out", "m.onnx",
-                             "--scan", "loop", cwd=tmp_path, capsys=capsys,
+                             "--scan", "unrolled", cwd=tmp_path, capsys=capsys,
                              monkeypatch=monkeypatch)
     assert code == 0, err
     assert "wrote m.onnx" in out and "camera-only at 160x96" in out
     path = tmp_path / "m.onnx"
     cfg, extra, scan = read_metadata(path)
-    assert cfg == model.cfg and extra["step"] == 3 and scan == "loop"
+    assert cfg == model.cfg and extra["step"] == 3 and scan == "unrolled"
     proto = onnx.load(str(path))
-    assert "Scan" in {n.op_type for n in proto.graph.node}
+    assert "Scan" not in {n.op_type for n in proto.graph.node}
     assert {n.domain for n in proto.graph.node} <= set(STANDARD_DOMAINS)
     inputs = random_inputs(model.cfg, seed=6)
     want, got = outputs_of(model, inputs), outputs_of(OnnxModel(path), inputs)
