@@ -232,3 +232,29 @@ def test_the_model_processes_run_an_exported_model(tmp_path_factory):
         np.testing.assert_allclose(g.offset, w.offset, rtol=0, atol=1e-4)
     with pytest.raises(Exception, match="backend pytorch runs a checkpoint"):
         ModelPool(path, threads=1, workers=1, backend="pytorch")
+
+
+def test_eval_scores_an_exported_model_as_it_scores_the_checkpoint(tmp_path_factory,
+                                                                   synth_root):
+    """`oebevseg eval` on the .onnx (backend auto) and on its checkpoint, side by side on the
+    synthetic world's val split: the same IoU and vehicle scores, up to the cells whose
+    probability lies within onnxruntime's rounding of 0.5 (an untrained model has many)."""
+    from oebevseg_core.engine.evaluate import evaluate_checkpoints
+
+    model, path = export_of("cl", tmp_path_factory)
+    ckpt = save_checkpoint(path.with_suffix(".pt"), model)
+    scores = evaluate_checkpoints([path, ckpt], str(synth_root), "v1.0-mini", "val",
+                                  device="cpu", progress=False, batch_size=2)
+    onnx_scores, torch_scores = scores[str(path)], scores[str(ckpt)]
+    assert onnx_scores.iou.frames == torch_scores.iou.frames > 0
+    a, b = onnx_scores.iou.iou(), torch_scores.iou.iou()
+    for protocol in a:  # zones beyond this small grid's 16 m are nan in both
+        np.testing.assert_allclose(list(a[protocol].values()), list(b[protocol].values()),
+                                   rtol=0, atol=2e-3, equal_nan=True, err_msg=protocol)
+        assert np.isfinite(a[protocol]["all"])
+    va, vb = onnx_scores.instances.result(), torch_scores.instances.result()
+    for protocol in va:
+        assert abs(va[protocol]["map"] - vb[protocol]["map"]) < 0.02, (va, vb)
+    with pytest.raises(ValueError, match="backend pytorch runs a checkpoint"):
+        evaluate_checkpoints([path], str(synth_root), "v1.0-mini", "val", device="cpu",
+                             progress=False, backend="pytorch")
