@@ -52,6 +52,7 @@ from msg_adapters.common import header_stamp_ns
 from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
 from msg_adapters.image import compressed_to_rgb
 from msg_adapters.objects import T_DETECTIONS, T_MARKERS, detections_to_boxes
+from oebevseg_core.deploy.agreement import BACKEND_TOLERANCE, backend_agreement
 from oebevseg_core.types import CAMERA_ORDER
 from oebevseg_ros.live_run import LiveRunError, forget_unmarked_recording, run_live
 from oebevseg_ros.package_files import DEMO_CHECKPOINT
@@ -71,7 +72,6 @@ EVAL_BAG_TOPICS = {GRID_OUT, HEATMAP_OUT, OBJECTS_OUT, DETECTIONS_OUT, GT_TOPIC}
 # there makes it refuse the directory, so it never replaces a user's data.
 DEMO_ENTRIES = {"nuscenes", "bags", "live", "eval_bag", "eval_bag_pytorch", "pictures",
                 "results.json", "bev_node.log", "replay.log", "sample.png", "model.onnx"}
-BACKEND_TOLERANCE = 1e-4  # probability, onnxruntime against PyTorch
 
 
 class DemoError(RuntimeError):
@@ -413,32 +413,6 @@ def _compare_backends(opts: DemoOptions, checkpoint: Path, bags: list[Path], onn
     log("  onnxruntime = PyTorch: " + ("yes, within the tolerance on every keyframe"
                                        if report["agree"] else "NO"))
     return report
-
-
-def backend_agreement(reference: dict, other: dict, tol: float = BACKEND_TOLERANCE) -> dict:
-    """Predictions by stamp of two backends compared: the largest probability differences,
-    the occupied cells that differ and how many of those lie where the reference's
-    probability is within ``tol`` of 0.5. ``agree``: every keyframe in both, every difference
-    within ``tol``, and no other cell differs."""
-    from oebevseg_core.engine.metric import predicted_cells
-
-    stamps = sorted(set(reference) & set(other))
-    max_p = max_c = 0.0
-    differing = near_differing = near = 0
-    for s in stamps:
-        a, b = reference[s], other[s]
-        max_p = max(max_p, float(np.abs(a.vehicle_prob - b.vehicle_prob).max()))
-        max_c = max(max_c, float(np.abs(a.center - b.center).max()))
-        close = np.abs(a.vehicle_prob - 0.5) <= tol
-        diff = predicted_cells(a.vehicle_prob) != predicted_cells(b.vehicle_prob)
-        differing += int(diff.sum())
-        near_differing += int((diff & close).sum())
-        near += int(close.sum())
-    agree = (len(stamps) == len(reference) == len(other) and max(max_p, max_c) <= tol
-             and differing == near_differing)
-    return {"keyframes": len(stamps), "max_prob_diff": max_p, "max_center_diff": max_c,
-            "differing_cells": differing, "differing_near_half": near_differing,
-            "cells_near_half": near, "agree": agree}
 
 
 def run_demo(opts: DemoOptions, log=print) -> DemoResult:

@@ -3,8 +3,8 @@ cells that differ only where the reference's probability is within it of 0.5."""
 
 import numpy as np
 
+from oebevseg_core.deploy.agreement import backend_agreement
 from oebevseg_core.types import BevPrediction
-from oebevseg_ros.demo import backend_agreement
 
 
 def pred(prob, center=None):
