@@ -45,6 +45,8 @@ def session(path: Path, threads: int, profile: bool = False):
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.enable_profiling = profile
+    if profile:  # the trace goes to the temporary directory, not the working one
+        so.profile_file_prefix = str(Path(tempfile.gettempdir()) / "oebevseg_ort_profile")
     so.log_severity_level = 3
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
