@@ -45,12 +45,9 @@ def open_model(v: dict):
                            os.path.exists(checkpoint) else
                            f"checkpoint {checkpoint} is not a file")
     try:
-        backend = backend_for(checkpoint, v["backend"])
+        backend = backend_for(checkpoint, v["backend"], v["bf16"])
     except ValueError as e:
         raise StartupError(str(e)) from None
-    if backend == "onnxruntime" and v["bf16"]:
-        raise StartupError("bf16 applies to the pytorch backend; an exported model runs in "
-                           "float32")
     torch.set_num_threads(threads)
     if not v["model_process"]:
         return InThreadModel(checkpoint, device, v["bf16"], backend)

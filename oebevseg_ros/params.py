@@ -9,6 +9,7 @@ import math
 import sys
 from dataclasses import dataclass
 
+from oebevseg_core.deploy import BACKENDS
 from oebevseg_core.types import CAMERA_ORDER
 
 TRANSPORTS = ("compressed", "raw")
@@ -61,7 +62,7 @@ PARAMS = (
           example="package://oebevseg_ros/models/demo_cl.pt"),
     Param("backend", "auto", "pytorch, onnxruntime, or auto: by the model's suffix (.pt: "
                              "pytorch, .onnx: onnxruntime on the providers `device` names)",
-          choices=("auto", "pytorch", "onnxruntime")),
+          choices=BACKENDS),
     Param("extrinsics_source", "tf", "tf: each sensor's mounting is base frame <- its "
                                      "header.frame_id from /tf_static, intrinsics from "
                                      "camera_info; rig: the rig_calibration file",

@@ -16,18 +16,27 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from oebevseg_core.deploy import BACKENDS
 from oebevseg_core.deploy import onnx_export as ox
 from oebevseg_core.engine.checkpoint import CheckpointError
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.oebevseg import check_inputs
 
-BACKENDS = ("auto", "pytorch", "onnxruntime")
 SUFFIX_BACKEND = {".pt": "pytorch", ".onnx": "onnxruntime"}
 
 
-def backend_for(path: str | Path, backend: str = "auto") -> str:
+def backend_for(path: str | Path, backend: str = "auto", bf16: bool = False) -> str:
     """The backend that runs ``path``: ``auto`` picks it by the suffix (.pt: pytorch,
-    .onnx: onnxruntime); a named backend must fit the file."""
+    .onnx: onnxruntime); a named backend must fit the file, and ``bf16`` (autocast) the
+    pytorch backend (an exported model runs as it was exported)."""
+    chosen = _backend_for(path, backend)
+    if bf16 and chosen == "onnxruntime":
+        raise ValueError(f"bf16 autocast applies to the pytorch backend; {path} runs in the "
+                         "precision it was exported in (float32)")
+    return chosen
+
+
+def _backend_for(path: str | Path, backend: str) -> str:
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     suffix = Path(str(path)).suffix.lower()
@@ -45,15 +54,12 @@ def backend_for(path: str | Path, backend: str = "auto") -> str:
 def load_model(path: str | Path, device: str | torch.device = "cpu", backend: str = "auto",
                threads: int = 0, bf16: bool = False):
     """(model, the checkpoint's extra payload) for ``path`` on ``device``, through the backend
-    ``backend_for`` picks. ``threads``: onnxruntime's intra-op threads (0: torch's count);
-    ``bf16`` (autocast) is refused for an exported model, which runs as it was exported."""
+    ``backend_for`` picks (``bf16`` as it says). ``threads``: onnxruntime's intra-op
+    threads (0: torch's count)."""
     from oebevseg_core.engine.checkpoint import load_checkpoint
 
-    if backend_for(path, backend) == "pytorch":
+    if backend_for(path, backend, bf16) == "pytorch":
         return load_checkpoint(path, map_location=device)
-    if bf16:
-        raise ValueError(f"bf16 autocast applies to the pytorch backend; {path} runs in the "
-                         "precision it was exported in (float32)")
     model = OnnxModel(path, device, threads)
     return model, model.extra
 

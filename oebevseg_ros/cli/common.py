@@ -73,11 +73,13 @@ def add_bool(p: argparse.ArgumentParser, flag: str, help: str, default=False) ->
     p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help)
 
 
-def add_backend(p: argparse.ArgumentParser) -> None:
+def add_backend(p: argparse.ArgumentParser, help: str = "pytorch runs checkpoints (.pt), "
+                "onnxruntime models written by `oebevseg export` (.onnx); auto: by the "
+                "suffix") -> None:
     """--backend: which runtime runs the model (``oebevseg_core.deploy.backends``)."""
-    p.add_argument("--backend", choices=("auto", "pytorch", "onnxruntime"), default="auto",
-                   help="pytorch runs checkpoints (.pt), onnxruntime models written by "
-                        "`oebevseg export` (.onnx); auto: by the suffix")
+    from oebevseg_core.deploy import BACKENDS
+
+    p.add_argument("--backend", choices=BACKENDS, default="auto", help=help)
 
 
 def version_of(args: argparse.Namespace) -> str:

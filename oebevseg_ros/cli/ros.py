@@ -7,7 +7,14 @@ import sys
 from pathlib import Path
 
 from oebevseg_core.util.argtypes import float_in, int_at_least, non_negative_int
-from oebevseg_ros.cli.common import add_force, add_parser, add_quiet, add_world, out_dir
+from oebevseg_ros.cli.common import (
+    add_backend,
+    add_force,
+    add_parser,
+    add_quiet,
+    add_world,
+    out_dir,
+)
 from oebevseg_ros.package_files import DEMO_CHECKPOINT
 
 
@@ -81,9 +88,8 @@ def register(sub) -> None:
     d.add_argument("--checkpoint", default=str(DEMO_CHECKPOINT),
                    help="checkpoint (the committed demo checkpoint by default), or a model "
                         "written by `oebevseg export`")
-    d.add_argument("--backend", choices=("auto", "pytorch", "onnxruntime"), default="auto",
-                   help="onnxruntime: export the checkpoint, run the node and eval-bag on the "
-                        "ONNX model, and compare it with PyTorch on every keyframe")
+    add_backend(d, "onnxruntime: export the checkpoint, run the node and eval-bag on the ONNX "
+                   "model, and compare it with PyTorch on every keyframe")
     add_world(d, "world seed (the demo checkpoint trained on 101)")
     d.add_argument("--rate", type=float_in(0.0, 100.0, lo_open=True), default=0.5,
                    help="replay speed factor (0.5: keyframes at 1 Hz)")
