@@ -1,7 +1,7 @@
 """bev_node end to end on this machine: replay -> DDS -> node -> DDS -> a listener.
 
     .venv/bin/python bench/bench_node.py [--minutes 0] [--scenes 1 --samples-per-scene 20]
-        [--camera-hz 12]
+        [--camera-hz 12] [--bag DIR]
 
 Generates a world (six 1600x900 JPEG cameras, LiDAR at 20 Hz, five radars), converts it,
 starts bev_node on the demo checkpoint (or ``--checkpoint``: another, or a model written by
@@ -95,6 +95,9 @@ def main() -> None:
     p.add_argument("--image-size", default="1600x900")
     p.add_argument("--camera-hz", type=float, default=0.0,
                    help="camera frames between keyframes (nuScenes: 12); 0: keyframes only")
+    p.add_argument("--bag", type=Path, default=None,
+                   help="replay this bag written by `oebevseg convert` instead of generating "
+                        "one (the world settings above are then unused)")
     p.add_argument("--checkpoint", type=Path, default=ROOT / "models" / "demo_cl.pt")
     p.add_argument("--torch-threads", type=int, default=0, help="the node's torch_threads")
     p.add_argument("--bf16", action="store_true", help="the node's bf16")
@@ -113,6 +116,8 @@ def main() -> None:
         p.error(f"--rate must be a positive speed factor, got {args.rate}")
     if not (math.isfinite(args.minutes) and args.minutes >= 0):
         p.error(f"--minutes must be >= 0, got {args.minutes}")
+    if args.bag is not None and not (args.bag / "metadata.yaml").is_file():
+        p.error(f"--bag {args.bag}: not a bag written by `oebevseg convert` (no metadata.yaml)")
     from oebevseg_core.engine.checkpoint import CheckpointError
 
     try:  # also checks the checkpoint before a world is made for it
@@ -126,11 +131,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         w, h = (int(v) for v in args.image_size.split("x"))
-        root = generate(SynthConfig(scenes=args.scenes, samples_per_scene=args.samples_per_scene,
-                                    seed=505, image_width=w, image_height=h,
-                                    camera_hz=args.camera_hz), tmp / "ns", progress=False)
-        convert(root, "v1.0-mini", tmp / "bags", workers=1, progress=False)
-        bag = tmp / "bags" / "scene-0001"
+        if args.bag is None:
+            root = generate(SynthConfig(scenes=args.scenes,
+                                        samples_per_scene=args.samples_per_scene, seed=505,
+                                        image_width=w, image_height=h,
+                                        camera_hz=args.camera_hz), tmp / "ns", progress=False)
+            convert(root, "v1.0-mini", tmp / "bags", workers=1, progress=False)
+        bag = args.bag or tmp / "bags" / "scene-0001"
         from bags.eval_bag import evaluate_bags
 
         truth, _ = evaluate_bags(args.checkpoint, [bag], tmp / "eval_bag", device="cpu",
@@ -196,12 +203,13 @@ def main() -> None:
             node.send_signal(signal.SIGTERM)
             node.communicate(timeout=20)
         alone_after = forward_alone_ms(args.checkpoint)
-        keyframes = args.scenes * args.samples_per_scene
+        keyframes = len(truth.predictions)
         cams = f"at {args.camera_hz:g} Hz" if args.camera_hz else "at keyframes"
+        world = f"bag {bag}" if args.bag else f"six {w}x{h} JPEG cameras {cams} + LiDAR"
         print(f"bev_node (torch_threads {args.torch_threads}, bf16 {args.bf16}, model_process "
               f"{args.model_process}, model_workers {args.model_workers}), "
-              f"{args.checkpoint.name}, six {w}x{h} JPEG cameras {cams} + LiDAR, replay at "
-              f"{args.rate:g}x on the same {os.cpu_count()} cores; {out.strip()}")
+              f"{args.checkpoint.name}, {world}, replay at {args.rate:g}x on the same "
+              f"{os.cpu_count()} cores; {out.strip()}")
         print("  " + keyframes_against_eval_bag(grids, truth))
         span = arrivals[-1] - arrivals[0] if len(arrivals) > 1 else float("nan")
         gaps = [b - a for a, b in zip(arrivals, arrivals[1:])]

@@ -10,6 +10,7 @@ No threads and no locks here: callers serialise ``feed``.
 from __future__ import annotations
 
 import functools
+from collections import deque
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -20,7 +21,13 @@ from live_runtime.sync import ApproximateTimeSync, SyncedSet
 from live_runtime.tf_buffer import TfBuffer, TfPoses
 from live_runtime.tf_rig import rig_from_tf
 from live_runtime.topics import LiveTopics
-from msg_adapters.common import LazyMessage, loaded, message_stamp_ns, odometry_pose
+from msg_adapters.common import (
+    LazyMessage,
+    loaded,
+    message_stamp_ns,
+    odometry_pose,
+    stamp_to_ns,
+)
 from msg_adapters.errors import MessageError
 from msg_adapters.pointcloud2 import cloud_points
 from oebevseg_core.instances import Vehicle, vehicles
@@ -52,7 +59,12 @@ class LiveLoop:
     Calibration: ``rig`` (a rig YAML's) for every frame, or, with ``rig`` None, each set's
     own from the TF tree of ``topics.tf_static`` / ``topics.tf`` and the camera_infos
     (``live_runtime.tf_rig``). Ego motion: ``topics.odom`` when it is set, else
-    ``cfg.world_frame -> cfg.base_frame`` from ``topics.tf``, else none (static mountings)."""
+    ``cfg.world_frame -> cfg.base_frame`` from ``topics.tf``, else none (static mountings).
+
+    A decided set is handed out once the ego poses cover its newest stamp (or a message
+    ``cfg.pose_wait_ns`` newer came first), so that its frame does not depend on whether the
+    odometry of its last image was taken before or after the image: a bag read in order and
+    the same messages from the graph in another order give the same frames."""
 
     def __init__(self, model_cfg: ModelConfig, rig: CameraRig | None, topics: LiveTopics,
                  cfg: LiveConfig, predictor: Predictor) -> None:
@@ -80,6 +92,8 @@ class LiveLoop:
         self.infos: dict[str, object] = {}  # camera -> its newest camera_info
         self.masked: tuple[str, ...] = ()
         self.sync = self._make_sync()
+        self._waiting: deque[DecidedSet] = deque()  # decided, waiting for their ego poses
+        self._previous = None  # the poses (or TF tree) of the pass before a jump back in time
 
     # -- what is synchronised --------------------------------------------------------------
 
@@ -108,9 +122,10 @@ class LiveLoop:
             self.sync = self._make_sync()
 
     def restart(self) -> None:
-        """Forget the open sets and the sweeps (inputs stopped for a while); the TF tree, the
-        poses and the camera_infos stay."""
+        """Forget the open sets, the sets waiting for poses and the sweeps (inputs stopped for
+        a while); the TF tree, the poses and the camera_infos stay."""
         self.sync = self._make_sync()
+        self._waiting.clear()
         self.history.clear()
 
     def set_slop(self, slop_ns: int) -> None:
@@ -127,7 +142,9 @@ class LiveLoop:
             self.infos[self._info_cam[topic]] = msg
             return []
         if self.tf is not None and topic in (self.topics.tf_static, self.topics.tf):
-            return self._add_transforms(loaded(msg), static=topic == self.topics.tf_static)
+            static = topic == self.topics.tf_static
+            decided = self._add_transforms(loaded(msg), static=static)
+            return decided if static else self._release([], None)  # ego poses from /tf
         if topic in self._point_topics:
             n = cloud_points(msg)
             if n is not None and n > self.cfg.max_cloud_points:
@@ -135,13 +152,12 @@ class LiveLoop:
                                    f"{self.cfg.max_cloud_points}, dropped unread")
         stamp = message_stamp_ns(msg) if stamp_ns is None else stamp_ns
         if topic == self.topics.odom:
-            self._add_pose(stamp, msg)
-            return []
+            return self._add_pose(stamp, msg)
         sweep = topic in self.sweep_counts
         if topic not in self.sync.topics:
             if sweep:
                 self.history.add(topic, msg, stamp)
-            return []  # a masked camera, or a point topic only the history keeps
+            return self._release([], stamp)  # a masked camera, or a sweep only kept
         jumps = self.sync.jumps
         sets = self.sync.add(topic, msg, stamp_ns=stamp)
         # Each set takes its sweeps before this message joins the history: a sweep back in
@@ -154,12 +170,14 @@ class LiveLoop:
             self.history.clear()
         if sweep:
             self.history.add(topic, msg, stamp)
-        return decided
+        return self._release(decided, stamp)
 
     def _add_transforms(self, msg, static: bool) -> list[DecidedSet]:
         """A TFMessage into the tree. A /tf_static that moves a mounting (a recalibration,
         the next bag of another car) first decides every set still open, each with a frozen
-        copy of the tree as it was: their messages were taken under the old calibration."""
+        copy of the tree as it was: their messages were taken under the old calibration.
+        A /tf going back in time (ego poses from /tf) keeps a frozen copy for the sets of
+        the pass before (``_previous``)."""
         decided = []
         try:
             if static and self.rig is None and self.tf.changes_static(msg):
@@ -167,32 +185,83 @@ class LiveLoop:
                 decided = self._decided(self.sync.flush())
                 for d in decided:
                     d.tf, d.static_tf = before, before.static_edges
+                decided = self._release(decided, None, everything=True)
+            elif not static and isinstance(self.poses, TfPoses) and any(
+                    self._jumps_back(stamp_to_ns(t.header.stamp)) for t in msg.transforms):
+                self._previous = self.tf.frozen()
             self.tf.add_message(msg, static=static)
         except (ValueError, AttributeError) as e:
             raise MessageError(f"bad transform: {e}") from None
         return decided
 
-    def _add_pose(self, stamp: int, msg) -> None:
+    def _add_pose(self, stamp: int, msg) -> list[DecidedSet]:
         if self.poses is None:
-            return
-        span = self.poses.span_ns
-        if span and stamp < span[1] - POSE_JUMP_BACK_NS:
+            return []
+        if self._jumps_back(stamp):  # start afresh, keeping the pass before for its sets
+            self._previous = self.poses.copy()
             self.poses.clear()
         if isinstance(msg, LazyMessage):  # deserialised only if a frame looks it up
             self.poses.add_deferred(stamp, functools.partial(odometry_pose, msg))
-            return
-        try:
-            self.poses.add(stamp, *odometry_pose(msg))
-        except (ValueError, AttributeError) as e:
-            raise MessageError(f"bad pose: {e}") from None
+        else:
+            try:
+                self.poses.add(stamp, *odometry_pose(msg))
+            except (ValueError, AttributeError) as e:
+                raise MessageError(f"bad pose: {e}") from None
+        return self._release([], stamp)
+
+    def _jumps_back(self, stamp_ns: int) -> bool:
+        """Whether an ego pose at ``stamp_ns`` goes back in time (a bag loop, the next bag):
+        the poses then start afresh."""
+        span = self.poses.span_ns
+        return bool(span) and stamp_ns < span[1] - POSE_JUMP_BACK_NS
 
     def advance_to(self, stamp_ns: int) -> list[DecidedSet]:
-        """Decide the sets whose window has closed by ``stamp_ns`` although no message came."""
-        return self._decided(self.sync.advance_to(stamp_ns))
+        """Decide the sets whose window has closed by ``stamp_ns`` although no message came
+        (and hand out those that waited for poses long enough by then)."""
+        return self._release(self._decided(self.sync.advance_to(stamp_ns)), stamp_ns)
 
     def flush(self) -> list[DecidedSet]:
-        """Decide every set still open (the end of a bag)."""
-        return self._decided(self.sync.flush())
+        """Decide every set still open and hand out every set still waiting (the end of a
+        bag)."""
+        return self._release(self._decided(self.sync.flush()), None, everything=True)
+
+    def _release(self, decided: list[DecidedSet], now_ns: int | None,
+                 everything: bool = False) -> list[DecidedSet]:
+        """Queue ``decided`` behind the sets already waiting; return, oldest first, those
+        whose ego poses are in (``now_ns``: the newest message's stamp), or all."""
+        self._waiting.extend(decided)
+        out = []
+        while self._waiting and (everything or self._posed(self._waiting[0], now_ns)):
+            out.append(self._with_poses_of_its_pass(self._waiting.popleft()))
+        return out
+
+    def _with_poses_of_its_pass(self, decided: DecidedSet) -> DecidedSet:
+        """A set of the pass before the poses went back in time (decided, or still waiting,
+        when they did) gets the frozen poses of that pass: the new ones do not cover it."""
+        previous = self._previous
+        if previous is None or decided.poses is not None or decided.tf is not None:
+            return decided
+        span = self.poses.span_ns
+        need = decided.newest_ns
+        if span and span[0] <= need <= span[1]:
+            return decided
+        old = TfPoses(previous, self.cfg.world_frame, self.cfg.base_frame) \
+            if isinstance(previous, TfBuffer) else previous
+        covered = old.span_ns
+        if covered and covered[0] <= need <= covered[1] + POSE_JUMP_BACK_NS:
+            if isinstance(previous, TfBuffer):
+                decided.tf = previous
+            else:
+                decided.poses = previous
+        return decided
+
+    def _posed(self, decided: DecidedSet, now_ns: int | None) -> bool:
+        span = self.poses.span_ns if self.poses is not None else None
+        if span is None:  # no ego motion, or no pose yet: nothing to wait for
+            return True
+        need = decided.newest_ns
+        return span[1] >= need or now_ns is not None and (
+            now_ns > need + self.cfg.pose_wait_ns or now_ns < need - POSE_JUMP_BACK_NS)
 
     def _decided(self, sets: list[SyncedSet]) -> list[DecidedSet]:
         """Each set with its sweeps, taken now: by the time its frame is built, newer sweeps
@@ -218,7 +287,8 @@ class LiveLoop:
         radars = {ch: sweeps[t] for ch, t in self.topics.radars.items() if t in sweeps} \
             if self.model_cfg.modality.uses_radar else None
         infos = {c: loaded(m) for c, m in decided.infos.items()}
-        builder, poses = self.builder, self.poses
+        builder = self.builder
+        poses = self.poses if decided.poses is None else decided.poses
         if decided.tf is not None and isinstance(poses, TfPoses):
             poses = TfPoses(decided.tf, self.cfg.world_frame, self.cfg.base_frame)
         if builder is None:  # this set's own calibration, from the tree it was decided under

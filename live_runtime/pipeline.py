@@ -165,9 +165,11 @@ class LivePipeline:
             return
         with self._lock:
             try:
-                self.loop.feed(self.topics.odom, msg)
+                sets = self.loop.feed(self.topics.odom, msg)
             except MessageError as e:
                 self._error(self.topics.odom, str(e))
+                return
+            self._offer(sets, self.clock())
 
     def on_transforms(self, topic: str, msg) -> None:
         """A tf2_msgs/TFMessage of /tf or /tf_static."""

@@ -33,6 +33,10 @@ class LiveConfig:
     threshold: float = 0.0  # probabilities below it are published as 0
     bf16: bool = False
     pose_capacity: int = 4000  # ego poses kept (odometry at 50-160 Hz: half a minute or more)
+    # A decided set waits for the ego pose at its newest stamp (odometry published just after
+    # the image it belongs to, taken by another callback): until a message this much newer
+    # than that stamp came, then it goes on with what the pose buffer has.
+    pose_wait_ns: int = 200_000_000
     max_cloud_points: int = 2_000_000  # a PointCloud2 with more is dropped unread
     output_timeout_ns: int = 10_000_000_000  # inputs but no output this long: ERROR
     world_frame: str = "map"  # ego motion from /tf: world_frame -> base_frame
@@ -72,6 +76,12 @@ class DecidedSet:
     decided_ns: int = 0  # when the sync decided the set
     static_tf: object = None  # the static TF tree when it was decided (calibration from TF)
     tf: object = None  # a frozen TfBuffer for sets decided at a recalibration, else None
+    poses: object = None  # frozen poses of the pass before a jump back in time, or None
+
+    @property
+    def newest_ns(self) -> int:
+        """The newest stamp among the set's messages: the last ego pose its frame needs."""
+        return max(self.synced.stamps_ns.values())
 
     @property
     def stamp_ns(self) -> int:

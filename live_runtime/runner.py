@@ -1,8 +1,11 @@
 """The node's work on threads of its own, without ROS: one thread prepares frames (decoding,
 preprocessing) while ``infer_threads`` threads run the model on them.
 
-Between the two stages is a one-slot hand-off: a frame prepared while the slot is still full
-replaces the one waiting (the newest set wins, counted as superseded). With more than one
+Between the two stages is a one-slot hand-off. A frame is prepared only when it would be
+taken as soon as it is ready: the slot is empty and an inference thread is free, or expected
+to be free within one preparation (from the recent model and preparation times). Sets decided
+meanwhile replace each other (the newest set wins, counted as superseded), so no work goes into
+frames nobody runs and a frame does not age in the slot. With more than one
 inference thread (each with its own model process) several frames are in flight; outputs
 leave in the order their frames were prepared, and one that finishes after a newer frame's
 output went out is dropped and counted as superseded too, so that subscribers never see time
@@ -11,8 +14,10 @@ run backwards within a pass.
 
 from __future__ import annotations
 
+import statistics
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 
 from live_runtime.pipeline import LiveOutput, LivePipeline
@@ -46,10 +51,14 @@ class LiveRunner:
         self._slot_ready = threading.Condition()
         self._gate = threading.Lock()  # held while an output is published
         self._last_out = -1  # sequence number of the newest output published
+        self._busy_since: list[float | None] = [None] * infer_threads  # a model call's start
+        self._model_s: deque = deque(maxlen=20)  # recent model calls (monotonic seconds)
+        self._prepare_s: deque = deque(maxlen=20)  # recent preparations
         self._threads = [threading.Thread(target=self._prepare_loop, name="bev_prepare",
                                           daemon=True)]
-        self._threads += [threading.Thread(target=self._infer_loop, name=f"bev_infer_{i}",
-                                           daemon=True) for i in range(infer_threads)]
+        self._threads += [threading.Thread(target=self._infer_loop, args=(i,),
+                                           name=f"bev_infer_{i}", daemon=True)
+                          for i in range(infer_threads)]
 
     def start(self) -> None:
         for t in self._threads:
@@ -70,13 +79,30 @@ class LiveRunner:
     def alive(self) -> list[str]:
         return [t.name for t in self._threads if t.is_alive()]
 
+    def _wanted(self) -> bool:
+        """Whether a frame prepared now would be taken once ready (slot lock held): the slot
+        is empty and an inference thread is free or due within one preparation."""
+        if self._slot is not None:
+            return False
+        busy = [t for t in self._busy_since if t is not None]
+        if len(busy) < len(self._busy_since) or not self._model_s:
+            return True
+        lead = statistics.median(self._model_s) - statistics.median(self._prepare_s or [0.0])
+        return time.monotonic() >= min(busy) + lead
+
     def _prepare_loop(self) -> None:
         seq = 0
         while not self._stopping.is_set():
+            with self._slot_ready:
+                if not self._wanted():
+                    self._slot_ready.wait(0.02)  # due times pass without a notification
+                    continue
             pending = self.pipeline.next_set(0.2)
             if pending is None:
                 continue
+            t0 = time.monotonic()
             built = self.pipeline.prepare(pending)
+            self._prepare_s.append(time.monotonic() - t0)
             if built is None:
                 self._warn_frame(f"skipped a frame: {self.pipeline.recent_errors[-1]}")
                 continue
@@ -87,17 +113,30 @@ class LiveRunner:
                 self._slot_ready.notify()
             seq += 1
 
-    def _infer_loop(self) -> None:
+    def _run_model(self, index: int, built):
+        """The model on ``built`` in inference thread ``index``, timed for ``_wanted``."""
+        try:
+            return self.pipeline.run_model(built)
+        finally:
+            with self._slot_ready:
+                self._model_s.append(time.monotonic() - self._busy_since[index])
+                self._busy_since[index] = None
+                self._slot_ready.notify_all()
+
+    def _infer_loop(self, index: int) -> None:
         while not self._stopping.is_set():
             with self._slot_ready:
                 if self._slot is None:
                     self._slot_ready.wait(0.2)
                 job, self._slot = self._slot, None
+                if job is not None:
+                    self._busy_since[index] = time.monotonic()
+                    self._slot_ready.notify_all()  # the slot is free again
             if job is None:
                 continue
             seq, built = job
             try:
-                out = self.pipeline.run_model(built)
+                out = self._run_model(index, built)
                 with self._gate:
                     if seq < self._last_out:
                         self.pipeline.count_superseded()

@@ -174,23 +174,23 @@ class BevParts:
                          reliability=qos_profile_sensor_data.reliability,
                          durability=qos_profile_sensor_data.durability)
 
-        def raw(topic: str, cls):
-            """Kept serialised until a frame uses it (most LiDAR sweeps never are)."""
+        def raw(topic: str, cls, on):
+            """Kept serialised until a frame uses it (most sweeps and camera_infos never
+            are; a bad one is counted when a frame fails on it)."""
             load = functools.partial(deserialize_message, message_type=cls)
-            return self.create_subscription(
-                cls, topic, lambda data: pl.on_message(topic, LazyMessage(data, load)), qos,
-                raw=True)
+            return self.create_subscription(cls, topic, lambda data: on(LazyMessage(data, load)),
+                                            qos, raw=True)
 
         self._subs = []
+        info = L("sensor_msgs/msg/CameraInfo")
         for cam in CAMERA_ORDER:
-            self._subs.append(raw(t.images[cam], img_type))
-            self._subs.append(self.create_subscription(
-                L("sensor_msgs/msg/CameraInfo"), t.infos[cam],
-                lambda m, cam=cam: pl.on_camera_info(cam, m), qos))
+            self._subs.append(raw(t.images[cam], img_type, functools.partial(
+                pl.on_message, t.images[cam])))
+            self._subs.append(raw(t.infos[cam], info, functools.partial(pl.on_camera_info, cam)))
         cloud = L("sensor_msgs/msg/PointCloud2")
-        self._subs += [raw(topic, cloud) for topic in
+        self._subs += [raw(topic, cloud, functools.partial(pl.on_message, topic)) for topic in
                        ([t.lidar] if t.lidar else []) + list(t.radars.values())]
-        if t.odom:
+        if t.odom:  # deserialised here, so that a bad pose is counted when it comes
             self._subs.append(self.create_subscription(L("nav_msgs/msg/Odometry"), t.odom,
                                                        pl.on_odom, 50))
         latched = QoSProfile(depth=TF_DEPTH, history=HistoryPolicy.KEEP_LAST,

@@ -21,6 +21,21 @@ def synth_root(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def sweeps_bag(tmp_path_factory) -> Path:
+    """One scene of five keyframes (2.5 s: looped, it jumps back in time) with nuScenes'
+    camera sweeps (12 Hz), converted: a set is complete, and handed out, the moment its last
+    camera arrives, about 20 a second."""
+    from bags.convert import convert
+
+    root = tmp_path_factory.mktemp("sweeps")
+    world = generate(SynthConfig(scenes=1, samples_per_scene=5, seed=7, image_width=320,
+                                 image_height=180, camera_hz=12.0, workers=1),
+                     root / "ns", progress=False)
+    convert(world, "v1.0-mini", root / "bags", workers=1, progress=False)
+    return root / "bags" / "scene-0001"
+
+
+@pytest.fixture(scope="session")
 def nusc(synth_root):
     from nuscenes.nuscenes import NuScenes
 

@@ -175,3 +175,10 @@ def test_instance_benchmark_times_the_forward_and_the_grouping(synth_root):
     assert out.stdout.startswith("host: ")
     line = next(ln for ln in out.stdout.splitlines() if ln.startswith("grouping / forward"))
     assert 0.0 < float(line.split(":")[1].split("%")[0]) < 100.0
+
+
+def test_node_benchmark_refuses_a_bag_directory_that_is_not_a_bag(tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_node.py"), "--bag",
+                          str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 2
+    assert f"--bag {tmp_path}: not a bag written by `oebevseg convert`" in out.stderr

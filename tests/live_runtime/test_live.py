@@ -55,14 +55,16 @@ def feed(pipe, msgs, skip=()):
         if topic in skip:
             continue
         if topic == ODOM_TOPIC:
-            pipe.on_odom(msg)
+            pipe.on_odom(msg)  # may hand out a set that waited for this pose
         elif topic.endswith("camera_info"):
             pipe.on_camera_info(topic.split("/")[1], msg)
         elif topic in pipe.sync.topics or topic in TOPICS.images.values():
             pipe.on_message(topic, msg)
-            p = pipe.next_set(0)
-            if p is not None:
-                sets.append(p)
+        else:
+            continue
+        p = pipe.next_set(0)
+        if p is not None:
+            sets.append(p)
     return sets
 
 

@@ -10,7 +10,7 @@ from bags.eval_bag import evaluate_bags, rig_path_for
 from bags.typestore import TYPESTORE
 from live_runtime.loop import LiveLoop, in_thread_predictor
 from live_runtime.records import LiveConfig
-from live_runtime.topics import GT_TOPIC, LIDAR_TOPIC, LiveTopics, radar_topic
+from live_runtime.topics import GT_TOPIC, LIDAR_TOPIC, ODOM_TOPIC, LiveTopics, radar_topic
 from msg_adapters.common import header_stamp_ns
 from oebevseg_core.engine.checkpoint import load_checkpoint
 from oebevseg_core.models import preset
@@ -44,6 +44,102 @@ def test_a_bag_through_the_loop_is_eval_bag_bitwise(bags_dir, tmp_path):
     for stamp, p in ours.items():
         for field in ("vehicle_prob", "center", "offset"):
             assert np.array_equal(getattr(p, field), getattr(theirs[stamp], field)), field
+
+
+def _bag_in_order(bag):
+    with AnyReader([bag], default_typestore=TYPESTORE) as r:
+        return [(c.topic, r.deserialize(raw, c.msgtype)) for c, _, raw in r.messages()
+                if c.topic != GT_TOPIC and not c.msgtype.startswith("tf2_msgs/")]
+
+
+def _odometry_late(messages):
+    """``messages`` with every /odom after the message it belongs to."""
+    out, i = list(messages), 0
+    while i + 1 < len(out):
+        if out[i][0] == ODOM_TOPIC and out[i + 1][0] != ODOM_TOPIC:
+            out[i], out[i + 1] = out[i + 1], out[i]
+            i += 1
+        i += 1
+    return out
+
+
+def _prepared_as_handed_out(loop, messages):
+    """Each set prepared the moment the loop hands it out (what the node's prepare thread
+    does while messages keep coming)."""
+    frames = [loop.prepare(d) for topic, msg in messages for d in loop.feed(topic, msg)]
+    return frames + [loop.prepare(d) for d in loop.flush()]
+
+
+def test_a_set_waits_for_the_odometry_of_its_last_message(sweeps_bag):
+    """From the graph, a camera's odometry can be taken just after the image (two
+    subscriptions): the set that image completes must wait for it, or its frame holds the
+    previous pose and differs from eval-bag's."""
+    bag = sweeps_bag
+    model, _ = load_checkpoint(DEMO)
+    in_order = _bag_in_order(bag)
+    swapped = _odometry_late(in_order)
+    assert swapped != in_order
+    runs = []
+    for messages in (in_order, swapped):
+        loop = LiveLoop(model.cfg, load_rig(rig_path_for(bag)), LiveTopics.of(),
+                        LiveConfig(reference=LIDAR_TOPIC), in_thread_predictor(model))
+        runs.append(_prepared_as_handed_out(loop, messages))
+    want, got = runs
+    assert [f.stamp_ns for f in got] == [f.stamp_ns for f in want] and len(want) > 10
+    for a, b in zip(want, got):
+        assert set(b.report.poses) == {"exact"}, b.report.poses
+        for key, value in a.inputs.items():
+            assert np.array_equal(b.inputs[key], value), key
+
+
+def test_without_its_odometry_a_set_goes_on_after_the_pose_wait(bags_dir):
+    """Odometry that stops: each set waits only until a message pose_wait_ns newer than its
+    newest stamp came (then its frame holds or goes static, said in its report); flush hands
+    out whatever still waits."""
+    bag = bags_dir / "scene-0001"
+    model, _ = load_checkpoint(DEMO)
+    messages = _bag_in_order(bag)
+    odom = [i for i, (t, _) in enumerate(messages) if t == ODOM_TOPIC]
+    cut = odom[len(odom) // 3]
+    messages = messages[:cut] + [m for m in messages[cut:] if m[0] != ODOM_TOPIC]
+    cfg = LiveConfig(reference=LIDAR_TOPIC)
+    loop = LiveLoop(model.cfg, load_rig(rig_path_for(bag)), LiveTopics.of(), cfg,
+                    in_thread_predictor(model))
+    handed = []
+    for topic, msg in messages:
+        stamp = header_stamp_ns(msg)
+        for d in loop.feed(topic, msg):
+            handed.append(d)
+            if d.newest_ns > loop.poses.span_ns[1]:  # waited: only a later message let it go
+                assert stamp > d.newest_ns + cfg.pose_wait_ns
+    waited = [d for d in handed if d.newest_ns > loop.poses.span_ns[1]]
+    rest = loop.flush()
+    assert waited or rest
+    for d in waited + rest:
+        frame = loop.prepare(d)
+        assert set(frame.report.poses) <= {"held", "static", "exact", "interpolated"}
+        assert "held" in frame.report.poses or "static" in frame.report.poses
+
+
+def test_a_bag_played_in_a_loop_gives_the_frames_of_one_pass(sweeps_bag):
+    """Each new pass starts with odometry back in time, which empties the pose buffer while
+    the pass's last set is still open (or waiting for its pose): that set keeps a frozen copy
+    of its pass's poses, so that its frame is the one a single pass gives."""
+    model, _ = load_checkpoint(DEMO)
+
+    def loop():
+        return LiveLoop(model.cfg, load_rig(rig_path_for(sweeps_bag)), LiveTopics.of(),
+                        LiveConfig(reference=LIDAR_TOPIC), in_thread_predictor(model))
+
+    in_order = _bag_in_order(sweeps_bag)
+    once = {f.stamp_ns: f for f in _prepared_as_handed_out(loop(), in_order)}
+    for messages in (in_order, _odometry_late(in_order)):
+        frames = _prepared_as_handed_out(loop(), messages + messages)
+        assert len(frames) == 2 * len(once)
+        for frame in frames:
+            assert "static" not in frame.report.poses, (frame.stamp_ns, frame.report)
+            for key, value in once[frame.stamp_ns].inputs.items():
+                assert np.array_equal(frame.inputs[key], value), (frame.stamp_ns, key)
 
 
 def test_the_modality_decides_what_is_synchronised_and_stacked(bags_dir):

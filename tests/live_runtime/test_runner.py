@@ -37,6 +37,22 @@ def wait_for(condition, what, timeout_s: float = 120.0) -> None:
         time.sleep(0.01)
 
 
+def feed_on_clock(pipe, clock, messages, before_lidar) -> None:
+    """Each message into the pipeline at its own stamp on ``clock`` (``before_lidar()`` first
+    for a LiDAR message), then the clock past every window: the last set is decided by it."""
+    for topic, msg in messages:
+        clock.t = max(clock.t, header_stamp_ns(msg))
+        if topic == ODOM_TOPIC:
+            pipe.on_odom(msg)
+        elif topic.endswith("camera_info"):
+            pipe.on_camera_info(topic.split("/")[1], msg)
+        elif topic in pipe.sync.topics:
+            if topic == LIDAR_TOPIC:
+                before_lidar()
+            pipe.on_message(topic, msg)
+    clock.t += 10 * 10**9
+
+
 def run_bag(bag, infer_threads: int, hold_first: bool):
     """The bag's messages into a pipeline on the test's clock, each LiDAR message fed only
     once every set decided so far has reached the model (so none is replaced in the hand-off
@@ -71,17 +87,8 @@ def run_bag(bag, infer_threads: int, hold_first: bool):
     runner = LiveRunner(pipe, publish, infer_threads=infer_threads)
     runner.start()
     try:
-        for topic, msg in bag_messages(bag):
-            clock.t = max(clock.t, header_stamp_ns(msg))
-            if topic == ODOM_TOPIC:
-                pipe.on_odom(msg)
-            elif topic.endswith("camera_info"):
-                pipe.on_camera_info(topic.split("/")[1], msg)
-            elif topic in pipe.sync.topics:
-                if topic == LIDAR_TOPIC:
-                    wait_for(lambda: len(calls) + dropped() == len(offered), state)
-                pipe.on_message(topic, msg)
-        clock.t += 10 * 10**9  # past every window: the last set is decided by the clock
+        feed_on_clock(pipe, clock, bag_messages(bag), before_lidar=lambda: wait_for(
+            lambda: len(calls) + dropped() == len(offered), state))
         wait_for(lambda: len(offered) == 3 and left() == 3, state)
     finally:
         runner.stop()
@@ -113,3 +120,36 @@ def test_a_frame_that_finishes_after_a_newer_one_is_dropped_as_superseded(bags_d
 def test_no_inference_thread_is_refused():
     with pytest.raises(ValueError, match="infer_threads"):
         LiveRunner(None, print, infer_threads=0)
+
+
+def test_frames_are_prepared_only_when_a_model_will_take_them(sweeps_bag):
+    """Sets come at about 10 Hz and the model takes 0.3 s: the sets decided while it runs
+    replace each other unprepared (superseded), and no frame is prepared only to be replaced
+    in the hand-off."""
+    model = OEBevSeg(preset("tiny", modality="cl", image_hw=(64, 112))).eval()
+    calls = []
+
+    def predictor(prepared, stamps):
+        calls.append(stamps[0])
+        time.sleep(0.3)
+        return predict_prepared(model, prepared, stamps)
+
+    clock = BagClock()
+    pipe = LivePipeline(model.cfg, load_rig(rig_path_for(sweeps_bag)), TOPICS,
+                        LiveConfig(reference=LIDAR_TOPIC), clock=clock, predictor=predictor)
+    prepared = []
+    prepare = pipe.prepare
+    pipe.prepare = lambda pending: (prepared.append(pending.stamp_ns), prepare(pending))[1]
+    runner = LiveRunner(pipe, lambda out: None, infer_threads=1)
+    messages = bag_messages(sweeps_bag)
+    last = max(header_stamp_ns(m) for t, m in messages if t == LIDAR_TOPIC)
+    runner.start()
+    try:
+        feed_on_clock(pipe, clock, messages, before_lidar=lambda: time.sleep(0.1))  # 10 Hz
+        # The last set, decided by the clock, is the newest: nothing supersedes it.
+        wait_for(lambda: calls[-1:] == [last] and pipe.published == len(calls),
+                 lambda: (prepared, calls, pipe.published), 60)
+    finally:
+        runner.stop()
+    assert len(calls) >= 3 and pipe.superseded >= 2 * len(calls), (calls, pipe.superseded)
+    assert prepared == calls
