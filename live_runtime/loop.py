@@ -187,8 +187,9 @@ class LiveLoop:
                     d.tf, d.static_tf = before, before.static_edges
                 decided = self._release(decided, None, everything=True)
             elif not static and isinstance(self.poses, TfPoses) and any(
-                    self._jumps_back(stamp_to_ns(t.header.stamp)) for t in msg.transforms):
-                self._previous = self.tf.frozen()
+                    t.child_frame_id.lstrip("/") == self.cfg.base_frame
+                    and self._jumps_back(stamp_to_ns(t.header.stamp)) for t in msg.transforms):
+                self._previous = self.tf.frozen()  # the base's own edge went back in time
             self.tf.add_message(msg, static=static)
         except (ValueError, AttributeError) as e:
             raise MessageError(f"bad transform: {e}") from None

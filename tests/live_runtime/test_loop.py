@@ -4,6 +4,7 @@ and the loop alone decides which topics a modality synchronises and stacks."""
 from pathlib import Path
 
 import numpy as np
+import pytest
 from rosbags.highlevel import AnyReader
 
 from bags.eval_bag import evaluate_bags, rig_path_for
@@ -46,10 +47,10 @@ def test_a_bag_through_the_loop_is_eval_bag_bitwise(bags_dir, tmp_path):
             assert np.array_equal(getattr(p, field), getattr(theirs[stamp], field)), field
 
 
-def _bag_in_order(bag):
+def _bag_in_order(bag, tf: bool = False):
     with AnyReader([bag], default_typestore=TYPESTORE) as r:
         return [(c.topic, r.deserialize(raw, c.msgtype)) for c, _, raw in r.messages()
-                if c.topic != GT_TOPIC and not c.msgtype.startswith("tf2_msgs/")]
+                if c.topic != GT_TOPIC and (tf or not c.msgtype.startswith("tf2_msgs/"))]
 
 
 def _odometry_late(messages):
@@ -121,17 +122,21 @@ def test_without_its_odometry_a_set_goes_on_after_the_pose_wait(bags_dir):
         assert "held" in frame.report.poses or "static" in frame.report.poses
 
 
-def test_a_bag_played_in_a_loop_gives_the_frames_of_one_pass(sweeps_bag):
+@pytest.mark.parametrize("ego", ["odom", "tf"])
+def test_a_bag_played_in_a_loop_gives_the_frames_of_one_pass(sweeps_bag, ego):
     """Each new pass starts with odometry back in time, which empties the pose buffer while
     the pass's last set is still open (or waiting for its pose): that set keeps a frozen copy
     of its pass's poses, so that its frame is the one a single pass gives."""
     model, _ = load_checkpoint(DEMO)
 
+    topics = LiveTopics.of() if ego == "odom" else \
+        LiveTopics.of(odom=None, tf="/tf", tf_static="/tf_static")
+
     def loop():
-        return LiveLoop(model.cfg, load_rig(rig_path_for(sweeps_bag)), LiveTopics.of(),
+        return LiveLoop(model.cfg, load_rig(rig_path_for(sweeps_bag)), topics,
                         LiveConfig(reference=LIDAR_TOPIC), in_thread_predictor(model))
 
-    in_order = _bag_in_order(sweeps_bag)
+    in_order = _bag_in_order(sweeps_bag, tf=ego == "tf")
     once = {f.stamp_ns: f for f in _prepared_as_handed_out(loop(), in_order)}
     for messages in (in_order, _odometry_late(in_order)):
         frames = _prepared_as_handed_out(loop(), messages + messages)
