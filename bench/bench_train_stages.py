@@ -1,7 +1,7 @@
 """Where a training step's time goes, stage by stage: the baseline row against the full model.
 
     .venv/bin/python bench/bench_train_stages.py [--presets tiny paper] [--rounds 3]
-        [--image-size 800x448] [--bf16]
+        [--steps 1] [--image-size 800x448] [--bf16]
 
 One training step = zero_grad + forward + loss + backward + clip 5 + AdamW step, batch 1, six
 cameras, random inputs and targets. Forward time per top-level module comes from forward
@@ -40,8 +40,10 @@ def _vmhwm_mib() -> float:
     return float("nan")
 
 
-def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool) -> dict:
-    """One warm-up step and one timed step of one model; per-stage seconds."""
+def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool,
+            steps: int = 1) -> dict:
+    """One warm-up step, then ``steps`` timed steps of one model; per-stage medians over
+    them, in seconds."""
     import torch
 
     from oebevseg_core.engine.batch import autocast_context
@@ -108,7 +110,12 @@ def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool) -
                 "fwd": dict(fwd), "bwd": dict(bwd)}
 
     step()  # warm-up (allocator, AdamW state)
-    r = step()
+    runs = [step() for _ in range(steps)]
+    med = statistics.median
+    r = {k: med([x[k] for x in runs]) for k in ("forward", "loss", "backward", "optimizer",
+                                                  "step")}
+    for part in ("fwd", "bwd"):
+        r[part] = {name: med([x[part].get(name, 0.0) for x in runs]) for name in runs[0][part]}
     r["params_m"] = sum(p.numel() for p in model.parameters()) / 1e6
     r["peak_mib"] = _vmhwm_mib()
     return r
@@ -121,23 +128,27 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--image-size", default="800x448", help="WxH")
     p.add_argument("--bf16", action="store_true")
+    p.add_argument("--steps", type=int, default=1,
+                   help="timed steps per process after its warm-up (medians over them)")
     p.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
     w, h = (int(v) for v in args.image_size.lower().split("x"))
     if args.child:
-        print(json.dumps(measure(args.child[0], args.child[1], (h, w), args.bf16)))
+        print(json.dumps(measure(args.child[0], args.child[1], (h, w), args.bf16,
+                                args.steps)))
         return
     runs = defaultdict(list)
     for _ in range(args.rounds):  # interleaved: every config sees the same machine states
         for preset_name in args.presets:
             for row in ROWS:
                 cmd = [sys.executable, __file__, "--child", preset_name, row,
-                       "--image-size", args.image_size] + (["--bf16"] if args.bf16 else [])
+                       "--image-size", args.image_size, "--steps", str(args.steps)]
+                cmd += ["--bf16"] if args.bf16 else []
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True)
                 runs[(preset_name, row)].append(json.loads(out.stdout.strip().splitlines()[-1]))
     med = statistics.median
     print(f"training step, batch 1, six cameras at {h}x{w}, {'bf16' if args.bf16 else 'float32'}"
-          f", medians of {args.rounds} interleaved rounds (seconds)")
+          f", medians of {args.rounds} interleaved rounds x {args.steps} steps (seconds)")
     for preset_name in args.presets:
         base, full = runs[(preset_name, "baseline")], runs[(preset_name, "full")]
         print(f"\n{preset_name} preset{'':<14}{'baseline':>20}{'full model':>22}")
@@ -156,9 +167,12 @@ def main() -> None:
         for key in ("loss", "optimizer"):
             print(f"  {key:<20}{med([r[key] for r in base]):>20.3f}"
                   f"{med([r[key] for r in full]):>22.3f}")
+        fb, ff = med([r["forward"] for r in base]), med([r["forward"] for r in full])
+        print(f"  {'forward':<20}{fb:>20.3f}{ff:>22.3f}   full / baseline = {ff / fb:.2f}x "
+              f"(target 1.25x)")
         sb, sf = med([r["step"] for r in base]), med([r["step"] for r in full])
         print(f"  {'step':<20}{sb:>20.3f}{sf:>22.3f}   full / baseline = {sf / sb:.2f}x "
-              f"(target 1.3x)")
+              f"(target 1.2x)")
         print(f"  {'parameters (M)':<20}{base[0]['params_m']:>20.2f}{full[0]['params_m']:>22.2f}")
         print(f"  {'peak RSS (MiB)':<20}{med([r['peak_mib'] for r in base]):>20.0f}"
               f"{med([r['peak_mib'] for r in full]):>22.0f}")

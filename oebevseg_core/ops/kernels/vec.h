@@ -27,6 +27,8 @@ constexpr int W = 4;  // SSE, NEON
 #endif
 typedef float vf __attribute__((vector_size(W * sizeof(float))));
 typedef int32_t vi __attribute__((vector_size(W * sizeof(int32_t))));
+// The same vector at a float's alignment: a whole block loaded or stored in one unaligned move.
+typedef float vfu __attribute__((vector_size(W * sizeof(float)), aligned(alignof(float)), may_alias));
 
 // exp on every lane: Cephes' expf (round to nearest by ln 2, degree-6 polynomial), without
 // branches or libm calls. Relative error about 2e-7; 0 below about -87.3 (where the true
@@ -91,21 +93,16 @@ inline float hsum(vf v) {
 // W lanes of a (.., d) row starting at channel j0, zero past the last channel. (Whole blocks
 // copy a constant size, which compiles to one vector move instead of a memcpy call.)
 inline vf load(const float* row, int64_t j0, int64_t d) {
+    if (j0 + W <= d) return *reinterpret_cast<const vfu*>(row + j0);
     vf out{};
-    if (j0 >= d) return out;
-    if (j0 + W <= d) {
-        std::memcpy(&out, row + j0, sizeof out);
-    } else {
-        std::memcpy(&out, row + j0, (d - j0) * sizeof(float));
-    }
+    if (j0 < d) std::memcpy(&out, row + j0, (d - j0) * sizeof(float));
     return out;
 }
 
 inline void store(vf v, float* row, int64_t j0, int64_t d) {
-    if (j0 >= d) return;
     if (j0 + W <= d) {
-        std::memcpy(row + j0, &v, sizeof v);
-    } else {
+        *reinterpret_cast<vfu*>(row + j0) = v;
+    } else if (j0 < d) {
         std::memcpy(row + j0, &v, (d - j0) * sizeof(float));
     }
 }
