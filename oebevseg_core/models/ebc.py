@@ -75,6 +75,42 @@ class ScanBranch(nn.Module):
         self.A_log = nn.Parameter(torch.log(A))
         self.D = nn.Parameter(torch.ones(d_inner))
 
+def add_to_patches(cells: torch.Tensor, tokens: torch.Tensor, patch: int) -> torch.Tensor:
+    """cells (B, H, W, D) plus each P x P patch's token from tokens (B, H/P * W/P, D), in
+    raster order: (B, H, W, D). The tokens' gradient is each patch's sum of the cells'
+    gradient, taken as a sum pool over the channels-last gradient (autograd's reduction of the
+    broadcast over the patch axes measured 10-20x slower on CPU). In graph mode, the plain
+    broadcast."""
+    b, hh, ww, d = cells.shape
+    h, w = hh // patch, ww // patch
+    if in_graph_mode():
+        res = cells.view(b, h, patch, w, patch, d) + tokens.view(b, h, 1, w, 1, d)
+        return res.view(b, hh, ww, d)
+    return _AddToPatches.apply(cells, tokens, patch)
+
+
+class _AddToPatches(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, cells, tokens, patch):
+        b, hh, ww, d = cells.shape
+        h, w = hh // patch, ww // patch
+        ctx.patch, ctx.dtypes = patch, (cells.dtype, tokens.dtype)
+        res = cells.view(b, h, patch, w, patch, d) + tokens.view(b, h, 1, w, 1, d)
+        return res.view(b, hh, ww, d)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g):
+        b, hh, ww, d = g.shape
+        g_cells = g_tokens = None
+        if ctx.needs_input_grad[0]:
+            g_cells = g.to(ctx.dtypes[0])
+        if ctx.needs_input_grad[1]:
+            pooled = F.avg_pool2d(g.permute(0, 3, 1, 2), ctx.patch, divisor_override=1)
+            g_tokens = pooled.permute(0, 2, 3, 1).reshape(b, -1, d).to(ctx.dtypes[1])
+        return g_cells, g_tokens, None
+
+
 class EBC(nn.Module):
     """(B, D, H, W) -> (B, D, H, W): Algorithm 1 on 2x2-patch tokens, with a residual."""
 
@@ -120,8 +156,7 @@ class EBC(nn.Module):
         y = self._scan_branches(xs)  # (B, L, d_inner), summed over branches, raster order
         out = self.out_proj(y * F.silu(z))  # gating is linear, so sum first, then gate once
         # Undo the patching without parameters: every cell of a patch gets its token.
-        res = xt.view(b, h, P, w, P, d) + out.view(b, h, 1, w, 1, d)
-        return res.view(b, hh, ww, d).permute(0, 3, 1, 2)
+        return add_to_patches(xt, out, P).permute(0, 3, 1, 2)
 
     def _scan_branches(self, xs: torch.Tensor) -> torch.Tensor:
         """Every branch at once, token-major: branch g scans xs (B, L, d) in order g; the

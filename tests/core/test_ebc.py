@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from oebevseg_core.models.ebc import EBC, scan_orders
+from oebevseg_core.models.ebc import EBC, add_to_patches, scan_orders
 from oebevseg_core.ops import cpu_kernels, selective_scan_ref
 
 
@@ -64,3 +64,24 @@ def test_branch_count_and_parameter_count_per_mode():
     assert len(normal.branches) == 1 and len(surround.branches) == 3
     # Paper Table II: +6.67 M for the normal scan, +0.75 M more for the two surround branches.
     assert abs(n_normal / 1e6 - 6.67) < 0.01 and abs((n_surround - n_normal) / 1e6 - 0.75) < 0.01
+
+
+@pytest.mark.parametrize("patch,token_dtype", [(2, torch.float32), (5, torch.float32),
+                                               (2, torch.bfloat16)])
+def test_patch_tokens_are_added_to_their_cells_and_get_the_patch_sums_back(patch, token_dtype):
+    torch.manual_seed(0)
+    h, w, d = 3, 4, 6
+    cells = torch.randn(2, h * patch, w * patch, d, requires_grad=True)
+    tokens = torch.randn(2, h * w, d).to(token_dtype).requires_grad_()
+    out = add_to_patches(cells, tokens, patch)
+    # Cell (y, x) holds the token of patch (y // P, x // P), counted by hand.
+    ys, xs = torch.meshgrid(torch.arange(h * patch), torch.arange(w * patch), indexing="ij")
+    expected = cells + tokens[:, (ys // patch) * w + xs // patch]
+    torch.testing.assert_close(out, expected.to(out.dtype))
+    g = torch.randn_like(out)
+    g_cells, g_tokens = torch.autograd.grad((out * g).sum(), [cells, tokens])
+    torch.testing.assert_close(g_cells, g)
+    sums = torch.zeros(2, h * w, d).index_add_(1, ((ys // patch) * w + xs // patch).flatten(),
+                                               g.flatten(1, 2))
+    assert g_tokens.dtype == token_dtype
+    torch.testing.assert_close(g_tokens.float(), sums.to(token_dtype).float())
