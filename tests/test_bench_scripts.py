@@ -184,3 +184,16 @@ def test_node_benchmark_refuses_a_bag_directory_that_is_not_a_bag(tmp_path):
                           str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 2
     assert f"--bag {tmp_path}: not a bag written by `oebevseg convert`" in out.stderr
+
+
+def test_bev_backward_benchmark_checks_and_times_both_passes():
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_bev_backward.py"),
+                          "--rounds", "1"], capture_output=True, text=True, timeout=300,
+                         cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    rows = [line for line in out.stdout.splitlines() if line.rstrip().endswith("x")
+            and ("instance norm" in line or "patch tokens" in line)]
+    assert len(rows) == 6, out.stdout
+    for line in rows:
+        torch_ms, ours_ms = map(float, line.split()[-3:-1])
+        assert torch_ms > 0 and ours_ms > 0
