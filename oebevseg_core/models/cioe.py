@@ -45,6 +45,11 @@ from oebevseg_core.models.lifting import (
 )
 from oebevseg_core.ops.graph_mode import in_graph_mode
 
+# A camera's PV samples above this size are recomputed in the backward instead of kept
+# (activation checkpointing): at the paper preset one camera keeps about 60 MB; at tiny (4 MB)
+# recomputing cost backward time for no memory that mattered.
+RECOMPUTE_BYTES = 16 * 2**20
+
 
 class BEVEnhance(nn.Module):
     def __init__(self, channels: int, *, norm: NormFn = instance_norm) -> None:
@@ -132,13 +137,19 @@ class PVEnhance(nn.Module):
             def attend(si, idx, bi=bi, gz=gz, valid=valid, off_b=off_b):
                 args = (value[bi, si], normalised(gz[idx, :, si]), valid[idx, :, si],
                         off_b[:, idx], weights[bi][..., idx])
-                return (checkpoint(self._attend, *args, use_reentrant=False)
-                        if torch.is_grad_enabled() else self._attend(*args))
+                if torch.is_grad_enabled() and self._sampled_bytes(len(idx)) > RECOMPUTE_BYTES:
+                    return checkpoint(self._attend, *args, use_reentrant=False)
+                return self._attend(*args)
             attended = mean_over_cameras(valid.any(1).t(), query.shape[-1], query.dtype, attend)
             # BEVFormer's residual: the query (position + center confidence) joins the
             # result; out(attended + query) as out(query) + attended^T W, without the add.
             out.append(torch.addmm(self.out(query[bi]), attended.t(), self.out.weight.t()))
         return torch.stack(out).transpose(1, 2).reshape(b, -1, ny, nx)  # (B, C_bev, Y, X)
+
+    def _sampled_bytes(self, n: int) -> int:
+        """Bytes of one camera's float32 samples for n queries (what ``_attend`` keeps for its
+        backward)."""
+        return 4 * self.pos.shape[1] * self.anchors * self.points * n
 
     def _dense(self, query, off, weights, value, P, grid_shape) -> torch.Tensor:
         """Graph mode: every camera attends for every query, masked by what it sees."""
