@@ -20,6 +20,7 @@ from common import host_line, interleaved_medians
 
 from oebevseg_core.models.ebc import add_to_patches
 from oebevseg_core.models.layers import InstanceNorm
+from oebevseg_core.util.argtypes import positive_int
 
 CL = torch.channels_last
 # (name, shape): the BEV blocks and heads (tiny / cpu, paper) and the encoder neck (paper).
@@ -63,8 +64,8 @@ def _patch_pair(d, patch):
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--rounds", type=int, default=7)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--rounds", type=positive_int, default=7)
+    p.add_argument("--threads", type=positive_int, default=2)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     print(host_line())

@@ -25,6 +25,8 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from oebevseg_core.util.argtypes import positive_int
+
 ROOT = Path(__file__).resolve().parents[1]
 
 STAGES = ("encoder", "lifting", "ebc", "compressor", "decoder", "center_block", "center_head",
@@ -125,10 +127,10 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--presets", nargs="+", default=["tiny", "paper"])
-    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--rounds", type=positive_int, default=3)
     p.add_argument("--image-size", default="800x448", help="WxH")
     p.add_argument("--bf16", action="store_true")
-    p.add_argument("--steps", type=int, default=1,
+    p.add_argument("--steps", type=positive_int, default=1,
                    help="timed steps per process after its warm-up (medians over them)")
     p.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
