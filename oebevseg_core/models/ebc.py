@@ -75,33 +75,35 @@ class ScanBranch(nn.Module):
         self.A_log = nn.Parameter(torch.log(A))
         self.D = nn.Parameter(torch.ones(d_inner))
 
+
 def add_to_patches(cells: torch.Tensor, tokens: torch.Tensor, patch: int) -> torch.Tensor:
     """cells (B, H, W, D) plus each P x P patch's token from tokens (B, H/P * W/P, D), in
     raster order: (B, H, W, D). The tokens' gradient is each patch's sum of the cells'
     gradient, taken as a sum pool over the channels-last gradient (autograd's reduction of the
-    broadcast over the patch axes measured 10-20x slower on CPU). In graph mode, the plain
-    broadcast."""
+    broadcast over the patch axes is several times slower on CPU: bench/bench_bev_backward.py).
+    In graph mode, the plain broadcast."""
+    if in_graph_mode():
+        return _broadcast_to_patches(cells, tokens, patch)
+    return _AddToPatches.apply(cells, tokens, patch)
+
+
+def _broadcast_to_patches(cells, tokens, patch):
     b, hh, ww, d = cells.shape
     h, w = hh // patch, ww // patch
-    if in_graph_mode():
-        res = cells.view(b, h, patch, w, patch, d) + tokens.view(b, h, 1, w, 1, d)
-        return res.view(b, hh, ww, d)
-    return _AddToPatches.apply(cells, tokens, patch)
+    res = cells.view(b, h, patch, w, patch, d) + tokens.view(b, h, 1, w, 1, d)
+    return res.view(b, hh, ww, d)
 
 
 class _AddToPatches(torch.autograd.Function):
     @staticmethod
     def forward(ctx, cells, tokens, patch):
-        b, hh, ww, d = cells.shape
-        h, w = hh // patch, ww // patch
         ctx.patch, ctx.dtypes = patch, (cells.dtype, tokens.dtype)
-        res = cells.view(b, h, patch, w, patch, d) + tokens.view(b, h, 1, w, 1, d)
-        return res.view(b, hh, ww, d)
+        return _broadcast_to_patches(cells, tokens, patch)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g):
-        b, hh, ww, d = g.shape
+        b, d = g.shape[0], g.shape[3]
         g_cells = g_tokens = None
         if ctx.needs_input_grad[0]:
             g_cells = g.to(ctx.dtypes[0])

@@ -20,8 +20,8 @@ class InstanceNorm(nn.GroupNorm):
     every conv after it ran in the slower layout).
 
     On channels-last float32 input with gradients wanted (outside autocast and graph mode) the
-    backward is ``_ChannelsLastInstanceNorm``'s: torch's own GroupNorm backward on
-    channels-last input measured 5-9x slower than its forward and than this one.
+    backward is ``_ChannelsLastInstanceNorm``'s: torch's own GroupNorm backward is several
+    times slower than it on channels-last input (bench/bench_bev_backward.py).
     """
 
     def __init__(self, channels: int, eps: float = 1e-5) -> None:

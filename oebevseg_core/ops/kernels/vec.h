@@ -27,8 +27,10 @@ constexpr int W = 4;  // SSE, NEON
 #endif
 typedef float vf __attribute__((vector_size(W * sizeof(float))));
 typedef int32_t vi __attribute__((vector_size(W * sizeof(int32_t))));
-// The same vector at a float's alignment: a whole block loaded or stored in one unaligned move.
-typedef float vfu __attribute__((vector_size(W * sizeof(float)), aligned(alignof(float)), may_alias));
+// The same vector at a float's alignment (and allowed to alias floats): a whole block loaded
+// or stored in one unaligned move.
+typedef float vfu
+    __attribute__((vector_size(W * sizeof(float)), aligned(alignof(float)), may_alias));
 
 // exp on every lane: Cephes' expf (round to nearest by ln 2, degree-6 polynomial), without
 // branches or libm calls. Relative error about 2e-7; 0 below about -87.3 (where the true
@@ -90,8 +92,8 @@ inline float hsum(vf v) {
     return a[0];
 }
 
-// W lanes of a (.., d) row starting at channel j0, zero past the last channel. (Whole blocks
-// copy a constant size, which compiles to one vector move instead of a memcpy call.)
+// W lanes of a (.., d) row starting at channel j0, zero past the last channel. A whole block
+// is one unaligned vector move (vfu); only a partial last block is copied lane by lane.
 inline vf load(const float* row, int64_t j0, int64_t d) {
     if (j0 + W <= d) return *reinterpret_cast<const vfu*>(row + j0);
     vf out{};
