@@ -25,7 +25,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from oebevseg_core.util.argtypes import positive_int
+from oebevseg_core.util.argtypes import image_size, positive_int
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -128,13 +128,13 @@ def main() -> None:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--presets", nargs="+", default=["tiny", "paper"])
     p.add_argument("--rounds", type=positive_int, default=3)
-    p.add_argument("--image-size", default="800x448", help="WxH")
+    p.add_argument("--image-size", type=image_size, default="800x448", help="WxH")
     p.add_argument("--bf16", action="store_true")
     p.add_argument("--steps", type=positive_int, default=1,
                    help="timed steps per process after its warm-up (medians over them)")
     p.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
-    w, h = (int(v) for v in args.image_size.lower().split("x"))
+    w, h = args.image_size
     if args.child:
         print(json.dumps(measure(args.child[0], args.child[1], (h, w), args.bf16,
                                 args.steps)))
@@ -144,7 +144,7 @@ def main() -> None:
         for preset_name in args.presets:
             for row in ROWS:
                 cmd = [sys.executable, __file__, "--child", preset_name, row,
-                       "--image-size", args.image_size, "--steps", str(args.steps)]
+                       "--image-size", f"{w}x{h}", "--steps", str(args.steps)]
                 cmd += ["--bf16"] if args.bf16 else []
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True)
                 runs[(preset_name, row)].append(json.loads(out.stdout.strip().splitlines()[-1]))
