@@ -1,20 +1,26 @@
-"""The one preprocessing path: SensorFrame -> model inputs (training, evaluation, node)."""
+"""The one preprocessing path: SensorFrame -> model inputs (training, evaluation, node).
+
+NumPy and OpenCV up to the batch: only ``collate`` needs PyTorch, and imports it, so the
+bag tools that decode frames (``convert``) start without it."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import torch
 
 from oebevseg_core.geometry import crop_intrinsics, flip_intrinsics, scale_intrinsics
 from oebevseg_core.images import REDUCTIONS, decode_rgb
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.rasterize import rasterize_lidar, rasterize_radar
 from oebevseg_core.types import SensorFrame
+
+if TYPE_CHECKING:
+    import torch
 
 
 @dataclass(frozen=True)
@@ -132,5 +138,7 @@ def prepare_frame(frame: SensorFrame, cfg: ModelConfig,
 def collate(prepared: list[dict[str, np.ndarray]], device: str | torch.device = "cpu"
             ) -> dict[str, torch.Tensor]:
     """Stack prepared frames into a batch of tensors on ``device``."""
+    import torch
+
     keys = prepared[0].keys()
     return {k: torch.from_numpy(np.stack([p[k] for p in prepared])).to(device) for k in keys}

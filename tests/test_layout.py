@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 FLOORS = {"oebevseg_core": 1, "msg_adapters": 2, "live_runtime": 3, "bags": 4,
           "oebevseg_ros": 5}
@@ -117,3 +119,28 @@ def test_the_lower_floors_load_no_ros_or_bag_module():
                          text=True).stdout
     loaded = json.loads(out.strip().splitlines()[-1])
     assert loaded == [], f"ROS/bag modules loaded by the lower floors: {loaded}"
+
+
+TORCH_FREE = """
+import sys
+from oebevseg_ros.cli import build_parser
+build_parser()
+import bags.convert, oebevseg_ros.replay, oebevseg_ros.record, oebevseg_ros.bev_node
+import oebevseg_core.data.targets, oebevseg_core.models.config, oebevseg_core.preprocess
+print('torch' in sys.modules)
+"""
+
+
+def test_the_parser_and_the_commands_that_move_bags_do_not_load_pytorch():
+    """`oebevseg --help`, replay, record, convert, and bev_node's parameter checks start in a
+    fraction of a second; PyTorch loads with the model only."""
+    out = subprocess.run([sys.executable, "-c", TORCH_FREE], check=True, capture_output=True,
+                         text=True).stdout
+    assert out.strip().splitlines()[-1] == "False"
+    import oebevseg_core.data
+    import oebevseg_core.models
+
+    assert oebevseg_core.models.OEBevSeg.__name__ == "OEBevSeg"  # still there, on first use
+    assert oebevseg_core.data.NuScenesBevDataset.__name__ == "NuScenesBevDataset"
+    with pytest.raises(AttributeError, match="no attribute 'Nothing'"):
+        oebevseg_core.models.Nothing  # noqa: B018

@@ -24,18 +24,13 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from oebevseg_core.deploy import DEFAULT_OPSET, DEFAULT_SCAN, MIN_OPSET, SCAN_FORMULATIONS
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.oebevseg import OEBevSeg
-from oebevseg_core.ops.graph_mode import SCAN_FORMULATIONS, graph_forward
+from oebevseg_core.ops.graph_mode import graph_forward
 from oebevseg_core.util.files import atomic_output
 
 OUTPUT_NAMES = ("seg", "center", "offset")
-MIN_OPSET = 16  # GridSample
-DEFAULT_OPSET = 18
-# The selective scan as ONNX Scan loops: under onnxruntime as fast as the unrolled steps or
-# faster, a graph of a third to a fifth the nodes, and two to three times quicker to export
-# (bench/bench_onnx.py).
-DEFAULT_SCAN = "loop"
 METADATA_FORMAT = "1"
 # Metadata keys of an exported model.
 META_FORMAT, META_MODEL, META_EXTRA, META_SCAN = (

@@ -18,8 +18,9 @@ import contextvars
 
 import torch
 
+from oebevseg_core.deploy import SCAN_FORMULATIONS
+
 _FORCED = contextvars.ContextVar("oebevseg_graph_mode", default=False)
-SCAN_FORMULATIONS = ("unrolled", "loop")
 _SCAN = contextvars.ContextVar("oebevseg_graph_scan", default="unrolled")
 
 

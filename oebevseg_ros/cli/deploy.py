@@ -54,8 +54,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def register(sub) -> None:
-    from oebevseg_core.deploy.onnx_export import DEFAULT_OPSET, DEFAULT_SCAN, MIN_OPSET
-    from oebevseg_core.ops.graph_mode import SCAN_FORMULATIONS
+    from oebevseg_core.deploy import DEFAULT_OPSET, DEFAULT_SCAN, MIN_OPSET, SCAN_FORMULATIONS
 
     x = add_parser(sub, "export", "a checkpoint's network as ONNX (standard operators) for "
                                   "onnxruntime, TensorRT and other runtimes", _cmd_export,
