@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -9,6 +11,15 @@ import pytest
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import generate
 from tests.lookup_fixture import lookup  # noqa: F401 - a fixture for every package's tests
+
+# The workers of a parallel run (pytest-xdist, `-n`) share the cores: each worker, and every
+# process it starts, gets its share of OpenMP threads, so that no thread spins waiting for a
+# core another worker holds. An OMP_NUM_THREADS of the user's own is kept.
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(
+        1, len(os.sched_getaffinity(0)) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))))
+    if "torch" in sys.modules:  # imported before this file: tell it too
+        sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 SMALL = SynthConfig(scenes=2, samples_per_scene=3, seed=3, image_width=480, image_height=270,
                     write_masks=True, val_fraction=0.5, workers=1)

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.domains import ros_domain
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -66,7 +68,7 @@ def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
     dump = subprocess.run(["bash", "-c", f"source {install}/setup.bash && env -0"],
                           capture_output=True, text=True, check=True).stdout
     env = dict(kv.split("=", 1) for kv in dump.split("\0") if "=" in kv)
-    env["ROS_DOMAIN_ID"] = str(170 + os.getpid() % 60)
+    env["ROS_DOMAIN_ID"] = ros_domain("package")
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     prefix = subprocess.run(
         [sys.executable, "-c", "from ament_index_python.packages import get_package_prefix; "

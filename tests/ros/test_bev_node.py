@@ -18,6 +18,7 @@ from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
 from msg_adapters.objects import detections_to_boxes
 from oebevseg_ros.listener import Listener
 from oebevseg_ros.params import model_layout
+from tests.domains import ros_domain
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "models" / "demo_cl.pt"
@@ -27,7 +28,7 @@ SCENE = "scene-0001"
 @pytest.fixture(scope="module")
 def ros_env():
     env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = str(20 + os.getpid() % 150)
+    env["ROS_DOMAIN_ID"] = ros_domain("bev_node")
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(ROOT / "config" / "fastdds_large_data.xml")
     env["RMW_FASTRTPS_USE_QOS_FROM_XML"] = "1"
@@ -143,7 +144,9 @@ def test_two_bags_of_different_calibrations_are_each_run_on_their_own(live, ros_
                                                                      tmp_path):
     """Two scenes back to back in one replay, with no rig file, the second recorded on a car
     whose LiDAR and cameras are mounted elsewhere: its /tf_static takes over from its first
-    frame, and each bag's grids are eval-bag's on that bag."""
+    frame, and each bag's grids are eval-bag's on that bag. At a quarter of the recorded
+    rate: the bags play back to back, so the first bag's last keyframe and the second's first
+    arrive together, and both model processes must be free by then on a loaded host too."""
     from tests.bagtools import recalibrated_copy
 
     proc, listener, bag, result = live
@@ -159,7 +162,7 @@ def test_two_bags_of_different_calibrations_are_each_run_on_their_own(live, ros_
     differ = [np.abs(want[1][s] - nominal[s]).max() for s in nominal]
     assert min(differ) > 0.2, differ  # its own calibration matters
     before = len(listener.messages("/bev/vehicle_grid"))
-    res = replay([bag, other], ros_env, "--rate", "0.5")
+    res = replay([bag, other], ros_env, "--rate", "0.25")
     assert res.returncode == 0, res.stderr
     try:
         grids = listener.wait_for("/bev/vehicle_grid", n=before + 6, proc=proc)[before:]

@@ -12,6 +12,7 @@ from mcap_ros2.reader import read_ros2_messages
 from rosbags.highlevel import AnyReader
 
 from bags.typestore import TYPESTORE
+from tests.domains import ros_domain
 
 ROOT = Path(__file__).resolve().parents[2]
 GT = "/gt/vehicle_grid"
@@ -19,7 +20,7 @@ GT = "/gt/vehicle_grid"
 
 @pytest.fixture
 def ros_env(monkeypatch):
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(60 + os.getpid() % 120))
+    monkeypatch.setenv("ROS_DOMAIN_ID", ros_domain("record"))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     return dict(os.environ)
 

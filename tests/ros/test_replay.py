@@ -14,6 +14,7 @@ from rosbags.highlevel import AnyReader
 from bags.typestore import TYPESTORE
 from msg_adapters.common import rclpy_lookup, stamp_to_ns
 from oebevseg_ros.replay import SENSOR_TYPES
+from tests.domains import ros_domain
 
 ROOT = Path(__file__).resolve().parents[2]
 LARGE_DATA_PROFILE = ROOT / "config" / "fastdds_large_data.xml"
@@ -24,7 +25,7 @@ GAP_TOLERANCE_S = 0.06
 
 
 def _isolated_env(monkeypatch, profile_everywhere: bool) -> dict:
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(40 + os.getpid() % 150))
+    monkeypatch.setenv("ROS_DOMAIN_ID", ros_domain("replay"))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     monkeypatch.delenv("FASTDDS_BUILTIN_TRANSPORTS", raising=False)
     if profile_everywhere:
