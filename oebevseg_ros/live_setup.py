@@ -24,6 +24,14 @@ def open_model(v: dict):
     """The checkpoint or exported model in model processes (``ModelPool``) or in the node
     (``InThreadModel``) on ``device`` through ``backend``, with the threads set as the
     parameters say."""
+    try:
+        checkpoint = resolve_package_url(v["checkpoint"])
+    except FileNotFoundError as e:
+        raise StartupError(f"checkpoint {e}") from None
+    if not os.path.isfile(checkpoint):  # said at once, before PyTorch or a model process
+        raise StartupError(f"checkpoint {checkpoint} does not exist" if not
+                           os.path.exists(checkpoint) else
+                           f"checkpoint {checkpoint} is not a file")
     import torch
 
     from live_runtime.model_process import InThreadModel, ModelPool, ModelProcessError
@@ -36,14 +44,6 @@ def open_model(v: dict):
                                         v["model_process"], device.type, os.cpu_count() or 2)
     except ValueError as e:
         raise StartupError(str(e)) from None
-    try:
-        checkpoint = resolve_package_url(v["checkpoint"])
-    except FileNotFoundError as e:
-        raise StartupError(f"checkpoint {e}") from None
-    if not os.path.isfile(checkpoint):  # said here, before any model process starts
-        raise StartupError(f"checkpoint {checkpoint} does not exist" if not
-                           os.path.exists(checkpoint) else
-                           f"checkpoint {checkpoint} is not a file")
     try:
         backend = backend_for(checkpoint, v["backend"], v["bf16"])
     except ValueError as e:
