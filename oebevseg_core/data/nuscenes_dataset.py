@@ -57,14 +57,15 @@ class BevSample:
 
 def dataset_version(dataroot: str | Path, version: str | None = None) -> str:
     """``version``, or where it is None the one version (a ``v1.0-*`` table directory) that
-    ``dataroot`` holds; DatasetError naming the choices where there are several or none."""
+    ``dataroot`` holds; DatasetError naming the choices where there are several or none, or
+    where ``dataroot`` is not a directory."""
     if str(dataroot).strip() == "":
         raise DatasetError("the nuScenes dataroot is empty; name its directory")
-    if version is not None:
-        return version
     root = Path(dataroot)
     if not root.is_dir():
         raise DatasetError(f"nuScenes dataroot {root} does not exist or is not a directory")
+    if version is not None:
+        return version
     found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name.startswith("v1.0")
                    and (p / "sample.json").is_file())
     if len(found) == 1:

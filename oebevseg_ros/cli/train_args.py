@@ -198,9 +198,10 @@ def run_configs(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig, str
     """(model config, train config, run directory as given) of `oebevseg train ARGS` (the
     directory stays a string: ``Path("")`` would be the working directory)."""
     from oebevseg_core.data.nuscenes_dataset import dataset_version
-    from oebevseg_core.engine.checkpoint import read_configs
 
     if args.resume is not None:
+        from oebevseg_core.engine.checkpoint import read_configs
+
         model_cfg, extra = read_configs(args.resume)
         if "train_config" not in extra:
             raise ValueError(f"checkpoint {args.resume} holds no training state (weights "
@@ -215,6 +216,5 @@ def run_configs(args: argparse.Namespace) -> tuple[ModelConfig, TrainConfig, str
         raise ValueError("--encoder-weights is empty; name a weights file or leave the flag "
                          "out")
     cfg = train_config_from(args)
-    if args.version is None:
-        cfg = replace(cfg, version=dataset_version(cfg.dataroot))
+    cfg = replace(cfg, version=dataset_version(cfg.dataroot, args.version))
     return model_config_from(args), cfg, args.out

@@ -25,10 +25,11 @@ RASTERIZATION_HELP = "ground truth by cell centre (ours) or fillPoly (SimpleBEV,
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from oebevseg_core.engine.trainer import Trainer
     from oebevseg_ros.cli.train_args import run_configs
 
-    model_cfg, cfg, out = run_configs(args)
+    model_cfg, cfg, out = run_configs(args)  # a bad flag or dataroot is said before PyTorch loads
+    from oebevseg_core.engine.trainer import Trainer
+
     trainer = Trainer(model_cfg, cfg, out, device=args.device, resume=args.resume,
                       progress=not args.quiet)
     st = trainer.fit()  # SIGINT/SIGTERM: InterruptedTraining, one line from main()

@@ -79,8 +79,9 @@ def test_the_version_is_the_one_the_dataroot_holds(tmp_path):
     with pytest.raises(DatasetError, match="holds versions v1.0-mini, v1.0-trainval: name one"):
         dataset_version(tmp_path)
     assert dataset_version(tmp_path, "v1.0-trainval") == "v1.0-trainval"
-    with pytest.raises(DatasetError, match="does not exist"):
-        dataset_version(tmp_path / "nowhere")
+    for version in (None, "v1.0-mini"):  # a version named does not excuse a missing root
+        with pytest.raises(DatasetError, match="does not exist"):
+            dataset_version(tmp_path / "nowhere", version)
     with pytest.raises(DatasetError, match="dataroot is empty"):
         dataset_version("", "v1.0-mini")
 
