@@ -30,19 +30,12 @@ def main() -> int:
     ap.add_argument("--bf16", action="store_true")
     ap.add_argument("--rounds", type=int, default=8, help="forwards timed (after 2 warm-ups)")
     args = ap.parse_args()
-    import torch
-
-    from oebevseg_core.engine.batch import autocast_context
-    from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
-    from oebevseg_core.engine.examples import random_inputs as inputs
     from oebevseg_core.models.config import PRESETS, preset
-    from oebevseg_core.models.oebevseg import OEBevSeg
     from oebevseg_ros.cli.train_args import model_image_size
 
     if args.threads < 1 or args.rounds < 1:
         ap.error("--threads and --rounds must be >= 1")
-    torch.set_num_threads(args.threads)
-    if args.preset is not None:
+    if args.preset is not None:  # the arguments are checked before PyTorch loads
         if args.preset not in PRESETS:
             ap.error(f"--preset {args.preset!r}: choose from {sorted(PRESETS)}")
         try:
@@ -50,6 +43,15 @@ def main() -> int:
                 "image_hw": model_image_size(args.image_size)[::-1]}
         except argparse.ArgumentTypeError as e:
             ap.error(f"--image-size: {e}")
+    import torch
+
+    from oebevseg_core.engine.batch import autocast_context
+    from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
+    from oebevseg_core.engine.examples import random_inputs as inputs
+    from oebevseg_core.models.oebevseg import OEBevSeg
+
+    torch.set_num_threads(args.threads)
+    if args.preset is not None:
         model = OEBevSeg(preset(args.preset, modality=args.modality, **size))
         label = f"preset {args.preset}, random weights"
     else:
