@@ -44,15 +44,9 @@ def test_training_stage_benchmark_runs_at_small_sizes():
     assert base_f == base_b == 0.0 and full_f > 0 and full_b > 0  # only the full model has it
 
 
-def test_bf16_training_benchmark_runs_two_real_trainings(tmp_path):
-    from oebevseg_core.synth.config import SynthConfig
-    from oebevseg_core.synth.generate import generate
-
-    world = generate(SynthConfig(scenes=2, samples_per_scene=3, seed=5, image_width=480,
-                                 image_height=270, val_fraction=0.5, workers=1),
-                     tmp_path / "nuscenes", progress=False)
+def test_bf16_training_benchmark_runs_two_real_trainings(synth_root, tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_bf16_train.py"),
-                          "--dataroot", str(world), "--steps", "5", "--image-size", "112x64",
+                          "--dataroot", str(synth_root), "--steps", "5", "--image-size", "112x64",
                           "--batch-size", "1", "--val-samples", "1", "--out",
                           str(tmp_path / "runs"),  # a 48x48 grid: bf16 is emulated on AVX2
                           "--train-args", "--bev-range 24 --bev-resolution 1"],

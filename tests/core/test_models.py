@@ -96,13 +96,13 @@ def test_tiny_every_ablation_and_modality(row, modality):
 @pytest.mark.parametrize("row,modality", [(ROWS[0], "c"), (ROWS[0], "cr"), (ROWS[0], "cl"),
                                           (ROWS[-1], "c")])
 def test_paper_widths(row, modality):
-    """The paper preset's full widths, on small images so a CPU can run it; the full model
-    on a 128 x 128 grid (the same modules, 41 % of the tokens; it took 41 s
-    on the 200 x 200 grid), the baseline rows on the paper's grid."""
+    """The paper preset's full widths, on small images and a 128 x 128 grid so that a CPU
+    runs them in seconds: the same modules and channels as on the paper's 200 x 200 grid
+    (41 % of its cells), every stride of the decoder dividing it as it does 200."""
     ebc, bev, pv = row
-    grid = BevGrid(resolution=100 / 128) if ebc != "none" else BevGrid()
     check_forward_backward(preset("paper", image_hw=(64, 112), ebc=ebc, cioe_bev=bev,
-                                  cioe_pv=pv, modality=modality, grid=grid))
+                                  cioe_pv=pv, modality=modality,
+                                  grid=BevGrid(resolution=100 / 128)))
 
 
 @pytest.mark.parametrize("modality", MODALITIES)

@@ -16,10 +16,11 @@ import torch
 
 from oebevseg_core.engine.batch import predict, run_batch, to_device
 from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
+from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.runlog import read_log
 from oebevseg_core.engine.trainer import Trainer, one_cycle
 from tests.clitools import run_main
-from tests.engine.conftest import MODEL_ARGS, SMALL_MODEL
+from tests.engine.conftest import MODEL_ARGS, SMALL_MODEL, WORLD
 
 CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
 
@@ -104,12 +105,23 @@ def _wait_for_step(run_dir, step, proc, timeout=120):
     raise AssertionError(f"no step {step} within {timeout} s")
 
 
+KILLED_RUN_STEPS = 6
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_losses(train_world, tmp_path_factory) -> dict:
+    """Each step's loss of a run of KILLED_RUN_STEPS that nothing stops, once for both ways
+    of stopping one."""
+    cfg = replace(TrainConfig(), dataroot=str(train_world), version=WORLD.version)
+    ref = tmp_path_factory.mktemp("uninterrupted")
+    subprocess.run(_train_cli(cfg, ref, KILLED_RUN_STEPS), check=True, capture_output=True)
+    return losses(ref)
+
+
 @pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
-def test_killed_run_resumes_to_the_uninterrupted_losses(train_cfg, tmp_path, how):
-    steps = 6
-    ref = tmp_path / "ref"
-    subprocess.run(_train_cli(train_cfg, ref, steps), check=True, capture_output=True)
-    want = losses(ref)
+def test_killed_run_resumes_to_the_uninterrupted_losses(train_cfg, uninterrupted_losses,
+                                                        tmp_path, how):
+    steps, want = KILLED_RUN_STEPS, uninterrupted_losses
     run = tmp_path / "run"
     proc = subprocess.Popen(_train_cli(train_cfg, run, steps, ["--checkpoint-every", "2"]),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -400,7 +400,9 @@ def test_a_namespace_moves_every_output_and_replay_says_how_to_wait_for_it(bags_
                       for d in listener.messages("/diagnostics")):
             assert proc.poll() is None and time.monotonic() - t0 < 60, "no /diagnostics"
             time.sleep(0.2)
-        bare = replay(bags_dir / SCENE, ros_env, "--wait-timeout", "3")
+        # The bare name never appears, so replay waits out the whole timeout: long enough
+        # to discover the namespaced node on a loaded machine.
+        bare = replay(bags_dir / SCENE, ros_env, "--wait-timeout", "8")
         assert bare.returncode != 0
         assert "--wait-for-node /perception/bev_node" in bare.stderr, bare.stderr
         res = subprocess.run([sys.executable, "-m", "oebevseg_ros.cli", "replay",
