@@ -21,6 +21,21 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     if "torch" in sys.modules:  # imported before this file: tell it too
         sys.modules["torch"].set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
+# The modules that take longest (a minute or more of a worker's time), longest first. A
+# parallel run hands each worker a whole module at a time: started first, these leave the short
+# modules to fill the end, so that no worker waits long on another's last module.
+LONG_MODULES = ("tests/ros/test_bev_node.py", "tests/engine/test_training.py",
+                "tests/test_bench_scripts.py", "tests/deploy/test_export.py",
+                "tests/core/test_models.py", "tests/live_runtime/test_model_process.py",
+                "tests/ros/test_replay.py", "tests/ros/test_load.py", "tests/ros/test_demo.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # a worker: every worker sorts alike
+        rank = {m: i for i, m in enumerate(LONG_MODULES)}
+        items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))
+
+
 SMALL = SynthConfig(scenes=2, samples_per_scene=3, seed=3, image_width=480, image_height=270,
                     write_masks=True, val_fraction=0.5, workers=1)
 

@@ -144,3 +144,10 @@ def test_the_parser_and_the_commands_that_move_bags_do_not_load_pytorch():
     assert oebevseg_core.data.NuScenesBevDataset.__name__ == "NuScenesBevDataset"
     with pytest.raises(AttributeError, match="no attribute 'Nothing'"):
         oebevseg_core.models.Nothing  # noqa: B018
+
+
+def test_the_long_modules_a_parallel_run_starts_first_exist():
+    from tests.conftest import LONG_MODULES
+
+    missing = [m for m in LONG_MODULES if not (ROOT / m).is_file()]
+    assert not missing, f"tests/conftest.py LONG_MODULES names no such module: {missing}"
