@@ -312,14 +312,10 @@ def usage() -> str:
 
 def _startup_error(e: Exception) -> bool:
     """A start-up failure that is the user's input (one line, exit 2), not a bug."""
+    from oebevseg_core.engine.checkpoint import CheckpointError
     from oebevseg_core.rig_yaml import RigError
 
-    # A CheckpointError needs its module loaded (and PyTorch with it): not loaded, none was
-    # raised, and a failure before the model loads stays free of PyTorch.
-    checkpoint = sys.modules.get("oebevseg_core.engine.checkpoint")
-    user_errors = (StartupError, RigError, OSError) + \
-        ((checkpoint.CheckpointError,) if checkpoint else ())
-    return isinstance(e, user_errors) or \
+    return isinstance(e, (StartupError, CheckpointError, RigError, OSError)) or \
         type(e).__name__ in ("InvalidParameterValueException", "ParameterNotDeclaredException",
                              "InvalidParameterTypeException")
 

@@ -1,16 +1,20 @@
 """Checkpoints that carry their config, load with ``weights_only=True`` and are never half
-written (temporary file, fsync, atomic rename)."""
+written (temporary file, fsync, atomic rename). PyTorch loads when a checkpoint is read or
+written, so that CheckpointError can be caught where nothing else needs it."""
 
 from __future__ import annotations
 
 from pathlib import Path
-
-import torch
+from typing import TYPE_CHECKING
 
 from oebevseg_core.engine.config import MOVED_TO_MODEL_CONFIG
 from oebevseg_core.models.config import ModelConfig
-from oebevseg_core.models.oebevseg import OEBevSeg
 from oebevseg_core.util.files import atomic_output
+
+if TYPE_CHECKING:
+    import torch
+
+    from oebevseg_core.models.oebevseg import OEBevSeg
 
 FORMAT = 1
 
@@ -21,6 +25,8 @@ class CheckpointError(ValueError):
 
 def save_checkpoint(path: str | Path, model: OEBevSeg, **extra) -> Path:
     """Write ``model`` (config + weights) and plain-data ``extra`` atomically to ``path``."""
+    import torch
+
     payload = {"format": FORMAT, "model_config": model.cfg.to_dict(),
                "state_dict": model.state_dict(), **extra}
     with atomic_output(path) as f:
@@ -72,6 +78,8 @@ def _read_payload(path: str | Path, map_location, mmap: bool = False) -> dict:
         raise CheckpointError(f"checkpoint {path} is a directory, not a checkpoint file")
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
+    import torch
+
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as e:  # noqa: BLE001 - torch raises many types for a bad file
@@ -99,6 +107,8 @@ def read_configs(path: str | Path) -> tuple[ModelConfig, dict]:
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"
                     ) -> tuple[OEBevSeg, dict]:
     """Rebuild the model from the checkpoint alone. Returns (model, the rest of the payload)."""
+    from oebevseg_core.models.oebevseg import OEBevSeg
+
     payload = _read_payload(path, map_location)
     model = OEBevSeg(ModelConfig.from_dict(payload.pop("model_config")))
     try:
