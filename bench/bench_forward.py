@@ -49,7 +49,9 @@ def main() -> int:
     from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
     from oebevseg_core.engine.examples import random_inputs as inputs
     from oebevseg_core.models.oebevseg import OEBevSeg
+    from oebevseg_core.util.heap import keep_freed_memory
 
+    keep_freed_memory()  # as the node's model processes run
     torch.set_num_threads(args.threads)
     if args.preset is not None:
         model = OEBevSeg(preset(args.preset, modality=args.modality, **size))

@@ -1,7 +1,7 @@
 """Where a training step's time goes, stage by stage: the baseline row against the full model.
 
     .venv/bin/python bench/bench_train_stages.py [--presets tiny paper] [--rounds 3]
-        [--steps 1] [--image-size 800x448] [--bf16]
+        [--steps 1] [--image-size 800x448] [--bf16] [--malloc kept|system|both]
 
 One training step = zero_grad + forward + loss + backward + clip 5 + AdamW step, batch 1, six
 cameras, random inputs and targets. Forward time per top-level module comes from forward
@@ -11,7 +11,9 @@ run twice with PV enhance). "other" is what falls between stages (concatenation,
 losses' own backward, autograd's bookkeeping). The images require grad so that the encoder's
 backward has an end to time (one extra input gradient). Each (preset, row) runs in a fresh
 process per round, the rounds interleaved, and its peak resident memory (VmHWM) is printed;
-figures are medians over the rounds.
+figures are medians over the rounds. ``--malloc``: glibc's malloc as training sets it
+(``kept``: freed memory stays in the process, oebevseg_core/util/heap.py), glibc's own
+default (``system``), or both, interleaved, one table each.
 """
 
 from __future__ import annotations
@@ -42,10 +44,18 @@ def _vmhwm_mib() -> float:
     return float("nan")
 
 
+MALLOCS = ("kept", "system")
+
+
 def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool,
-            steps: int = 1) -> dict:
+            steps: int = 1, malloc: str = "kept") -> dict:
     """One warm-up step, then ``steps`` timed steps of one model; per-stage medians over
     them, in seconds."""
+    from oebevseg_core.util.heap import keep_freed_memory
+
+    if malloc == "kept" and not keep_freed_memory():
+        raise SystemExit("--malloc kept: glibc's mallopt is not available here, or the "
+                         "environment sets glibc's malloc")
     import torch
 
     from oebevseg_core.engine.batch import autocast_context
@@ -132,52 +142,64 @@ def main() -> None:
     p.add_argument("--bf16", action="store_true")
     p.add_argument("--steps", type=positive_int, default=1,
                    help="timed steps per process after its warm-up (medians over them)")
+    p.add_argument("--malloc", choices=MALLOCS + ("both",), default="kept",
+                   help="glibc malloc as training sets it, glibc's default, or both")
     p.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
     w, h = args.image_size
     if args.child:
         print(json.dumps(measure(args.child[0], args.child[1], (h, w), args.bf16,
-                                args.steps)))
+                                args.steps, args.malloc)))
         return
+    mallocs = MALLOCS if args.malloc == "both" else (args.malloc,)
     runs = defaultdict(list)
     for _ in range(args.rounds):  # interleaved: every config sees the same machine states
         for preset_name in args.presets:
-            for row in ROWS:
-                cmd = [sys.executable, __file__, "--child", preset_name, row,
-                       "--image-size", f"{w}x{h}", "--steps", str(args.steps)]
-                cmd += ["--bf16"] if args.bf16 else []
-                out = subprocess.run(cmd, capture_output=True, text=True, check=True)
-                runs[(preset_name, row)].append(json.loads(out.stdout.strip().splitlines()[-1]))
-    med = statistics.median
+            for malloc in mallocs:
+                for row in ROWS:
+                    cmd = [sys.executable, __file__, "--child", preset_name, row,
+                           "--image-size", f"{w}x{h}", "--steps", str(args.steps),
+                           "--malloc", malloc]
+                    cmd += ["--bf16"] if args.bf16 else []
+                    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+                    runs[(preset_name, malloc, row)].append(
+                        json.loads(out.stdout.strip().splitlines()[-1]))
     print(f"training step, batch 1, six cameras at {h}x{w}, {'bf16' if args.bf16 else 'float32'}"
           f", medians of {args.rounds} interleaved rounds x {args.steps} steps (seconds)")
     for preset_name in args.presets:
-        base, full = runs[(preset_name, "baseline")], runs[(preset_name, "full")]
-        print(f"\n{preset_name} preset{'':<14}{'baseline':>20}{'full model':>22}")
-        print(f"{'':<22}{'forward':>10}{'backward':>10}{'forward':>11}{'backward':>11}")
-        for name in STAGES:
-            vals = [med([r["fwd"].get(name, 0.0) for r in rs]) for rs in (base, full)]
-            bvals = [med([r["bwd"].get(name, 0.0) for r in rs]) for rs in (base, full)]
-            if max(vals + bvals) == 0:
-                continue
-            print(f"  {name:<20}{vals[0]:>10.3f}{bvals[0]:>10.3f}{vals[1]:>11.3f}"
-                  f"{bvals[1]:>11.3f}")
-        o = [(med([r["forward"] - sum(r["fwd"].values()) for r in rs]),
-              med([r["backward"] - sum(r["bwd"].values()) for r in rs])) for rs in (base, full)]
-        print(f"  {'other (between)':<20}{o[0][0]:>10.3f}{o[0][1]:>10.3f}{o[1][0]:>11.3f}"
-              f"{o[1][1]:>11.3f}")
-        for key in ("loss", "optimizer"):
-            print(f"  {key:<20}{med([r[key] for r in base]):>20.3f}"
-                  f"{med([r[key] for r in full]):>22.3f}")
-        fb, ff = med([r["forward"] for r in base]), med([r["forward"] for r in full])
-        print(f"  {'forward':<20}{fb:>20.3f}{ff:>22.3f}   full / baseline = {ff / fb:.2f}x "
-              f"(target 1.25x)")
-        sb, sf = med([r["step"] for r in base]), med([r["step"] for r in full])
-        print(f"  {'step':<20}{sb:>20.3f}{sf:>22.3f}   full / baseline = {sf / sb:.2f}x "
-              f"(target 1.2x)")
-        print(f"  {'parameters (M)':<20}{base[0]['params_m']:>20.2f}{full[0]['params_m']:>22.2f}")
-        print(f"  {'peak RSS (MiB)':<20}{med([r['peak_mib'] for r in base]):>20.0f}"
-              f"{med([r['peak_mib'] for r in full]):>22.0f}")
+        for malloc in mallocs:
+            report(f"{preset_name} preset, malloc {malloc}",
+                   runs[(preset_name, malloc, "baseline")], runs[(preset_name, malloc, "full")])
+
+
+def report(title: str, base: list[dict], full: list[dict]) -> None:
+    """One table: each stage's forward and backward, baseline beside the full model."""
+    med = statistics.median
+    print(f"\n{title:<36}{'baseline':>20}{'full model':>22}")
+    print(f"{'':<22}{'forward':>10}{'backward':>10}{'forward':>11}{'backward':>11}")
+    for name in STAGES:
+        vals = [med([r["fwd"].get(name, 0.0) for r in rs]) for rs in (base, full)]
+        bvals = [med([r["bwd"].get(name, 0.0) for r in rs]) for rs in (base, full)]
+        if max(vals + bvals) == 0:
+            continue
+        print(f"  {name:<20}{vals[0]:>10.3f}{bvals[0]:>10.3f}{vals[1]:>11.3f}"
+              f"{bvals[1]:>11.3f}")
+    o = [(med([r["forward"] - sum(r["fwd"].values()) for r in rs]),
+          med([r["backward"] - sum(r["bwd"].values()) for r in rs])) for rs in (base, full)]
+    print(f"  {'other (between)':<20}{o[0][0]:>10.3f}{o[0][1]:>10.3f}{o[1][0]:>11.3f}"
+          f"{o[1][1]:>11.3f}")
+    for key in ("loss", "optimizer"):
+        print(f"  {key:<20}{med([r[key] for r in base]):>20.3f}"
+              f"{med([r[key] for r in full]):>22.3f}")
+    fb, ff = med([r["forward"] for r in base]), med([r["forward"] for r in full])
+    print(f"  {'forward':<20}{fb:>20.3f}{ff:>22.3f}   full / baseline = {ff / fb:.2f}x "
+          f"(target 1.25x)")
+    sb, sf = med([r["step"] for r in base]), med([r["step"] for r in full])
+    print(f"  {'step':<20}{sb:>20.3f}{sf:>22.3f}   full / baseline = {sf / sb:.2f}x "
+          f"(target 1.2x)")
+    print(f"  {'parameters (M)':<20}{base[0]['params_m']:>20.2f}{full[0]['params_m']:>22.2f}")
+    print(f"  {'peak RSS (MiB)':<20}{med([r['peak_mib'] for r in base]):>20.0f}"
+          f"{med([r['peak_mib'] for r in full]):>22.0f}")
 
 
 if __name__ == "__main__":

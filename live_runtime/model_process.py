@@ -41,7 +41,9 @@ def _serve(conn, checkpoint: str, device: str, threads: int, bf16: bool,
         from oebevseg_core.deploy.backends import load_model
         from oebevseg_core.engine.batch import predict_prepared, warm_up
         from oebevseg_core.engine.device import resolve_device
+        from oebevseg_core.util.heap import keep_freed_memory
 
+        keep_freed_memory()  # every frame's tensors come again from the heap (util.heap)
         if threads:
             torch.set_num_threads(threads)
         model, _ = load_model(checkpoint, resolve_device(device), backend, threads, bf16)

@@ -39,7 +39,9 @@ def _cmd_eval_bag(args: argparse.Namespace) -> int:
     from live_runtime.topics import GT_OBJECTS_TOPIC
     from oebevseg_core.engine.evaluate import format_iou_table, results_json
     from oebevseg_core.engine.instance_metric import format_instance_table
+    from oebevseg_core.util.heap import keep_freed_memory
 
+    keep_freed_memory()  # the model runs in this process (util.heap)
     result, _ = evaluate_bags(args.checkpoint, args.bag, args.out, device=args.device,
                               force=args.force, workers=args.workers, bf16=args.bf16,
                               slop_ms=args.slop_ms, rigs=args.rig, progress=not args.quiet,

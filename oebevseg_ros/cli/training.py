@@ -29,6 +29,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
     model_cfg, cfg, out = run_configs(args)  # a bad flag or dataroot is said before PyTorch loads
     from oebevseg_core.engine.trainer import Trainer
+    from oebevseg_core.util.heap import keep_freed_memory
+
+    keep_freed_memory()  # each step's tensors come again from the heap (util.heap)
 
     trainer = Trainer(model_cfg, cfg, out, device=args.device, resume=args.resume,
                       progress=not args.quiet)
@@ -41,8 +44,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from oebevseg_core.engine.evaluate import evaluate_checkpoints, format_tables, results_json
+    from oebevseg_core.util.heap import keep_freed_memory
 
     version = version_of(args)
+    keep_freed_memory()
     results = evaluate_checkpoints(args.checkpoint, args.dataroot, version, args.split,
                                    rasterization=args.rasterization, device=args.device,
                                    batch_size=args.batch_size, workers=args.workers,
