@@ -183,12 +183,14 @@ class PVEnhance(nn.Module):
 
 def _head_major(linear: nn.Linear, query: torch.Tensor, heads: int,
                 scale: torch.Tensor | None = None) -> torch.Tensor:
-    """linear(query) * scale for query (B, Q, dim), laid out (B, heads, Q, out / heads): the
-    output features are head-major, so one broadcast matmul gives each head its rows
-    directly. ``scale`` (out / heads,), the same for every head, is folded into the weights."""
+    """linear(query) * scale for query (B, Q, dim), as (B, heads, Q, out / heads): the output
+    features are head-major, so the result is one matrix product laid out per head (a
+    matmul broadcast over the heads measured about twice as slow, and its backward
+    materialises the query's gradient once per head). ``scale`` (out / heads,), the same for every
+    head, is folded into the weights."""
     w, bias = linear.weight, linear.bias
     if scale is not None:
         scale = scale.repeat(heads)
         w, bias = w * scale[:, None], bias * scale
-    w = w.view(heads, -1, w.shape[-1])  # (h, k, dim)
-    return torch.matmul(query[:, None], w.transpose(1, 2)) + bias.view(heads, 1, -1)
+    b, q = query.shape[:2]
+    return F.linear(query, w, bias).view(b, q, heads, -1).transpose(1, 2).contiguous()
