@@ -1,7 +1,7 @@
 """Where a training step's time goes, stage by stage: the baseline row against the full model.
 
     .venv/bin/python bench/bench_train_stages.py [--presets tiny paper] [--rounds 3]
-        [--steps 1] [--image-size 800x448] [--bf16] [--malloc kept|system|both]
+        [--steps 1] [--warmup 2] [--image-size 800x448] [--bf16] [--malloc kept|system|both]
 
 One training step = zero_grad + forward + loss + backward + clip 5 + AdamW step, batch 1, six
 cameras, random inputs and targets. Forward time per top-level module comes from forward
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import subprocess
 import sys
@@ -48,9 +49,11 @@ MALLOCS = ("kept", "system")
 
 
 def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool,
-            steps: int = 1, malloc: str = "kept") -> dict:
-    """One warm-up step, then ``steps`` timed steps of one model; per-stage medians over
-    them, in seconds."""
+            steps: int = 1, malloc: str = "kept", warmup: int = 2) -> dict:
+    """``warmup`` untimed steps, then ``steps`` timed steps of one model; per-stage medians
+    over them, in seconds. With freed memory kept, the heap grows for two steps (the second
+    still faults in pages: the backward's sizes first meet a heap laid out by the forward's),
+    then serves every step from memory it holds."""
     from oebevseg_core.util.heap import keep_freed_memory
 
     if malloc == "kept" and not keep_freed_memory():
@@ -105,6 +108,7 @@ def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool,
     def step() -> dict:
         fwd.clear()
         bwd.clear()
+        r0 = resource.getrusage(resource.RUSAGE_SELF)
         t0 = time.perf_counter()
         opt.zero_grad(set_to_none=True)
         with autocast_context(torch.device("cpu"), bf16):
@@ -117,15 +121,18 @@ def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool,
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
         opt.step()
         t4 = time.perf_counter()
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
         return {"forward": t1 - t0, "loss": t2 - t1, "backward": t3 - t2,
-                "optimizer": t4 - t3, "step": t4 - t0,
+                "optimizer": t4 - t3, "step": t4 - t0, "faults": r1.ru_minflt - r0.ru_minflt,
+                "system_s": r1.ru_stime - r0.ru_stime,
                 "fwd": dict(fwd), "bwd": dict(bwd)}
 
-    step()  # warm-up (allocator, AdamW state)
+    for _ in range(warmup):  # allocator, AdamW state
+        step()
     runs = [step() for _ in range(steps)]
     med = statistics.median
     r = {k: med([x[k] for x in runs]) for k in ("forward", "loss", "backward", "optimizer",
-                                                  "step")}
+                                                  "step", "faults", "system_s")}
     for part in ("fwd", "bwd"):
         r[part] = {name: med([x[part].get(name, 0.0) for x in runs]) for name in runs[0][part]}
     r["params_m"] = sum(p.numel() for p in model.parameters()) / 1e6
@@ -142,6 +149,8 @@ def main() -> None:
     p.add_argument("--bf16", action="store_true")
     p.add_argument("--steps", type=positive_int, default=1,
                    help="timed steps per process after its warm-up (medians over them)")
+    p.add_argument("--warmup", type=positive_int, default=2,
+                   help="untimed steps per process before the timed ones")
     p.add_argument("--malloc", choices=MALLOCS + ("both",), default="kept",
                    help="glibc malloc as training sets it, glibc's default, or both")
     p.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
@@ -149,7 +158,7 @@ def main() -> None:
     w, h = args.image_size
     if args.child:
         print(json.dumps(measure(args.child[0], args.child[1], (h, w), args.bf16,
-                                args.steps, args.malloc)))
+                                args.steps, args.malloc, args.warmup)))
         return
     mallocs = MALLOCS if args.malloc == "both" else (args.malloc,)
     runs = defaultdict(list)
@@ -159,7 +168,7 @@ def main() -> None:
                 for row in ROWS:
                     cmd = [sys.executable, __file__, "--child", preset_name, row,
                            "--image-size", f"{w}x{h}", "--steps", str(args.steps),
-                           "--malloc", malloc]
+                           "--malloc", malloc, "--warmup", str(args.warmup)]
                     cmd += ["--bf16"] if args.bf16 else []
                     out = subprocess.run(cmd, capture_output=True, text=True, check=True)
                     runs[(preset_name, malloc, row)].append(
@@ -200,6 +209,11 @@ def report(title: str, base: list[dict], full: list[dict]) -> None:
     print(f"  {'parameters (M)':<20}{base[0]['params_m']:>20.2f}{full[0]['params_m']:>22.2f}")
     print(f"  {'peak RSS (MiB)':<20}{med([r['peak_mib'] for r in base]):>20.0f}"
           f"{med([r['peak_mib'] for r in full]):>22.0f}")
+    # Pages faulted in and the kernel's CPU time, per timed step (both threads).
+    print(f"  {'page faults / step':<20}{med([r['faults'] for r in base]):>20.0f}"
+          f"{med([r['faults'] for r in full]):>22.0f}")
+    print(f"  {'system CPU s / step':<20}{med([r['system_s'] for r in base]):>20.2f}"
+          f"{med([r['system_s'] for r in full]):>22.2f}")
 
 
 if __name__ == "__main__":

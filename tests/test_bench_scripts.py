@@ -32,13 +32,13 @@ def test_model_benchmark_runs_at_small_sizes():
 def test_training_stage_benchmark_runs_at_small_sizes():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_train_stages.py"),
                           "--presets", "tiny", "--rounds", "1", "--steps", "2",
-                          "--image-size", "112x64", "--malloc", "both"],
+                          "--image-size", "112x64", "--malloc", "both", "--warmup", "1"],
                          capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     for needle in ("tiny preset, malloc kept", "tiny preset, malloc system", "encoder", "ebc",
                    "pv_enhance", "other (between)", "optimizer", "full / baseline", "peak RSS",
-                   "x 2 steps",
-                   "(target 1.25x)", "(target 1.2x)"):
+                   "page faults / step", "system CPU s / step", "x 2 steps", "(target 1.25x)",
+                   "(target 1.2x)"):
         assert needle in out.stdout, out.stdout
     ebc = next(line for line in out.stdout.splitlines() if line.strip().startswith("ebc "))
     base_f, base_b, full_f, full_b = map(float, ebc.split()[1:5])

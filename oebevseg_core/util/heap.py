@@ -26,6 +26,7 @@ M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (mallo
 
 
 KEPT = 2**31 - 1  # mallopt takes an int: blocks of 2 GiB and more are still mmap'ed
+NEVER = -1  # as M_TRIM_THRESHOLD: never trim (glibc reads it as the largest size_t)
 # Set by whoever starts the process: their malloc settings stand.
 USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_")
 
@@ -51,10 +52,12 @@ def fix_mmap_threshold(threshold: int = 1 << 20) -> bool:
 
 def keep_freed_memory() -> bool:
     """Freed memory stays in the process for the next allocation: every block below 2 GiB
-    comes from the heap, and the heap is never trimmed. True where this took effect; False
+    comes from the heap, and the heap is never trimmed (a trim threshold of 2 GiB, the
+    largest positive one, still gave several GiB back after each paper-preset step, to fault
+    in again in the next). True where this took effect; False
     where the C library has no glibc mallopt, or where the environment already sets glibc's
     malloc (``MALLOC_*_`` variables or a ``glibc.malloc`` tunable), which then stands."""
     tunables = os.environ.get("GLIBC_TUNABLES", "")
     if any(v in os.environ for v in USER_SETTINGS) or "glibc.malloc." in tunables:
         return False
-    return _mallopt(KEPT, KEPT)
+    return _mallopt(KEPT, NEVER)
