@@ -28,6 +28,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from oebevseg_core.models.config import PRESETS
 from oebevseg_core.util.argtypes import image_size, positive_int
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -143,7 +144,7 @@ def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool,
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--presets", nargs="+", default=["tiny", "paper"])
+    p.add_argument("--presets", nargs="+", default=["tiny", "paper"], choices=sorted(PRESETS))
     p.add_argument("--rounds", type=positive_int, default=3)
     p.add_argument("--image-size", type=image_size, default="800x448", help="WxH")
     p.add_argument("--bf16", action="store_true")
@@ -161,6 +162,11 @@ def main() -> None:
                                 args.steps, args.malloc, args.warmup)))
         return
     mallocs = MALLOCS if args.malloc == "both" else (args.malloc,)
+    from oebevseg_core.util.heap import user_malloc_settings
+
+    if "kept" in mallocs and user_malloc_settings():
+        p.error(f"--malloc {args.malloc}: the environment sets glibc's malloc "
+                f"({user_malloc_settings()}); unset it, or use --malloc system")
     runs = defaultdict(list)
     for _ in range(args.rounds):  # interleaved: every config sees the same machine states
         for preset_name in args.presets:
@@ -170,7 +176,10 @@ def main() -> None:
                            "--image-size", f"{w}x{h}", "--steps", str(args.steps),
                            "--malloc", malloc, "--warmup", str(args.warmup)]
                     cmd += ["--bf16"] if args.bf16 else []
-                    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+                    out = subprocess.run(cmd, capture_output=True, text=True)
+                    if out.returncode:
+                        raise SystemExit(f"{preset_name} {row} (malloc {malloc}) failed:\n"
+                                         f"{out.stderr.strip()}")
                     runs[(preset_name, malloc, row)].append(
                         json.loads(out.stdout.strip().splitlines()[-1]))
     print(f"training step, batch 1, six cameras at {h}x{w}, {'bf16' if args.bf16 else 'float32'}"

@@ -1,5 +1,6 @@
 """The benchmark scripts run (small sizes on CPU) and print their figures."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -192,3 +193,11 @@ def test_bev_backward_benchmark_checks_and_times_both_passes():
     for line in rows:
         torch_ms, ours_ms = map(float, line.split()[-3:-1])
         assert torch_ms > 0 and ours_ms > 0
+
+
+def test_training_stage_benchmark_says_when_the_environment_sets_malloc():
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_train_stages.py"),
+                          "--presets", "tiny"], capture_output=True, text=True, timeout=60,
+                         cwd=ROOT, env={**os.environ, "MALLOC_TRIM_THRESHOLD_": "0"})
+    assert out.returncode == 2
+    assert "MALLOC_TRIM_THRESHOLD_" in out.stderr and "--malloc system" in out.stderr

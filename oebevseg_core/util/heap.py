@@ -57,7 +57,16 @@ def keep_freed_memory() -> bool:
     in again in the next). True where this took effect; False
     where the C library has no glibc mallopt, or where the environment already sets glibc's
     malloc (``MALLOC_*_`` variables or a ``glibc.malloc`` tunable), which then stands."""
-    tunables = os.environ.get("GLIBC_TUNABLES", "")
-    if any(v in os.environ for v in USER_SETTINGS) or "glibc.malloc." in tunables:
+    if user_malloc_settings():
         return False
     return _mallopt(KEPT, NEVER)
+
+
+def user_malloc_settings() -> str | None:
+    """The environment variable that sets glibc's malloc for this process, if any."""
+    for name in USER_SETTINGS:
+        if name in os.environ:
+            return name
+    if "glibc.malloc." in os.environ.get("GLIBC_TUNABLES", ""):
+        return "GLIBC_TUNABLES"
+    return None
