@@ -29,6 +29,7 @@ KEPT = 2**31 - 1  # mallopt takes an int: blocks of 2 GiB and more are still mma
 NEVER = -1  # as M_TRIM_THRESHOLD: never trim (glibc reads it as the largest size_t)
 # Set by whoever starts the process: their malloc settings stand.
 USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_")
+TUNABLES = ("mmap_threshold", "trim_threshold", "top_pad")  # others (hugetlb) combine
 
 
 def _mallopt(mmap_threshold: int, trim_threshold: int) -> bool:
@@ -55,8 +56,9 @@ def keep_freed_memory() -> bool:
     comes from the heap, and the heap is never trimmed (a trim threshold of 2 GiB, the
     largest positive one, still gave several GiB back after each paper-preset step, to fault
     in again in the next). True where this took effect; False
-    where the C library has no glibc mallopt, or where the environment already sets glibc's
-    malloc (``MALLOC_*_`` variables or a ``glibc.malloc`` tunable), which then stands."""
+    where the C library has no glibc mallopt, or where the environment already sets these
+    (``MALLOC_*_`` variables, or their ``glibc.malloc`` tunables), which then stand. Other
+    tunables (``glibc.malloc.hugetlb``, say) combine with it."""
     if user_malloc_settings():
         return False
     return _mallopt(KEPT, NEVER)
@@ -67,6 +69,7 @@ def user_malloc_settings() -> str | None:
     for name in USER_SETTINGS:
         if name in os.environ:
             return name
-    if "glibc.malloc." in os.environ.get("GLIBC_TUNABLES", ""):
+    tunables = os.environ.get("GLIBC_TUNABLES", "")
+    if any(f"glibc.malloc.{t}=" in tunables for t in TUNABLES):
         return "GLIBC_TUNABLES"
     return None

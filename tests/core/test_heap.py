@@ -61,3 +61,5 @@ def test_malloc_settings_in_the_environment_stand():
     assert _probe("kept", 64, MALLOC_MMAP_THRESHOLD_="1048576")[:2] == ["False", "1"]
     assert _probe("kept", 64, GLIBC_TUNABLES="glibc.malloc.mmap_threshold=1048576")[:2] == \
         ["False", "1"]
+    # Tunables that do not set what keep_freed_memory sets combine with it.
+    assert _probe("kept", 64, GLIBC_TUNABLES="glibc.malloc.hugetlb=1") == ["True", "0", "True"]
