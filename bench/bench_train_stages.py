@@ -9,7 +9,10 @@ pre/post hooks; backward time from full backward pre/post hooks (gradient w.r.t.
 output ready -> gradient w.r.t. its input done), summed over calls (the center block and head
 run twice with PV enhance). "other" is what falls between stages (concatenation, sigmoid, the
 losses' own backward, autograd's bookkeeping). The images require grad so that the encoder's
-backward has an end to time (one extra input gradient). Each (preset, row) runs in a fresh
+backward has an end to time (one extra input gradient). The hooks cost time of their own (a
+few tenths of a second on the paper EBC's forward), so the stages come from ``--steps``
+hooked steps and the totals (forward, step, loss, optimizer, page faults) from as many
+steps without them. Each (preset, row) runs in a fresh
 process per round, the rounds interleaved, and its peak resident memory (VmHWM) is printed;
 figures are medians over the rounds. ``--malloc``: glibc's malloc as training sets it
 (``kept``: freed memory stays in the process, oebevseg_core/util/heap.py), glibc's own
@@ -83,6 +86,7 @@ def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool,
               "offset": torch.randn(1, 2, ny, nx, generator=g) * vehicle}
     fwd, bwd = defaultdict(float), defaultdict(float)
     started: dict[str, float] = {}
+    hooks, handles = [], []
 
     for name in STAGES:
         mod = getattr(model, name, None)
@@ -101,10 +105,16 @@ def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool,
         def bpost(m, grad_in, grad_out, name=name):
             bwd[name] += time.perf_counter() - started["b" + name]
 
-        mod.register_forward_pre_hook(pre)
-        mod.register_forward_hook(post)
-        mod.register_full_backward_pre_hook(bpre)
-        mod.register_full_backward_hook(bpost)
+        hooks.append((mod, pre, post, bpre, bpost))
+
+    def hooked(on: bool) -> None:
+        for h in handles:
+            h.remove()
+        handles.clear()
+        for mod, pre, post, bpre, bpost in hooks if on else ():
+            handles.extend((mod.register_forward_pre_hook(pre), mod.register_forward_hook(post),
+                            mod.register_full_backward_pre_hook(bpre),
+                            mod.register_full_backward_hook(bpost)))
 
     def step() -> dict:
         fwd.clear()
@@ -128,14 +138,20 @@ def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool,
                 "system_s": r1.ru_stime - r0.ru_stime,
                 "fwd": dict(fwd), "bwd": dict(bwd)}
 
+    hooked(True)
     for _ in range(warmup):  # allocator, AdamW state
         step()
-    runs = [step() for _ in range(steps)]
+    staged = [step() for _ in range(steps)]  # per stage, through the hooks
+    hooked(False)
+    runs = [step() for _ in range(steps)]  # the totals, without them
     med = statistics.median
     r = {k: med([x[k] for x in runs]) for k in ("forward", "loss", "backward", "optimizer",
                                                   "step", "faults", "system_s")}
     for part in ("fwd", "bwd"):
-        r[part] = {name: med([x[part].get(name, 0.0) for x in runs]) for name in runs[0][part]}
+        r[part] = {name: med([x[part].get(name, 0.0) for x in staged])
+                   for name in staged[0][part]}
+    r["hooked_forward"] = med([x["forward"] for x in staged])
+    r["hooked_backward"] = med([x["backward"] for x in staged])
     r["params_m"] = sum(p.numel() for p in model.parameters()) / 1e6
     r["peak_mib"] = _vmhwm_mib()
     return r
@@ -202,8 +218,9 @@ def report(title: str, base: list[dict], full: list[dict]) -> None:
             continue
         print(f"  {name:<20}{vals[0]:>10.3f}{bvals[0]:>10.3f}{vals[1]:>11.3f}"
               f"{bvals[1]:>11.3f}")
-    o = [(med([r["forward"] - sum(r["fwd"].values()) for r in rs]),
-          med([r["backward"] - sum(r["bwd"].values()) for r in rs])) for rs in (base, full)]
+    o = [(med([r["hooked_forward"] - sum(r["fwd"].values()) for r in rs]),
+          med([r["hooked_backward"] - sum(r["bwd"].values()) for r in rs]))
+         for rs in (base, full)]
     print(f"  {'other (between)':<20}{o[0][0]:>10.3f}{o[0][1]:>10.3f}{o[1][0]:>11.3f}"
           f"{o[1][1]:>11.3f}")
     for key in ("loss", "optimizer"):
