@@ -12,9 +12,9 @@ losses' own backward, autograd's bookkeeping). The images require grad so that t
 backward has an end to time (one extra input gradient). The hooks cost time of their own (a
 few tenths of a second on the paper EBC's forward), so the stages come from ``--steps``
 hooked steps and the totals (forward, step, loss, optimizer, page faults) from as many
-steps without them. Each (preset, row) runs in a fresh
-process per round, the rounds interleaved, and its peak resident memory (VmHWM) is printed;
-figures are medians over the rounds. ``--malloc``: glibc's malloc as training sets it
+steps without them. Each (preset, row) runs in a fresh process per round, the rounds
+interleaved, and its peak resident memory (VmHWM) is printed; figures are medians over the
+rounds. ``--malloc``: glibc's malloc as training sets it
 (``kept``: freed memory stays in the process, oebevseg_core/util/heap.py), glibc's own
 default (``system``), or both, interleaved, one table each.
 """
@@ -180,9 +180,10 @@ def main() -> None:
     mallocs = MALLOCS if args.malloc == "both" else (args.malloc,)
     from oebevseg_core.util.heap import user_malloc_settings
 
-    if "kept" in mallocs and user_malloc_settings():
-        p.error(f"--malloc {args.malloc}: the environment sets glibc's malloc "
-                f"({user_malloc_settings()}); unset it, or use --malloc system")
+    user_set = user_malloc_settings()
+    if "kept" in mallocs and user_set:
+        p.error(f"--malloc {args.malloc}: the environment sets glibc's malloc ({user_set}); "
+                "unset it, or use --malloc system")
     runs = defaultdict(list)
     for _ in range(args.rounds):  # interleaved: every config sees the same machine states
         for preset_name in args.presets:

@@ -186,8 +186,8 @@ def _head_major(linear: nn.Linear, query: torch.Tensor, heads: int,
     """linear(query) * scale for query (B, Q, dim), as (B, heads, Q, out / heads): the output
     features are head-major, so the result is one matrix product laid out per head (a
     matmul broadcast over the heads measured about twice as slow, and its backward
-    materialises the query's gradient once per head). ``scale`` (out / heads,), the same for every
-    head, is folded into the weights."""
+    materialises the query's gradient once per head). ``scale`` (out / heads,), the same for
+    every head, is folded into the weights."""
     w, bias = linear.weight, linear.bias
     if scale is not None:
         scale = scale.repeat(heads)

@@ -55,10 +55,10 @@ def keep_freed_memory() -> bool:
     """Freed memory stays in the process for the next allocation: every block below 2 GiB
     comes from the heap, and the heap is never trimmed (a trim threshold of 2 GiB, the
     largest positive one, still gave several GiB back after each paper-preset step, to fault
-    in again in the next). True where this took effect; False
-    where the C library has no glibc mallopt, or where the environment already sets these
-    (``MALLOC_*_`` variables, or their ``glibc.malloc`` tunables), which then stand. Other
-    tunables (``glibc.malloc.hugetlb``, say) combine with it."""
+    in again in the next). True where this took effect. False where the C library has no
+    glibc mallopt, or where the environment already sets these (``MALLOC_*_`` variables, or
+    their ``glibc.malloc`` tunables), which then stand. Other tunables
+    (``glibc.malloc.hugetlb``, say) combine with it."""
     if user_malloc_settings():
         return False
     return _mallopt(KEPT, NEVER)
