@@ -24,12 +24,15 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import signal
 import statistics
 import subprocess
 import sys
 import time
 from collections import defaultdict
 from pathlib import Path
+
+from common import host_line
 
 from oebevseg_core.models.config import PRESETS
 from oebevseg_core.util.argtypes import image_size, positive_int
@@ -185,26 +188,35 @@ def main() -> None:
         p.error(f"--malloc {args.malloc}: the environment sets glibc's malloc ({user_set}); "
                 "unset it, or use --malloc system")
     runs = defaultdict(list)
-    for _ in range(args.rounds):  # interleaved: every config sees the same machine states
-        for preset_name in args.presets:
-            for malloc in mallocs:
-                for row in ROWS:
-                    cmd = [sys.executable, __file__, "--child", preset_name, row,
-                           "--image-size", f"{w}x{h}", "--steps", str(args.steps),
-                           "--malloc", malloc, "--warmup", str(args.warmup)]
-                    cmd += ["--bf16"] if args.bf16 else []
-                    out = subprocess.run(cmd, capture_output=True, text=True)
-                    if out.returncode:
-                        raise SystemExit(f"{preset_name} {row} (malloc {malloc}) failed:\n"
-                                         f"{out.stderr.strip()}")
-                    runs[(preset_name, malloc, row)].append(
-                        json.loads(out.stdout.strip().splitlines()[-1]))
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops like Ctrl-C
+    try:
+        for _ in range(args.rounds):  # interleaved: every config sees the same machine states
+            for preset_name in args.presets:
+                for malloc in mallocs:
+                    for row in ROWS:
+                        runs[(preset_name, malloc, row)].append(
+                            child(args, preset_name, row, malloc))
+    except KeyboardInterrupt:  # subprocess.run has ended the running child; nothing written
+        p.exit(130, "bench_train_stages.py: interrupted\n")
+    print(host_line())
     print(f"training step, batch 1, six cameras at {h}x{w}, {'bf16' if args.bf16 else 'float32'}"
           f", medians of {args.rounds} interleaved rounds x {args.steps} steps (seconds)")
     for preset_name in args.presets:
         for malloc in mallocs:
             report(f"{preset_name} preset, malloc {malloc}",
                    runs[(preset_name, malloc, "baseline")], runs[(preset_name, malloc, "full")])
+
+
+def child(args: argparse.Namespace, preset_name: str, row: str, malloc: str) -> dict:
+    """One configuration measured in a fresh process."""
+    w, h = args.image_size
+    cmd = [sys.executable, __file__, "--child", preset_name, row, "--image-size", f"{w}x{h}",
+           "--steps", str(args.steps), "--malloc", malloc, "--warmup", str(args.warmup)]
+    cmd += ["--bf16"] if args.bf16 else []
+    out = subprocess.run(cmd, capture_output=True, text=True)
+    if out.returncode:
+        raise SystemExit(f"{preset_name} {row} (malloc {malloc}) failed:\n{out.stderr.strip()}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def report(title: str, base: list[dict], full: list[dict]) -> None:
