@@ -38,8 +38,8 @@ def test_training_stage_benchmark_runs_at_small_sizes():
     assert out.returncode == 0, out.stderr
     for needle in ("tiny preset, malloc kept", "tiny preset, malloc system", "encoder", "ebc",
                    "pv_enhance", "other (between)", "optimizer", "full / baseline", "peak RSS",
-                   "page faults / step", "system CPU s / step", "x 2 steps", "(target 1.25x)",
-                   "(target 1.2x)"):
+                   "page faults / step", "system CPU s / step", "x 2 steps", "host: ",
+                   "(target 1.25x)", "(target 1.2x)"):
         assert needle in out.stdout, out.stdout
     ebc = next(line for line in out.stdout.splitlines() if line.strip().startswith("ebc "))
     base_f, base_b, full_f, full_b = map(float, ebc.split()[1:5])
