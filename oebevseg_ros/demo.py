@@ -36,24 +36,17 @@ import numpy as np
 
 from bags.convert import T_GRID
 from bags.eval_bag import T_IMAGE32
-from bags.ground_truth import ground_truth, ground_truth_instances
-from bags.reading import checked_messages, open_bag
-from bags.typestore import TYPESTORE
 from live_runtime.topics import (
     DETECTIONS_OUT,
     GRID_OUT,
-    GT_OBJECTS_TOPIC,
     GT_TOPIC,
     HEATMAP_OUT,
     OBJECTS_OUT,
-    image_topic,
 )
-from msg_adapters.common import header_stamp_ns
-from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
-from msg_adapters.image import compressed_to_rgb
-from msg_adapters.objects import T_DETECTIONS, T_MARKERS, detections_to_boxes
+from msg_adapters.grid import occupied_cells
+from msg_adapters.objects import T_DETECTIONS, T_MARKERS
 from oebevseg_core.deploy.agreement import BACKEND_TOLERANCE, backend_agreement
-from oebevseg_core.types import CAMERA_ORDER
+from oebevseg_ros.demo_bags import camera_images, read_ground_truth, read_live, same_boxes
 from oebevseg_ros.live_run import LiveRunError, forget_unmarked_recording, run_live
 from oebevseg_ros.package_files import DEMO_CHECKPOINT
 
@@ -208,69 +201,6 @@ def _live(opts: DemoOptions, model: Path, bags: list[Path], keyframes: int, stag
     return live
 
 
-def _read_gt(bags: list[Path], grid) -> tuple[dict[int, tuple[str, np.ndarray, np.ndarray]],
-                                              dict[int, tuple[list, np.ndarray]]]:
-    """(keyframe stamp -> (bag, vehicle, visibility) from each bag's /gt/vehicle_grid,
-    keyframe stamp -> (boxes, instance map) from its /gt/objects)."""
-    out, objects, raw_objects = {}, {}, {}
-    for bag in bags:
-        reader = open_bag(bag, verify=False)
-        with contextlib.closing(reader):
-            conns = [c for c in reader.connections if c.topic in (GT_TOPIC, GT_OBJECTS_TOPIC)]
-            for c, _, raw in checked_messages(reader, bag, connections=conns):
-                msg = TYPESTORE.deserialize_cdr(raw, c.msgtype)
-                if c.topic == GT_OBJECTS_TOPIC:
-                    raw_objects[header_stamp_ns(msg)] = msg
-                    continue
-                vehicle, vis = ground_truth(msg, grid, bag)
-                out[header_stamp_ns(msg)] = (str(bag), vehicle, vis)
-    for stamp, msg in raw_objects.items():
-        if stamp in out:
-            objects[stamp] = ground_truth_instances(msg, out[stamp][2], grid)
-    return out, objects
-
-
-def _read_live(live: Path) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray], dict,
-                                    dict[int, list]]:
-    """(stamp -> grid values, stamp -> heatmap, the last diagnostics' values, stamp -> the
-    detections' boxes (x, y, yaw, length, width, score))."""
-    grids, heat, diag, boxes = {}, {}, {}, {}
-    reader = open_bag(live)
-    with contextlib.closing(reader):
-        for c, _, raw in checked_messages(reader, live):
-            msg = TYPESTORE.deserialize_cdr(raw, c.msgtype)
-            if c.topic == GRID_OUT:
-                grids[header_stamp_ns(msg)] = occupancy_to_array(msg)[0]
-            elif c.topic == HEATMAP_OUT:
-                heat[header_stamp_ns(msg)] = image32_to_bev(msg)
-            elif c.topic == DETECTIONS_OUT:
-                boxes[header_stamp_ns(msg)] = detections_to_boxes(msg)
-            elif c.topic == "/diagnostics" and msg.status:
-                diag = {kv.key: kv.value for kv in msg.status[0].values}
-    return grids, heat, diag, boxes
-
-
-def _same_boxes(a: list, vehicles: list, tol: float = 0.02) -> bool:
-    """Recorded detections ``a`` against eval-bag's vehicles: the same boxes in order."""
-    return len(a) == len(vehicles) and all(
-        np.allclose(box, (v.x, v.y, v.yaw, v.length, v.width, v.score), atol=tol)
-        for box, v in zip(a, vehicles))
-
-
-def _camera_images(bag: Path, stamp: int, slop_ns: int = 60_000_000) -> np.ndarray:
-    """The six cameras nearest ``stamp`` in ``bag``, decoded (CAMERA_ORDER)."""
-    best: dict[str, tuple[int, bytes]] = {}
-    reader = open_bag(bag, verify=False)
-    with contextlib.closing(reader):
-        conns = [c for c in reader.connections if c.topic in
-                 {image_topic(cam) for cam in CAMERA_ORDER}]
-        for c, t, raw in checked_messages(reader, bag, connections=conns,
-                                          start=stamp - slop_ns, stop=stamp + slop_ns + 1):
-            if c.topic not in best or abs(t - stamp) < abs(best[c.topic][0] - stamp):
-                best[c.topic] = (t, TYPESTORE.deserialize_cdr(raw, c.msgtype))
-    return np.stack([compressed_to_rgb(best[image_topic(cam)][1]) for cam in CAMERA_ORDER])
-
-
 def clear_pictures(pics: Path) -> None:
     """Remove an earlier run's pictures: PNG files only, or the folder is not ours to empty."""
     if not pics.exists():
@@ -292,8 +222,8 @@ def _score(opts: DemoOptions, model: Path, bags: list[Path], live: Path, grid, s
     from oebevseg_core.util.files import write_png, write_text_atomic
 
     stage("scoring the recorded outputs against the bags' ground truth, beside eval-bag")
-    gt, gt_objects = _read_gt(bags, grid)
-    grids, heat, diag, live_boxes = _read_live(live)
+    gt, gt_objects = read_ground_truth(bags, grid)
+    grids, heat, diag, live_boxes = read_live(live)
     scored = sorted(s for s in grids if s in gt)
     result.keyframes, result.scored = len(gt), len(scored)
     result.dropped = len(gt) - len(scored)
@@ -325,7 +255,7 @@ def _score(opts: DemoOptions, model: Path, bags: list[Path], live: Path, grid, s
             if s in gt_objects:
                 same_counts.add_instances(preds[s], *gt_objects[s], vis)
             differing += int((theirs != cells).sum())
-            differing_frames += not _same_boxes(mine, objects[s])
+            differing_frames += not same_boxes(mine, objects[s])
         else:
             differing += cells.size  # eval-bag could not score what the node published
             differing_frames += 1
@@ -370,7 +300,7 @@ def _score(opts: DemoOptions, model: Path, bags: list[Path], live: Path, grid, s
         center = heat.get(s, np.zeros_like(prob))
         true_boxes = [(b.center[0], b.center[1], b.yaw, b.size[1], b.size[0])
                       for b in gt_objects.get(s, ([], None))[0]]
-        sheet = prediction_sheet(_camera_images(Path(bag), s), prob, center, grid, vis,
+        sheet = prediction_sheet(camera_images(Path(bag), s), prob, center, grid, vis,
                                  title=f"{Path(bag).name} @ {s} ns: bev_node output as "
                                        "recorded", what="published grid / 100",
                                  predicted_boxes=[b[:5] for b in live_boxes.get(s, [])],
