@@ -106,11 +106,12 @@ def read_configs(path: str | Path) -> tuple[ModelConfig, dict]:
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"
                     ) -> tuple[OEBevSeg, dict]:
-    """Rebuild the model from the checkpoint alone. Returns (model, the rest of the payload)."""
-    from oebevseg_core.models.oebevseg import OEBevSeg
+    """Rebuild the model from the checkpoint alone (OE-BevSeg or an imported SimpleBEV).
+    Returns (model, the rest of the payload)."""
+    from oebevseg_core.models import build_model
 
     payload = _read_payload(path, map_location)
-    model = OEBevSeg(ModelConfig.from_dict(payload.pop("model_config")))
+    model = build_model(ModelConfig.from_dict(payload.pop("model_config")))
     try:
         model.load_state_dict(payload.pop("state_dict"))
     except RuntimeError as e:

@@ -6,7 +6,18 @@ only move bags start in a fraction of the time."""
 
 from oebevseg_core.models.config import ModelConfig, preset
 
-__all__ = ["ModelConfig", "OEBevSeg", "preset"]
+__all__ = ["ModelConfig", "OEBevSeg", "build_model", "preset"]
+
+
+def build_model(cfg: ModelConfig):
+    """The network ``cfg.arch`` names: ``OEBevSeg`` or ``SimpleBev`` (one interface)."""
+    if cfg.arch == "simplebev":
+        from oebevseg_core.models.simplebev import SimpleBev
+
+        return SimpleBev(cfg)
+    from oebevseg_core.models.oebevseg import OEBevSeg
+
+    return OEBevSeg(cfg)
 
 
 def __getattr__(name: str):

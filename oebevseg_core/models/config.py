@@ -9,6 +9,9 @@ from oebevseg_core.grid import BevGrid
 from oebevseg_core.types import RADAR_FEATURES
 
 EBC_MODES = ("none", "normal", "surround")
+# The network families: OE-BevSeg (this paper) and SimpleBEV (aharley/simple_bev's Segnet, the
+# paper's Table I baseline, whose released nuScenes checkpoints ``import-simplebev`` converts).
+ARCHS = ("oebevseg", "simplebev")
 
 
 class Modality(StrEnum):
@@ -37,6 +40,7 @@ MODALITIES = tuple(m.value for m in Modality)
 
 @dataclass(frozen=True)
 class ModelConfig:
+    arch: str = "oebevseg"
     grid: BevGrid = field(default_factory=BevGrid)
     image_hw: tuple[int, int] = (448, 800)
     # VoVNetV2 encoder (stages 2-4 of V2-99) and its stride-8 neck.
@@ -71,8 +75,19 @@ class ModelConfig:
     # Point sweeps stacked into one frame's BEV input (the keyframe's and the ones before it).
     lidar_sweeps: int = 1
     radar_sweeps: int = 3
+    # SimpleBEV only (arch "simplebev"). Its voxels live in a reference camera's frame: the
+    # camera in slot ``ref_camera`` (1: CAM_FRONT, as its evaluation uses), the grid shifted by
+    # ``scene_centroid`` in that camera's optical axes (x right, y down, z forward), with
+    # ``grid``'s extents read as x (right), z (forward) and y (down) bounds and its cells and
+    # height bins as SimpleBEV's X, Z and Y (simple_bev eval_nuscenes.py: bounds +-50, +-5,
+    # centroid (0, 1, 0), 200 x 8 x 200). ``resnet_blocks``: its ResNet-101 layer1-3 depths.
+    ref_camera: int = 1
+    scene_centroid: tuple[float, float, float] = (0.0, 1.0, 0.0)
+    resnet_blocks: tuple[int, int, int] = (3, 4, 23)
 
     def __post_init__(self) -> None:
+        if self.arch not in ARCHS:
+            raise ValueError(f"ModelConfig.arch must be one of {ARCHS}, got {self.arch!r}")
         try:
             object.__setattr__(self, "modality", Modality(self.modality))
         except ValueError:
@@ -91,6 +106,13 @@ class ModelConfig:
             raise ValueError(f"image_hw {self.image_hw} must be multiples of 16")
         if len(self.stage_conv) != 3 or len(self.stage_out) != 3 or len(self.stage_blocks) != 3:
             raise ValueError("the encoder has exactly three stages (VoVNet stages 2-4)")
+
+    @property
+    def decode_hw(self) -> tuple[int, int] | None:
+        """The input size JPEG decoding may reduce towards (``preprocess.decode_reduction``),
+        or None to decode whole: SimpleBEV resizes the full-size image (nearest neighbour), so
+        its models see the full decode, as in its dataset code."""
+        return None if self.arch == "simplebev" else self.image_hw
 
     @property
     def point_channels(self) -> int:
@@ -161,7 +183,23 @@ def lite() -> ModelConfig:
     return replace(cpu(), feat_channels=8, bev_channels=16, ebc_patch=5)
 
 
-PRESETS = {"paper": paper, "tiny": tiny, "cpu": cpu, "lite": lite}
+def simplebev_rgb() -> ModelConfig:
+    """SimpleBEV's released camera-only model (simple_bev README: ResNet-101, 448 x 800
+    (``res_scale`` 2), latent 128, 200 x 8 x 200, 47.6 IoU on nuScenes val; get_rgb_model.sh)."""
+    return ModelConfig(arch="simplebev", stem_channels=(64, 64, 64), feat_channels=128,
+                       bev_channels=128, decoder_channels=(64, 128, 256), ebc="none",
+                       cioe_bev=False, cioe_pv=False)
+
+
+def simplebev_rad() -> ModelConfig:
+    """SimpleBEV's released camera + radar model (``--use_radar --use_metaradar --nsweeps 5``,
+    no radar filters; 55.8 IoU on nuScenes val; get_rad_model.sh): the 16 radar features of
+    each voxel stacked over the height bins beside the camera features."""
+    return replace(simplebev_rgb(), modality=Modality.CAMERA_RADAR, radar_sweeps=5)
+
+
+PRESETS = {"paper": paper, "tiny": tiny, "cpu": cpu, "lite": lite,
+           "simplebev_rgb": simplebev_rgb, "simplebev_rad": simplebev_rad}
 
 
 def preset(name: str, **overrides) -> ModelConfig:

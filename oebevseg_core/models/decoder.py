@@ -47,9 +47,11 @@ class UpsampleAdd(nn.Module):
 
 
 class BevDecoder(nn.Module):
-    """(B, C, Y, X) -> (B, C, Y, X): 7x7/2 stem, ResNet-18 layer1-3, three upsample-adds."""
+    """(B, C, Y, X) -> (B, C, Y, X): 7x7/2 stem, ResNet-18 layer1-3, three upsample-adds.
+    ``norm`` normalises the upsample-adds (SimpleBEV's Decoder: InstanceNorm2d without affine)."""
 
-    def __init__(self, channels: int, widths: tuple[int, int, int] = (64, 128, 256)) -> None:
+    def __init__(self, channels: int, widths: tuple[int, int, int] = (64, 128, 256),
+                 norm: NormFn = instance_norm) -> None:
         super().__init__()
         w1, w2, w3 = widths
         self.stem = nn.Sequential(nn.Conv2d(channels, w1, 7, 2, 3, bias=False),
@@ -57,9 +59,9 @@ class BevDecoder(nn.Module):
         self.layer1 = resnet_layer(w1, w1, 1)  # 1/2
         self.layer2 = resnet_layer(w1, w2, 2)  # 1/4
         self.layer3 = resnet_layer(w2, w3, 2)  # 1/8
-        self.up3 = UpsampleAdd(w3, w2)
-        self.up2 = UpsampleAdd(w2, w1)
-        self.up1 = UpsampleAdd(w1, channels)
+        self.up3 = UpsampleAdd(w3, w2, norm)
+        self.up2 = UpsampleAdd(w2, w1, norm)
+        self.up1 = UpsampleAdd(w1, channels, norm)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         s1 = self.layer1(self.stem(x))
