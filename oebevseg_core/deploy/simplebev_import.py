@@ -27,7 +27,8 @@ _PREFIXES = (
     *(pair for theirs, ours in (("feat_head", "feat_head"), ("segmentation_head", "seg_head"),
                                 ("instance_center_head", "center_head"),
                                 ("instance_offset_head", "offset_head"))
-      for pair in ((f"decoder.{theirs}.0.", f"{ours}.0.0."), (f"decoder.{theirs}.3.", f"{ours}.1."))),
+      for pair in ((f"decoder.{theirs}.0.", f"{ours}.0.0."),
+                   (f"decoder.{theirs}.3.", f"{ours}.1."))),
     ("decoder.layer", "decoder.layer"),
     ("encoder.", "encoder."),
 )

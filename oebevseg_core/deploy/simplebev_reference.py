@@ -21,15 +21,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.engine.examples import rig_arrays
+from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.types import RADAR_FEATURES
 
 TOLERANCE = 1e-4
 OUTPUTS = ("seg", "center", "offset")
 
 
-class ReferenceError_(RuntimeError):
+class ReferenceCodeError(ValueError):
     """SimpleBEV's code could not be run from the checkout; the message says why."""
 
 
@@ -50,7 +50,7 @@ def _import_torchvision():
     try:
         import torchvision
     except ImportError as e:
-        raise ReferenceError_(f"SimpleBEV's code needs torchvision ({e}); pip install "
+        raise ReferenceCodeError(f"SimpleBEV's code needs torchvision ({e}); pip install "
                               "--no-deps torchvision") from None
     return torchvision
 
@@ -61,7 +61,7 @@ def simplebev_code(checkout: str | Path):
     run-time patches above; yields (segnet, vox, geom)."""
     root = Path(checkout).expanduser().resolve()
     if not (root / "nets" / "segnet.py").is_file() or not (root / "utils" / "vox.py").is_file():
-        raise ReferenceError_(f"{checkout} is not a checkout of aharley/simple_bev (no "
+        raise ReferenceCodeError(f"{checkout} is not a checkout of aharley/simple_bev (no "
                               "nets/segnet.py and utils/vox.py)")
     tv = _import_torchvision()
     saved_modules = {k: v for k, v in sys.modules.items()
@@ -78,7 +78,7 @@ def simplebev_code(checkout: str | Path):
         class EfficientNet:  # noqa: D401 - a stand-in that refuses to be used
             @staticmethod
             def from_pretrained(*_a, **_k):
-                raise ReferenceError_("the EfficientNet encoders need efficientnet_pytorch")
+                raise ReferenceCodeError("the EfficientNet encoders need efficientnet_pytorch")
 
         stub.EfficientNet = EfficientNet
         sys.modules["efficientnet_pytorch"] = stub
@@ -117,8 +117,8 @@ def simplebev_code(checkout: str | Path):
 
 
 def example_inputs(cfg: ModelConfig, seed: int = 0) -> dict[str, np.ndarray]:
-    """Six images and a calibration from our synthetic rig (``engine.examples.rig_arrays`` at the model's
-    input size), in our camera order: uint8 images (6, 3, H, W) drawn from ``seed``,
+    """Six images and a calibration from our synthetic rig (``engine.examples.rig_arrays`` at
+    the model's input size), in our camera order: uint8 images (6, 3, H, W) drawn from ``seed``,
     pix_T_cams (6, 3, 3), ego_T_cams (6, 4, 4) and, for the radar preset, sparse radar voxels
     (16 * Y, Z, X) on SimpleBEV's grid."""
     rng = np.random.default_rng(seed)
@@ -148,9 +148,10 @@ def run_reference(checkout: str | Path, cfg: ModelConfig, state: dict[str, torch
         net = segnet.Segnet(nz, ny, nx, vox_util, use_radar=radar, use_metaradar=radar,
                             do_rgbcompress=True, encoder_type="res101",
                             latent_dim=cfg.feat_channels)
+        state = {k.removeprefix("module."): v for k, v in state.items()}  # DataParallel's
         missing, unexpected = net.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise ReferenceError_(f"the state dict does not fit SimpleBEV's Segnet: missing "
+            raise ReferenceCodeError(f"the state dict does not fit SimpleBEV's Segnet: missing "
                                   f"{missing[:3]}, unexpected {unexpected[:3]}")
         net.eval()
         order = list(range(len(inputs["images"])))

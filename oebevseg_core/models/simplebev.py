@@ -106,27 +106,29 @@ def unproject_mean(feats: torch.Tensor, featpix_T_cams: torch.Tensor,
                    zyx: tuple[int, int, int]) -> torch.Tensor:
     """vox.py's unproject_image_to_mem for every camera, then segnet.py's mean over cameras.
 
-    feats (B, S, C, Hf, Wf); featpix_T_cams (B, S, 3, 3) for the feature map; cams_T_cam0
+    feats (B, S, C, Hf, Wf); featpix_T_cams (B, S, 4, 4) for the feature map; cams_T_cam0
     (B, S, 4, 4); xyz_cam0 (N, 3). Returns (B, C, Z, Y, X). As SimpleBEV: a voxel's pixel is
     valid when it lies in (-0.5, W - 0.5) x (-0.5, H - 0.5) in front of the camera, it is
     sampled bilinearly at the coordinate normalised by (W - 1, H - 1) but read by grid_sample
     with align_corners=False (its code's mix, kept for its weights), and the mean over cameras
-    counts, per channel, the cameras whose sample is not exactly zero."""
+    counts, per channel, the cameras whose sample is not exactly zero. The products are
+    formed in its order (pixel matrix times pose, applied to the points), one camera at a
+    time, so that memory holds two voxel grids of features instead of one per camera."""
     b, s, c, hf, wf = feats.shape
     nz, ny, nx = zyx
-    ones = torch.ones_like(xyz_cam0[:, :1])
-    xyz1 = torch.cat([xyz_cam0, ones], 1).t()  # (4, N)
+    xyz1 = torch.cat([xyz_cam0, torch.ones_like(xyz_cam0[:, :1])], 1).t()  # (4, N)
+    pix_T_cam0 = featpix_T_cams @ cams_T_cam0  # (B, S, 4, 4)
     numer = feats.new_zeros(b, c, xyz_cam0.shape[0])
     denom = feats.new_zeros(b, c, xyz_cam0.shape[0])
     for i in range(s):
-        cam = cams_T_cam0[:, i] @ xyz1  # (B, 4, N)
-        pix = featpix_T_cams[:, i] @ cam[:, :3]  # (B, 3, N)
-        depth = pix[:, 2:3].clamp(min=DEPTH_EPS)
-        u, v = pix[:, 0] / depth[:, 0], pix[:, 1] / depth[:, 0]
+        z = (cams_T_cam0[:, i] @ xyz1)[:, 2]  # (B, N)
+        pix = pix_T_cam0[:, i] @ xyz1  # (B, 4, N)
+        depth = pix[:, 2].clamp(min=DEPTH_EPS)
+        u, v = pix[:, 0] / depth, pix[:, 1] / depth
         valid = ((u > -0.5) & (u < wf - 0.5) & (v > -0.5) & (v < hf - 0.5)
-                 & (cam[:, 2] > 0.0)).to(feats.dtype)  # (B, N)
-        gx = (2.0 * (u / (wf - 1)) - 1.0).clamp(-2.0, 2.0)
-        gy = (2.0 * (v / (hf - 1)) - 1.0).clamp(-2.0, 2.0)
+                 & (z > 0.0)).to(feats.dtype)  # (B, N)
+        gx = (2.0 * (u / float(wf - 1)) - 1.0).clamp(-2.0, 2.0)
+        gy = (2.0 * (v / float(hf - 1)) - 1.0).clamp(-2.0, 2.0)
         grid = torch.stack([gx, gy], -1).unsqueeze(1)  # (B, 1, N, 2)
         values = F.grid_sample(feats[:, i], grid, align_corners=False)[:, :, 0]  # (B, C, N)
         values = values * valid.unsqueeze(1)
@@ -208,19 +210,21 @@ class SimpleBev(nn.Module):
                              f"only {s} cameras")
         images, pix_T_cams, ego_T_cams = (self.reference_first(t) for t in
                                           (images, pix_T_cams, ego_T_cams))
-        x = (images.flatten(0, 1) - self.mean) / self.std
+        # Its loader's rgb - 0.5 and its forward's + 0.5, kept: in float32 they are not a no-op
+        x = ((images.flatten(0, 1) - 0.5) + 0.5 - self.mean) / self.std
         feats = self.encoder(x)
         feats = feats.view(b, s, *feats.shape[1:])
         hf, wf = feats.shape[-2:]
         with torch.autocast(images.device.type, enabled=False):
             ego_T_cams = ego_T_cams.float()
             cam0_T_cams = rigid_inverse(ego_T_cams[:, :1]) @ ego_T_cams
-            K = pix_T_cams.float().clone()  # geom.py scale_intrinsics: fx, fy, cx, cy only
-            K = torch.stack([K[..., 0, 0] * wf / w, K[..., 1, 1] * hf / h,
-                             K[..., 0, 2] * wf / w, K[..., 1, 2] * hf / h], -1)
-            zero, one = torch.zeros_like(K[..., 0]), torch.ones_like(K[..., 0])
-            featpix = torch.stack([K[..., 0], zero, K[..., 2], zero, K[..., 1], K[..., 3],
-                                   zero, zero, one], -1).view(b, s, 3, 3)
+            # geom.py scale_intrinsics: fx, fy, cx, cy scaled into a 4 x 4, nothing else kept
+            K, sx, sy = pix_T_cams.float(), wf / float(w), hf / float(h)
+            zero, one = torch.zeros_like(K[..., 0, 0]), torch.ones_like(K[..., 0, 0])
+            featpix = torch.stack([K[..., 0, 0] * sx, zero, K[..., 0, 2] * sx, zero,
+                                   zero, K[..., 1, 1] * sy, K[..., 1, 2] * sy, zero,
+                                   zero, zero, one, zero, zero, zero, zero, one],
+                                  -1).view(b, s, 4, 4)
             mem = unproject_mean(feats.float(), featpix, rigid_inverse(cam0_T_cams),
                                  self.xyz_cam0, (*cfg.grid.shape[:1], cfg.grid.z_bins,
                                                  cfg.grid.shape[1]))

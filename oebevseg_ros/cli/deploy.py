@@ -4,6 +4,7 @@ other runtimes (``oebevseg_core.deploy``)."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from oebevseg_core.util.argtypes import int_at_least
@@ -53,6 +54,53 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _checkpoint_out(args: argparse.Namespace) -> Path:
+    """--out checked: a .pt file name, not a directory; an existing file only with --force."""
+    from oebevseg_core.util.safety import RefusedPath
+
+    if str(args.out).strip() == "":
+        raise RefusedPath("--out is empty; name the .pt checkpoint to write")
+    out = Path(args.out).expanduser()
+    if out.is_dir():
+        raise RefusedPath(f"--out {args.out} is a directory; name the .pt checkpoint to write")
+    if out.suffix.lower() != ".pt":
+        raise RefusedPath(f"--out {args.out} must end in .pt (our checkpoints' suffix)")
+    if out.exists() and not args.force:
+        raise FileExistsError(f"--out {args.out} exists (pass --force to replace it)")
+    return out
+
+
+def _cmd_import_simplebev(args: argparse.Namespace) -> int:
+    from oebevseg_core.deploy.simplebev_import import import_simplebev, read_simplebev
+    from oebevseg_core.models.config import preset
+
+    out = _checkpoint_out(args)
+    cfg = preset(args.preset)
+    model, src = import_simplebev(args.checkpoint, cfg, out)
+    n = sum(p.numel() for p in model.parameters())
+    print(f"read {src}: {len(read_simplebev(src))} SimpleBEV keys -> {args.preset} "
+          f"({cfg.modality.label}, {n / 1e6:.2f} M parameters, {cfg.image_hw[1]}x"
+          f"{cfg.image_hw[0]} input)")
+    print(f"wrote {out}")
+    if args.compare_with is None:
+        return 0
+    from oebevseg_core.deploy import simplebev_reference as ref
+
+    inputs = ref.example_inputs(cfg, seed=0)
+    theirs = ref.run_reference(args.compare_with, cfg, read_simplebev(src), inputs)
+    diff = ref.differences(ref.run_ours(model, inputs), theirs)
+    worst = max(diff.values())
+    print(f"against SimpleBEV's own Segnet.forward ({args.compare_with}), six cameras of our "
+          "synthetic rig, largest differences: " +
+          ", ".join(f"{k} {v:.2e}" for k, v in diff.items()) + " (seg after sigmoid)")
+    if worst > ref.TOLERANCE:
+        print(f"import-simplebev: the outputs differ by more than {ref.TOLERANCE:g}",
+              file=sys.stderr)
+        return 1
+    print(f"equal within {ref.TOLERANCE:g}")
+    return 0
+
+
 def register(sub) -> None:
     from oebevseg_core.deploy import DEFAULT_OPSET, DEFAULT_SCAN, MIN_OPSET, SCAN_FORMULATIONS
 
@@ -69,3 +117,18 @@ def register(sub) -> None:
                    help="the selective scan's graph: ONNX Scan loops, or every step unrolled "
                         "(for a runtime without Scan)")
     add_force(x, "a model")
+
+    i = add_parser(sub, "import-simplebev", "SimpleBEV's released checkpoint (model-*.pth) as "
+                                            "our checkpoint, optionally checked against "
+                                            "SimpleBEV's own code", _cmd_import_simplebev,
+                   writes=lambda args: args.out or None)
+    i.add_argument("--checkpoint", required=True,
+                   help="SimpleBEV's model-<step>.pth, or its directory (the newest step)")
+    i.add_argument("--preset", required=True, choices=("simplebev_rgb", "simplebev_rad"),
+                   help="camera-only (get_rgb_model.sh) or camera + radar (get_rad_model.sh)")
+    i.add_argument("--out", required=True, help="our checkpoint (.pt) to write")
+    i.add_argument("--compare-with", metavar="DIR",
+                   help="a checkout of aharley/simple_bev: run its Segnet on the same input "
+                        "and exit 1 above 1e-4 (needs torchvision, `pip install --no-deps "
+                        "torchvision`)")
+    add_force(i, "the checkpoint")
