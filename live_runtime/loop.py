@@ -73,7 +73,7 @@ class LiveLoop:
         modality = model_cfg.modality
         if rig is None and not topics.tf_static:
             raise ValueError("calibration from TF needs a /tf_static topic (or give a rig)")
-        self.builder = FrameBuilder(rig, modality, image_hw=model_cfg.image_hw) \
+        self.builder = FrameBuilder(rig, modality, image_hw=model_cfg.decode_hw) \
             if rig is not None else None
         self.tf = TfBuffer(capacity=cfg.pose_capacity) \
             if topics.tf or topics.tf_static else None
@@ -296,7 +296,7 @@ class LiveLoop:
             rig = rig_from_tf(decided.tf or self.tf, self.cfg.base_frame, images, infos, lidar,
                               radars, decided.masked, decided.static_tf)
             builder = FrameBuilder(rig, self.model_cfg.modality,
-                                   image_hw=self.model_cfg.image_hw)
+                                   image_hw=self.model_cfg.decode_hw)
         frame, report = builder.build(stamp, images, infos, lidar=lidar, radars=radars,
                                       poses=poses, masked=decided.masked)
         return PreparedFrame(decided, stamp, prepare_frame(frame, self.model_cfg), report)

@@ -109,6 +109,8 @@ def prepare_frame(frame: SensorFrame, cfg: ModelConfig,
     Returns float32 arrays: images (6, 3, H, W) in [0, 1], pix_T_cams (6, 3, 3), ego_T_cams
     (6, 4, 4) and, for radar/LiDAR modalities, points_bev (P, Y, X).
     """
+    if cfg.arch == "simplebev":
+        return _prepare_simplebev(frame, cfg, aug)
     oh, ow = cfg.image_hw
     n = len(frame.images)
     augs = [aug] * n if isinstance(aug, ResizeCrop) else list(aug)
@@ -132,6 +134,26 @@ def prepare_frame(frame: SensorFrame, cfg: ModelConfig,
         out["points_bev"] = rasterize_radar(cfg.grid, frame.radar)
     elif cfg.modality.uses_lidar:
         out["points_bev"] = rasterize_lidar(cfg.grid, frame.lidar)
+    return out
+
+
+def _prepare_simplebev(frame: SensorFrame, cfg: ModelConfig,
+                       aug: ResizeCrop | Sequence[ResizeCrop]) -> dict[str, np.ndarray]:
+    """``prepare_frame`` for the imported SimpleBEV models: its evaluation's preprocessing
+    (``oebevseg_core.simplebev_inputs``), radar voxels on the reference camera's grid."""
+    from oebevseg_core.simplebev_inputs import resize_nearest, scaled_intrinsics, voxelize_radar
+
+    if not (isinstance(aug, ResizeCrop) and aug == ResizeCrop()):
+        raise ValueError("the SimpleBEV presets run SimpleBEV's evaluation preprocessing "
+                         "only (no augmentation: they are imported, not trained here)")
+    oh, ow = cfg.image_hw
+    images = np.stack([resize_nearest(im, (oh, ow)).transpose(2, 0, 1) for im in frame.images])
+    K = np.stack([scaled_intrinsics(k, frame.image_hw, (oh, ow)) for k in frame.intrinsics])
+    out = {"images": images.astype(np.float32) / np.float32(255.0),
+           "pix_T_cams": K.astype(np.float32), "ego_T_cams": frame.ego_T_cams.astype(np.float32)}
+    if cfg.modality.uses_radar:
+        ref_T_ego = np.linalg.inv(frame.ego_T_cams[cfg.ref_camera].astype(np.float64))
+        out["points_bev"] = voxelize_radar(cfg.grid, cfg.scene_centroid, frame.radar, ref_T_ego)
     return out
 
 

@@ -41,7 +41,7 @@ def open_split(cfg: TrainConfig, model_cfg: ModelConfig, split: str, nusc=None,
         cfg.dataroot, cfg.version, split, grid=model_cfg.grid,
         use_lidar=model_cfg.modality.uses_lidar, use_radar=model_cfg.modality.uses_radar,
         lidar_sweeps=model_cfg.lidar_sweeps, radar_sweeps=model_cfg.radar_sweeps,
-        rasterization=cfg.rasterization, image_hw=model_cfg.image_hw,
+        rasterization=cfg.rasterization, image_hw=model_cfg.decode_hw,
         zoom_max=largest_zoom(cfg, augment), nusc=nusc)
 
 
@@ -90,7 +90,9 @@ class BevTrainingData(Dataset):
         for i in tqdm(range(len(self.dataset)), desc="caching keyframes", disable=not progress,
                       leave=False):
             s = self.dataset[i]
-            cache.append(replace(s, frame=shrink_frame(s.frame, self.model_cfg.image_hw, zoom)))
+            if self.model_cfg.decode_hw is not None:  # SimpleBEV's models resize the whole
+                s = replace(s, frame=shrink_frame(s.frame, self.model_cfg.image_hw, zoom))
+            cache.append(s)
         self._cache = cache
 
     def sample(self, i: int) -> BevSample:

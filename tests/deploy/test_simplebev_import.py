@@ -126,3 +126,37 @@ def test_against_simplebev_checkout(preset, states):
     inputs = ref.example_inputs(cfg, seed=1)
     theirs = ref.run_reference(os.environ["SIMPLEBEV_CHECKOUT"], cfg, states[preset], inputs)
     assert max(ref.differences(ref.run_ours(model, inputs), theirs).values()) < ref.TOLERANCE
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_imported_model_exports_and_predicts(preset, tmp_path):
+    """Export (onnxruntime = PyTorch) and the one inference path (``predict`` on SensorFrames
+    through ``prepare_frame``) take the SimpleBEV presets as they take ours."""
+    from dataclasses import replace
+
+    from oebevseg_core.deploy.backends import load_model
+    from oebevseg_core.deploy.onnx_export import export_onnx
+    from oebevseg_core.engine.batch import predict
+    from oebevseg_core.engine.examples import random_inputs
+    from oebevseg_core.types import RADAR_COLUMNS, SensorFrame
+
+    cfg = replace(fixture_config(preset), resnet_blocks=(1, 1, 1))  # a shallow, quick export
+    model = build_model(cfg).eval()
+    export_onnx(model, tmp_path / "m.onnx", extra={}, opset=18, batch=1, scan="loop")
+    ort, _ = load_model(tmp_path / "m.onnx", backend="onnxruntime")
+    inputs = random_inputs(cfg)
+    with torch.no_grad():
+        want = model(*inputs)
+    got = ort(*inputs)
+    for k in ref.OUTPUTS:
+        assert torch.allclose(torch.as_tensor(got[k]), want[k], atol=1e-4), k
+    fx = np.load(fixture_path(preset))
+    radar = np.zeros((4, len(RADAR_COLUMNS)), np.float32)
+    radar[:, :3] = [[10, 2, 0.5], [-20, 5, 1], [30, -8, 0], [5, 30, 0.2]]
+    radar[:, 3:] = 1.0
+    frame = SensorFrame(stamp_ns=5, images=fx["images"].transpose(0, 2, 3, 1).copy(),
+                        intrinsics=fx["pix_T_cams"].astype(np.float64),
+                        ego_T_cams=fx["ego_T_cams"].astype(np.float64), radar=radar)
+    pred = predict(model, [frame])[0]
+    assert pred.vehicle_prob.shape == cfg.grid.shape and pred.stamp_ns == 5
+    assert np.isfinite(pred.vehicle_prob).all() and np.isfinite(pred.offset).all()
