@@ -177,6 +177,9 @@ class Trainer:
             raise ValueError(f"--out {out_dir} already holds a run; continue it with --resume "
                              f"{out_dir / LAST} or choose another directory")
         self.ctx = distributed.setup(device)
+        if model_cfg.arch != "oebevseg":
+            raise ValueError(f"Trainer trains OE-BevSeg models; arch {model_cfg.arch!r} comes "
+                             "in through `oebevseg import-simplebev`")
         self.model_cfg, self.cfg, self.out_dir = model_cfg, cfg, out_dir
         if self.ctx.main and out_dir.is_dir():
             remove_stale_partials(out_dir)  # checkpoint writes of a killed run

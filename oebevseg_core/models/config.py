@@ -200,6 +200,8 @@ def simplebev_rad() -> ModelConfig:
 
 PRESETS = {"paper": paper, "tiny": tiny, "cpu": cpu, "lite": lite,
            "simplebev_rgb": simplebev_rgb, "simplebev_rad": simplebev_rad}
+# The presets `oebevseg train` builds; the SimpleBEV ones come in through import-simplebev.
+TRAINED_PRESETS = ("cpu", "lite", "paper", "tiny")
 
 
 def preset(name: str, **overrides) -> ModelConfig:

@@ -20,7 +20,13 @@ from oebevseg_core.engine.config import (
     upgrade_saved,
 )
 from oebevseg_core.grid import BevGrid
-from oebevseg_core.models.config import EBC_MODES, MODALITIES, PRESETS, ModelConfig, preset
+from oebevseg_core.models.config import (
+    EBC_MODES,
+    MODALITIES,
+    TRAINED_PRESETS,
+    ModelConfig,
+    preset,
+)
 from oebevseg_core.util.argtypes import image_size, positive_int
 from oebevseg_ros.cli.common import IMAGE_SIZE_HELP
 
@@ -107,7 +113,7 @@ def add_train_config(p: argparse.ArgumentParser) -> None:
 
 
 def add_model_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default=None, choices=sorted(PRESETS),
+    p.add_argument("--preset", default=None, choices=TRAINED_PRESETS,
                    help="model preset (default: paper)")
     p.add_argument("--modality", default=None, choices=MODALITIES,
                    help="c (camera), cr (+ radar) or cl (+ LiDAR) (default: the preset's, c)")

@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from oebevseg_core.data.nuscenes_dataset import DatasetError, dataset_version
-from oebevseg_core.models.config import MODALITIES, PRESETS
+from oebevseg_core.models.config import MODALITIES, PRESETS, TRAINED_PRESETS
 from oebevseg_ros.cli import build_parser, data
 from oebevseg_ros.cli.train_args import model_config_from
 from tests.clitools import run_main
@@ -22,7 +22,8 @@ def subparsers() -> dict[str, argparse.ArgumentParser]:
 
 
 def test_the_parser_s_spelled_out_choices_are_the_library_s():
-    assert data.SUMMARY_PRESETS == tuple(sorted(PRESETS))
+    assert data.SUMMARY_PRESETS == TRAINED_PRESETS
+    assert set(TRAINED_PRESETS) <= set(PRESETS)
     assert data.MODALITY_CHOICES == MODALITIES
 
 
