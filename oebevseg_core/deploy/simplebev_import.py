@@ -14,7 +14,11 @@ from pathlib import Path
 
 import torch
 
-from oebevseg_core.engine.checkpoint import CheckpointError, save_checkpoint
+from oebevseg_core.engine.checkpoint import (
+    CheckpointError,
+    describe_unreadable,
+    save_checkpoint,
+)
 from oebevseg_core.models.config import ModelConfig
 
 # SimpleBEV's key prefixes -> ours (the rest of a key is the same on both sides). Its decoder's
@@ -114,9 +118,8 @@ def read_simplebev(path: str | Path) -> dict[str, torch.Tensor]:
     try:
         payload = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001 - torch raises many types for a bad file
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0][:160]
         raise CheckpointError(f"{p} cannot be read as a weights-only torch checkpoint: "
-                              f"{first}") from None
+                              f"{describe_unreadable(p, e)}") from None
     state = payload.get("model_state_dict") if isinstance(payload, dict) else None
     if not isinstance(state, dict):
         keys = sorted(payload)[:5] if isinstance(payload, dict) else type(payload).__name__
@@ -145,6 +148,8 @@ def convert_state(state: dict[str, torch.Tensor], model: torch.nn.Module, source
         if tuple(value.shape) != tuple(want[ours].shape):
             raise CheckpointError(f"{source}: {key!r} is {tuple(value.shape)}, the model wants "
                                   f"{tuple(want[ours].shape)} (another preset or size?)")
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            raise CheckpointError(f"{source}: {key!r} holds NaN or infinite values")
         out[ours] = value
     missing = [name for name in LOSS_WEIGHTS if name not in weights]
     if not missing:
@@ -159,13 +164,15 @@ def convert_state(state: dict[str, torch.Tensor], model: torch.nn.Module, source
 
 def import_simplebev(path: str | Path, cfg: ModelConfig, out: str | Path | None = None):
     """Read SimpleBEV's checkpoint into a ``SimpleBev`` of ``cfg`` (eval mode) and, with
-    ``out``, write it as our checkpoint (config + weights). Returns (model, file read)."""
+    ``out``, write it as our checkpoint (config + weights). Returns (model, the file read,
+    its state dict as SimpleBEV's keys name it)."""
     from oebevseg_core.models.simplebev import SimpleBev
 
     src = newest_checkpoint(path)
+    state = read_simplebev(src)
     model = SimpleBev(cfg)
-    model.load_state_dict(convert_state(read_simplebev(src), model, str(src)))
+    model.load_state_dict(convert_state(state, model, str(src)))
     model.eval()
     if out is not None:
         save_checkpoint(out, model, source={"simplebev_checkpoint": src.name})
-    return model, src
+    return model, src, state

@@ -55,14 +55,23 @@ def _import_torchvision():
     return torchvision
 
 
+def check_checkout(checkout: str | Path) -> Path:
+    """The checkout's resolved root, or ReferenceCodeError if it is no simple_bev checkout."""
+    if str(checkout).strip() == "":
+        raise ReferenceCodeError("--compare-with is empty; name a checkout of "
+                                 "aharley/simple_bev")
+    root = Path(checkout).expanduser().resolve()
+    if not (root / "nets" / "segnet.py").is_file() or not (root / "utils" / "vox.py").is_file():
+        raise ReferenceCodeError(f"{checkout} is not a checkout of aharley/simple_bev (no "
+                                 "nets/segnet.py and utils/vox.py)")
+    return root
+
+
 @contextlib.contextmanager
 def simplebev_code(checkout: str | Path):
     """Import ``nets.segnet`` and ``utils.vox`` / ``utils.geom`` from ``checkout`` with the
     run-time patches above; yields (segnet, vox, geom)."""
-    root = Path(checkout).expanduser().resolve()
-    if not (root / "nets" / "segnet.py").is_file() or not (root / "utils" / "vox.py").is_file():
-        raise ReferenceCodeError(f"{checkout} is not a checkout of aharley/simple_bev (no "
-                              "nets/segnet.py and utils/vox.py)")
+    root = check_checkout(checkout)
     tv = _import_torchvision()
     saved_modules = {k: v for k, v in sys.modules.items()
                      if k in ("utils", "nets", "efficientnet_pytorch")

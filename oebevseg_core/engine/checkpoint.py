@@ -49,7 +49,7 @@ def _migrated_model_config(payload: dict) -> dict:
     return model
 
 
-def _unreadable(path: Path, error: Exception) -> str:
+def describe_unreadable(path: Path, error: Exception) -> str:
     """What is wrong with a file torch.load refused, in words: torch's checkpoints are zip
     archives, and its message for anything else is a bare byte value."""
     with open(path, "rb") as f:
@@ -84,7 +84,7 @@ def _read_payload(path: str | Path, map_location, mmap: bool = False) -> dict:
         payload = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as e:  # noqa: BLE001 - torch raises many types for a bad file
         raise CheckpointError(f"checkpoint {path} cannot be read (not a complete checkpoint "
-                              f"written by this project): {_unreadable(path, e)}") from e
+                              f"written by this project): {describe_unreadable(path, e)}") from e
     if not isinstance(payload, dict) or "model_config" not in payload or \
             "state_dict" not in payload:
         raise CheckpointError(f"checkpoint {path} has no model_config/state_dict")

@@ -38,7 +38,8 @@ def camera_plane_T(ego_T_cam: torch.Tensor, centroid: tuple[float, float, float]
     return ego_T_cam @ cam_T_plane
 
 
-def _rigid_inverse(T: torch.Tensor) -> torch.Tensor:
+def rigid_inverse(T: torch.Tensor) -> torch.Tensor:
+    """[R^T | -R^T t] of (..., 4, 4) rigid transforms (simple_bev geom.py's safe_inverse)."""
     rt = T[..., :3, :3].transpose(-1, -2)
     top = torch.cat([rt, -(rt @ T[..., :3, 3:])], -1)
     bottom = torch.zeros_like(T[..., 3:, :])
@@ -62,7 +63,7 @@ def resample_outputs(out: dict[str, torch.Tensor], src: BevGrid, ego_T_src: torc
     b = out["seg"].shape[0]
     ny, nx = dst.shape
     with torch.autocast(out["seg"].device.type, enabled=False):
-        src_T_dst = _rigid_inverse(ego_T_src.float()) @ ego_T_dst.float()  # (B, 4, 4)
+        src_T_dst = rigid_inverse(ego_T_src.float()) @ ego_T_dst.float()  # (B, 4, 4)
         pts = cell_centres(dst, out["seg"].device) @ src_T_dst.transpose(-1, -2)  # (B, N, 4)
         gx = (pts[..., 0] - src.xmin) / (src.xmax - src.xmin) * 2 - 1
         gy = (pts[..., 1] - src.ymin) / (src.ymax - src.ymin) * 2 - 1

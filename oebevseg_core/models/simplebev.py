@@ -20,11 +20,13 @@ from oebevseg_core.models.bev_resample import (
     camera_plane_T,
     ego_plane_T,
     resample_outputs,
+    rigid_inverse,
 )
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.decoder import BevDecoder
 from oebevseg_core.models.layers import Head
 from oebevseg_core.models.resnet import EXPANSION, bottleneck_stage, resnet_stem
+from oebevseg_core.simplebev_inputs import camera_grid_bounds
 from oebevseg_core.types import RADAR_FEATURES
 
 # ImageNet statistics its Segnet normalises with (segnet.py: self.mean, self.std).
@@ -76,29 +78,17 @@ class ResNetEncoder(nn.Module):
         return self.depth_layer(self.upsampling_layer(self.layer3(x1), x1))
 
 
-def voxel_centres(cfg: ModelConfig, device=None) -> torch.Tensor:
+def voxel_centres(cfg: ModelConfig) -> torch.Tensor:
     """(Z * Y * X, 3) voxel centres in the reference camera's frame, SimpleBEV's memory order
     (Z forward, Y down, X right; x fastest), as vox.py's Mem2Ref of gridcloud3d."""
-    g, (cx, cy, cz) = cfg.grid, cfg.scene_centroid
-    nz, nx = g.shape
-    ny = g.z_bins
+    (x0, dx, nx), (y0, dy, ny), (z0, dz, nz) = camera_grid_bounds(cfg.grid, cfg.scene_centroid)
 
-    def centres(lo: float, hi: float, n: int, shift: float) -> torch.Tensor:
-        size = (hi - lo) / n
-        return (torch.arange(n, dtype=torch.float64) + 0.5) * size + lo + shift
+    def centres(lo: float, size: float, n: int) -> torch.Tensor:
+        return (torch.arange(n, dtype=torch.float64) + 0.5) * size + lo
 
-    z, y, x = torch.meshgrid(centres(g.ymin, g.ymax, nz, cz), centres(g.zmin, g.zmax, ny, cy),
-                             centres(g.xmin, g.xmax, nx, cx), indexing="ij")
-    return torch.stack([x, y, z], -1).reshape(-1, 3).to(device=device, dtype=torch.float32)
-
-
-def rigid_inverse(T: torch.Tensor) -> torch.Tensor:
-    """[R^T | -R^T t] of (..., 4, 4) rigid transforms (geom.py safe_inverse)."""
-    rt = T[..., :3, :3].transpose(-1, -2)
-    inv = T.clone()
-    inv[..., :3, :3] = rt
-    inv[..., :3, 3:] = -(rt @ T[..., :3, 3:])
-    return inv
+    z, y, x = torch.meshgrid(centres(z0, dz, nz), centres(y0, dy, ny), centres(x0, dx, nx),
+                             indexing="ij")
+    return torch.stack([x, y, z], -1).reshape(-1, 3).float()
 
 
 def unproject_mean(feats: torch.Tensor, featpix_T_cams: torch.Tensor,

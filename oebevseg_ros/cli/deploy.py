@@ -11,32 +11,44 @@ from oebevseg_core.util.argtypes import int_at_least
 from oebevseg_ros.cli.common import add_force, add_parser
 
 
-def _export_out(args: argparse.Namespace) -> Path:
-    """--out checked: an .onnx file name, not a directory; an existing file only with --force
-    and only when this command wrote it."""
+def _output_file(args: argparse.Namespace, suffix: str, what: str, ours, ours_words: str
+                 ) -> Path:
+    """--out checked: a ``suffix`` file name, not a directory; an existing file only with
+    --force and only when ``ours(path)`` reads it as ``ours_words`` (it raises ValueError
+    otherwise)."""
     from oebevseg_core.util.safety import RefusedPath
 
     if str(args.out).strip() == "":
-        raise RefusedPath("--out is empty; name the .onnx file to write")
+        raise RefusedPath(f"--out is empty; name the {suffix} file to write")
     out = Path(args.out).expanduser()
     if out.is_dir():
-        raise RefusedPath(f"--out {args.out} is a directory; name the .onnx file to write")
-    if out.suffix.lower() != ".onnx":
-        raise RefusedPath(f"--out {args.out} must end in .onnx (the backends pick the runtime "
-                          "by the suffix)")
+        raise RefusedPath(f"--out {args.out} is a directory; name the {suffix} file to write")
+    if out.suffix.lower() != suffix:
+        raise RefusedPath(f"--out {args.out} must end in {suffix} (the backends pick the "
+                          "runtime by the suffix)")
     if out.exists():
         if not args.force:
-            raise FileExistsError(f"--out {args.out} exists (pass --force to replace a model "
+            raise FileExistsError(f"--out {args.out} exists (pass --force to replace a {what} "
                                   "this command wrote)")
-        from oebevseg_core.deploy.backends import read_metadata
-
         try:
-            read_metadata(out)
+            ours(out)
         except ValueError:
-            raise RefusedPath(f"--out {args.out} is not a model `oebevseg export` wrote; "
-                              "--force only replaces those, so remove it yourself if you "
-                              "mean it") from None
+            raise RefusedPath(f"--out {args.out} is not {ours_words}; --force only replaces "
+                              "those, so remove it yourself if you mean it") from None
     return out
+
+
+def _export_out(args: argparse.Namespace) -> Path:
+    from oebevseg_core.deploy.backends import read_metadata
+
+    return _output_file(args, ".onnx", "model", read_metadata,
+                        "a model `oebevseg export` wrote")
+
+
+def _checkpoint_out(args: argparse.Namespace) -> Path:
+    from oebevseg_core.engine.checkpoint import read_configs
+
+    return _output_file(args, ".pt", "checkpoint", read_configs, "one of our checkpoints")
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -54,31 +66,24 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _checkpoint_out(args: argparse.Namespace) -> Path:
-    """--out checked: a .pt file name, not a directory; an existing file only with --force."""
-    from oebevseg_core.util.safety import RefusedPath
-
-    if str(args.out).strip() == "":
-        raise RefusedPath("--out is empty; name the .pt checkpoint to write")
-    out = Path(args.out).expanduser()
-    if out.is_dir():
-        raise RefusedPath(f"--out {args.out} is a directory; name the .pt checkpoint to write")
-    if out.suffix.lower() != ".pt":
-        raise RefusedPath(f"--out {args.out} must end in .pt (our checkpoints' suffix)")
-    if out.exists() and not args.force:
-        raise FileExistsError(f"--out {args.out} exists (pass --force to replace it)")
-    return out
-
-
 def _cmd_import_simplebev(args: argparse.Namespace) -> int:
-    from oebevseg_core.deploy.simplebev_import import import_simplebev, read_simplebev
+    from oebevseg_core.deploy.simplebev_import import import_simplebev
     from oebevseg_core.models.config import preset
+    from oebevseg_core.util.interrupt import signals_raise
 
+    with signals_raise():
+        return _import_simplebev(args, preset(args.preset), import_simplebev)
+
+
+def _import_simplebev(args: argparse.Namespace, cfg, import_simplebev) -> int:
     out = _checkpoint_out(args)
-    cfg = preset(args.preset)
-    model, src = import_simplebev(args.checkpoint, cfg, out)
+    if args.compare_with is not None:  # before anything is written
+        from oebevseg_core.deploy.simplebev_reference import check_checkout
+
+        check_checkout(args.compare_with)
+    model, src, state = import_simplebev(args.checkpoint, cfg, out)
     n = sum(p.numel() for p in model.parameters())
-    print(f"read {src}: {len(read_simplebev(src))} SimpleBEV keys -> {args.preset} "
+    print(f"read {src}: {len(state)} SimpleBEV keys -> {args.preset} "
           f"({cfg.modality.label}, {n / 1e6:.2f} M parameters, {cfg.image_hw[1]}x"
           f"{cfg.image_hw[0]} input)")
     print(f"wrote {out}")
@@ -87,7 +92,7 @@ def _cmd_import_simplebev(args: argparse.Namespace) -> int:
     from oebevseg_core.deploy import simplebev_reference as ref
 
     inputs = ref.example_inputs(cfg, seed=0)
-    theirs = ref.run_reference(args.compare_with, cfg, read_simplebev(src), inputs)
+    theirs = ref.run_reference(args.compare_with, cfg, state, inputs)
     diff = ref.differences(ref.run_ours(model, inputs), theirs)
     worst = max(diff.values())
     print(f"against SimpleBEV's own Segnet.forward ({args.compare_with}), six cameras of our "

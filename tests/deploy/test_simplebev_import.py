@@ -22,7 +22,7 @@ from oebevseg_core.deploy.simplebev_import import (
 )
 from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
 from oebevseg_core.models import build_model
-from tests.simplebev_fixture import PRESETS, fixture_config, fixture_path, full_state
+from tests.helpers.simplebev import PRESETS, fixture_config, fixture_path, full_state
 
 
 def write_simplebev(directory, state, step=1234):
@@ -44,7 +44,8 @@ def test_imported_model_equals_simplebev_segnet(preset, states, tmp_path):
     fx = np.load(fixture_path(preset))
     write_simplebev(tmp_path / "ckpt", states[preset], step=10)
     write_simplebev(tmp_path / "ckpt", {"bad": torch.zeros(1)}, step=9)  # older: not read
-    model, src = import_simplebev(tmp_path / "ckpt", fixture_config(preset), tmp_path / "m.pt")
+    model, src, _ = import_simplebev(tmp_path / "ckpt", fixture_config(preset),
+                                     tmp_path / "m.pt")
     assert src.name == "model-000000010.pth"
     inputs = {k: fx[k] for k in ("images", "pix_T_cams", "ego_T_cams", "points_bev") if k in fx}
     assert ("points_bev" in inputs) == (preset == "simplebev_rad")
@@ -91,6 +92,11 @@ def test_refusals_name_the_key(states, tmp_path):
     # The radar model's file does not fit the camera-only preset.
     with pytest.raises(CheckpointError, match="bev_compressor"):
         convert_state(states["simplebev_rad"], model, "f")
+    nan = dict(good)
+    nan["module.encoder.layer3.5.bn2.running_var"] = torch.full_like(
+        good["module.encoder.layer3.5.bn2.running_var"], float("nan"))
+    with pytest.raises(CheckpointError, match=r"layer3\.5\.bn2\.running_var.*NaN"):
+        convert_state(nan, model, "f")
     no_loss = {k: v for k, v in good.items() if not k.endswith("offset_weight")}
     with pytest.raises(CheckpointError, match="offset_weight"):
         convert_state(no_loss, model, "f")
