@@ -9,7 +9,7 @@ import pytest
 
 from bags.convert import convert, remove_stale_partials
 from oebevseg_core.util.safety import RefusedPath
-from tests.core.test_force_safety import intact, precious
+from tests.helpers.files import intact, precious
 
 
 def test_convert_force_replaces_bags_only_and_clears_stale_partials(synth_root, bags_dir,

@@ -7,7 +7,7 @@ from oebevseg_core.grid import BevGrid
 from oebevseg_core.models import preset
 from oebevseg_core.models.cioe import PVEnhance
 from oebevseg_core.models.lifting import project_to_features
-from tests.core.test_models import rig_tensors
+from tests.helpers.models import rig_tensors
 
 
 def dense_pv(pv: PVEnhance, heat, img_feats, pix_T_cams, ego_T_cams, image_hw):

@@ -16,7 +16,7 @@ from oebevseg_core.models.backbone_weights import (
 )
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.models.vovnet import VoVNetEncoder
-from tests.core.test_backbone_and_checkpoint import random_conv_norm, timm_state_dict
+from tests.helpers.models import random_conv_norm, timm_state_dict
 
 PREFIX = "backbone.bottom_up."  # where DD3D's checkpoints keep the VoVNet
 

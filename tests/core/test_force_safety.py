@@ -11,21 +11,10 @@ import pytest
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import MARKER, generate
 from oebevseg_core.util.safety import RefusedPath, check_output_path
+from tests.helpers.files import intact, precious
 
 CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def precious(d: Path) -> Path:
-    d.mkdir(parents=True, exist_ok=True)
-    (d / "thesis.tex").write_text("years of work")
-    (d / "sub").mkdir(exist_ok=True)
-    (d / "sub" / "data.bin").write_bytes(b"\x01" * 10)
-    return d
-
-
-def intact(d: Path) -> bool:
-    return (d / "thesis.tex").read_text() == "years of work" and (d / "sub" / "data.bin").is_file()
 
 
 @pytest.mark.parametrize("out", ["", ".", "..", "~", "/"])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from oebevseg_core.engine.examples import random_inputs, rig_arrays
+from oebevseg_core.engine.examples import random_inputs
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.models import OEBevSeg, preset
 from oebevseg_core.models.config import MODALITIES, TABLE_II_ROWS, ModelConfig
@@ -15,10 +15,6 @@ from oebevseg_core.models.vovnet import VoVNetEncoder
 from tests.engine.conftest import SMALL_GRID
 
 ROWS = [r[1:] for r in TABLE_II_ROWS]
-
-
-def rig_tensors(cfg: ModelConfig, cams=6):
-    return tuple(torch.from_numpy(a)[None] for a in rig_arrays(cfg, cams))
 
 
 def inputs(cfg: ModelConfig, seed=0, cams=6):

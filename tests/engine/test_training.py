@@ -283,7 +283,7 @@ def test_a_world_without_validation_keyframes_trains_and_says_so_once(tmp_path, 
 
 
 def test_train_starts_the_encoder_from_a_weights_file(train_cfg, tmp_path):
-    from tests.core.test_backbone_and_checkpoint import timm_state_dict
+    from tests.helpers.models import timm_state_dict
 
     sd = timm_state_dict(SMALL_MODEL)
     weights = tmp_path / "ese_vovnet99b.pth"

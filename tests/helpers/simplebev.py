@@ -12,7 +12,7 @@ from oebevseg_core.grid import BevGrid
 from oebevseg_core.models.config import ModelConfig, preset
 
 PRESETS = ("simplebev_rgb", "simplebev_rad")
-FIXTURES = Path(__file__).parent / "fixtures"
+FIXTURES = Path(__file__).parents[1] / "fixtures"
 
 
 def fixture_config(name: str) -> ModelConfig:
