@@ -24,8 +24,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--preset", default=None,
                     help="a preset with random weights instead of the checkpoint")
-    ap.add_argument("--modality", default="cl", choices=("c", "cr", "cl"),
-                    help="with --preset")
+    ap.add_argument("--modality", default=None, choices=("c", "cr", "cl"),
+                    help="with --preset (default: cl, or the SimpleBEV preset's own)")
     ap.add_argument("--image-size", default=None, metavar="WxH", help="with --preset")
     ap.add_argument("--bf16", action="store_true")
     ap.add_argument("--rounds", type=int, default=8, help="forwards timed (after 2 warm-ups)")
@@ -48,13 +48,15 @@ def main() -> int:
     from oebevseg_core.engine.batch import autocast_context
     from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
     from oebevseg_core.engine.examples import random_inputs as inputs
-    from oebevseg_core.models.oebevseg import OEBevSeg
+    from oebevseg_core.models import build_model
     from oebevseg_core.util.heap import keep_freed_memory
 
     keep_freed_memory()  # as the node's model processes run
     torch.set_num_threads(args.threads)
     if args.preset is not None:
-        model = OEBevSeg(preset(args.preset, modality=args.modality, **size))
+        modality = args.modality or ("cl" if not args.preset.startswith("simplebev") else None)
+        overrides = size | ({"modality": modality} if modality else {})
+        model = build_model(preset(args.preset, **overrides))
         label = f"preset {args.preset}, random weights"
     else:
         try:

@@ -116,7 +116,8 @@ def test_forward_benchmark_times_every_stage(argv):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (("--preset", "bogus"), "--preset 'bogus': choose from ['cpu', 'lite', 'paper', 'tiny']"),
+    (("--preset", "bogus"), "--preset 'bogus': choose from ['cpu', 'lite', 'paper', "
+                            "'simplebev_rad', 'simplebev_rgb', 'tiny']"),
     (("--preset", "cpu", "--image-size", "100x7"), "--image-size: size '100x7'"),
 ])
 def test_forward_benchmark_refuses_bad_arguments_in_one_line(argv, message):

@@ -134,19 +134,16 @@ def test_against_simplebev_checkout(preset, states):
     assert max(ref.differences(ref.run_ours(model, inputs), theirs).values()) < ref.TOLERANCE
 
 
-@pytest.mark.parametrize("preset", PRESETS)
-def test_imported_model_exports_and_predicts(preset, tmp_path):
-    """Export (onnxruntime = PyTorch) and the one inference path (``predict`` on SensorFrames
-    through ``prepare_frame``) take the SimpleBEV presets as they take ours."""
+def test_imported_model_exports(tmp_path):
+    """onnxruntime = PyTorch for the radar preset (the camera-only graph is the same without
+    the radar channels), at a shallow ResNet for a quick export."""
     from dataclasses import replace
 
     from oebevseg_core.deploy.backends import load_model
     from oebevseg_core.deploy.onnx_export import export_onnx
-    from oebevseg_core.engine.batch import predict
     from oebevseg_core.engine.examples import random_inputs
-    from oebevseg_core.types import RADAR_COLUMNS, SensorFrame
 
-    cfg = replace(fixture_config(preset), resnet_blocks=(1, 1, 1))  # a shallow, quick export
+    cfg = replace(fixture_config("simplebev_rad"), resnet_blocks=(1, 1, 1))
     model = build_model(cfg).eval()
     export_onnx(model, tmp_path / "m.onnx", extra={}, opset=18, batch=1, scan="loop")
     ort, _ = load_model(tmp_path / "m.onnx", backend="onnxruntime")
@@ -156,6 +153,17 @@ def test_imported_model_exports_and_predicts(preset, tmp_path):
     got = ort(*inputs)
     for k in ref.OUTPUTS:
         assert torch.allclose(torch.as_tensor(got[k]), want[k], atol=1e-4), k
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_imported_model_predicts_from_sensor_frames(preset):
+    """The one inference path (``predict`` on SensorFrames through ``prepare_frame``) takes
+    the SimpleBEV presets as it takes ours."""
+    from oebevseg_core.engine.batch import predict
+    from oebevseg_core.types import RADAR_COLUMNS, SensorFrame
+
+    cfg = fixture_config(preset)
+    model = build_model(cfg).eval()
     fx = np.load(fixture_path(preset))
     radar = np.zeros((4, len(RADAR_COLUMNS)), np.float32)
     radar[:, :3] = [[10, 2, 0.5], [-20, 5, 1], [30, -8, 0], [5, 30, 0.2]]
