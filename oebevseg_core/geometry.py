@@ -159,6 +159,16 @@ def mirror_matrix(flip_x: bool, flip_y: bool) -> np.ndarray:
     return np.diag([-1.0 if flip_x else 1.0, -1.0 if flip_y else 1.0, 1.0, 1.0])
 
 
+def cam_T_plane(centroid) -> np.ndarray:
+    """4x4 pose, in a camera's optical axes (x right, y down, z forward), of that camera's BEV
+    plane as SimpleBEV lays its grid out (utils/vox.py): a along x, b along z, c up (-y), the
+    origin at the scene centroid (cx, cy, cz). ego_T_cam @ cam_T_plane is the plane's ego pose
+    (``models.bev_resample.camera_plane_T``; ``data.targets`` for ground truth in it)."""
+    cx, cy, cz = (float(v) for v in centroid)
+    return np.array([[1.0, 0.0, 0.0, cx], [0.0, 0.0, -1.0, cy], [0.0, 1.0, 0.0, cz],
+                     [0.0, 0.0, 0.0, 1.0]])
+
+
 def box_corners(center, size_wlh, yaw: float) -> np.ndarray:
     """8 corners (8, 3) of a yawed box; size is nuScenes (width, length, height).
 

@@ -13,7 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
-from oebevseg_core.data.targets import EgoBox, make_target
+from oebevseg_core.data.targets import (
+    BEV_FRAMES,
+    EgoBox,
+    bev_frame_pose,
+    boxes_in_frame,
+    make_target,
+)
 from oebevseg_core.geometry import invert_rigid, make_transform, quat_to_yaw, transform_points
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.preprocess import decode_camera
@@ -53,6 +59,8 @@ class BevSample:
     sample_token: str
     scene_name: str = ""
     boxes: list[EgoBox] = field(default_factory=list)
+    # The pose in base_link of the plane target and boxes are in (None: base_link itself).
+    ego_T_bev: np.ndarray | None = None
 
 
 def dataset_version(dataroot: str | Path, version: str | None = None) -> str:
@@ -126,7 +134,8 @@ def _pose(record: dict) -> np.ndarray:
 
 
 class NuScenesBevDataset:
-    """Keyframes of one split as BevSample (SensorFrame + BevTarget in base_link)."""
+    """Keyframes of one split as BevSample (SensorFrame + BevTarget in base_link, or in
+    ``bev_frame``'s plane)."""
 
     def __init__(self, dataroot: str | Path, version: str, split: str | None,
                  grid: BevGrid = BevGrid(),
@@ -134,7 +143,9 @@ class NuScenesBevDataset:
                  radar_sweeps: int = 3, radar_filter: RadarFilter = RadarFilter(),
                  center_sigma_cells: float = 3.0, rasterization: str = "center",
                  image_hw: tuple[int, int] | None = None, zoom_max: float = 1.0,
-                 nusc=None) -> None:
+                 nusc=None, bev_frame: str = "ego") -> None:
+        if bev_frame not in BEV_FRAMES:
+            raise ValueError(f"bev_frame must be one of {BEV_FRAMES}, got {bev_frame!r}")
         self.nusc = nusc if nusc is not None else load_nuscenes(dataroot, version)
         self.grid = grid
         self.use_lidar, self.use_radar = use_lidar, use_radar
@@ -142,6 +153,8 @@ class NuScenesBevDataset:
         self.radar_filter = radar_filter
         self.center_sigma_cells = center_sigma_cells
         self.rasterization = rasterization
+        # The frame targets are rasterised in (data.targets.BEV_FRAMES).
+        self.bev_frame = bev_frame
         # Images are decoded at the reduction preprocess.decode_camera allows for a model
         # input of ``image_hw`` at zoom up to ``zoom_max`` (None: whole).
         self.image_hw, self.zoom_max = image_hw, zoom_max
@@ -162,9 +175,13 @@ class NuScenesBevDataset:
     def __getitem__(self, i: int) -> BevSample:
         token, scene = self.samples[i]
         frame, boxes = self.frame_and_boxes(token)
+        ego_T_bev = None
+        if self.bev_frame != "ego":
+            ego_T_bev = bev_frame_pose(frame.ego_T_cams, self.bev_frame)
+            boxes = boxes_in_frame(boxes, ego_T_bev)
         target = make_target(self.grid, boxes, self.center_sigma_cells, self.rasterization)
-        return BevSample(frame=frame, target=target,
-                         sample_token=token, scene_name=scene, boxes=boxes)
+        return BevSample(frame=frame, target=target, sample_token=token, scene_name=scene,
+                         boxes=boxes, ego_T_bev=ego_T_bev)
 
     # -- pieces, public so the bag converter builds the very same frames and targets --------
 

@@ -1,4 +1,5 @@
-"""BEV training/evaluation targets from 3-D boxes in base_link.
+"""BEV training/evaluation targets from 3-D boxes in base_link, or in the front camera's BEV
+plane for SimpleBEV's evaluation protocol (``BEV_FRAMES``).
 
 Used by the dataset, by the bag converter's ground-truth topic and by bag evaluation, so every
 consumer scores against exactly the same grid.
@@ -11,8 +12,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from oebevseg_core.geometry import cam_T_plane, invert_rigid
 from oebevseg_core.grid import BevGrid
-from oebevseg_core.types import BevTarget
+from oebevseg_core.types import CAMERA_ORDER, BevTarget
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,43 @@ class EgoBox:
 # truncated to integers, which marks every touched cell; the paper's numbers are measured
 # against it).
 RASTERIZATIONS = ("center", "simplebev")
+
+
+# The frames a BEV grid (and its ground truth) can be laid out in: base_link (ours, every
+# output of the project), or SimpleBEV's evaluation grid (eval_nuscenes.py: the reference camera
+# CAM_FRONT, the grid centred at its scene centroid (0, 1, 0) in the camera's optical axes,
+# columns along x right and rows along z forward; ``geometry.cam_T_plane``). The paper's
+# Table numbers are on the latter, as the released code evaluates with SimpleBEV's dataset.
+BEV_FRAMES = ("ego", "front-camera")
+FRONT_CAMERA = "CAM_FRONT"
+SIMPLEBEV_CENTROID = (0.0, 1.0, 0.0)
+
+
+def bev_frame_pose(ego_T_cams: np.ndarray, bev_frame: str) -> np.ndarray:
+    """ego_T_bev (4, 4): the pose in base_link of the plane ``bev_frame``'s grid lies in, from
+    a frame's camera poses (CAMERA_ORDER)."""
+    if bev_frame == "ego":
+        return np.eye(4)
+    if bev_frame != "front-camera":
+        raise ValueError(f"bev_frame must be one of {BEV_FRAMES}, got {bev_frame!r}")
+    cam = np.asarray(ego_T_cams, dtype=np.float64)[CAMERA_ORDER.index(FRONT_CAMERA)]
+    return cam @ cam_T_plane(SIMPLEBEV_CENTROID)
+
+
+def boxes_in_frame(boxes: list[EgoBox], ego_T_bev: np.ndarray) -> list[EgoBox]:
+    """The boxes with centre and heading in the plane whose base_link pose is ``ego_T_bev``
+    (the plane's (a, b, c) read as the grid's (x, y, z)). A camera plane tilted against the
+    ground is treated as level: the footprint is the box's, drawn at its centre. SimpleBEV
+    projects the four highest corners instead; at nuScenes CAM_FRONT's tilt (under 1 degree)
+    the two differ by about a centimetre."""
+    bev_T_ego = invert_rigid(np.asarray(ego_T_bev, dtype=np.float64))
+    out = []
+    for b in boxes:
+        c = bev_T_ego @ np.array([*b.center, 1.0])
+        heading = bev_T_ego[:3, :3] @ np.array([np.cos(b.yaw), np.sin(b.yaw), 0.0])
+        out.append(EgoBox((float(c[0]), float(c[1]), float(c[2])), b.size,
+                          float(np.arctan2(heading[1], heading[0])), b.visibility))
+    return out
 
 
 def _fillpoly_mask(grid: BevGrid, box: EgoBox) -> np.ndarray:

@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
+from oebevseg_core.models.bev_resample import ego_plane_T, resample_outputs
 from oebevseg_core.models.losses import OEBevSegLoss
 from oebevseg_core.models.oebevseg import OEBevSeg
 from oebevseg_core.preprocess import collate, prepare_frame
@@ -106,6 +107,25 @@ def autocast_context(device: torch.device, bf16: bool):
     return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
 
 
+def outputs_in_frame(model: nn.Module, batch: dict[str, torch.Tensor]
+                     ) -> dict[str, torch.Tensor]:
+    """The model's outputs on the grid the batch's targets lie in: base_link's, or where the
+    batch holds ``ego_T_bev`` (B, 4, 4) that plane's (``eval --bev-frame``). A model whose own
+    grid that plane is (``native_plane``: SimpleBev on its reference camera) gives them
+    directly; any other model's base_link outputs are resampled (models.bev_resample)."""
+    inner = model.module if hasattr(model, "module") else model
+    inputs = (batch["images"], batch["pix_T_cams"], batch["ego_T_cams"], batch.get("points_bev"))
+    dst = batch.get("ego_T_bev")
+    if dst is None:
+        return model(*inputs)
+    native = getattr(inner, "native_plane", None)
+    if native is not None and torch.allclose(native(batch["ego_T_cams"]).float(), dst.float(),
+                                             atol=1e-4):
+        return inner.forward_native(*inputs)
+    grid = inner.cfg.grid
+    return resample_outputs(model(*inputs), grid, ego_plane_T(len(dst), dst.device), grid, dst)
+
+
 def run_batch(model: nn.Module, batch: dict[str, torch.Tensor],
               loss_fn: OEBevSegLoss | None = None, bf16: bool = False) -> BatchResult:
     """Forward ``batch`` (tensors already on the model's device), and, when it holds targets,
@@ -113,8 +133,7 @@ def run_batch(model: nn.Module, batch: dict[str, torch.Tensor],
     inner = model.module if hasattr(model, "module") else model
     device = batch["images"].device
     with autocast_context(device, bf16):
-        out = model(batch["images"], batch["pix_T_cams"], batch["ego_T_cams"],
-                    batch.get("points_bev"))
+        out = outputs_in_frame(model, batch)
     out = {k: v.float() for k, v in out.items()}
     if "vehicle" not in batch:
         return BatchResult(out, None, {}, None)

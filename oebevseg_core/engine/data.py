@@ -33,16 +33,16 @@ from oebevseg_core.types import SensorFrame
 
 
 def open_split(cfg: TrainConfig, model_cfg: ModelConfig, split: str, nusc=None,
-               augment: bool = False) -> NuScenesBevDataset:
+               augment: bool = False, bev_frame: str = "ego") -> NuScenesBevDataset:
     """The devkit dataset of ``split`` with the sensors the modality needs, decoding images
     at the reduction the model's input (at training's largest zoom with ``augment``) allows,
-    as eval-bag and the node do."""
+    as eval-bag and the node do; its targets in ``bev_frame`` (data.targets.BEV_FRAMES)."""
     return NuScenesBevDataset(
         cfg.dataroot, cfg.version, split, grid=model_cfg.grid,
         use_lidar=model_cfg.modality.uses_lidar, use_radar=model_cfg.modality.uses_radar,
         lidar_sweeps=model_cfg.lidar_sweeps, radar_sweeps=model_cfg.radar_sweeps,
         rasterization=cfg.rasterization, image_hw=model_cfg.decode_hw,
-        zoom_max=largest_zoom(cfg, augment), nusc=nusc)
+        zoom_max=largest_zoom(cfg, augment), nusc=nusc, bev_frame=bev_frame)
 
 
 def largest_zoom(cfg: TrainConfig, augment: bool) -> float:
@@ -65,12 +65,17 @@ def shrink_frame(frame: SensorFrame, out_hw: tuple[int, int], zoom_max: float) -
 
 class BevTrainingData(Dataset):
     """Index ``epoch * len(self) + i`` -> prepared inputs + targets of keyframe i (numpy);
-    with ``instances``, also the instance metric's ground truth (evaluation only)."""
+    with ``instances``, also the instance metric's ground truth (evaluation only); where the
+    targets are in another plane than base_link, its pose ``ego_T_bev`` (4, 4), which
+    ``run_batch`` puts the outputs into."""
 
     def __init__(self, dataset: NuScenesBevDataset, model_cfg: ModelConfig, cfg: TrainConfig,
                  augment: bool, instances: bool = False) -> None:
         if augment:
             check_mirrorable(model_cfg.grid, cfg)
+        if augment and dataset.bev_frame != "ego":
+            raise ValueError(f"BevTrainingData: augmentation mirrors base_link; targets in "
+                             f"{dataset.bev_frame!r} are for evaluation")
         if augment and instances:
             raise ValueError("BevTrainingData: the instance ground truth is for evaluation "
                              "(unaugmented) data")
@@ -112,6 +117,8 @@ class BevTrainingData(Dataset):
             target, self.cfg.visibility_filter)
         if self.instances:
             out |= prepare_instances(target, s.boxes)
+        if s.ego_T_bev is not None:
+            out["ego_T_bev"] = s.ego_T_bev.astype(np.float32)
         return out
 
 

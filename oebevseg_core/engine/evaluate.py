@@ -91,10 +91,11 @@ def eval_config(dataroot: str, version: str, rasterization: str = "center") -> T
 
 
 def eval_loader(model: OEBevSeg, cfg: TrainConfig, split: str, batch_size: int = 1,
-                workers: int = 0, nusc=None) -> DataLoader:
-    """Keyframes of ``split`` in order, without augmentation, prepared as the model needs."""
-    data = BevTrainingData(open_split(cfg, model.cfg, split, nusc=nusc), model.cfg, cfg,
-                           augment=False, instances=True)
+                workers: int = 0, nusc=None, bev_frame: str = "ego") -> DataLoader:
+    """Keyframes of ``split`` in order, without augmentation, prepared as the model needs,
+    their ground truth in ``bev_frame`` (data.targets.BEV_FRAMES)."""
+    data = BevTrainingData(open_split(cfg, model.cfg, split, nusc=nusc, bev_frame=bev_frame),
+                           model.cfg, cfg, augment=False, instances=True)
     return DataLoader(data, batch_size=batch_size, shuffle=False, num_workers=workers,
                       collate_fn=collate_numpy)
 
@@ -104,9 +105,11 @@ def evaluate_checkpoints(checkpoints: list[Path], dataroot: str, version: str, s
                          batch_size: int = 1, workers: int = 0, bf16: bool = False,
                          progress: bool = True,
                          instances: InstanceConfig = InstanceConfig(),
-                         backend: str = "auto") -> dict[str, Scores]:
+                         backend: str = "auto", bev_frame: str = "ego"
+                         ) -> dict[str, Scores]:
     """Both metrics of each checkpoint (or exported model, through ``backend``:
-    ``deploy.backends``) over ``split``; the devkit is loaded once."""
+    ``deploy.backends``) over ``split``, on a grid in ``bev_frame`` (base_link, or SimpleBEV's
+    front-camera grid: data.targets.BEV_FRAMES); the devkit is loaded once."""
     from oebevseg_core.data.nuscenes_dataset import load_nuscenes
     from oebevseg_core.deploy.backends import load_model
     from oebevseg_core.engine.device import resolve_device
@@ -117,7 +120,8 @@ def evaluate_checkpoints(checkpoints: list[Path], dataroot: str, version: str, s
     for path in checkpoints:
         model, _ = load_model(path, dev, backend, bf16=bf16)
         cfg = eval_config(dataroot, version, rasterization)
-        loader = eval_loader(model, cfg, split, batch_size, workers, nusc=nusc)
+        loader = eval_loader(model, cfg, split, batch_size, workers, nusc=nusc,
+                             bev_frame=bev_frame)
         if len(loader.dataset) == 0:
             raise ValueError(f"split {split!r} of {dataroot} has no keyframes")
         name = str(path) if str(path) not in results else f"{path}#{len(results)}"
@@ -133,9 +137,9 @@ def format_tables(results: dict[str, Scores], rasterization: str) -> str:
 
 
 def results_json(results: dict, rasterization: str, **context) -> str:
-    """`eval --json` and `eval-bag --json`: what was scored (``context``: the split, or the
-    bags), the rasterisation, and per checkpoint its ``to_dict()`` (``Scores``: the IoU
-    layout with an ``instances`` section)."""
+    """`eval --json` and `eval-bag --json`: what was scored (``context``: the split and BEV
+    frame, or the bags), the rasterisation, and per checkpoint its ``to_dict()`` (``Scores``:
+    the IoU layout with an ``instances`` section)."""
     return json.dumps(context | {"rasterization": rasterization,
                                  "checkpoints": {k: v.to_dict() for k, v in results.items()}},
                       indent=1)

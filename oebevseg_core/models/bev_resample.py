@@ -17,6 +17,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from oebevseg_core.geometry import cam_T_plane
 from oebevseg_core.grid import BevGrid
 
 # The seg logit of a destination cell the source grid does not cover (probability 2e-9).
@@ -31,11 +32,9 @@ def ego_plane_T(batch: int, device=None) -> torch.Tensor:
 def camera_plane_T(ego_T_cam: torch.Tensor, centroid: tuple[float, float, float]
                    ) -> torch.Tensor:
     """(B, 4, 4) ego_T_plane of a camera grid from the camera's ego_T_cam (B, 4, 4)."""
-    cx, cy, cz = centroid
-    cam_T_plane = torch.tensor([[1.0, 0.0, 0.0, cx], [0.0, 0.0, -1.0, cy], [0.0, 1.0, 0.0, cz],
-                                [0.0, 0.0, 0.0, 1.0]], dtype=ego_T_cam.dtype,
-                               device=ego_T_cam.device)
-    return ego_T_cam @ cam_T_plane
+    plane = torch.as_tensor(cam_T_plane(centroid), dtype=ego_T_cam.dtype,
+                            device=ego_T_cam.device)
+    return ego_T_cam @ plane
 
 
 def rigid_inverse(T: torch.Tensor) -> torch.Tensor:

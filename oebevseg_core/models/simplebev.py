@@ -230,10 +230,14 @@ class SimpleBev(nn.Module):
         return {"seg": self.seg_head(x), "center": torch.sigmoid(self.center_head(x)),
                 "offset": -self.offset_head(x)}
 
+    def native_plane(self, ego_T_cams: torch.Tensor) -> torch.Tensor:
+        """(B, 4, 4) ego_T_plane of the grid ``forward_native`` works on."""
+        return camera_plane_T(ego_T_cams[:, self.cfg.ref_camera].float(),
+                              self.cfg.scene_centroid)
+
     def forward(self, images: torch.Tensor, pix_T_cams: torch.Tensor, ego_T_cams: torch.Tensor,
                 points_bev: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         out = self.forward_native(images, pix_T_cams, ego_T_cams, points_bev)
-        cfg = self.cfg
-        src = camera_plane_T(ego_T_cams[:, cfg.ref_camera].float(), cfg.scene_centroid)
         dst = ego_plane_T(ego_T_cams.shape[0], ego_T_cams.device)
-        return resample_outputs(out, cfg.grid, src, cfg.grid, dst)
+        return resample_outputs(out, self.cfg.grid, self.native_plane(ego_T_cams),
+                                self.cfg.grid, dst)

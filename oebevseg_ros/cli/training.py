@@ -22,6 +22,10 @@ from oebevseg_ros.cli.common import (
 )
 
 RASTERIZATION_HELP = "ground truth by cell centre (ours) or fillPoly (SimpleBEV, the paper)"
+# eval --bev-frame: oebevseg_core.data.targets.BEV_FRAMES, said in words (kept here so that a
+# bad flag is refused before the core loads).
+BEV_FRAME_WORDS = {"ego": "base_link",
+                   "front-camera": "CAM_FRONT's frame (SimpleBEV's protocol)"}
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -52,10 +56,13 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                                    rasterization=args.rasterization, device=args.device,
                                    batch_size=args.batch_size, workers=args.workers,
                                    bf16=args.bf16, progress=not args.quiet,
-                                   instances=instance_config(args), backend=args.backend)
-    print(f"split {args.split} of {args.dataroot} ({version})")
+                                   instances=instance_config(args), backend=args.backend,
+                                   bev_frame=args.bev_frame)
+    print(f"split {args.split} of {args.dataroot} ({version}), BEV grid in "
+          f"{BEV_FRAME_WORDS[args.bev_frame]}")
     print(format_tables(results, args.rasterization))
-    write_json(args.json, results_json(results, args.rasterization, split=args.split))
+    write_json(args.json, results_json(results, args.rasterization, split=args.split,
+                                       bev_frame=args.bev_frame))
     return 0
 
 
@@ -101,6 +108,10 @@ def register(sub) -> None:
     e.add_argument("--split", default="val", help="split to score")
     e.add_argument("--rasterization", default="center", choices=("center", "simplebev"),
                    help=RASTERIZATION_HELP)
+    e.add_argument("--bev-frame", default="ego", choices=tuple(BEV_FRAME_WORDS),
+                   help="the grid scored on: ego (base_link, as every output) or front-camera "
+                        "(SimpleBEV's and the paper's protocol: CAM_FRONT's grid, with "
+                        "--rasterization simplebev)")
     e.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     e.add_argument("--batch-size", type=positive_int, default=1, help="keyframes per forward")
     e.add_argument("--workers", type=non_negative_int, default=0, help="DataLoader processes")
