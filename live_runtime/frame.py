@@ -27,7 +27,7 @@ from oebevseg_core.models.config import Modality
 from oebevseg_core.poses import PoseBuffer
 from oebevseg_core.preprocess import decode_camera, decode_reduction
 from oebevseg_core.sweeps import (
-    RadarFilter,
+    RadarReading,
     lidar_to_ref,
     radar_to_ref,
     ref_T_sensor,
@@ -135,7 +135,7 @@ class FrameBuilder:
 
     rig: CameraRig
     modality: Modality = Modality.CAMERA
-    radar_filter: RadarFilter = field(default_factory=RadarFilter)
+    radar: RadarReading = field(default_factory=RadarReading)  # the model's (ModelConfig)
     image_hw: tuple[int, int] | None = None  # the model's input: decode no larger than it needs
 
     def __post_init__(self) -> None:
@@ -254,7 +254,7 @@ class FrameBuilder:
                 continue
             for msg in (radars or {}).get(ch, []):
                 try:
-                    pts = self.radar_filter.keep(_columns(msg, RADAR_FIELDS, ch))
+                    pts = self.radar.keep(_columns(msg, RADAR_FIELDS, ch))
                 except MessageError as e:
                     raise MessageError(f"{ch}: {e}") from None
                 ok = np.isfinite(pts).all(1)
@@ -262,5 +262,6 @@ class FrameBuilder:
                 if not ok.any():
                     continue
                 lag = time_lag_s(ref_stamp_ns, header_stamp_ns(msg))
-                chunks.append(radar_to_ref(pts[ok], place(msg, self.rig.ego_T_radars[ch]), lag))
+                chunks.append(radar_to_ref(pts[ok], place(msg, self.rig.ego_T_radars[ch]), lag,
+                                           self.radar.rotate_velocities))
         return stack_radar(chunks)

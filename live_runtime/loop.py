@@ -73,8 +73,8 @@ class LiveLoop:
         modality = model_cfg.modality
         if rig is None and not topics.tf_static:
             raise ValueError("calibration from TF needs a /tf_static topic (or give a rig)")
-        self.builder = FrameBuilder(rig, modality, image_hw=model_cfg.decode_hw) \
-            if rig is not None else None
+        self.builder = FrameBuilder(rig, modality, model_cfg.radar_reading,
+                                    image_hw=model_cfg.decode_hw) if rig is not None else None
         self.tf = TfBuffer(capacity=cfg.pose_capacity) \
             if topics.tf or topics.tf_static else None
         self._cam_of = {t: c for c, t in topics.images.items()}
@@ -295,7 +295,7 @@ class LiveLoop:
         if builder is None:  # this set's own calibration, from the tree it was decided under
             rig = rig_from_tf(decided.tf or self.tf, self.cfg.base_frame, images, infos, lidar,
                               radars, decided.masked, decided.static_tf)
-            builder = FrameBuilder(rig, self.model_cfg.modality,
+            builder = FrameBuilder(rig, self.model_cfg.modality, self.model_cfg.radar_reading,
                                    image_hw=self.model_cfg.decode_hw)
         frame, report = builder.build(stamp, images, infos, lidar=lidar, radars=radars,
                                       poses=poses, masked=decided.masked)

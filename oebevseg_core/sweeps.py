@@ -7,7 +7,7 @@ that timestamp -> global -> ego at the reference (LIDAR_TOP keyframe) timestamp.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -44,6 +44,36 @@ class RadarFilter:
         return points[ok]
 
 
+@dataclass(frozen=True)
+class RadarReading:
+    """How a radar sweep becomes a frame's points: the devkit's state filters (``states``),
+    the points within a square of half-side ``min_distance_m`` around the sensor dropped (the
+    devkit's ``PointCloud.remove_close``, in the sensor's x and y; 0 keeps them), and whether
+    the velocity pairs are rotated into base_link with the positions (ours) or left in the
+    radar's own frame (the devkit's ``PointCloud.transform`` moves positions only)."""
+
+    states: RadarFilter = field(default_factory=RadarFilter)
+    min_distance_m: float = 0.0
+    rotate_velocities: bool = True
+
+    @classmethod
+    def simplebev(cls) -> "RadarReading":
+        """SimpleBEV's (nuscenesdataset.py ``get_radar_data`` with its default
+        use_radar_filters=False): every state kept, remove_close(2.2), velocities as the
+        devkit's transform leaves them, in each radar's frame."""
+        return cls(RadarFilter.all_states(), 2.2, False)
+
+    def keep(self, points: np.ndarray) -> np.ndarray:
+        """Rows of ``points`` (N, 18) in RADAR_FIELDS order, in the sensor's frame, that pass
+        the state filters and lie outside the dropped square."""
+        points = self.states.keep(points)
+        if self.min_distance_m > 0:
+            r = self.min_distance_m
+            close = (np.abs(points[:, 0]) < r) & (np.abs(points[:, 1]) < r)
+            points = points[~close]
+        return points
+
+
 def ref_T_sensor(ego_T_global_ref: np.ndarray, global_T_ego: np.ndarray,
                  ego_T_sensor: np.ndarray) -> np.ndarray:
     """sensor (at its own stamp) -> reference base_link; evaluated in this order everywhere."""
@@ -60,14 +90,17 @@ def lidar_to_ref(points: np.ndarray, ref_T: np.ndarray) -> np.ndarray:
     return transform_points(ref_T, points)
 
 
-def radar_to_ref(points: np.ndarray, ref_T: np.ndarray, lag_s: float) -> np.ndarray:
+def radar_to_ref(points: np.ndarray, ref_T: np.ndarray, lag_s: float,
+                 rotate_velocities: bool = True) -> np.ndarray:
     """(N, 18) RADAR_FIELDS (float64, already filtered) in the sensor frame -> (N, 19)
-    RADAR_COLUMNS in base_link: positions and both velocity pairs rotated, the lag appended."""
+    RADAR_COLUMNS in base_link: positions and (with ``rotate_velocities``) both velocity
+    pairs rotated, the lag appended."""
     pts = np.array(points, dtype=np.float64, copy=True)
     pts[:, :3] = transform_points(ref_T, pts[:, :3])
-    R2 = ref_T[:2, :2]
-    pts[:, _VX:_VX + 2] = pts[:, _VX:_VX + 2] @ R2.T
-    pts[:, _VX_COMP:_VX_COMP + 2] = pts[:, _VX_COMP:_VX_COMP + 2] @ R2.T
+    if rotate_velocities:
+        R2 = ref_T[:2, :2]
+        pts[:, _VX:_VX + 2] = pts[:, _VX:_VX + 2] @ R2.T
+        pts[:, _VX_COMP:_VX_COMP + 2] = pts[:, _VX_COMP:_VX_COMP + 2] @ R2.T
     return np.c_[pts, np.full(len(pts), lag_s)]
 
 

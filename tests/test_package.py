@@ -60,10 +60,17 @@ def test_colcon_build_lays_out_the_ros_install_and_ros2_run_works(tmp_path, bags
 def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
     """What `ros2 run oebevseg_ros bev_node` does: source the workspace, find the package
     prefix in the ament index, run lib/<pkg>/bev_node from another directory with the
-    installed parameter file alone; fed a bag by the installed replay, it publishes grids."""
+    installed parameter file (calibration from tf2); fed a bag by the installed replay, it
+    publishes grids. Run twice: on the parameter file alone (its checkpoint package://, the
+    demo's), then on an imported SimpleBEV camera-only model, whose grids and vehicles must be
+    eval-bag's on the same bag."""
     import os
 
+    from bags.eval_bag import evaluate_bags
+    from oebevseg_core.engine.checkpoint import read_configs
     from oebevseg_ros.listener import Listener
+    from tests.helpers.node import assert_detections_are_eval_bags, assert_grids_are_eval_bags
+    from tests.helpers.simplebev import write_imported_checkpoint
 
     dump = subprocess.run(["bash", "-c", f"source {install}/setup.bash && env -0"],
                           capture_output=True, text=True, check=True).stdout
@@ -80,37 +87,55 @@ def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
     params = Path(prefix) / "share" / "oebevseg_ros" / "config" / "bev_node.param.yaml"
     elsewhere = tmp_path / "elsewhere"  # nothing of the source tree around
     elsewhere.mkdir()
-    # The installed parameter file as it is: its checkpoint is package://, calibration tf.
-    proc = subprocess.Popen([str(exe), "--ros-args", "--params-file", str(params)], env=env,
-                            cwd=elsewhere, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+    bag = bags_dir / "scene-0001"
+    imported = write_imported_checkpoint("simplebev_rgb", tmp_path / "simplebev")
     saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
     os.environ.update({k: env[k] for k in saved})
-    listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-                         "/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid"})
     try:
-        diag = listener.wait_for("/diagnostics", timeout=60, proc=proc)[0]
-        assert diag.status[0].name == "oebevseg: /bev_node"
-        assert diag.status[0].hardware_id.startswith("cpu: camera + LiDAR model")
-        # The installed replay feeds it a converted bag; the 1 MB sweeps must arrive.
-        replay = subprocess.run(
-            [str(Path(prefix) / "lib" / "oebevseg_ros" / "oebevseg"), "replay",
-             str(bags_dir / "scene-0001"), "--wait-for-node", "bev_node", "--delay", "0.5"],
-            env=env, cwd=elsewhere, capture_output=True, text=True, timeout=120)
-        assert replay.returncode == 0, replay.stderr
-        assert "no Fast DDS profile" not in replay.stderr, replay.stderr
-        assert len(listener.wait_for("/bev/vehicle_grid", n=3, timeout=60, proc=proc)) >= 3
+        for extra, hardware in (((), "cpu: camera + LiDAR model"),
+                                (("-p", f"checkpoint:={imported}"), "cpu: camera-only model")):
+            proc = subprocess.Popen([str(exe), "--ros-args", "--params-file", str(params),
+                                     *extra], env=env, cwd=elsewhere, stdout=subprocess.PIPE,
+                                    stderr=subprocess.PIPE, text=True)
+            listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+                                 "/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+                                 "/bev_node/output/detections":
+                                     "vision_msgs/msg/Detection3DArray"})
+            try:
+                diag = listener.wait_for("/diagnostics", timeout=60, proc=proc)[0]
+                assert diag.status[0].name == "oebevseg: /bev_node"
+                assert diag.status[0].hardware_id.startswith(hardware), diag.status[0]
+                # The installed replay feeds it a converted bag; the 1 MB sweeps must arrive.
+                replay = subprocess.run(
+                    [str(Path(prefix) / "lib" / "oebevseg_ros" / "oebevseg"), "replay",
+                     str(bag), "--wait-for-node", "bev_node", "--delay", "0.5",
+                     "--rate", "0.5"],
+                    env=env, cwd=elsewhere, capture_output=True, text=True, timeout=120)
+                assert replay.returncode == 0, replay.stderr
+                assert "no Fast DDS profile" not in replay.stderr, replay.stderr
+                grids = listener.wait_for("/bev/vehicle_grid", n=3, timeout=60, proc=proc)
+                if extra:
+                    dets = listener.wait_for("/bev_node/output/detections", n=3, timeout=60,
+                                             proc=proc)
+                    result, _ = evaluate_bags(imported, [bag], tmp_path / "eval_bag",
+                                              device="cpu", keep_predictions=True,
+                                              progress=False)
+                    assert_grids_are_eval_bags(grids, result, read_configs(imported)[0].grid)
+                    assert_detections_are_eval_bags(dets, result)
+                else:
+                    assert len(grids) >= 3
+            finally:
+                listener.close()
+                proc.terminate()
+                _, err = proc.communicate(timeout=10)
+            assert "no Fast DDS profile" not in err, err
+            assert proc.returncode == 0, err
     finally:
-        listener.close()
-        proc.terminate()
-        _, err = proc.communicate(timeout=10)
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
-    assert "no Fast DDS profile" not in err, err
-    assert proc.returncode == 0
 
 
 @pytest.mark.skipif(shutil.which("make") is None or not (ROOT / ".venv" / ".installed").exists(),

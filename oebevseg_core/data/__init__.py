@@ -5,7 +5,8 @@ without it."""
 
 from oebevseg_core.data.targets import EgoBox, make_target
 
-_DATASET = ("BevSample", "DatasetError", "NuScenesBevDataset", "RadarFilter", "load_nuscenes")
+_DATASET = ("BevSample", "DatasetError", "NuScenesBevDataset", "RadarFilter", "RadarReading",
+            "load_nuscenes")
 __all__ = [*_DATASET, "EgoBox", "make_target"]
 
 

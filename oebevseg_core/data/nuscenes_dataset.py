@@ -24,7 +24,8 @@ from oebevseg_core.geometry import invert_rigid, make_transform, quat_to_yaw, tr
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.preprocess import decode_camera
 from oebevseg_core.sweeps import (
-    RadarFilter,
+    RadarFilter,  # noqa: F401 - oebevseg_core.data exports it from here
+    RadarReading,
     lidar_to_ref,
     radar_to_ref,
     ref_T_sensor,
@@ -140,7 +141,7 @@ class NuScenesBevDataset:
     def __init__(self, dataroot: str | Path, version: str, split: str | None,
                  grid: BevGrid = BevGrid(),
                  use_lidar: bool = True, use_radar: bool = True, lidar_sweeps: int = 1,
-                 radar_sweeps: int = 3, radar_filter: RadarFilter = RadarFilter(),
+                 radar_sweeps: int = 3, radar: RadarReading = RadarReading(),
                  center_sigma_cells: float = 3.0, rasterization: str = "center",
                  image_hw: tuple[int, int] | None = None, zoom_max: float = 1.0,
                  nusc=None, bev_frame: str = "ego") -> None:
@@ -150,7 +151,7 @@ class NuScenesBevDataset:
         self.grid = grid
         self.use_lidar, self.use_radar = use_lidar, use_radar
         self.lidar_sweeps, self.radar_sweeps = lidar_sweeps, radar_sweeps
-        self.radar_filter = radar_filter
+        self.radar = radar
         self.center_sigma_cells = center_sigma_cells
         self.rasterization = rasterization
         # The frame targets are rasterised in (data.targets.BEV_FRAMES).
@@ -257,12 +258,13 @@ class NuScenesBevDataset:
         """Radar sweeps of the five radars in keyframe base_link, float32 (M, 19).
 
         Columns are RADAR_COLUMNS: positions and both velocity pairs (vx, vy and vx_comp,
-        vy_comp) rotated into base_link, the other fields as the devkit reads them after its
-        state filters, then the sweep's time lag behind the keyframe in seconds.
+        vy_comp) rotated into base_link (unless ``radar`` leaves velocities in the sensor's
+        frame), the other fields as the devkit reads them after its state filters and
+        ``radar``'s close-range cut, then the sweep's time lag behind the keyframe in seconds.
         """
         from nuscenes.utils.data_classes import RadarPointCloud
 
-        f = self.radar_filter
+        f = self.radar.states
         chunks = []
         for channel in RADAR_CHANNELS:
             if channel not in sample["data"]:
@@ -270,11 +272,12 @@ class NuScenesBevDataset:
             for sd in self._sweeps(sample, channel, self.radar_sweeps):
                 pc = RadarPointCloud.from_file(str(self._path(sd)), list(f.invalid_states),
                                                list(f.dynprop_states), list(f.ambig_states))
-                pts = pc.points.T.astype(np.float64)
+                pts = self.radar.keep(pc.points.T.astype(np.float64))
                 if len(pts) == 0:
                     continue
                 lag = time_lag_s(int(sample["timestamp"]) * 1000, int(sd["timestamp"]) * 1000)
-                chunks.append(radar_to_ref(pts, self.ref_T_sensor(sd, ego_T_global), lag))
+                chunks.append(radar_to_ref(pts, self.ref_T_sensor(sd, ego_T_global), lag,
+                                           self.radar.rotate_velocities))
         return stack_radar(chunks)
 
     def vehicle_boxes(self, sample: dict, ego_T_global: np.ndarray) -> list[EgoBox]:

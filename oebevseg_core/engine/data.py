@@ -41,6 +41,7 @@ def open_split(cfg: TrainConfig, model_cfg: ModelConfig, split: str, nusc=None,
         cfg.dataroot, cfg.version, split, grid=model_cfg.grid,
         use_lidar=model_cfg.modality.uses_lidar, use_radar=model_cfg.modality.uses_radar,
         lidar_sweeps=model_cfg.lidar_sweeps, radar_sweeps=model_cfg.radar_sweeps,
+        radar=model_cfg.radar_reading,
         rasterization=cfg.rasterization, image_hw=model_cfg.decode_hw,
         zoom_max=largest_zoom(cfg, augment), nusc=nusc, bev_frame=bev_frame)
 

@@ -6,6 +6,7 @@ from dataclasses import asdict, dataclass, field, replace
 from enum import StrEnum
 
 from oebevseg_core.grid import BevGrid
+from oebevseg_core.sweeps import RadarReading
 from oebevseg_core.types import RADAR_FEATURES
 
 EBC_MODES = ("none", "normal", "surround")
@@ -113,6 +114,13 @@ class ModelConfig:
         or None to decode whole: SimpleBEV resizes the full-size image (nearest neighbour), so
         its models see the full decode, as in its dataset code."""
         return None if self.arch == "simplebev" else self.image_hw
+
+    @property
+    def radar_reading(self) -> RadarReading:
+        """How radar sweeps are read for this model: ours (the devkit's state filters,
+        velocities rotated into base_link), or for the SimpleBEV presets SimpleBEV's dataset
+        code (``RadarReading.simplebev``), as their weights were trained on."""
+        return RadarReading.simplebev() if self.arch == "simplebev" else RadarReading()
 
     @property
     def point_channels(self) -> int:

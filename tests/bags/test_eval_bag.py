@@ -28,11 +28,14 @@ from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
 from msg_adapters.objects import detections_to_boxes
 from oebevseg_core.data import NuScenesBevDataset
 from oebevseg_core.engine.batch import predict
-from oebevseg_core.engine.checkpoint import save_checkpoint
+from oebevseg_core.engine.checkpoint import load_checkpoint, save_checkpoint
+from oebevseg_core.engine.config import TrainConfig
+from oebevseg_core.engine.data import open_split
 from oebevseg_core.engine.evaluate import evaluate_checkpoints
 from oebevseg_core.models import preset
 from oebevseg_core.models.oebevseg import OEBevSeg
 from tests.clitools import run_main
+from tests.helpers.simplebev import PRESETS, write_imported_checkpoint
 
 DEMO = Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt"
 SCENES = ("scene-0001", "scene-0002")
@@ -101,6 +104,30 @@ def test_radar_frames_equal_the_dataset_s(synth_root, bags_dir, tmp_path):
         frame = ds[i].frame
         got = result.predictions[(str(bags_dir / "scene-0002"), frame.stamp_ns)]
         want = predict(model, [frame])[0]
+        np.testing.assert_allclose(got.vehicle_prob, want.vehicle_prob, atol=1e-6)
+        np.testing.assert_allclose(got.offset, want.offset, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_imported_simplebev_models_see_through_the_bag_what_eval_sees(name, synth_root,
+                                                                     bags_dir, tmp_path):
+    """Both SimpleBEV presets, imported: eval-bag's predictions are eval's, keyframe for
+    keyframe (the full-size images resized as SimpleBEV does, its radar reading)."""
+    ckpt = write_imported_checkpoint(name, tmp_path / "sb")
+    model, _ = load_checkpoint(ckpt)
+    model.eval()
+    bag = bags_dir / "scene-0002"
+    result, _ = evaluate_bags(ckpt, [bag], tmp_path / "out", device="cpu",
+                              keep_predictions=True, progress=False)
+    assert len(result.scored) == 3
+    ds = open_split(TrainConfig(dataroot=str(synth_root), version="v1.0-mini"), model.cfg, "val")
+    if model.cfg.modality.uses_radar:
+        assert sum(len(ds[i].frame.radar) for i in range(len(ds))) > 100
+    for i in range(len(ds)):
+        frame = ds[i].frame
+        got = result.predictions[(str(bag), frame.stamp_ns)]
+        want = predict(model, [frame])[0]
+        assert got.vehicle_prob.shape == model.cfg.grid.shape
         np.testing.assert_allclose(got.vehicle_prob, want.vehicle_prob, atol=1e-6)
         np.testing.assert_allclose(got.offset, want.offset, atol=1e-5)
 

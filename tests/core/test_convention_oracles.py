@@ -69,10 +69,10 @@ def test_radar_points_and_velocities_are_rotated_into_base_link_as_the_devkit_do
     composed here: sensor -> ego at the sweep -> global -> ego at the keyframe."""
     from nuscenes.utils.data_classes import RadarPointCloud
 
-    from oebevseg_core.data import RadarFilter
+    from oebevseg_core.data import RadarFilter, RadarReading
 
-    ds = NuScenesBevDataset(synth_root, "v1.0-mini", "train", use_lidar=False,
-                            radar_sweeps=1, radar_filter=RadarFilter.all_states(), nusc=nusc)
+    ds = NuScenesBevDataset(synth_root, "v1.0-mini", "train", use_lidar=False, radar_sweeps=1,
+                            radar=RadarReading(RadarFilter.all_states()), nusc=nusc)
     sample = nusc.get("sample", ds.samples[1][0])
     got = ds.radar_points(sample, ds.ego_T_global(sample))
     ref = nusc.get("ego_pose", nusc.get("sample_data",
@@ -102,6 +102,43 @@ def test_radar_points_and_velocities_are_rotated_into_base_link_as_the_devkit_do
     np.testing.assert_allclose(got[:, :3], want[:, :3], atol=1e-4)
     np.testing.assert_allclose(got[:, 6:8], want[:, 3:5], atol=1e-4)
     np.testing.assert_allclose(got[:, 8:10], want[:, 5:7], atol=1e-4)
+
+
+def test_simplebev_models_read_radar_as_its_dataset_does(synth_root, nusc):
+    """The SimpleBEV presets' radar against the devkit called as SimpleBEV's get_radar_data
+    calls it: filters disabled, remove_close(2.2), transform (positions only, so velocities stay
+    in the radar's frame); the placement is ours, the motion-compensated mounting."""
+    from nuscenes.utils.data_classes import RadarPointCloud
+
+    from oebevseg_core.models import preset
+
+    cfg = preset("simplebev_rad")
+    ds = NuScenesBevDataset(synth_root, "v1.0-mini", "train", use_lidar=False,
+                            radar_sweeps=cfg.radar_sweeps, radar=cfg.radar_reading, nusc=nusc)
+    ours = NuScenesBevDataset(synth_root, "v1.0-mini", "train", use_lidar=False,
+                              radar_sweeps=cfg.radar_sweeps, nusc=nusc)
+    sample = nusc.get("sample", ds.samples[1][0])
+    ego_T_global = ds.ego_T_global(sample)
+    got = ds.radar_points(sample, ego_T_global)
+    want, dropped = [], 0
+    RadarPointCloud.disable_filters()
+    try:
+        for ch in ("RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT",
+                   "RADAR_BACK_RIGHT"):
+            for sd in ds._sweeps(sample, ch, cfg.radar_sweeps):
+                pc = RadarPointCloud.from_file(nusc.get_sample_data_path(sd["token"]))
+                n = pc.nbr_points()
+                pc.remove_close(2.2)
+                dropped += n - pc.nbr_points()
+                pc.transform(ds.ref_T_sensor(sd, ego_T_global))
+                want.append(pc.points.T)
+    finally:
+        RadarPointCloud.default_filters()
+    want = np.concatenate(want)
+    assert dropped > 0 and len(got) == len(want) > 100
+    np.testing.assert_allclose(got[:, :18], want, atol=1e-4)
+    # Ours differs on exactly those counts: state filters on, nothing cut, velocities rotated.
+    assert len(ours.radar_points(sample, ego_T_global)) != len(got)
 
 
 def test_bag_ground_truth_is_the_devkit_s_boxes_on_the_message_s_own_grid(bags_dir, nusc):

@@ -9,7 +9,13 @@ from nuscenes.utils.data_classes import LidarPointCloud
 from nuscenes.utils.geometry_utils import BoxVisibility, transform_matrix
 from pyquaternion import Quaternion
 
-from oebevseg_core.data import DatasetError, NuScenesBevDataset, RadarFilter, load_nuscenes
+from oebevseg_core.data import (
+    DatasetError,
+    NuScenesBevDataset,
+    RadarFilter,
+    RadarReading,
+    load_nuscenes,
+)
 from oebevseg_core.data.nuscenes_dataset import split_scene_names
 from oebevseg_core.geometry import invert_rigid, transform_points
 from oebevseg_core.types import CAMERA_ORDER
@@ -72,13 +78,23 @@ def test_multisweep_and_radar_filters(synth_root, nusc):
     one = NuScenesBevDataset(synth_root, "v1.0-mini", "train", nusc=nusc, lidar_sweeps=1,
                              radar_sweeps=1)
     many = NuScenesBevDataset(synth_root, "v1.0-mini", "train", nusc=nusc, lidar_sweeps=5,
-                              radar_sweeps=3, radar_filter=RadarFilter.all_states())
+                              radar_sweeps=3, radar=RadarReading(RadarFilter.all_states()))
     a, b = one[1].frame, many[1].frame
     assert len(b.lidar) > 4 * len(a.lidar)
     assert len(b.radar) > len(a.radar)
     # Default devkit filters keep only valid (invalid_state 0), unambiguous (3) returns.
     assert set(np.unique(a.radar[:, 14])) <= {0} and set(np.unique(a.radar[:, 11])) <= {3}
     assert (b.radar[:, 14] != 0).any()
+
+
+def test_the_close_range_cut_is_the_devkits_square():
+    pts = np.zeros((5, 18))
+    pts[:, 0:2] = [[2.0, 2.1], [2.3, 0.0], [0.0, -2.3], [-2.1, -2.1], [-2.2, 0.0]]
+    pts[:, 14] = 0  # valid, unambiguous, dynamic: no state filter drops these
+    pts[:, 11] = 3
+    kept = RadarReading(min_distance_m=2.2).keep(pts)
+    np.testing.assert_array_equal(kept[:, :2], [[2.3, 0.0], [0.0, -2.3], [-2.2, 0.0]])
+    assert len(RadarReading().keep(pts)) == 5
 
 
 def test_radar_velocities_are_rotated_into_base_link(synth_root, nusc):

@@ -15,10 +15,11 @@ import yaml
 from bags.eval_bag import evaluate_bags, rig_path_for
 from msg_adapters.common import rclpy_lookup, stamp_to_ns
 from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
-from msg_adapters.objects import detections_to_boxes
+from oebevseg_core.grid import BevGrid
 from oebevseg_ros.listener import Listener
 from oebevseg_ros.params import model_layout
 from tests.domains import ros_domain
+from tests.helpers.node import assert_detections_are_eval_bags, assert_grids_are_eval_bags
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "models" / "demo_cl.pt"
@@ -109,35 +110,19 @@ def test_replayed_bag_gives_eval_bag_s_grids(live, ros_env):
                              f"{values_of(listener.messages('/diagnostics')[-1])}") from None
     heat = listener.wait_for("/bev/center_heatmap", n=3, proc=proc)
     assert listener.wait_for("/bev_node/debug/processing_time_ms", n=3)[0].data > 0
-    want = {stamp: pred for (_, stamp), pred in result.predictions.items()}
-    assert len(want) == 3
-    by_stamp = {stamp_to_ns(g.header.stamp): g for g in grids}
-    assert set(by_stamp) == set(want)  # every keyframe, stamped with its LIDAR_TOP stamp
-    for stamp, grid in by_stamp.items():
-        values, info = occupancy_to_array(grid)
-        assert grid.header.frame_id == "base_link"
-        assert (info.xmin, info.ymin, info.resolution, info.width, info.height) == (
-            -50.0, -50.0, 0.5, 200, 200)
-        expected = probability_to_occupancy(want[stamp].vehicle_prob)
-        assert np.abs(values.astype(int) - expected).max() <= 1
-        assert (values == expected).mean() > 0.999
+    assert len(result.predictions) == 3
+    # Every keyframe, stamped with its LIDAR_TOP stamp, on the 200 x 200 grid of 0.5 m.
+    assert_grids_are_eval_bags(grids, result, BevGrid())
     h = heat[0]
     assert (h.encoding, h.width, h.height) == ("32FC1", 200, 200)
     # The vehicles: eval-bag's boxes, for every grid.
     markers = listener.wait_for("/bev_node/output/objects", n=3, proc=proc)
     dets = listener.wait_for("/bev_node/output/detections", n=3, proc=proc)
-    objects = {stamp: found for (_, stamp), found in result.objects.items()}
-    assert {stamp_to_ns(m.markers[0].header.stamp) for m in markers} == set(want)
+    assert {stamp_to_ns(m.markers[0].header.stamp) for m in markers} == {
+        stamp for _, stamp in result.predictions}
     assert all(m.markers[0].action == 3 for m in markers)  # the last frame's cleared first
-    total = 0
-    for d in dets:
-        stamp = stamp_to_ns(d.header.stamp)
-        got, theirs = detections_to_boxes(d), objects[stamp]
-        assert len(got) == len(theirs), stamp
-        for g, v in zip(got, theirs):
-            assert g == pytest.approx((v.x, v.y, v.yaw, v.length, v.width, v.score), abs=0.02)
-        total += len(got)
-    assert total >= 3  # the demo checkpoint finds vehicles in these keyframes
+    # The demo checkpoint finds vehicles in these keyframes.
+    assert assert_detections_are_eval_bags(dets, result) >= 3
 
 
 def test_two_bags_of_different_calibrations_are_each_run_on_their_own(live, ros_env, bags_dir,
