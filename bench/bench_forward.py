@@ -93,7 +93,27 @@ def main() -> int:
           f"(mean of {args.rounds})")
     for name, t in sorted(spent.items(), key=lambda kv: -kv[1]):
         print(f"  {name:24s} {1000 * t / args.rounds:7.1f} ms")
+    if hasattr(model, "native_plane"):  # SimpleBev: its grid's outputs put into base_link
+        print(f"  {'resample into base_link':24s} {1000 * resample_s(model, x, args.rounds):7.1f}"
+              " ms (part of the forward)")
     return 0
+
+
+def resample_s(model, x, rounds: int) -> float:
+    """Seconds per ``bev_resample.resample_outputs`` of the model's native outputs."""
+    import torch
+
+    from oebevseg_core.models.bev_resample import ego_plane_T, resample_outputs
+
+    g = model.cfg.grid
+    with torch.inference_mode():
+        out = model.forward_native(*x)
+        src, dst = model.native_plane(x[2]), ego_plane_T(x[2].shape[0])
+        resample_outputs(out, g, src, g, dst)
+        t0 = time.perf_counter()
+        for _ in range(rounds):
+            resample_outputs(out, g, src, g, dst)
+    return (time.perf_counter() - t0) / rounds
 
 
 if __name__ == "__main__":

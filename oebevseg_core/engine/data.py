@@ -74,7 +74,7 @@ class BevTrainingData(Dataset):
                  augment: bool, instances: bool = False) -> None:
         if augment:
             check_mirrorable(model_cfg.grid, cfg)
-        if augment and dataset.bev_frame != "ego":
+        if augment and getattr(dataset, "bev_frame", "ego") != "ego":
             raise ValueError(f"BevTrainingData: augmentation mirrors base_link; targets in "
                              f"{dataset.bev_frame!r} are for evaluation")
         if augment and instances:

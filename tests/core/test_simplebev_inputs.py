@@ -82,3 +82,18 @@ def test_prepared_images_and_calibration():
     assert out["images"][2, 1, 10, 7] == np.float32(img[2, 21, 15, 1]) / np.float32(255)
     assert np.allclose(out["pix_T_cams"][0], scaled_intrinsics(frame.intrinsics[0],
                                                                (900, 1600), (448, 800)))
+
+
+def test_the_whole_jpeg_decode_is_pils(synth_root):
+    """SimpleBEV opens images with PIL; the SimpleBEV presets decode whole (decode_hw None)
+    through OpenCV, which gives PIL's pixels exactly (both libjpeg, the same IDCT)."""
+    from oebevseg_core.preprocess import decode_camera
+
+    assert preset("simplebev_rgb").decode_hw is None
+    files = sorted((synth_root / "samples").glob("CAM_*/*.jpg"))[:12]
+    assert len(files) == 12
+    K = np.eye(3)
+    for f in files:
+        theirs = np.asarray(Image.open(f).convert("RGB"))
+        ours, _ = decode_camera(f.read_bytes(), K, theirs.shape[:2], None, 1.0)
+        np.testing.assert_array_equal(ours, theirs, err_msg=f.name)

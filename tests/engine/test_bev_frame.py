@@ -35,7 +35,7 @@ from oebevseg_core.rig import optical_rotation
 from oebevseg_core.types import CAMERA_ORDER
 from oebevseg_ros.cli.training import BEV_FRAME_WORDS
 from tests.engine.conftest import WORLD
-from tests.helpers.simplebev import fixture_config
+from tests.helpers.simplebev import fixture_config, write_imported_checkpoint
 
 CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
 
@@ -178,3 +178,34 @@ def test_eval_front_camera_scores_resampled_outputs_against_camera_truth(train_w
     assert counts.to_dict()["intersection"] == got["intersection"]
     assert counts.to_dict()["union"] == got["union"]
     assert got["frames"] == len(ds)
+
+
+def test_eval_scores_an_imported_simplebev_model_on_its_own_grid(train_world, tmp_path):
+    """`eval --bev-frame front-camera` on the camera + radar import: its native outputs
+    (forward_native, not resampled there and back) against the camera-frame truth."""
+    ckpt = write_imported_checkpoint("simplebev_rad", tmp_path / "sb")
+    out = tmp_path / "sb.json"
+    res = subprocess.run(CLI + ["eval", "--checkpoint", str(ckpt), "--dataroot", str(train_world),
+                                "--version", WORLD.version, "--bev-frame", "front-camera",
+                                "--rasterization", "simplebev", "--json", str(out), "--quiet"],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    got = json.loads(out.read_text())["checkpoints"][str(ckpt)]
+    model, _ = load_checkpoint(ckpt)
+    model.eval()
+    cfg = TrainConfig(dataroot=str(train_world), version=WORLD.version,
+                      rasterization="simplebev")
+    data = BevTrainingData(open_split(cfg, model.cfg, "val", bev_frame="front-camera"),
+                           model.cfg, cfg, augment=False)
+    counts = IoUCounts(model.cfg.grid)
+    for i in range(len(data)):
+        x = {k: torch.from_numpy(v)[None] for k, v in data[i].items()}
+        assert x["points_bev"].abs().sum() > 0  # radar reached the voxels
+        with torch.no_grad():
+            native = model.forward_native(x["images"], x["pix_T_cams"], x["ego_T_cams"],
+                                          x["points_bev"])
+        counts.update(predicted_cells(torch.sigmoid(native["seg"][0, 0]).numpy()),
+                      x["vehicle"][0, 0].numpy(), x["visibility"][0].numpy())
+    assert got["frames"] == len(data) == 4
+    assert counts.to_dict()["intersection"] == got["intersection"]
+    assert counts.to_dict()["union"] == got["union"]
