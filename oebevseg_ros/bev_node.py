@@ -358,11 +358,16 @@ def main(argv: list[str] | None = None, node_class=None) -> int:
             print(f"bev_node: error: {e}", file=sys.stderr)
             return 2
         executor.add_node(node)
-        while not stopping.is_set():  # the signal handler wakes it within 0.1 s
+        # The signal handler wakes it within 0.1 s; a managed node ends once finalized.
+        while not stopping.is_set() and not getattr(node, "finished", False):
             try:
                 executor.spin_once(timeout_sec=0.1)
             except ExternalShutdownException:
                 break
+        if getattr(node, "finished", False):  # the shutdown's reply is on its way: let it go
+            deadline = time.monotonic() + 0.5
+            while time.monotonic() < deadline and not stopping.is_set():
+                executor.spin_once(timeout_sec=0.05)
         return 0
     finally:
         if node is not None:

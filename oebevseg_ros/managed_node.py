@@ -7,8 +7,12 @@ their nodes (Nav2's lifecycle manager, `ros2 lifecycle set`).
                                    ~/debug/*, /diagnostics)
     active --deactivate--> inactive: unsubscribed and silent; the model stays loaded
     inactive --cleanup--> unconfigured: the model processes and publishers gone
-    any --shutdown--> finalized: everything freed
+    any --shutdown--> finalized: everything freed, and the process exits 0 (as Nav2's
+                                 lifecycle nodes end under their manager)
 
+A transition the current state does not have (activate while unconfigured, a bad id or
+label) is answered success=false with a warning and changes nothing, as rclcpp_lifecycle
+answers it; rclpy itself would raise out of the executor and end the process.
 A configure that cannot load (a bad parameter, checkpoint or device) fails with the reason
 in the log and leaves the node unconfigured, to be configured again once the parameters are
 fixed (`ros2 param set` takes every parameter while unconfigured).
@@ -31,6 +35,28 @@ class ManagedBevNode(BevParts, LifecycleNode):
         super().__init__("bev_node", **kwargs)
         self.declare(fixed=False)
         self._pubs: list = []
+        self.finished = False  # finalized: main() ends the process
+        self._refuse_unavailable_transitions()
+
+    def _refuse_unavailable_transitions(self) -> None:
+        """Answer a ChangeState request whose transition id the current state lacks with
+        success=false (rclpy's service calls the state machine, which raises RCLError out of
+        the spin loop; a request by label is already checked by rclpy)."""
+        service = self._service_change_state
+        answer = service.callback
+
+        def change_state(request, response):
+            t = request.transition
+            if not t.label and t.id not in {d[0] for d in
+                                            self._state_machine.available_transitions}:
+                self.get_logger().warning(
+                    f"transition {t.id} is not available from state "
+                    f"{self._state_machine.current_state[1]}: refused, nothing changed")
+                response.success = False
+                return response
+            return answer(request, response)
+
+        service.callback = change_state
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
@@ -58,6 +84,8 @@ class ManagedBevNode(BevParts, LifecycleNode):
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._free()
+        self.get_logger().info("finalized: exiting")
+        self.finished = True
         return SUCCESS
 
     def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:

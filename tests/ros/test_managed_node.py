@@ -2,7 +2,8 @@
 manager drives it: a bad checkpoint fails configure with the reason and leaves it
 unconfigured; fixed, it configures (model processes up, silent), activates (grids for a
 replayed bag), deactivates (silent, model kept), cleans up (model processes gone),
-configures again and shuts down."""
+configures again and shuts down, ending the process. In every state each transition it
+lacks is refused and changes nothing."""
 
 import re
 import subprocess
@@ -18,6 +19,10 @@ from tests.ros.test_bev_node import DEMO, SCENE, params_file, replay, ros_env  #
 
 CONFIGURE, CLEANUP, ACTIVATE, DEACTIVATE, INACTIVE_SHUTDOWN = 1, 2, 3, 4, 6
 UNCONFIGURED, INACTIVE, ACTIVE, FINALIZED = 1, 2, 3, 4
+# lifecycle_msgs/Transition ids a client can send, and one that names no transition.
+ALL_TRANSITIONS = (1, 2, 3, 4, 5, 6, 7, 99)
+# What each primary state offers (the ROS 2 lifecycle design; rclcpp_lifecycle's table).
+AVAILABLE = {UNCONFIGURED: {1, 5}, INACTIVE: {2, 3, 6}, ACTIVE: {4, 7}}
 
 
 def children(pid: int) -> list[str]:
@@ -52,11 +57,28 @@ def test_the_lifecycle_over_its_services(managed, bags_dir, ros_env):  # noqa: F
         return listener.call("lifecycle_msgs/srv/GetState", "/bev_node/get_state",
                              L("lifecycle_msgs/srv/GetState").Request()).current_state.id
 
-    def change(transition: int) -> bool:
+    def change(transition: int, label: str = "") -> bool:
         req = L("lifecycle_msgs/srv/ChangeState").Request()
-        req.transition.id = transition
+        req.transition.id, req.transition.label = transition, label
         return listener.call("lifecycle_msgs/srv/ChangeState", "/bev_node/change_state", req,
                              timeout=120).success
+
+    def nothing_else_moves_it(here: int) -> None:
+        """Every transition this state lacks, by id and by label, is refused and changes
+        nothing; the node lives, and the queries answer."""
+        offered = {d.transition.id for d in listener.call(
+            "lifecycle_msgs/srv/GetAvailableTransitions", "/bev_node/get_available_transitions",
+            L("lifecycle_msgs/srv/GetAvailableTransitions").Request()).available_transitions}
+        assert offered == AVAILABLE[here], offered
+        for t in ALL_TRANSITIONS:
+            if t not in offered:
+                assert not change(t), (here, t)
+                assert state() == here and proc.poll() is None, (here, t)
+        for label in ("fly", "activate" if here != INACTIVE else "deactivate"):
+            assert not change(0, label) and state() == here, (here, label)
+        assert listener.call("lifecycle_msgs/srv/GetAvailableStates",
+                             "/bev_node/get_available_states",
+                             L("lifecycle_msgs/srv/GetAvailableStates").Request()).available_states
 
     t0 = time.monotonic()
     while True:  # the services appear once the node is up
@@ -65,6 +87,7 @@ def test_the_lifecycle_over_its_services(managed, bags_dir, ros_env):  # noqa: F
             break
         except AssertionError:
             assert proc.poll() is None and time.monotonic() - t0 < 60
+    nothing_else_moves_it(UNCONFIGURED)
     assert not change(CONFIGURE)  # the checkpoint does not exist
     assert state() == UNCONFIGURED and proc.poll() is None
     req = L("rcl_interfaces/srv/SetParameters").Request(parameters=[
@@ -74,11 +97,13 @@ def test_the_lifecycle_over_its_services(managed, bags_dir, ros_env):  # noqa: F
 
     assert change(CONFIGURE) and state() == INACTIVE
     assert children(proc.pid)  # the model processes run while inactive
+    nothing_else_moves_it(INACTIVE)
     time.sleep(2.5)
     assert not listener.messages("/diagnostics")  # nothing published while inactive
 
     assert change(ACTIVATE) and state() == ACTIVE
     listener.wait_for("/diagnostics", proc=proc, timeout=30)
+    nothing_else_moves_it(ACTIVE)
     res = replay(bags_dir / SCENE, ros_env, "--rate", "0.5")
     assert res.returncode == 0, res.stderr
     listener.wait_for("/bev/vehicle_grid", n=3, proc=proc)
@@ -101,8 +126,9 @@ def test_the_lifecycle_over_its_services(managed, bags_dir, ros_env):  # noqa: F
     assert not [c for c in pids if Path(f"/proc/{c}").exists()], pids  # the model processes
 
     assert change(CONFIGURE) and state() == INACTIVE  # configured again
-    assert change(INACTIVE_SHUTDOWN) and state() == FINALIZED
-    proc.terminate()
+    assert change(INACTIVE_SHUTDOWN)  # finalized: the process ends by itself, with 0
     _, err = proc.communicate(timeout=15)
     assert proc.returncode == 0 and "Traceback" not in err, err
     assert "configure failed: checkpoint" in err and "missing.pt does not exist" in err, err
+    assert "transition 3 is not available from state unconfigured: refused" in err, err
+    assert "finalized: exiting" in err, err
