@@ -6,9 +6,11 @@ heading yaw about z, size (length, width, VEHICLE_HEIGHT_M).
 
 MarkerArray: a DELETEALL marker first (the previous frame's boxes go, however many there
 were), then one CUBE per vehicle in namespace ``vehicles`` with ids 0, 1, ... in the order
-given (strongest first), so RViz and Foxglove draw them with no plugin. Detection3DArray:
+given (strongest first), so RViz and Foxglove draw them with no plugin; each box lives
+MARKER_LIFETIME_S, so the boxes of a node that stopped go from the view. Detection3DArray:
 one Detection3D per vehicle, one hypothesis (class_id ``vehicle``, the vehicle's score, its
-pose), the box, an empty id (no tracking here).
+pose), the box, and an empty id: each frame's vehicles are grouped afresh, with no tracking
+across frames, so no id would mean the same vehicle twice.
 """
 
 from __future__ import annotations
@@ -28,6 +30,9 @@ T_MARKERS = "visualization_msgs/msg/MarkerArray"
 T_DETECTIONS = "vision_msgs/msg/Detection3DArray"
 ADD, DELETEALL, CUBE = 0, 3, 1
 COLOUR = (1.0, 0.55, 0.0, 0.6)  # orange, see-through
+# Three keyframe periods at nuScenes' 2 Hz (ours: long enough that a late frame does not
+# blink, short enough that a dead node's boxes leave); a DELETEALL clears them sooner.
+MARKER_LIFETIME_S = 1.5
 
 
 def _pose(lookup: Lookup, v: Vehicle, z: float = VEHICLE_HEIGHT_M / 2):
@@ -55,7 +60,8 @@ def _marker(lookup: Lookup, header, marker_id: int, action: int, v: Vehicle | No
                                                                                z=0.0),
         color=lookup("std_msgs/msg/ColorRGBA")(r=COLOUR[0], g=COLOUR[1], b=COLOUR[2],
                                                a=COLOUR[3]),
-        lifetime=lookup("builtin_interfaces/msg/Duration")(sec=0, nanosec=0),
+        lifetime=lookup("builtin_interfaces/msg/Duration")(
+            sec=int(MARKER_LIFETIME_S), nanosec=int(round(MARKER_LIFETIME_S % 1 * 1e9))),
         frame_locked=False, points=[], colors=[], texture_resource="",
         texture=image(header=header, format="", data=byte_field(image, empty)),
         uv_coordinates=[], text="",

@@ -1,5 +1,7 @@
 """The ament_python package: manifest, markers, and a real colcon build."""
 
+import ast
+import re
 import shutil
 import subprocess
 import sys
@@ -20,6 +22,47 @@ def test_package_xml_is_format_3_ament_python():
     assert root.find("export/build_type").text == "ament_python"
     deps = {e.text for e in root.iter("exec_depend")}
     assert {"rclpy", "sensor_msgs", "nav_msgs"} <= deps
+
+
+# What names a ROS package among the product's imports and message-type strings.
+ROS_PACKAGE = re.compile(r"rclpy|ament_index_python|launch|launch_ros|\w+_msgs|\w+_interfaces")
+PRODUCT = ("oebevseg_ros", "oebevseg_core", "live_runtime", "msg_adapters", "bags", "launch")
+
+
+def ros_packages_used() -> set[str]:
+    """Every ROS package the installed code imports (at the top or inside a function) or
+    names in a message type string ("pkg/msg/Type", which msg_adapters looks up), and
+    lifecycle_msgs where rclpy.lifecycle is imported (its services)."""
+    used = set()
+    for d in PRODUCT:
+        for f in (ROOT / d).rglob("*.py"):
+            for n in ast.walk(ast.parse(f.read_text(), str(f))):
+                names = []
+                if isinstance(n, ast.Import):
+                    names = [a.name for a in n.names]
+                elif isinstance(n, ast.ImportFrom) and n.module and n.level == 0:
+                    names = [n.module]
+                elif isinstance(n, ast.Constant) and isinstance(n.value, str):
+                    m = re.fullmatch(r"([a-z0-9_]+)/(msg|srv|action)/[A-Z]\w*", n.value)
+                    names = [m.group(1)] if m else []
+                for name in names:
+                    if name.startswith("rclpy.lifecycle"):
+                        used.add("lifecycle_msgs")
+                    top = name.split(".")[0]
+                    if ROS_PACKAGE.fullmatch(top):
+                        used.add(top)
+    return used
+
+
+def test_package_xml_declares_every_ros_package_the_code_uses():
+    """rosdep installs what package.xml names: every ROS package the node and the tools
+    load, lazily or not, is an exec_depend, and none is declared that nothing uses."""
+    root = ET.parse(ROOT / "package.xml").getroot()
+    declared = {e.text for e in root.iter("exec_depend") if ROS_PACKAGE.fullmatch(e.text)}
+    used = ros_packages_used()
+    assert {"vision_msgs", "visualization_msgs", "launch_ros", "tf2_msgs"} <= used  # it sees
+    assert used - declared == set(), "used but not declared"
+    assert declared - used == set(), "declared but not used"
 
 
 def test_ament_marker_and_script_dir():

@@ -10,6 +10,7 @@ from msg_adapters.common import rclpy_lookup, stamp_to_ns
 from msg_adapters.errors import MessageError
 from msg_adapters.objects import (
     DELETEALL,
+    MARKER_LIFETIME_S,
     T_DETECTIONS,
     T_MARKERS,
     VEHICLE_HEIGHT_M,
@@ -47,6 +48,9 @@ def test_markers_clear_the_last_frame_then_draw_one_box_per_vehicle():
         assert b.pose.position.z == pytest.approx(VEHICLE_HEIGHT_M / 2)
         assert 2 * math.atan2(b.pose.orientation.z, b.pose.orientation.w) == pytest.approx(0.4)
         assert (b.scale.x, b.scale.y) == pytest.approx((4.6, 1.9))
+        # A stopped node's boxes leave the view: they expire after MARKER_LIFETIME_S.
+        assert b.lifetime.sec + b.lifetime.nanosec * 1e-9 == pytest.approx(MARKER_LIFETIME_S)
+        assert 1.0 <= MARKER_LIFETIME_S <= 3.0  # a few frame periods at 2 Hz
     empty = marker_array(rclpy_lookup, [], STAMP)
     assert len(empty.markers) == 1 and empty.markers[0].action == DELETEALL
 
