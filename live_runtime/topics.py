@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 from oebevseg_core.types import CAMERA_ORDER, RADAR_CHANNELS
@@ -63,3 +63,16 @@ class LiveTopics:
                    lidar=lidar or None, radars={ch: radar.format(radar=ch)
                                                 for ch in radar_channels},
                    odom=odom or None, tf=tf or None, tf_static=tf_static or None)
+
+    def resolved(self, resolve: Callable[[str], str]) -> LiveTopics:
+        """Every name through ``resolve`` (a node's remapping and namespace rules:
+        ``Node.resolve_topic_name``), so that subscriptions, logs and diagnostics all say
+        the topic the node really listens on."""
+        def one(name: str | None) -> str | None:
+            return None if name is None else resolve(name)
+
+        return LiveTopics(images={c: resolve(t) for c, t in self.images.items()},
+                          infos={c: resolve(t) for c, t in self.infos.items()},
+                          lidar=one(self.lidar),
+                          radars={ch: resolve(t) for ch, t in self.radars.items()},
+                          odom=one(self.odom), tf=one(self.tf), tf_static=one(self.tf_static))

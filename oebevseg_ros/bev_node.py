@@ -95,7 +95,7 @@ class BevParts:
             raise StartupError(problem)
         if "tf" in (self.values["extrinsics_source"], self.values["ego_motion_source"]):
             transform_type()  # before the model loads: a missing type fails at once
-        self.model, self.pipeline = open_pipeline(self.values)
+        self.model, self.pipeline = open_pipeline(self.values, self.resolve_topic_name)
         self.hardware_id = f"{self.values['device']}: {self.pipeline.model_cfg.modality.label} " \
             f"model {os.path.basename(self.values['checkpoint'])}"
 
@@ -128,8 +128,8 @@ class BevParts:
 
     def describe_start(self) -> str:
         m, v = self.pipeline.model_cfg, self.values
-        calib = "calibration from /tf_static" if v["extrinsics_source"] == "tf" else \
-            f"calibration from {v['rig_calibration']}"
+        calib = f"calibration from {self.pipeline.topics.tf_static}" \
+            if v["extrinsics_source"] == "tf" else f"calibration from {v['rig_calibration']}"
         return (f"{self.get_name()}: {v['checkpoint']} (modality {m.modality}, input "
                 f"{m.image_hw[0]}x{m.image_hw[1]}) on {v['device']} in "
                 f"{self.model.describe()}; {calib}, ego motion {v['ego_motion_source']}; "

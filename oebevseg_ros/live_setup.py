@@ -101,10 +101,12 @@ def live_config(v: dict, topics: LiveTopics) -> LiveConfig:
                                                threshold=v["peak_threshold"]))
 
 
-def open_pipeline(v: dict):
+def open_pipeline(v: dict, resolve=None):
     """(the model's host, the LivePipeline) for parameter values ``v``; StartupError (or a
     checkpoint's or rig's own error) for what cannot start. The rig is read first: its
-    errors are quick, the model's load is not."""
+    errors are quick, the model's load is not. ``resolve`` (the node's
+    ``resolve_topic_name``) turns every input topic, the reference included, into the name
+    the node's remappings give it."""
     from oebevseg_core.rig_yaml import check_rig_grid, load_rig
 
     rig = load_rig(v["rig_calibration"]) if v["extrinsics_source"] == "rig" else None
@@ -115,6 +117,10 @@ def open_pipeline(v: dict):
             if note:
                 log.warning(note)
         topics = live_topics(v, model.model_config, rig)
+        if resolve is not None:
+            topics = topics.resolved(resolve)
+            if v["reference"] != "auto":
+                v = dict(v, reference=resolve(v["reference"]))
         cfg = live_config(v, topics)
         try:
             pipeline = LivePipeline(model.model_config, rig, topics, cfg,

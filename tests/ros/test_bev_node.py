@@ -365,6 +365,33 @@ def test_bad_start_up_is_one_line_and_a_non_zero_exit(bags_dir, ros_env, tmp_pat
         assert any(expect in ln for ln in lines) and len(lines) <= 2, (values, err)
 
 
+def test_remapped_inputs_are_named_as_remapped(ros_env, tmp_path):
+    """`-r /LIDAR_TOP:=/sensing/lidar/top/points`: the start-up line's reference and the
+    stale inputs on /diagnostics name the topic the node really listens on."""
+    params = params_file(tmp_path, checkpoint=str(DEMO), stale_timeout_s=0.5)
+    proc = start_node(params, ros_env, "-r", "__ns:=/remapped", "-r",
+                      "/LIDAR_TOP:=/sensing/lidar/top/points", "-r",
+                      "/CAM_FRONT/image_rect_compressed:=/sensing/camera/front/image/compressed")
+    listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+    try:
+        t0 = time.monotonic()  # another bev_node of this module may publish /diagnostics too
+        while True:
+            mine = [d.status[0] for d in listener.messages("/diagnostics")
+                    if d.status[0].name == "oebevseg: /remapped/bev_node"]
+            said = " ".join(f"{kv.key} {kv.value}" for st in mine for kv in st.values)
+            if "/sensing/lidar/top/points" in said:
+                break
+            assert proc.poll() is None and time.monotonic() - t0 < 60, said or "no diagnostics"
+            time.sleep(0.2)
+        assert "/sensing/camera/front/image/compressed" in said, said
+        assert "/LIDAR_TOP" not in said and "/CAM_FRONT/image_rect" not in said, said
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=15)
+        listener.close()
+    assert "reference /sensing/lidar/top/points" in err, err
+
+
 def test_a_namespace_moves_every_output_and_replay_says_how_to_wait_for_it(bags_dir, ros_env,
                                                                           tmp_path):
     """`-r __ns:=/perception`: the grid, the heatmap and the debug topics move under it,
