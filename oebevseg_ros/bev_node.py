@@ -23,6 +23,7 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     SetParametersResult,
 )
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -105,7 +106,10 @@ class BevParts:
                                  max(1, len(self.model.processes)),
                                  warn=self.get_logger().warning)
         self.runner.start()
-        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+        # On the steady clock: under use_sim_time a ROS-time timer never fires before /clock
+        # comes, and fires in bursts or not at all as simulated time starts, jumps or stops.
+        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics,
+                                             clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def stop(self) -> None:
         """No more inputs, inference or outputs; the model stays loaded."""

@@ -67,10 +67,13 @@ def _qos(topic: str, msgtype: str):
 
 
 def _check_arguments(rate: float, start_s: float, delay_s: float, wait_timeout_s: float,
-                     wait_for_node: str | None, bags) -> list[Path]:
+                     wait_for_node: str | None, bags, clock_hz: float | None = None
+                     ) -> list[Path]:
     for name, v, ok in (("rate", rate, rate > 0), ("start", start_s, start_s >= 0),
                         ("delay", delay_s, delay_s >= 0),
-                        ("wait-timeout", wait_timeout_s, wait_timeout_s > 0)):
+                        ("wait-timeout", wait_timeout_s, wait_timeout_s > 0),
+                        ("clock", 1.0 if clock_hz is None else clock_hz,
+                         clock_hz is None or clock_hz > 0)):
         if not (math.isfinite(v) and ok):
             raise ValueError(f"--{name} {v} is out of range")
     if wait_for_node is not None:
@@ -133,16 +136,47 @@ def _publishers(node, readers: list, topics: list[str] | None, stats: ReplayStat
     return pubs, wanted
 
 
+class SimClock:
+    """``/clock`` (rosgraph_msgs/Clock) from the bag's time, as ``ros2 bag play --clock``:
+    published every 1/hz s of playback while replay waits for the next message, and with
+    each message's own time just before it, so a node under ``use_sim_time`` never sees a
+    message stamped ahead of its clock."""
+
+    def __init__(self, node, hz: float) -> None:
+        from rclpy.qos import QoSProfile
+
+        self.period_s = 1.0 / hz
+        self.cls = rclpy_lookup("rosgraph_msgs/msg/Clock")
+        self.time_cls = rclpy_lookup("builtin_interfaces/msg/Time")
+        self.pub = node.create_publisher(self.cls, "/clock", QoSProfile(depth=1))
+
+    def publish(self, t_ns: int) -> None:
+        sec, nsec = divmod(int(t_ns), 1_000_000_000)
+        self.pub.publish(self.cls(clock=self.time_cls(sec=sec, nanosec=nsec)))
+
+    def wait_until(self, target: float, bag_ns_at) -> None:
+        """Sleep until perf_counter() reaches ``target``, publishing ``bag_ns_at(now)``."""
+        while (now := time.perf_counter()) < target:
+            self.publish(bag_ns_at(now))
+            time.sleep(min(self.period_s, target - now))
+
+
 def _play(bag: Path, reader, conns: list, pubs: dict, start_s: float, rate: float,
-          stats: ReplayStats, ok) -> None:
-    """One pass over one bag at its recorded timing (scaled by ``rate``), while ``ok()``."""
+          stats: ReplayStats, ok, clock: SimClock | None = None) -> None:
+    """One pass over one bag at its recorded timing (scaled by ``rate``), while ``ok()``;
+    with ``clock``, /clock follows the bag's time."""
     start_ns = reader.start_time + int(start_s * 1e9)
     t_wall0 = time.perf_counter()
     for conn, t_ns, raw in checked_messages(reader, bag, connections=conns, start=start_ns):
         target = t_wall0 + (t_ns - start_ns) * 1e-9 / rate
-        now = time.perf_counter()
-        if target > now:
-            time.sleep(target - now)
+        if clock is not None:
+            clock.wait_until(target, lambda now, t_ns=t_ns: min(
+                t_ns, start_ns + int((now - t_wall0) * rate * 1e9)))
+            clock.publish(t_ns)
+        else:
+            now = time.perf_counter()
+            if target > now:
+                time.sleep(target - now)
         pubs[(conn.topic, conn.msgtype)].publish(bytes(raw))
         stats.lateness_ms.append((time.perf_counter() - target) * 1e3)
         stats.published += 1
@@ -153,7 +187,7 @@ def _play(bag: Path, reader, conns: list, pubs: dict, start_s: float, rate: floa
 def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = False,
            start_s: float = 0.0, delay_s: float = 0.5, topics: list[str] | None = None,
            log=print, linger_s: float = 0.5, wait_for_node: str | None = None,
-           wait_timeout_s: float = 30.0) -> ReplayStats:
+           wait_timeout_s: float = 30.0, clock_hz: float | None = None) -> ReplayStats:
     """Publish ``bags`` one after the other until the last ends (or forever with ``loop``);
     Ctrl-C and SIGTERM stop cleanly with the summary. Every bag is opened (and its chunk
     CRCs checked) before anything is published; ``start_s`` applies to each.
@@ -162,13 +196,15 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
     until that node is in the graph and each of its subscriptions to a topic we publish is
     matched (at most ``wait_timeout_s``, then TimeoutError); ``delay_s`` follows. Sensor
     topics are best effort, so whatever goes out before a subscriber matches is lost to it,
-    and Fast DDS discovery can take seconds on a loaded machine."""
+    and Fast DDS discovery can take seconds on a loaded machine. ``clock_hz`` publishes
+    /clock from the bags' time at that rate (``SimClock``), for nodes under use_sim_time."""
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
     from oebevseg_ros.dds import transport_note, use_large_data_transport
 
-    bags = _check_arguments(rate, start_s, delay_s, wait_timeout_s, wait_for_node, bags)
+    bags = _check_arguments(rate, start_s, delay_s, wait_timeout_s, wait_for_node, bags,
+                            clock_hz)
     stats = ReplayStats()
     readers = _open_all(bags, start_s)
     use_large_data_transport()  # a 64 MiB SHM segment, so best-effort sweeps are not lost
@@ -181,6 +217,7 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
     old = {s: signal.signal(s, _raise_interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         pubs, wanted = _publishers(node, readers, topics, stats)
+        clock = SimClock(node, clock_hz) if clock_hz else None
         if stats.skipped_topics:
             log(f"replay: skipping {sorted(set(stats.skipped_topics))}: their message "
                 "types are not installed in this Python environment", file=sys.stderr)
@@ -192,7 +229,7 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
         time.sleep(delay_s)  # let DDS discovery match subscribers first
         while rclpy.ok():
             for bag, reader, conns in zip(bags, readers, wanted):
-                _play(bag, reader, conns, pubs, start_s, rate, stats, rclpy.ok)
+                _play(bag, reader, conns, pubs, start_s, rate, stats, rclpy.ok, clock)
             if not loop:
                 break
         if rclpy.ok():

@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 
 # One slot per group of tests whose nodes must not hear each other's.
-SLOTS = ("bev_node", "replay", "record", "package")
+SLOTS = ("bev_node", "replay", "record", "package", "sim_time")
 _FIRST, _COUNT = 1, 99  # domains 1-99
 
 

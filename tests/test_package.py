@@ -112,7 +112,11 @@ def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
     from bags.eval_bag import evaluate_bags
     from oebevseg_core.engine.checkpoint import read_configs
     from oebevseg_ros.listener import Listener
-    from tests.helpers.node import assert_detections_are_eval_bags, assert_grids_are_eval_bags
+    from tests.helpers.node import (
+        assert_detections_are_eval_bags,
+        assert_grids_are_eval_bags,
+        environ_set,
+    )
     from tests.helpers.simplebev import write_imported_checkpoint
 
     dump = subprocess.run(["bash", "-c", f"source {install}/setup.bash && env -0"],
@@ -132,9 +136,7 @@ def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
     elsewhere.mkdir()
     bag = bags_dir / "scene-0001"
     imported = write_imported_checkpoint("simplebev_rgb", tmp_path / "simplebev")
-    saved = {k: os.environ.get(k) for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}
-    os.environ.update({k: env[k] for k in saved})
-    try:
+    with environ_set({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")}):
         for extra, hardware in (((), "cpu: camera + LiDAR model"),
                                 (("-p", f"checkpoint:={imported}"), "cpu: camera-only model")):
             proc = subprocess.Popen([str(exe), "--ros-args", "--params-file", str(params),
@@ -173,12 +175,6 @@ def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
                 _, err = proc.communicate(timeout=10)
             assert "no Fast DDS profile" not in err, err
             assert proc.returncode == 0, err
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 @pytest.mark.skipif(shutil.which("make") is None or not (ROOT / ".venv" / ".installed").exists(),

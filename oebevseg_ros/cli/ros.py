@@ -23,7 +23,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
     stats = replay([Path(b) for b in args.bag], rate=args.rate, loop=args.loop, start_s=args.start,
                    delay_s=args.delay, wait_for_node=args.wait_for_node,
-                   wait_timeout_s=args.wait_timeout)
+                   wait_timeout_s=args.wait_timeout, clock_hz=args.clock)
     print(stats.summary())
     return 0
 
@@ -80,6 +80,10 @@ def register(sub) -> None:
                         "subscriptions to the bags' topics are matched")
     y.add_argument("--wait-timeout", type=float_in(0.0, lo_open=True), default=30.0,
                    help="seconds --wait-for-node may take before replay gives up")
+    y.add_argument("--clock", nargs="?", type=float_in(0.0, lo_open=True), const=40.0,
+                   default=None, metavar="HZ",
+                   help="also publish /clock from the bags' time, HZ times a second (40 when "
+                        "given alone, as ros2 bag play --clock), for nodes under use_sim_time")
 
     d = add_parser(sub, "demo", "the main job: synthetic world -> bags -> bev_node (live) -> "
                                 "recorded outputs -> IoU table and pictures", _cmd_demo,

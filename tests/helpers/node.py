@@ -1,14 +1,87 @@
-"""The node's published grids and vehicles held to eval-bag's on the same bag: shared by the
-node's tests in the source tree and from a colcon install."""
+"""Running bev_node in tests (its DDS environment, a parameter file, the process, a replay
+into it) and holding what it publishes to eval-bag's on the same bag: shared by the node's
+tests in the source tree and from a colcon install."""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
+import yaml
 
 from msg_adapters.common import stamp_to_ns
 from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
 from msg_adapters.objects import detections_to_boxes
+from tests.domains import ros_domain
+
+ROOT = Path(__file__).resolve().parents[2]
+DEMO = ROOT / "models" / "demo_cl.pt"
+SCENE = "scene-0001"
+
+
+@contextlib.contextmanager
+def ros_environment(purpose: str):
+    """This process's and its children's DDS environment for ``purpose``
+    (tests.domains.SLOTS): a domain of its own, discovery on localhost, the large-data
+    transport profile; os.environ is restored after."""
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = ros_domain(purpose)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(ROOT / "config" / "fastdds_large_data.xml")
+    env["RMW_FASTRTPS_USE_QOS_FROM_XML"] = "1"
+    env.pop("FASTDDS_BUILTIN_TRANSPORTS", None)
+    with environ_set(env):
+        yield env
+
+
+@contextlib.contextmanager
+def environ_set(values: dict[str, str]):
+    """os.environ with ``values`` set, as it was after."""
+    saved = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def params_file(tmp_path, **values) -> Path:
+    """The installed parameter file with ``values`` changed, written under ``tmp_path``."""
+    doc = yaml.safe_load((ROOT / "config" / "bev_node.param.yaml").read_text())
+    doc["/**"]["ros__parameters"].update(values)
+    path = tmp_path / "params.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def start_node(params: Path, env, *extra, module: str = "oebevseg_ros.bev_node"
+               ) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", module, "--ros-args",
+                             "--params-file", str(params), *extra], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def replay(bag, env, *args, timeout=120):
+    """`oebevseg replay` of one bag or a list, waiting for bev_node (``args`` may name
+    another --wait-for-node, which wins)."""
+    bags = [str(b) for b in (bag if isinstance(bag, list) else [bag])]
+    return subprocess.run([sys.executable, "-m", "oebevseg_ros.cli", "replay", *bags,
+                           "--delay", "0.5", "--wait-for-node", "bev_node", *args], env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def values_of(diag_msg) -> dict:
+    """A DiagnosticArray's first status as key -> value."""
+    return {kv.key: kv.value for kv in diag_msg.status[0].values}
 
 
 def assert_grids_are_eval_bags(grids, result, grid) -> None:

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from bags.eval_bag import evaluate_bags, rig_path_for
 from msg_adapters.common import rclpy_lookup, stamp_to_ns
@@ -18,51 +17,24 @@ from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
 from oebevseg_core.grid import BevGrid
 from oebevseg_ros.listener import Listener
 from oebevseg_ros.params import model_layout
-from tests.domains import ros_domain
-from tests.helpers.node import assert_detections_are_eval_bags, assert_grids_are_eval_bags
-
-ROOT = Path(__file__).resolve().parents[2]
-DEMO = ROOT / "models" / "demo_cl.pt"
-SCENE = "scene-0001"
+from tests.helpers.node import (
+    DEMO,
+    ROOT,
+    SCENE,
+    assert_detections_are_eval_bags,
+    assert_grids_are_eval_bags,
+    params_file,
+    replay,
+    ros_environment,
+    start_node,
+    values_of,
+)
 
 
 @pytest.fixture(scope="module")
 def ros_env():
-    env = dict(os.environ)
-    env["ROS_DOMAIN_ID"] = ros_domain("bev_node")
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(ROOT / "config" / "fastdds_large_data.xml")
-    env["RMW_FASTRTPS_USE_QOS_FROM_XML"] = "1"
-    env.pop("FASTDDS_BUILTIN_TRANSPORTS", None)
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    yield env
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
-
-
-def params_file(tmp_path, **values) -> Path:
-    doc = yaml.safe_load((ROOT / "config" / "bev_node.param.yaml").read_text())
-    doc["/**"]["ros__parameters"].update(values)
-    path = tmp_path / "params.yaml"
-    path.write_text(yaml.safe_dump(doc))
-    return path
-
-
-def start_node(params: Path, env, *extra) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "oebevseg_ros.bev_node", "--ros-args",
-                             "--params-file", str(params), *extra], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def replay(bag, env, *args, timeout=120):
-    bags = [str(b) for b in (bag if isinstance(bag, list) else [bag])]
-    return subprocess.run([sys.executable, "-m", "oebevseg_ros.cli", "replay", *bags,
-                           "--delay", "0.5", "--wait-for-node", "bev_node", *args], env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    with ros_environment("bev_node") as env:
+        yield env
 
 
 TOPICS = {"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
@@ -93,10 +65,6 @@ def live(bags_dir, ros_env, tmp_path_factory):
         if proc.poll() is None:
             proc.kill()
         listener.close()
-
-
-def values_of(diag_msg) -> dict:
-    return {kv.key: kv.value for kv in diag_msg.status[0].values}
 
 
 def test_replayed_bag_gives_eval_bag_s_grids(live, ros_env):

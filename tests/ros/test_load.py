@@ -10,6 +10,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from bags.convert import convert
 from bags.eval_bag import evaluate_bags
@@ -18,13 +19,19 @@ from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import generate
 from oebevseg_ros.listener import Listener
-from tests.ros.test_bev_node import DEMO, params_file, ros_env, start_node, values_of  # noqa: F401
+from tests.helpers.node import DEMO, params_file, ros_environment, start_node, values_of
+
+
+@pytest.fixture(scope="module")
+def ros_env():
+    with ros_environment("bev_node") as env:
+        yield env
 
 LOOP_S = 15.0
 
 
 def test_nuscenes_rates_newest_wins_and_published_keyframes_are_eval_bag_s(
-        ros_env, tmp_path):  # noqa: F811 - the fixture imported above
+        ros_env, tmp_path):
     world = generate(SynthConfig(scenes=1, samples_per_scene=4, seed=7, image_width=480,
                                  image_height=270, camera_hz=12.0, workers=1),
                      tmp_path / "ns", progress=False)

@@ -15,7 +15,14 @@ import pytest
 
 from msg_adapters.common import rclpy_lookup
 from oebevseg_ros.listener import Listener
-from tests.ros.test_bev_node import DEMO, SCENE, params_file, replay, ros_env  # noqa: F401
+from tests.helpers.node import DEMO, SCENE, params_file, replay, ros_environment
+
+
+@pytest.fixture(scope="module")
+def ros_env():
+    with ros_environment("bev_node") as env:
+        yield env
+
 
 CONFIGURE, CLEANUP, ACTIVATE, DEACTIVATE, INACTIVE_SHUTDOWN = 1, 2, 3, 4, 6
 UNCONFIGURED, INACTIVE, ACTIVE, FINALIZED = 1, 2, 3, 4
@@ -31,7 +38,7 @@ def children(pid: int) -> list[str]:
 
 
 @pytest.fixture
-def managed(ros_env, tmp_path):  # noqa: F811 - the module-scoped fixture imported above
+def managed(ros_env, tmp_path):
     params = params_file(tmp_path, checkpoint=str(tmp_path / "missing.pt"), slop_ms=45.5)
     proc = subprocess.Popen([sys.executable, "-m", "oebevseg_ros.managed_node", "--ros-args",
                              "--params-file", str(params)], env=ros_env,
@@ -47,7 +54,7 @@ def managed(ros_env, tmp_path):  # noqa: F811 - the module-scoped fixture import
         listener.close()
 
 
-def test_the_lifecycle_over_its_services(managed, bags_dir, ros_env):  # noqa: F811
+def test_the_lifecycle_over_its_services(managed, bags_dir, ros_env):
     from rclpy.parameter import Parameter
 
     proc, listener = managed
