@@ -17,6 +17,7 @@ setup(
         (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
         (f"share/{PACKAGE}/models", ["models/demo_cl.pt"]),
         (f"share/{PACKAGE}/launch", glob("launch/*.py")),
+        (f"share/{PACKAGE}/schema", glob("schema/*.json")),
     ],
     # C++ sources, built on the target machine
     package_data={"oebevseg_core.ops": ["kernels/*.cpp", "kernels/*.h"]},

@@ -12,7 +12,7 @@
     world_frame: map
     device: cpu
     image_transport: compressed
-    camera_topic: /{camera}/image_rect_compressed
+    camera_topic: auto
     camera_info_topic: /{camera}/camera_info
     lidar_topic: /LIDAR_TOP
     radar_topic: /{radar}

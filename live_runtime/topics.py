@@ -20,6 +20,7 @@ HEATMAP_OUT = "/bev/center_heatmap"
 OBJECTS_OUT = "/bev_node/output/objects"
 DETECTIONS_OUT = "/bev_node/output/detections"
 IMAGE_TOPIC = "/{camera}/image_rect_compressed"
+RAW_IMAGE_TOPIC = "/{camera}/image_rect"  # image_transport's raw base topic
 INFO_TOPIC = "/{camera}/camera_info"
 RADAR_TOPIC = "/{radar}"
 

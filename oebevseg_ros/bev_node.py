@@ -73,6 +73,22 @@ def _descriptor(p, fixed: bool = True) -> ParameterDescriptor:
     return desc
 
 
+def _set_cfg(field: str, convert):
+    return lambda node, v: setattr(node.pipeline.cfg, field, convert(v))
+
+
+# How each settable parameter (a row of params.PARAMS with read_only False) takes effect on a
+# running node; tests/ros/test_params.py holds the keys to the table's settable rows.
+SETTERS = {
+    "slop_ms": lambda node, v: node.pipeline.set_slop(int(v * 1e6)),
+    "stale_timeout_s": _set_cfg("stale_timeout_ns", lambda v: int(v * 1e9)),
+    "output_timeout_s": _set_cfg("output_timeout_ns", lambda v: int(v * 1e9)),
+    "degraded_mode": _set_cfg("degraded_mode", bool),
+    "threshold": _set_cfg("threshold", float),
+    "publish_heatmap": lambda node, v: node.values.__setitem__("publish_heatmap", bool(v)),
+}
+
+
 class BevParts:
     """What bev_node is made of, in the order a managed node goes through it: ``declare``
     the parameters; ``load`` the checkpoint (configure); ``make_publishers``; ``start``
@@ -216,20 +232,9 @@ class BevParts:
                 return SetParametersResult(successful=False, reason=problem)
         if not configured:  # a managed node reads them all when it is configured
             return SetParametersResult(successful=True)
-        cfg = self.pipeline.cfg
         for p in params:
-            if p.name == "slop_ms":
-                self.pipeline.set_slop(int(p.value * 1e6))
-            elif p.name == "stale_timeout_s":
-                cfg.stale_timeout_ns = int(p.value * 1e9)
-            elif p.name == "output_timeout_s":
-                cfg.output_timeout_ns = int(p.value * 1e9)
-            elif p.name == "degraded_mode":
-                cfg.degraded_mode = bool(p.value)
-            elif p.name == "threshold":
-                cfg.threshold = float(p.value)
-            elif p.name == "publish_heatmap":
-                self.values["publish_heatmap"] = bool(p.value)
+            if p.name in SETTERS:
+                SETTERS[p.name](self, p.value)
         return SetParametersResult(successful=True)
 
     def _publish(self, out) -> None:

@@ -7,7 +7,13 @@ import logging
 import os
 
 from live_runtime.pipeline import LiveConfig, LivePipeline
-from live_runtime.topics import TF_STATIC_TOPIC, TF_TOPIC, LiveTopics
+from live_runtime.topics import (
+    IMAGE_TOPIC,
+    RAW_IMAGE_TOPIC,
+    TF_STATIC_TOPIC,
+    TF_TOPIC,
+    LiveTopics,
+)
 from oebevseg_core.instances import InstanceConfig
 from oebevseg_core.types import RADAR_CHANNELS
 from oebevseg_ros.package_files import resolve_package_url
@@ -58,6 +64,14 @@ def open_model(v: dict):
         raise StartupError(str(e)) from None
 
 
+def camera_topic(v: dict) -> str:
+    """The image topic pattern: ``camera_topic``, or for 'auto' the one ``image_transport``
+    implies (so that `image_transport: raw` alone is enough)."""
+    if v["camera_topic"] != "auto":
+        return v["camera_topic"]
+    return RAW_IMAGE_TOPIC if v["image_transport"] == "raw" else IMAGE_TOPIC
+
+
 def live_topics(v: dict, model_cfg, rig) -> LiveTopics:
     """Input topics by role: the LiDAR where the model or the rig has one (it may anchor the
     sets), the rig's radars for a radar model; with calibration from TF (``rig`` None) the
@@ -67,7 +81,7 @@ def live_topics(v: dict, model_cfg, rig) -> LiveTopics:
     tf = TF_TOPIC if motion == "tf" else None
     odom = v["odom_topic"] if motion == "odom" else None
     if rig is None:
-        return LiveTopics.of(camera=v["camera_topic"], camera_info=v["camera_info_topic"],
+        return LiveTopics.of(camera=camera_topic(v), camera_info=v["camera_info_topic"],
                              lidar=v["lidar_topic"], radar=v["radar_topic"],
                              radar_channels=RADAR_CHANNELS if model_cfg.modality.uses_radar
                              else (), odom=odom, tf=tf, tf_static=TF_STATIC_TOPIC)
@@ -78,7 +92,7 @@ def live_topics(v: dict, model_cfg, rig) -> LiveTopics:
         raise StartupError(f"checkpoint {v['checkpoint']} is a camera + radar model but the "
                            f"rig {v['rig_calibration']} has no radar mountings")
     has_lidar = model_cfg.modality.uses_lidar or rig.ego_T_lidar is not None
-    return LiveTopics.of(camera=v["camera_topic"], camera_info=v["camera_info_topic"],
+    return LiveTopics.of(camera=camera_topic(v), camera_info=v["camera_info_topic"],
                          lidar=v["lidar_topic"] if has_lidar else None, radar=v["radar_topic"],
                          radar_channels=rig.ego_T_radars if model_cfg.modality.uses_radar
                          else (), odom=odom, tf=tf)

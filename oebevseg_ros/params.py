@@ -1,10 +1,12 @@
 """bev_node's parameters: one table, one row per parameter. The row drives the declaration
 (type, range, read-only, description), the check at start-up and on `ros2 param set`, the
-YAML mirror in config/bev_node.param.yaml and the README's parameter table
-(``python -m oebevseg_ros.params yaml|markdown`` writes either; tests hold both to it)."""
+YAML mirror in config/bev_node.param.yaml, the parameter table in docs/parameters.md and the
+JSON Schema in schema/bev_node.schema.json (``python -m oebevseg_ros.params
+yaml|markdown|schema`` writes each; tests hold all three to it)."""
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from dataclasses import dataclass
@@ -73,9 +75,12 @@ PARAMS = (
                                      "on /tf), odom (odom_topic) or none", choices=EGO_MOTION),
     Param("world_frame", "map", "fixed frame of the ego poses on /tf"),
     Param("device", "cpu", "cpu, cuda or cuda:N; an unavailable device is an error"),
-    Param("image_transport", "compressed", "compressed (CompressedImage) or raw (Image)",
+    Param("image_transport", "compressed", "what the cameras publish: compressed "
+                                           "(CompressedImage) or raw (Image)",
           choices=TRANSPORTS),
-    Param("camera_topic", "/{camera}/image_rect_compressed", "image topic, {camera} = channel"),
+    Param("camera_topic", "auto", "image topic, {camera} = channel; auto: "
+                                  "/{camera}/image_rect_compressed (compressed, as convert "
+                                  "writes) or /{camera}/image_rect (raw)"),
     Param("camera_info_topic", "/{camera}/camera_info", "camera_info topic, {camera} = channel"),
     Param("lidar_topic", "/LIDAR_TOP", "PointCloud2 of the LiDAR (camera + LiDAR models)"),
     Param("radar_topic", "/{radar}", "PointCloud2 per rig radar, {radar} = channel (camera + "
@@ -205,8 +210,52 @@ def param_markdown() -> str:
     return "\n".join(rows) + "\n"
 
 
+_JSON_TYPES = {bool: "boolean", int: "integer", float: "number", str: "string",
+               list: "array"}
+
+
+def param_schema() -> str:
+    """schema/bev_node.schema.json: a JSON Schema (draft-07) of the parameter file, as
+    Autoware's packages ship one: each parameter's type, default, range or choices and
+    description, under ``/**: ros__parameters``."""
+    props = {}
+    for p in PARAMS:
+        prop = {"type": _JSON_TYPES[type(p.default)], "default": p.default,
+                "description": p.description}
+        limits = {}
+        if p.range is not None:
+            limits = {"minimum": p.range[0], "maximum": p.range[1]}
+        if p.length:
+            prop |= {"items": {"type": "number"} | limits, "minItems": p.length,
+                     "maxItems": p.length}
+        else:
+            prop |= limits
+        if p.choices:
+            prop["enum"] = list(p.choices)
+        if p.required:
+            prop["minLength"] = 1
+        props[p.name] = prop
+    # ROS's own, which a parameter file may set too.
+    props["use_sim_time"] = {"type": "boolean", "default": False,
+                             "description": "take time from /clock (ROS 2's own parameter)"}
+    schema = {
+        "$schema": "http://json-schema.org/draft-07/schema#",
+        "title": "Parameters for bev_node (written by `python -m oebevseg_ros.params schema`)",
+        "type": "object",
+        "definitions": {"bev_node": {"type": "object", "properties": props,
+                                     "required": [p.name for p in PARAMS if p.required],
+                                     "additionalProperties": False}},
+        "properties": {"/**": {"type": "object", "properties": {
+            "ros__parameters": {"$ref": "#/definitions/bev_node"}},
+            "required": ["ros__parameters"], "additionalProperties": False}},
+        "required": ["/**"], "additionalProperties": False}
+    return json.dumps(schema, indent=2) + "\n"
+
+
+WRITERS = {"yaml": param_yaml, "markdown": param_markdown, "schema": param_schema}
+
 if __name__ == "__main__":
     which = sys.argv[1:] or ["yaml"]
-    if which[0] not in ("yaml", "markdown"):
-        sys.exit("usage: python -m oebevseg_ros.params yaml|markdown")
-    sys.stdout.write(param_yaml() if which[0] == "yaml" else param_markdown())
+    if which[0] not in WRITERS:
+        sys.exit(f"usage: python -m oebevseg_ros.params {'|'.join(WRITERS)}")
+    sys.stdout.write(WRITERS[which[0]]())

@@ -2,6 +2,7 @@
 row's checks refuse what they should, and the model layout (processes x threads) follows the
 documented rules."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,7 @@ from oebevseg_ros.params import (
     check_values,
     model_layout,
     param_markdown,
+    param_schema,
     param_yaml,
 )
 
@@ -36,6 +38,29 @@ def test_the_documented_parameter_table_is_the_table_written_out():
     for p in PARAMS:
         assert f"| `{p.name}` |" in doc
     assert "docs/parameters.md" in (ROOT / "README.md").read_text()
+
+
+def test_the_schema_is_the_table_written_out_and_the_yaml_follows_it():
+    """schema/bev_node.schema.json (Autoware's convention) from the same table; the installed
+    parameter file validates against it, and a wrong type, range, choice or name does not."""
+    import copy
+
+    import jsonschema
+
+    text = (ROOT / "schema" / "bev_node.schema.json").read_text()
+    assert text == param_schema(), "regenerate: python -m oebevseg_ros.params schema"
+    schema = json.loads(text)
+    doc = yaml.safe_load((ROOT / "config" / "bev_node.param.yaml").read_text())
+    jsonschema.validate(doc, schema)
+    jsonschema.validate({"/**": {"ros__parameters": doc["/**"]["ros__parameters"] | {
+        "use_sim_time": True}}}, schema)
+    for name, value in (("slop_ms", -1.0), ("slop_ms", "60"), ("device_", "cpu"),
+                        ("image_transport", "theora"), ("camera_offsets_ms", [0.0] * 5),
+                        ("checkpoint", "")):
+        bad = copy.deepcopy(doc)
+        bad["/**"]["ros__parameters"][name] = value
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate(bad, schema)
 
 
 def test_the_defaults_pass_their_own_checks_but_the_required_ones():
@@ -88,3 +113,22 @@ def test_several_model_processes_need_the_model_process():
         model_layout(2, 0, False, "cpu", 2)
     assert BY_NAME["model_workers"].range == (0, 16)
     assert "model_workers" in BY_NAME["model_workers"].problem(17)
+
+
+def test_raw_images_need_image_transport_alone():
+    """camera_topic 'auto' follows image_transport: the converter's compressed topics, or
+    image_transport's raw base topic; a pattern of one's own wins either way."""
+    from oebevseg_ros.live_setup import camera_topic
+
+    v = {p.name: p.default for p in PARAMS}
+    assert v["camera_topic"] == "auto"
+    assert camera_topic(v) == "/{camera}/image_rect_compressed"
+    assert camera_topic(v | {"image_transport": "raw"}) == "/{camera}/image_rect"
+    own = v | {"image_transport": "raw", "camera_topic": "/cams/{camera}/rgb"}
+    assert camera_topic(own) == "/cams/{camera}/rgb"
+
+
+def test_every_settable_row_has_its_setter_and_no_other_has_one():
+    from oebevseg_ros.bev_node import SETTERS
+
+    assert set(SETTERS) == {p.name for p in PARAMS if not p.read_only}
