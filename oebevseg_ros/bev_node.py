@@ -351,7 +351,16 @@ def main(argv: list[str] | None = None, node_class=None) -> int:
     # The executor thread's callbacks and the inference thread share the GIL; torch drops it
     # in every op and must get it back after each, so a short switch interval keeps the
     # model from waiting on callbacks (bench/bench_node.py measures it).
-    sys.setswitchinterval(float(os.environ.get("OEBEVSEG_SWITCH_INTERVAL", "0.0005")))
+    raw = os.environ.get("OEBEVSEG_SWITCH_INTERVAL", "0.0005")
+    try:
+        interval = float(raw)
+        if not 0 < interval < 1:
+            raise ValueError
+    except ValueError:
+        print(f"bev_node: error: OEBEVSEG_SWITCH_INTERVAL must be seconds in (0, 1), got "
+              f"{raw!r}", file=sys.stderr)
+        return 2
+    sys.setswitchinterval(interval)
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     executor = make_executor()
     stopping = threading.Event()

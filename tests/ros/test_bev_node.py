@@ -325,8 +325,10 @@ def test_bad_start_up_is_one_line_and_a_non_zero_exit(bags_dir, ros_env, tmp_pat
         (dict(checkpoint=str(tmp_path / "foreign.pt"), rig_calibration=str(rig),
               backend="tensorrt"), "backend"),
     ]
-    for values, expect in cases:
-        proc = start_node(params_file(tmp_path, **values), ros_env)
+    knob = (dict(checkpoint=str(DEMO)), "OEBEVSEG_SWITCH_INTERVAL must be seconds in (0, 1)")
+    for values, expect in cases + [knob]:
+        env = ros_env | ({"OEBEVSEG_SWITCH_INTERVAL": "abc"} if (values, expect) == knob else {})
+        proc = start_node(params_file(tmp_path, **values), env)
         out, err = proc.communicate(timeout=60)
         lines = [ln for ln in err.splitlines() if ln.strip()]
         assert proc.returncode != 0 and "Traceback" not in err, (values, err)
