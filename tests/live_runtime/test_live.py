@@ -28,6 +28,7 @@ from oebevseg_core.models import preset
 from oebevseg_core.models.oebevseg import OEBevSeg
 from oebevseg_core.rig_yaml import load_rig
 from oebevseg_core.types import CAMERA_ORDER
+from tests.helpers.simplebev import write_imported_checkpoint
 
 DEMO = Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt"
 TOPICS = LiveTopics(images={c: image_topic(c) for c in CAMERA_ORDER},
@@ -68,10 +69,11 @@ def feed(pipe, msgs, skip=()):
     return sets
 
 
-@pytest.mark.parametrize("modality", ["cl", "cr"])
+@pytest.mark.parametrize("modality", ["cl", "cr", "simplebev_rad"])
 def test_fed_in_order_a_bag_gives_eval_bag_s_predictions(bags_dir, tmp_path, modality):
     """Frames are built only after the whole bag went in (a slow model): each set must still
-    get its own earlier sweeps (three radar sweeps for cr)."""
+    get its own earlier sweeps (three radar sweeps for cr, five read as SimpleBEV reads them
+    for the imported camera + radar model)."""
     bag = bags_dir / "scene-0001"
     ckpt = DEMO
     if modality == "cr":
@@ -79,6 +81,8 @@ def test_fed_in_order_a_bag_gives_eval_bag_s_predictions(bags_dir, tmp_path, mod
         ckpt = save_checkpoint(tmp_path / "cr.pt",
                                OEBevSeg(preset("tiny", modality="cr", image_hw=(64, 112))),
                                train_config={"radar_sweeps": 3, "lidar_sweeps": 1})
+    elif modality == "simplebev_rad":
+        ckpt = write_imported_checkpoint(modality, tmp_path / "sb")
     model, _ = load_checkpoint(ckpt)
     rig = load_rig(rig_path_for(bag))
     topics = TOPICS if modality == "cl" else LiveTopics(
