@@ -112,7 +112,8 @@ def register(sub) -> None:
     x = add_parser(sub, "export", "a checkpoint's network as ONNX (standard operators) for "
                                   "onnxruntime, TensorRT and other runtimes", _cmd_export,
                    writes=lambda args: args.out or None)
-    x.add_argument("--checkpoint", required=True, help="checkpoint written by `oebevseg train`")
+    x.add_argument("--checkpoint", required=True,
+                   help="checkpoint written by `oebevseg train` or `import-simplebev`")
     x.add_argument("--out", required=True, help="the .onnx file to write")
     x.add_argument("--opset", type=int_at_least(MIN_OPSET), default=DEFAULT_OPSET,
                    help=f"ONNX opset (GridSample needs {MIN_OPSET} or later)")

@@ -123,7 +123,8 @@ def register(sub) -> None:
 
     z = add_parser(sub, "visualize", "PNG per sample: cameras, BEV prediction vs truth, center "
                                      "heatmap, errors", _cmd_visualize, writes=out_dir)
-    z.add_argument("--checkpoint", required=True, help="checkpoint written by `oebevseg train`")
+    z.add_argument("--checkpoint", required=True,
+                   help="checkpoint written by `oebevseg train` or `import-simplebev`")
     add_dataset(z)
     z.add_argument("--split", default="val", help="split the samples are taken from")
     z.add_argument("--samples", type=positive_int, default=4, help="pictures to draw")
