@@ -204,14 +204,15 @@ def test_a_pool_that_cannot_start_one_process_leaves_none(tmp_path):
 def test_a_hung_child_is_killed_after_the_reply_timeout_and_replaced(checkpoint, frames):
     """SIGSTOP: the frame's reply never comes. The call gives up after the timeout, naming
     it, the stopped child is killed (not left behind) and the next frame runs on a new one."""
-    mp = ModelProcess(checkpoint, threads=1, reply_timeout_s=2.0)
+    # 5 s: the replacement's first frame must answer within it on a loaded 2-core host too.
+    mp = ModelProcess(checkpoint, threads=1, reply_timeout_s=5.0)
     try:
         first = mp.pid
         os.kill(first, signal.SIGSTOP)
         t0 = time.monotonic()
-        with pytest.raises(ModelProcessError, match=rf"\(pid {first}\) did not answer in 2.0 s"):
+        with pytest.raises(ModelProcessError, match=rf"\(pid {first}\) did not answer in 5.0 s"):
             mp.predict(frames[:1], [1])
-        assert 2.0 <= time.monotonic() - t0 < 10.0 and mp.timeouts == 1
+        assert 5.0 <= time.monotonic() - t0 < 15.0 and mp.timeouts == 1
         time.sleep(0.2)
         assert not Path(f"/proc/{first}").exists() or \
             Path(f"/proc/{first}/stat").read_text().split()[2] == "Z"
