@@ -187,7 +187,8 @@ def _play(bag: Path, reader, conns: list, pubs: dict, start_s: float, rate: floa
 def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = False,
            start_s: float = 0.0, delay_s: float = 0.5, topics: list[str] | None = None,
            log=print, linger_s: float = 0.5, wait_for_node: str | None = None,
-           wait_timeout_s: float = 30.0, clock_hz: float | None = None) -> ReplayStats:
+           wait_timeout_s: float = 30.0, clock_hz: float | None = None,
+           remap: list[str] = ()) -> ReplayStats:
     """Publish ``bags`` one after the other until the last ends (or forever with ``loop``);
     Ctrl-C and SIGTERM stop cleanly with the summary. Every bag is opened (and its chunk
     CRCs checked) before anything is published; ``start_s`` applies to each.
@@ -197,7 +198,9 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
     matched (at most ``wait_timeout_s``, then TimeoutError); ``delay_s`` follows. Sensor
     topics are best effort, so whatever goes out before a subscriber matches is lost to it,
     and Fast DDS discovery can take seconds on a loaded machine. ``clock_hz`` publishes
-    /clock from the bags' time at that rate (``SimClock``), for nodes under use_sim_time."""
+    /clock from the bags' time at that rate (``SimClock``), for nodes under use_sim_time.
+    ``remap`` ("FROM:=TO" rules, as ``ros2 bag play --remap``) publishes a bag topic under
+    another name: ROS's own remapping, applied to replay's node."""
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
@@ -205,6 +208,11 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
 
     bags = _check_arguments(rate, start_s, delay_s, wait_timeout_s, wait_for_node, bags,
                             clock_hz)
+    for rule in remap:
+        source, sep, target = rule.partition(":=")
+        if not (sep and source.strip() and target.strip()):
+            raise ValueError(f"--remap {rule!r} is not FROM:=TO (e.g. "
+                             "/LIDAR_TOP:=/sensing/lidar/top/points)")
     stats = ReplayStats()
     readers = _open_all(bags, start_s)
     use_large_data_transport()  # a 64 MiB SHM segment, so best-effort sweeps are not lost
@@ -212,7 +220,9 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
     if note:
         log(f"replay: warning: {note}", file=sys.stderr)
     # Our own handlers: rclpy's would invalidate the context mid-publish on SIGTERM.
-    rclpy.init(args=None, signal_handler_options=SignalHandlerOptions.NO)
+    ros_args = ["replay", "--ros-args", *[a for rule in remap for a in ("-r", rule)]] \
+        if remap else None
+    rclpy.init(args=ros_args, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("oebevseg_replay")
     old = {s: signal.signal(s, _raise_interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -278,9 +288,10 @@ def wait_for_subscriptions(node, target: str, pubs: dict, timeout_s: float,
         present = (name, ns) in node.get_node_names_and_namespaces()
         if present:
             wanted = {t for t, _ in node.get_subscriber_names_and_types_by_node(name, ns)}
-            keys = [k for k in pubs if k[0] in wanted]
-            ours = sorted(k[0] for k in keys)
-            waiting = [k[0] for k in keys if pubs[k].get_subscription_count() == 0]
+            keys = [k for k in pubs if pubs[k].topic_name in wanted]  # remapped names
+            ours = sorted(pubs[k].topic_name for k in keys)
+            waiting = [pubs[k].topic_name for k in keys
+                       if pubs[k].get_subscription_count() == 0]
             if ours and not waiting:
                 return ours
         if time.monotonic() >= deadline:

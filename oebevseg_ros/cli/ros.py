@@ -23,7 +23,8 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
     stats = replay([Path(b) for b in args.bag], rate=args.rate, loop=args.loop, start_s=args.start,
                    delay_s=args.delay, wait_for_node=args.wait_for_node,
-                   wait_timeout_s=args.wait_timeout, clock_hz=args.clock)
+                   wait_timeout_s=args.wait_timeout, clock_hz=args.clock,
+                   remap=args.remap)
     print(stats.summary())
     return 0
 
@@ -84,6 +85,9 @@ def register(sub) -> None:
                    default=None, metavar="HZ",
                    help="also publish /clock from the bags' time, HZ times a second (40 when "
                         "given alone, as ros2 bag play --clock), for nodes under use_sim_time")
+    y.add_argument("--remap", action="append", default=[], metavar="FROM:=TO",
+                   help="publish topic FROM as TO (repeatable; as ros2 bag play --remap), to "
+                        "feed a node whose inputs are remapped")
 
     d = add_parser(sub, "demo", "the main job: synthetic world -> bags -> bev_node (live) -> "
                                 "recorded outputs -> IoU table and pictures", _cmd_demo,

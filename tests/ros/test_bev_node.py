@@ -335,14 +335,17 @@ def test_bad_start_up_is_one_line_and_a_non_zero_exit(bags_dir, ros_env, tmp_pat
         assert any(expect in ln for ln in lines) and len(lines) <= 2, (values, err)
 
 
-def test_remapped_inputs_are_named_as_remapped(ros_env, tmp_path):
+def test_remapped_inputs_are_named_as_remapped(bags_dir, ros_env, tmp_path):
     """`-r /LIDAR_TOP:=/sensing/lidar/top/points`: the start-up line's reference and the
-    stale inputs on /diagnostics name the topic the node really listens on."""
-    params = params_file(tmp_path, checkpoint=str(DEMO), stale_timeout_s=0.5)
-    proc = start_node(params, ros_env, "-r", "__ns:=/remapped", "-r",
-                      "/LIDAR_TOP:=/sensing/lidar/top/points", "-r",
-                      "/CAM_FRONT/image_rect_compressed:=/sensing/camera/front/image/compressed")
-    listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+    stale inputs on /diagnostics name the topic the node really listens on, and `replay
+    --remap` with the same rules feeds it."""
+    rules = ["/LIDAR_TOP:=/sensing/lidar/top/points",
+             "/CAM_FRONT/image_rect_compressed:=/sensing/camera/front/image/compressed"]
+    params = params_file(tmp_path, checkpoint=str(DEMO), stale_timeout_s=0.5, slop_ms=45.5)
+    proc = start_node(params, ros_env, "-r", "__ns:=/remapped",
+                      *[a for rule in rules for a in ("-r", rule)])
+    listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+                         "/remapped/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid"})
     try:
         t0 = time.monotonic()  # another bev_node of this module may publish /diagnostics too
         while True:
@@ -355,6 +358,10 @@ def test_remapped_inputs_are_named_as_remapped(ros_env, tmp_path):
             time.sleep(0.2)
         assert "/sensing/camera/front/image/compressed" in said, said
         assert "/LIDAR_TOP" not in said and "/CAM_FRONT/image_rect" not in said, said
+        res = replay(bags_dir / SCENE, ros_env, "--wait-for-node", "/remapped/bev_node",
+                     *[a for rule in rules for a in ("--remap", rule)])
+        assert res.returncode == 0, res.stderr
+        assert len(listener.wait_for("/remapped/bev/vehicle_grid", n=3, proc=proc)) >= 3
     finally:
         proc.terminate()
         _, err = proc.communicate(timeout=15)
