@@ -47,7 +47,7 @@ from live_runtime.topics import (
     radar_topic,
 )
 from msg_adapters.common import LazyMessage, message_stamp_ns
-from msg_adapters.errors import MessageError
+from msg_adapters.errors import MessageError, PartlyUsedMessage
 from msg_adapters.grid import (
     GridInfo,
     bev_to_image32,
@@ -325,6 +325,8 @@ class _BagRun:
                         self.gt_objects[stamp] = raw
                         continue
                     waiting.extend(loop.feed(conn.topic, lazy, stamp))
+                except PartlyUsedMessage as e:  # the good transforms were taken
+                    waiting.extend(e.decided)
                 except MessageError:
                     continue
                 if conn.topic in seen:

@@ -28,7 +28,7 @@ from msg_adapters.common import (
     odometry_pose,
     stamp_to_ns,
 )
-from msg_adapters.errors import MessageError
+from msg_adapters.errors import MessageError, PartlyUsedMessage
 from msg_adapters.pointcloud2 import cloud_points
 from oebevseg_core.instances import Vehicle, vehicles
 from oebevseg_core.models.config import ModelConfig
@@ -137,14 +137,24 @@ class LiveLoop:
     def feed(self, topic: str, msg, stamp_ns: int | None = None) -> list[DecidedSet]:
         """One message (typed, or a LazyMessage kept serialised until a frame uses it) of any
         input topic; returns the sets it decided. Raises MessageError for a message that
-        cannot be used (no header, an unusable pose, one the sync refuses)."""
+        cannot be used (no header, an unusable pose, one the sync refuses), and
+        PartlyUsedMessage, carrying the sets, for a TFMessage some transforms of which were
+        skipped."""
         if topic in self._info_cam:
             self.infos[self._info_cam[topic]] = msg
             return []
         if self.tf is not None and topic in (self.topics.tf_static, self.topics.tf):
             static = topic == self.topics.tf_static
-            decided = self._add_transforms(loaded(msg), static=static)
-            return decided if static else self._release([], None)  # ego poses from /tf
+            partly = None
+            try:
+                decided = self._add_transforms(loaded(msg), static=static)
+            except PartlyUsedMessage as e:
+                partly, decided = e, e.decided
+            if not static:
+                decided = self._release([], None)  # ego poses from /tf
+            if partly is not None:
+                raise PartlyUsedMessage(str(partly), decided)
+            return decided
         if topic in self._point_topics:
             n = cloud_points(msg)
             if n is not None and n > self.cfg.max_cloud_points:
@@ -190,9 +200,11 @@ class LiveLoop:
                     t.child_frame_id.lstrip("/") == self.cfg.base_frame
                     and self._jumps_back(stamp_to_ns(t.header.stamp)) for t in msg.transforms):
                 self._previous = self.tf.frozen()  # the base's own edge went back in time
-            self.tf.add_message(msg, static=static)
-        except (ValueError, AttributeError) as e:
+            problems = self.tf.add_message(msg, static=static)
+        except (ValueError, AttributeError) as e:  # not a TFMessage at all
             raise MessageError(f"bad transform: {e}") from None
+        if problems:  # the good transforms are in the tree; the bad ones are said
+            raise PartlyUsedMessage("; ".join(problems), decided)
         return decided
 
     def _add_pose(self, stamp: int, msg) -> list[DecidedSet]:

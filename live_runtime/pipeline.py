@@ -31,7 +31,7 @@ from live_runtime.records import (
 )
 from live_runtime.topics import LiveTopics
 from msg_adapters.common import message_stamp_ns
-from msg_adapters.errors import MessageError
+from msg_adapters.errors import MessageError, PartlyUsedMessage
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.types import CAMERA_ORDER, CameraRig
 
@@ -176,6 +176,9 @@ class LivePipeline:
         with self._lock:
             try:
                 sets = self.loop.feed(topic, msg)
+            except PartlyUsedMessage as e:  # the good transforms are in; the bad are said
+                self._error(topic, str(e))
+                sets = e.decided
             except MessageError as e:
                 self._error(topic, str(e))
                 return

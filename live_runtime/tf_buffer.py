@@ -95,21 +95,33 @@ class TfBuffer:
             buf.clear()
         buf.add(stamp_ns, translation, rotation_wxyz)
 
-    def add_message(self, msg, static: bool) -> int:
-        """Every transform of a tf2_msgs/TFMessage (rclpy or rosbags); returns how many were
-        stored. A bad transform raises ValueError after the good ones before it are stored."""
-        n = 0
-        for t in msg.transforms:
+    def add_message(self, msg, static: bool) -> list[str]:
+        """Every transform of a tf2_msgs/TFMessage (rclpy or rosbags), as tf2 takes them: a
+        bad one (non-finite, a zero quaternion, a missing frame) is skipped and the rest are
+        stored. Returns what was wrong, one line each: the bad transforms by name and place,
+        and a child given two parents in one message (the later is kept, as tf2 keeps it)."""
+        problems, parents = [], {}
+        total = len(msg.transforms)
+        for i, t in enumerate(msg.transforms, start=1):
+            parent, child = t.header.frame_id.lstrip("/"), t.child_frame_id.lstrip("/")
             tr, q = t.transform.translation, t.transform.rotation
-            args = (t.header.frame_id.lstrip("/"), t.child_frame_id.lstrip("/"),
-                    (tr.x, tr.y, tr.z), (q.w, q.x, q.y, q.z))
-            if static:
-                self.set_static(*args)
-            else:
-                stamp = int(t.header.stamp.sec) * 1_000_000_000 + int(t.header.stamp.nanosec)
-                self.add(stamp, *args)
-            n += 1
-        return n
+            args = (parent, child, (tr.x, tr.y, tr.z), (q.w, q.x, q.y, q.z))
+            try:
+                if static:
+                    self.set_static(*args)
+                else:
+                    stamp = int(t.header.stamp.sec) * 1_000_000_000 + \
+                        int(t.header.stamp.nanosec)
+                    self.add(stamp, *args)
+            except ValueError as e:
+                problems.append(f"transform {i} of {total} ({parent or '?'} -> {child or '?'})"
+                                f" skipped: {e}")
+                continue
+            if static and parents.get(child, parent) != parent:
+                problems.append(f"{child} has two parents in one message: {parents[child]} "
+                                f"and {parent}; {parent}'s transform is kept")
+            parents[child] = parent
+        return problems
 
     def frozen(self) -> TfBuffer:
         """A copy that later updates of this buffer do not change."""
@@ -130,7 +142,7 @@ class TfBuffer:
             try:
                 new = make_transform((tr.x, tr.y, tr.z), (q.w, q.x, q.y, q.z))
             except ValueError:
-                return False  # refused when it is added
+                continue  # skipped when it is added
             if old[0] != t.header.frame_id.lstrip("/") or not np.allclose(old[1], new,
                                                                           atol=1e-9):
                 return True

@@ -1,6 +1,7 @@
 """The one live loop: a bag's messages fed straight in give eval-bag's predictions bitwise,
 and the loop alone decides which topics a modality synchronises and stacks."""
 
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -161,3 +162,44 @@ def test_the_modality_decides_what_is_synchronised_and_stacked(bags_dir):
         loop = LiveLoop(cfg, rig, radars, LiveConfig(reference=LIDAR_TOPIC), lambda *a: [])
         assert loop.sync_topics() == list(radars.images.values()) + extra, modality
         assert loop.sweep_counts == stacked, modality
+
+
+def test_a_tf_static_with_one_bad_transform_still_calibrates_every_frame(bags_dir):
+    """Calibration from /tf_static, a NaN transform inserted 4th (a sensor the model does
+    not use): every keyframe is still built from the other transforms, and the message is
+    refused in part, naming the bad one (before, the transforms after it were dropped and
+    no frame could be built)."""
+    from msg_adapters.errors import PartlyUsedMessage
+
+    bag = bags_dir / "scene-0001"
+    model, _ = load_checkpoint(DEMO)
+    topics = LiveTopics.of(tf_static="/tf_static")
+
+    def frames(messages):
+        loop = LiveLoop(model.cfg, None, topics, LiveConfig(reference=LIDAR_TOPIC),
+                        in_thread_predictor(model))
+        said, decided = [], []
+        for topic, msg in messages:
+            try:
+                decided += loop.feed(topic, msg)
+            except PartlyUsedMessage as e:
+                said.append(str(e))
+                decided += e.decided
+        return [loop.prepare(d) for d in decided + loop.flush()], said
+
+    messages = [m for m in _bag_in_order(bag, tf=True) if m[0] != "/tf"]  # poses: /odom
+    good, said = frames(messages)
+    assert said == [] and len(good) >= 3 and all(f is not None for f in good)
+    i = next(i for i, (t, _) in enumerate(messages) if t == "/tf_static")
+    static = messages[i][1]
+    bad = copy.deepcopy(static.transforms[0])
+    bad.child_frame_id, bad.transform.rotation.w = "spare_sensor", float("nan")
+    static = type(static)(transforms=static.transforms[:3] + [bad] + static.transforms[3:])
+    assert len(static.transforms) > 4
+    broken, said = frames(messages[:i] + [("/tf_static", static)] + messages[i + 1:])
+    assert len(said) == 1 and f"transform 4 of {len(static.transforms)}" in said[0]
+    assert "spare_sensor" in said[0]
+    assert [f.stamp_ns for f in broken] == [f.stamp_ns for f in good]
+    for a, b in zip(good, broken):
+        for key, value in a.inputs.items():
+            assert np.array_equal(b.inputs[key], value), key

@@ -120,3 +120,45 @@ def test_tf_poses_answer_like_a_pose_buffer(tree):
     np.testing.assert_allclose(at.global_T_ego, hand(15, 0, 0, 45), atol=1e-12)
     assert poses.lookup(10_000_000_000) is None
     assert TfPoses(TfBuffer(), "map", "base_link").span_ns is None
+
+
+def tf_message(edges):
+    """A tf2_msgs/TFMessage (rosbags' types) of (parent, child, translation, (w, x, y, z))."""
+    from bags.typestore import TYPESTORE
+
+    T = TYPESTORE.types
+    return T["tf2_msgs/msg/TFMessage"](transforms=[T["geometry_msgs/msg/TransformStamped"](
+        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=5, nanosec=0),
+                                        frame_id=parent),
+        child_frame_id=child,
+        transform=T["geometry_msgs/msg/Transform"](
+            translation=T["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
+            rotation=T["geometry_msgs/msg/Quaternion"](w=q[0], x=q[1], y=q[2], z=q[3])))
+        for parent, child, t, q in edges])
+
+
+def test_one_bad_transform_is_skipped_and_named_and_the_rest_are_stored():
+    """tf2's way: a latched /tf_static whose 4th of 12 transforms has a NaN keeps the other
+    11 (it is not resent, so nothing dropped would come back)."""
+    edges = [("base_link", f"sensor_{i}", (float(i), 0.0, 1.0), rot_z(0)) for i in range(12)]
+    edges[3] = ("base_link", "sensor_3", (3.0, 0.0, 1.0), (float("nan"), 0.0, 0.0, 1.0))
+    tf = TfBuffer()
+    problems = tf.add_message(tf_message(edges), static=True)
+    assert len(problems) == 1 and "transform 4 of 12 (base_link -> sensor_3) skipped" in \
+        problems[0] and "not finite" in problems[0]
+    for i in (0, 4, 11):
+        np.testing.assert_allclose(tf.lookup("base_link", f"sensor_{i}", 0).matrix,
+                                   hand(i, 0, 1, 0))
+    with pytest.raises(TfError):
+        tf.lookup("base_link", "sensor_3", 0)
+
+
+def test_a_child_with_two_parents_in_one_message_is_said_with_both():
+    tf = TfBuffer()
+    problems = tf.add_message(tf_message([
+        ("base_link", "cam", (1.0, 0.0, 0.0), rot_z(0)),
+        ("base_footprint", "cam", (2.0, 0.0, 0.0), rot_z(0)),
+        ("base_link", "base_footprint", (0.0, 0.0, -0.3), rot_z(0))]), static=True)
+    assert problems == ["cam has two parents in one message: base_link and base_footprint; "
+                        "base_footprint's transform is kept"]
+    np.testing.assert_allclose(tf.lookup("base_link", "cam", 0).matrix, hand(2, 0, -0.3, 0))
