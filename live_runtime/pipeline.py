@@ -91,6 +91,7 @@ class LivePipeline:
         self._stopped = False
         self._first_input_ns: int | None = None
         self._last_output_ns: int | None = None
+        self._no_motion = ""  # why the last published frame had static poses, if it had
 
     @property
     def sync(self):
@@ -280,6 +281,11 @@ class LivePipeline:
             self.sync_wait_ms.append((built.decided.decided_ns - built.decided.received_ns) / 1e6)
             self.model_wait_ms.append((out.model_started_ns - built.prepared_ns) / 1e6)
             self.motion.update(built.report.poses)
+            # Ego motion was asked for (/tf or /odom) but this frame had none: said while it
+            # lasts (until a frame is compensated again).
+            asked = self.topics.tf is not None or self.topics.odom is not None
+            self._no_motion = built.report.static_reason \
+                if asked and built.report.poses.get("static") else ""
             if built.report.nonfinite_points:
                 self._error(self.topics.lidar or "points", "non-finite points dropped")
 
@@ -345,6 +351,9 @@ class LivePipeline:
             for kind, n in sorted(self.motion.items()):
                 values[f"motion compensation: {kind}"] = str(n)
             values["stale topics"] = ", ".join(stale) or "none"
+            no_motion = self._no_motion
+            values["ego motion of the last frame"] = f"none: {no_motion}" if no_motion else \
+                "compensated" if self.published else "no frame yet"
             values["masked cameras"] = ", ".join(self.loop.masked) or "none"
             errors = sum(self.errors.values())
             silent = self._silent_s(now, stale)
@@ -353,6 +362,9 @@ class LivePipeline:
                            "(the model hung or every set is dropped: see the counts)"), values
         if stale:
             return WARN, f"stale: {', '.join(stale)}", values
+        if no_motion:
+            return WARN, (f"no ego motion: the last frame was built with static poses "
+                          f"({no_motion})"), values
         if errors:
             return WARN, f"{errors} bad messages so far", values
         return OK, "running", values

@@ -293,3 +293,27 @@ def test_inputs_without_outputs_for_the_output_timeout_turn_diagnostics_error(ba
     assert pipe.diagnostics()[0] == OK
     clock.t = 20 * 10**9  # and no inputs for long: stale (WARN), not this ERROR
     assert pipe.diagnostics()[0] != ERROR
+
+
+def test_frames_without_ego_motion_are_a_warning(bags_dir):
+    """Odometry asked for but none comes: each frame goes out with static poses, and
+    /diagnostics says so (WARN, with the reason) instead of "running"; with odometry, not."""
+    from live_runtime.pipeline import WARN
+
+    bag = bags_dir / "scene-0001"
+    model, _ = load_checkpoint(DEMO)
+    said = {}
+    for name, skip in (("with odometry", ()), ("without", (ODOM_TOPIC,))):
+        pipe = LivePipeline(model, load_rig(rig_path_for(bag)), TOPICS,
+                            LiveConfig(reference=LIDAR_TOPIC, stale_timeout_ns=10**12))
+        sets = feed(pipe, bag_messages(bag), skip=skip)
+        assert sets and pipe.diagnostics()[2]["ego motion of the last frame"] == "no frame yet"
+        pipe.process(sets[0])
+        said[name] = pipe.diagnostics()
+    level, message, values = said["without"]
+    assert level == WARN and message.startswith("no ego motion: the last frame was built with "
+                                                "static poses (no odometry received)"), message
+    assert values["ego motion of the last frame"] == "none: no odometry received"
+    level, message, values = said["with odometry"]
+    assert "no ego motion" not in message and values["ego motion of the last frame"] == \
+        "compensated", (level, message)
