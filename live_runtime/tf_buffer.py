@@ -98,7 +98,7 @@ class TfBuffer:
     def add_message(self, msg, static: bool) -> list[str]:
         """Every transform of a tf2_msgs/TFMessage (rclpy or rosbags), as tf2 takes them: a
         bad one (non-finite, a zero quaternion, a missing frame) is skipped and the rest are
-        stored. Returns what was wrong, one line each: the bad transforms by name and place,
+        stored. Returns what was wrong, one line each: the bad transforms by place and frames,
         and a child given two parents in one message (the later is kept, as tf2 keeps it)."""
         problems, parents = [], {}
         total = len(msg.transforms)
@@ -114,8 +114,8 @@ class TfBuffer:
                         int(t.header.stamp.nanosec)
                     self.add(stamp, *args)
             except ValueError as e:
-                problems.append(f"transform {i} of {total} ({parent or '?'} -> {child or '?'})"
-                                f" skipped: {e}")
+                problems.append(f"bad transform {i} of {total} ({parent or '?'} -> "
+                                f"{child or '?'}) skipped: {e}")
                 continue
             if static and parents.get(child, parent) != parent:
                 problems.append(f"{child} has two parents in one message: {parents[child]} "
