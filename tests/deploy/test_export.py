@@ -13,7 +13,7 @@ from oebevseg_core.engine.batch import predict_prepared
 from oebevseg_core.engine.checkpoint import CheckpointError, save_checkpoint
 from oebevseg_core.engine.examples import random_inputs
 from oebevseg_core.models.oebevseg import OEBevSeg
-from tests.deploy.test_graph_mode import small_config
+from tests.helpers.models import small_config
 
 _EXPORTS: dict = {}
 

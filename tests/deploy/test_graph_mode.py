@@ -6,23 +6,13 @@ import pytest
 import torch
 
 from oebevseg_core.engine.examples import random_inputs
-from oebevseg_core.grid import BevGrid
-from oebevseg_core.models.config import preset
 from oebevseg_core.models.lifting import cams_T_ego
 from oebevseg_core.models.oebevseg import OEBevSeg
 from oebevseg_core.ops import cpu_kernels
 from oebevseg_core.ops.graph_mode import graph_forward, in_graph_mode
 from oebevseg_core.ops.graph_scan import chunk_steps, graph_scan
 from oebevseg_core.ops.selective_scan import selective_scan_batched
-
-SMALL_GRID = BevGrid(-16.0, 16.0, -16.0, 16.0, resolution=1.0, z_bins=4)
-
-
-def small_config(modality: str):
-    """The lite preset on a 32 x 32 grid and 96 x 160 images with one OSA block of two layers
-    per stage: every part of the paper model, small enough to export in seconds."""
-    return preset("lite", grid=SMALL_GRID, image_hw=(96, 160), modality=modality,
-                  ebc_patch=2, pv_anchors=2, stage_blocks=(1, 1, 1), layers_per_block=2)
+from tests.helpers.models import small_config
 
 
 def scan_inputs(e=3, length=57, d=10, n=4, seed=0):

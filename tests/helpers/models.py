@@ -5,7 +5,11 @@ from __future__ import annotations
 import torch
 
 from oebevseg_core.engine.examples import rig_arrays
-from oebevseg_core.models.config import ModelConfig
+from oebevseg_core.grid import BevGrid
+from oebevseg_core.models.config import ModelConfig, preset
+
+# The exported-model tests' grid: small enough to export and run in seconds.
+EXPORT_GRID = BevGrid(-16.0, 16.0, -16.0, 16.0, resolution=1.0, z_bins=4)
 
 
 def rig_tensors(cfg: ModelConfig, cams=6):
@@ -55,3 +59,10 @@ def timm_state_dict(cfg: ModelConfig, seed=0) -> dict:
         c_in = out
     sd["head.fc.weight"] = rnd(1000, 1024)
     return sd
+
+
+def small_config(modality: str):
+    """The lite preset on a 32 x 32 grid and 96 x 160 images with one OSA block of two layers
+    per stage: every part of the paper model, small enough to export in seconds."""
+    return preset("lite", grid=EXPORT_GRID, image_hw=(96, 160), modality=modality,
+                  ebc_patch=2, pv_anchors=2, stage_blocks=(1, 1, 1), layers_per_block=2)

@@ -7,10 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from rosbags.highlevel import AnyReader
 
 from bags.eval_bag import evaluate_bags, rig_path_for
-from bags.typestore import TYPESTORE
 from live_runtime.frame import MASKED_EGO_T_CAM
 from live_runtime.pipeline import WARN, LiveConfig, LivePipeline, LiveTopics
 from live_runtime.topics import (
@@ -18,7 +16,6 @@ from live_runtime.topics import (
     LIDAR_TOPIC,
     ODOM_TOPIC,
     image_topic,
-    info_topic,
     radar_topic,
 )
 from msg_adapters.common import header_stamp_ns
@@ -27,13 +24,10 @@ from oebevseg_core.engine.checkpoint import load_checkpoint, save_checkpoint
 from oebevseg_core.models import preset
 from oebevseg_core.models.oebevseg import OEBevSeg
 from oebevseg_core.rig_yaml import load_rig
-from oebevseg_core.types import CAMERA_ORDER
+from tests.helpers.live import TOPICS, bag_messages
 from tests.helpers.simplebev import write_imported_checkpoint
 
 DEMO = Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt"
-TOPICS = LiveTopics(images={c: image_topic(c) for c in CAMERA_ORDER},
-                    infos={c: info_topic(c) for c in CAMERA_ORDER}, lidar=LIDAR_TOPIC,
-                    odom=ODOM_TOPIC)
 
 
 class Clock:
@@ -42,12 +36,6 @@ class Clock:
 
     def __call__(self):
         return self.t
-
-
-def bag_messages(bag):
-    with AnyReader([bag], default_typestore=TYPESTORE) as r:
-        return [(c.topic, r.deserialize(raw, c.msgtype)) for c, _, raw in r.messages()
-                if not c.msgtype.startswith("tf2_msgs/")]
 
 
 def feed(pipe, msgs, skip=()):

@@ -15,7 +15,7 @@ from oebevseg_core.engine.batch import predict_prepared
 from oebevseg_core.models import preset
 from oebevseg_core.models.oebevseg import OEBevSeg
 from oebevseg_core.rig_yaml import load_rig
-from tests.live_runtime.test_live import TOPICS, bag_messages
+from tests.helpers.live import TOPICS, bag_messages
 
 
 class BagClock:

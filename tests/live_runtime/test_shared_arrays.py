@@ -10,15 +10,8 @@ from multiprocessing import shared_memory
 import numpy as np
 import pytest
 
-from live_runtime.shared_arrays import ArrayBlock, BlockReader
-
-
-def _child(conn):
-    reader = BlockReader()
-    while (job := conn.recv()) is not None:
-        name, layout = job
-        conn.send([{k: v.copy() for k, v in item.items()} for item in reader.read(name, layout)])
-    reader.close()
+from live_runtime.shared_arrays import ArrayBlock
+from tests.helpers.live import echo_child
 
 
 def _items(rng, h):
@@ -31,7 +24,7 @@ def test_a_child_reads_what_was_written_and_a_bigger_frame_gets_a_new_block():
     rng = np.random.default_rng(0)
     ctx = mp.get_context("spawn")
     conn, child_end = ctx.Pipe()
-    proc = ctx.Process(target=_child, args=(child_end,))
+    proc = ctx.Process(target=echo_child, args=(child_end,))
     proc.start()
     block = ArrayBlock()
     try:
@@ -75,11 +68,11 @@ def test_no_leak_warning_when_sender_and_child_exit():
         import multiprocessing as mp
         import numpy as np
         from live_runtime.shared_arrays import ArrayBlock
-        from tests.live_runtime.test_shared_arrays import _child
+        from tests.helpers.live import echo_child
         if __name__ == "__main__":
             ctx = mp.get_context("spawn")
             conn, end = ctx.Pipe()
-            p = ctx.Process(target=_child, args=(end,))
+            p = ctx.Process(target=echo_child, args=(end,))
             p.start()
             block = ArrayBlock()
             conn.send(block.write([{"a": np.arange(1000.0)}]))
