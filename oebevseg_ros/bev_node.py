@@ -334,6 +334,7 @@ def main(argv: list[str] | None = None, node_class=None) -> int:
     node's); exits 0 on SIGINT / SIGTERM."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
     from rclpy.signals import SignalHandlerOptions
 
     from oebevseg_core.util.heap import fix_mmap_threshold
@@ -361,7 +362,11 @@ def main(argv: list[str] | None = None, node_class=None) -> int:
               f"{raw!r}", file=sys.stderr)
         return 2
     sys.setswitchinterval(interval)
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    except _rclpy.RCLError as e:  # a malformed --ros-args rule (`-p name:=`)
+        print(f"bev_node: error: {str(e).split(', at ')[0]}", file=sys.stderr)
+        return 2
     executor = make_executor()
     stopping = threading.Event()
     old = {s: signal.signal(s, lambda *_: stopping.set()) for s in (signal.SIGINT,

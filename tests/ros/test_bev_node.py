@@ -333,6 +333,13 @@ def test_bad_start_up_is_one_line_and_a_non_zero_exit(bags_dir, ros_env, tmp_pat
         lines = [ln for ln in err.splitlines() if ln.strip()]
         assert proc.returncode != 0 and "Traceback" not in err, (values, err)
         assert any(expect in ln for ln in lines) and len(lines) <= 2, (values, err)
+    # A malformed ROS argument (an empty -p value) is rcl's to refuse: one line, exit 2.
+    proc = start_node(params_file(tmp_path, checkpoint=str(DEMO)), ros_env, "-p",
+                      "camera_topic:=")
+    _, err = proc.communicate(timeout=60)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert proc.returncode == 2 and "Traceback" not in err, err
+    assert "bev_node: error:" in err and "camera_topic:=" in err and len(lines) <= 2, err
 
 
 def test_remapped_inputs_are_named_as_remapped(bags_dir, ros_env, tmp_path):
