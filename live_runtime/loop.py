@@ -145,15 +145,11 @@ class LiveLoop:
             return []
         if self.tf is not None and topic in (self.topics.tf_static, self.topics.tf):
             static = topic == self.topics.tf_static
-            partly = None
-            try:
-                decided = self._add_transforms(loaded(msg), static=static)
-            except PartlyUsedMessage as e:
-                partly, decided = e, e.decided
+            decided, problems = self._add_transforms(loaded(msg), static=static)
             if not static:
                 decided = self._release([], None)  # ego poses from /tf
-            if partly is not None:
-                raise PartlyUsedMessage(str(partly), decided)
+            if problems:  # the good transforms are in the tree; the bad ones are said
+                raise PartlyUsedMessage("; ".join(problems), decided)
             return decided
         if topic in self._point_topics:
             n = cloud_points(msg)
@@ -182,12 +178,13 @@ class LiveLoop:
             self.history.add(topic, msg, stamp)
         return self._release(decided, stamp)
 
-    def _add_transforms(self, msg, static: bool) -> list[DecidedSet]:
+    def _add_transforms(self, msg, static: bool) -> tuple[list[DecidedSet], list[str]]:
         """A TFMessage into the tree. A /tf_static that moves a mounting (a recalibration,
         the next bag of another car) first decides every set still open, each with a frozen
         copy of the tree as it was: their messages were taken under the old calibration.
         A /tf going back in time (ego poses from /tf) keeps a frozen copy for the sets of
-        the pass before (``_previous``)."""
+        the pass before (``_previous``). Returns those sets and the transforms skipped
+        (``TfBuffer.add_message``)."""
         decided = []
         try:
             if static and self.rig is None and self.tf.changes_static(msg):
@@ -203,9 +200,7 @@ class LiveLoop:
             problems = self.tf.add_message(msg, static=static)
         except (ValueError, AttributeError) as e:  # not a TFMessage at all
             raise MessageError(f"bad transform: {e}") from None
-        if problems:  # the good transforms are in the tree; the bad ones are said
-            raise PartlyUsedMessage("; ".join(problems), decided)
-        return decided
+        return decided, problems
 
     def _add_pose(self, stamp: int, msg) -> list[DecidedSet]:
         if self.poses is None:
