@@ -69,7 +69,9 @@ def live(bags_dir, ros_env, tmp_path_factory):
 
 def test_replayed_bag_gives_eval_bag_s_grids(live, ros_env):
     proc, listener, bag, result = live
-    res = replay(bag, ros_env, "--rate", "0.5")
+    # At a quarter of the recorded rate: a keyframe every 2 s, which two model processes
+    # finish on a loaded 2-core host too (at 0.5 one was superseded, newest wins).
+    res = replay(bag, ros_env, "--rate", "0.25")
     assert res.returncode == 0, res.stderr
     try:
         grids = listener.wait_for("/bev/vehicle_grid", n=3, proc=proc)
