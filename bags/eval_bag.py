@@ -32,34 +32,21 @@ from bags.reading import BagError, checked_messages, count_mismatch, open_bag
 from bags.staged import StagedBag
 from bags.typestore import TYPESTORE, lookup
 from live_runtime.loop import DecidedSet, LiveLoop
-from live_runtime.records import LiveConfig
+from live_runtime.records import LiveConfig, frame_quality
 from live_runtime.topics import (
-    DETECTIONS_OUT,
-    GRID_OUT,
     GT_OBJECTS_TOPIC,
     GT_TOPIC,
-    HEATMAP_OUT,
-    LIDAR_TOPIC,
-    OBJECTS_OUT,
+    OUTPUTS_OF_NODE,
     TF_STATIC_TOPIC,
     TF_TOPIC,
+    BagLayout,
     LiveTopics,
     radar_topic,
 )
 from msg_adapters.common import LazyMessage, message_stamp_ns
 from msg_adapters.errors import MessageError, PartlyUsedMessage
-from msg_adapters.grid import (
-    GridInfo,
-    bev_to_image32,
-    occupancy_grid,
-    probability_to_occupancy,
-)
-from msg_adapters.objects import (
-    T_DETECTIONS,
-    T_MARKERS,
-    detection_array,
-    marker_array,
-)
+from msg_adapters.objects import T_DETECTIONS
+from msg_adapters.outputs import OUTPUTS, frame_status, output_messages
 from oebevseg_core.engine.evaluate import Scores
 from oebevseg_core.engine.instance_metric import InstanceCounts
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
@@ -69,7 +56,6 @@ from oebevseg_core.rig_yaml import check_rig_grid, load_rig
 from oebevseg_core.types import RADAR_CHANNELS, BevPrediction
 from oebevseg_core.util.safety import RefusedPath, check_output_path
 
-T_IMAGE32 = "sensor_msgs/msg/Image"
 CALIBRATIONS = ("tf", "rig")
 
 
@@ -89,6 +75,8 @@ class BagEvalResult:
     motion: Counter = field(default_factory=Counter)  # pose kind -> messages placed with it
     predictions: dict[tuple[str, int], BevPrediction] | None = None
     objects: dict[tuple[str, int], list[Vehicle]] | None = None  # with the predictions
+    # (bag, keyframe stamp, why): scored keyframes whose frame was not whole (frame_quality)
+    degraded: list[tuple[str, int, str]] = field(default_factory=list)
     seconds: float = 0.0
 
     def summary(self) -> str:
@@ -97,6 +85,9 @@ class BagEvalResult:
         if self.motion:
             kinds = ", ".join(f"{k} {v}" for k, v in sorted(self.motion.items()))
             lines.append(f"motion compensation (messages by ego pose used): {kinds}")
+        if self.degraded:
+            lines.append(f"{len(self.degraded)} keyframes scored on degraded frames:")
+            lines += [f"  {bag} @ {stamp}: {why}" for bag, stamp, why in self.degraded]
         if self.unscored:
             lines.append(f"could not score {len(self.unscored)} keyframes:")
             lines += [f"  {u.bag} @ {u.stamp_ns}: {u.reason}" for u in self.unscored]
@@ -110,6 +101,8 @@ class BagEvalResult:
         return {"scored": len(self.scored),
                 "unscored": [{"bag": u.bag, "stamp_ns": u.stamp_ns, "reason": u.reason}
                              for u in self.unscored],
+                "degraded": [{"bag": b, "stamp_ns": s, "reason": r}
+                             for b, s, r in self.degraded],
                 "motion_compensation": dict(self.motion)}
 
 
@@ -120,15 +113,13 @@ class _Output(StagedBag):
         super().__init__(out, force, writer="eval-bag")
 
     def write_prediction(self, pred: BevPrediction, grid: BevGrid, gt_raw: bytes,
-                         found: list[Vehicle]) -> None:
+                         found: list[Vehicle], status) -> None:
+        """The node's outputs of one keyframe (msg_adapters.outputs, as the node builds
+        them; its frame ``status`` without the live timings), and its ground truth."""
         stamp = pred.stamp_ns
-        info = GridInfo(grid.xmin, grid.ymin, grid.resolution, grid.nx, grid.ny)
-        self.write(GRID_OUT, T_GRID, stamp,
-                   occupancy_grid(lookup, probability_to_occupancy(pred.vehicle_prob), info,
-                                  stamp, "base_link"))
-        self.write(HEATMAP_OUT, T_IMAGE32, stamp, bev_to_image32(lookup, pred.center, stamp))
-        self.write(OBJECTS_OUT, T_MARKERS, stamp, marker_array(lookup, found, stamp))
-        self.write(DETECTIONS_OUT, T_DETECTIONS, stamp, detection_array(lookup, found, stamp))
+        for name, msg in output_messages(lookup, pred, found, stamp, grid, "base_link",
+                                         status).items():
+            self.write(OUTPUTS_OF_NODE[name], OUTPUTS[name], stamp, msg)
         self.write_raw(GT_TOPIC, T_GRID, stamp, gt_raw)  # the bytes as they were
 
 
@@ -166,14 +157,15 @@ class BagEvaluator:
     def __init__(self, model, slop_ns: int = 60_000_000, workers: int = 2, bf16: bool = False,
                  keep_predictions: bool = False, progress: bool = True,
                  calibration: str = "tf", allow_count_mismatch: bool = False,
-                 instances: InstanceConfig = InstanceConfig()) -> None:
+                 instances: InstanceConfig = InstanceConfig(),
+                 layout: BagLayout = BagLayout()) -> None:
         from live_runtime.loop import in_thread_predictor
 
         if workers < 0:
             raise ValueError(f"workers must be >= 0, got {workers}")
         if calibration not in CALIBRATIONS:
             raise ValueError(f"calibration must be one of {CALIBRATIONS}, got {calibration!r}")
-        self.calibration = calibration
+        self.calibration, self.layout = calibration, layout
         self.allow_count_mismatch = allow_count_mismatch
         self.instances = instances
         self.model, self.cfg = model, model.cfg
@@ -182,14 +174,15 @@ class BagEvaluator:
         self.keep_predictions, self.progress = keep_predictions, progress
 
     def loop_for(self, bag: Path, rig, present: set[str]) -> LiveLoop:
-        """The live loop for a bag with topics ``present``: the converter's topic names, the
-        radars the bag holds (and ``rig``, when given, calibrates). With ``rig`` None the
+        """The live loop for a bag with topics ``present``: the layout's topic names (the
+        converter's by default), the radars the bag holds (and ``rig``, when given,
+        calibrates). With ``rig`` None the
         calibration is the bag's /tf_static and the ego motion its /tf; with a rig, the ego
         motion is /odom if the bag has one. The sync keeps more per topic than the node does:
         a bag is read far faster than real time, so more messages are open at once."""
         channels = rig.ego_T_radars if rig is not None else RADAR_CHANNELS
-        topics = LiveTopics.of(radar_channels=[ch for ch in channels
-                                               if radar_topic(ch) in present])
+        topics = LiveTopics.in_bag(self.layout, [ch for ch in channels
+                                                 if radar_topic(ch) in present])
         if rig is None:
             if TF_STATIC_TOPIC not in present:
                 raise BagError(f"bag {bag} has no {TF_STATIC_TOPIC} to take its calibration "
@@ -199,14 +192,14 @@ class BagEvaluator:
             topics.odom = None
         elif topics.odom not in present:
             topics.odom = None
-        missing = [t for t in list(topics.images.values()) + [LIDAR_TOPIC] if t not in present]
+        missing = [t for t in [*topics.images.values(), topics.lidar] if t not in present]
         if missing:
             raise BagError(f"bag {bag} lacks topics {missing}")
         if self.cfg.modality.uses_radar and not topics.radars:
             raise BagError(f"the checkpoint is a {self.cfg.modality.label} model but bag {bag} "
                            "has no radar topics (/RADAR_*)" +
                            (" its rig calibrates" if rig is not None else ""))
-        cfg = LiveConfig(reference=LIDAR_TOPIC, slop_ns=self.slop_ns, queue_size=100,
+        cfg = LiveConfig(reference=topics.lidar, slop_ns=self.slop_ns, queue_size=100,
                          instances=self.instances)
         return LiveLoop(self.cfg, rig, topics, cfg, self.predictor)
 
@@ -244,7 +237,7 @@ class BagEvaluator:
 
     def _rig(self, path: Path):
         """A bag's rig YAML, checked against the checkpoint's grid."""
-        rig = load_rig(path)
+        rig = load_rig(path, self.layout.cameras)
         note = check_rig_grid(rig, self.cfg.grid, path)
         if note:
             print(f"eval-bag: {note}", file=sys.stderr)
@@ -273,7 +266,13 @@ class BagEvaluator:
         if result.predictions is not None:
             result.predictions[(kf.bag, kf.stamp_ns)] = pred
             result.objects[(kf.bag, kf.stamp_ns)] = found
-        output.write_prediction(pred, self.cfg.grid, kf.gt_raw, found)
+        # Ego motion is always wanted here: the dataset's frames are compensated, so a bag
+        # without /tf (or /odom with a rig) is scored on frames less than whole.
+        degraded, values = frame_quality(prepared.report, prepared.decided.masked, True)
+        if degraded:
+            result.degraded.append((kf.bag, kf.stamp_ns, "; ".join(degraded)))
+        output.write_prediction(pred, self.cfg.grid, kf.gt_raw, found, frame_status(
+            lookup, pred.stamp_ns, "base_link", "eval-bag", degraded, values))
 
 
 class _BagRun:
@@ -360,10 +359,10 @@ class _BagRun:
         self.ev.score(self.loop, self.inflight.popleft(), self.output, self.result)
 
     def _why_unsynced(self, stamp: int, seen: dict[str, list[int]]) -> str:
-        slop = self.ev.slop_ns
-        if stamp not in seen[LIDAR_TOPIC]:
-            return f"no {LIDAR_TOPIC} sweep at the ground-truth stamp"
-        far = [t for t in seen if t != LIDAR_TOPIC and
+        slop, lidar = self.ev.slop_ns, self.ev.layout.lidar
+        if stamp not in seen[lidar]:
+            return f"no {lidar} sweep at the ground-truth stamp"
+        far = [t for t in seen if t != lidar and
                not any(abs(s - stamp) <= slop for s in seen[t])]
         if far:
             return (f"no message within {slop / 1e6:g} ms on "
@@ -388,12 +387,13 @@ def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Pat
                   bf16: bool = False, slop_ms: float = 60.0, rigs: list[str | Path] | None = None,
                   keep_predictions: bool = False, progress: bool = True,
                   calibration: str | None = None, allow_count_mismatch: bool = False,
-                  instances: InstanceConfig = InstanceConfig(), backend: str = "auto"
-                  ) -> tuple[BagEvalResult, dict]:
+                  instances: InstanceConfig = InstanceConfig(), backend: str = "auto",
+                  layout: BagLayout = BagLayout()) -> tuple[BagEvalResult, dict]:
     """Score ``bags`` with ``checkpoint`` (or an exported model, through ``backend``:
     ``deploy.backends``); returns (result, the checkpoint's extra payload).
     ``calibration``: "tf" (each bag's /tf_static and /tf; the default without ``rigs``) or
-    "rig" (``rigs``, default each bag's ``<bag>.rig.yaml``, and /odom)."""
+    "rig" (``rigs``, default each bag's ``<bag>.rig.yaml``, and /odom). ``layout``: the
+    bags' topic names (the converter's by default)."""
     from oebevseg_core.deploy.backends import load_model
     from oebevseg_core.engine.device import resolve_device
 
@@ -421,6 +421,6 @@ def evaluate_bags(checkpoint: str | Path, bags: list[str | Path], out: str | Pat
     ev = BagEvaluator(model, slop_ns=int(slop_ms * 1e6), workers=workers, bf16=bf16,
                       keep_predictions=keep_predictions, progress=progress,
                       calibration=calibration, allow_count_mismatch=allow_count_mismatch,
-                      instances=instances)
+                      instances=instances, layout=layout)
     return ev.run(bags, out, force=force,
                   rigs=[Path(r) for r in rigs] if rigs else None), extra

@@ -149,7 +149,7 @@ def main() -> None:
                                  "-p", f"model_process:={args.model_process}",
                                  "-p", f"model_workers:={args.model_workers}"], env=env,
                                 stderr=subprocess.PIPE, text=True)
-        listener = Listener({"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+        listener = Listener({"/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
                              "/bev_node/debug/pipeline_latency_ms": "std_msgs/msg/Float64",
                              "/bev_node/debug/processing_time_ms": "std_msgs/msg/Float64",
                              "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
@@ -157,7 +157,7 @@ def main() -> None:
         try:
             listener.wait_for("/diagnostics", timeout=120, proc=node)
             cmd = [sys.executable, "-m", "oebevseg_ros.cli", "replay", str(bag), "--delay",
-                   "0.5", "--wait-for-node", "bev_node", "--rate", str(args.rate)] + \
+                   "0.5", "--to-node", "bev_node", "--rate", str(args.rate)] + \
                 (["--loop"] if args.minutes else [])
             t0 = time.monotonic()
             replay = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE,
@@ -186,8 +186,8 @@ def main() -> None:
                        "listener (this process)"]}
             time.sleep(2.0)
             wall = time.monotonic() - t0 - 2.0  # replay's discovery delay
-            grids = listener.messages("/bev/vehicle_grid")
-            arrivals = list(listener.arrivals["/bev/vehicle_grid"])
+            grids = listener.messages("/bev_node/output/vehicle_grid")
+            arrivals = list(listener.arrivals["/bev_node/output/vehicle_grid"])
             lat_msgs = listener.messages("/bev_node/debug/pipeline_latency_ms")
             lat_at = [t - t0 for t in listener.arrivals["/bev_node/debug/pipeline_latency_ms"]]
             lat = sorted(m.data for m in lat_msgs)

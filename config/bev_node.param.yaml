@@ -11,12 +11,9 @@
     ego_motion_source: tf
     world_frame: map
     device: cpu
+    cameras: [CAM_FRONT_LEFT, CAM_FRONT, CAM_FRONT_RIGHT, CAM_BACK_LEFT, CAM_BACK, CAM_BACK_RIGHT]
+    radars: [RADAR_FRONT, RADAR_FRONT_LEFT, RADAR_FRONT_RIGHT, RADAR_BACK_LEFT, RADAR_BACK_RIGHT]
     image_transport: compressed
-    camera_topic: auto
-    camera_info_topic: /{camera}/camera_info
-    lidar_topic: /LIDAR_TOP
-    radar_topic: /{radar}
-    odom_topic: /odom
     reference: auto
     slop_ms: 60.0                           # [0, 1000], settable
     max_delay_ms: 0.0                       # [0, 5000]
@@ -27,11 +24,7 @@
     output_timeout_s: 10.0                  # [0.5, 3600], settable
     model_timeout_s: 0.0                    # [0, 3600]
     degraded_mode: false                    # settable
-    grid_topic: bev/vehicle_grid
-    heatmap_topic: bev/center_heatmap
     publish_heatmap: true                   # settable
-    objects_topic: ~/output/objects
-    detections_topic: ~/output/detections
     peak_kernel: 5                          # [1, 99]
     peak_threshold: 0.2                     # [0, 0.99]
     frame_id: base_link

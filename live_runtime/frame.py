@@ -36,7 +36,6 @@ from oebevseg_core.sweeps import (
     time_lag_s,
 )
 from oebevseg_core.types import (
-    CAMERA_ORDER,
     RADAR_CHANNELS,
     RADAR_FIELDS,
     CameraRig,
@@ -180,7 +179,7 @@ class FrameBuilder:
             Ks.append(K)
             Ts.append(place(msg, cam.ego_T_cam))
         if len({im.shape for im in imgs}) != 1:
-            sizes = [f"{c} {im.shape[1]}x{im.shape[0]}" for c, im in zip(CAMERA_ORDER, imgs)]
+            sizes = [f"{c} {im.shape[1]}x{im.shape[0]}" for c, im in zip(self.rig.names, imgs)]
             raise MessageError(f"camera images differ in size: {', '.join(sizes)}")
         frame = SensorFrame(stamp_ns=int(ref_stamp_ns), images=np.stack(imgs),
                             intrinsics=np.stack(Ks), ego_T_cams=np.stack(Ts))
@@ -239,9 +238,9 @@ class FrameBuilder:
         chunks = []
         for msg in sweeps:
             try:
-                pts = _columns(msg, LIDAR_FIELDS, "LIDAR_TOP").astype(np.float32)
+                pts = _columns(msg, LIDAR_FIELDS, "LiDAR").astype(np.float32)
             except MessageError as e:
-                raise MessageError(f"LIDAR_TOP: {e}") from None
+                raise MessageError(f"LiDAR: {e}") from None
             ok = np.isfinite(pts).all(1)
             report.nonfinite_points += int((~ok).sum())
             chunks.append(lidar_to_ref(pts[ok], place(msg, self.rig.ego_T_lidar)))
@@ -249,9 +248,10 @@ class FrameBuilder:
 
     def _radar(self, ref_stamp_ns, radars, place, report) -> np.ndarray:
         chunks = []
-        for ch in RADAR_CHANNELS:  # the dataset's order
-            if ch not in self.rig.ego_T_radars:
-                continue
+        # The dataset's order for nuScenes' radars, then any others in the rig's order.
+        order = [c for c in RADAR_CHANNELS if c in self.rig.ego_T_radars] + \
+            [c for c in self.rig.ego_T_radars if c not in RADAR_CHANNELS]
+        for ch in order:
             for msg in (radars or {}).get(ch, []):
                 try:
                     pts = self.radar.keep(_columns(msg, RADAR_FIELDS, ch))

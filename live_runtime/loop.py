@@ -73,6 +73,9 @@ class LiveLoop:
         modality = model_cfg.modality
         if rig is None and not topics.tf_static:
             raise ValueError("calibration from TF needs a /tf_static topic (or give a rig)")
+        if rig is not None and rig.names != tuple(topics.images):
+            raise ValueError(f"the rig's cameras {list(rig.names)} are not the cameras "
+                             f"subscribed {list(topics.images)}")
         self.builder = FrameBuilder(rig, modality, model_cfg.radar_reading,
                                     image_hw=model_cfg.decode_hw) if rig is not None else None
         self.tf = TfBuffer(capacity=cfg.pose_capacity) \
@@ -300,8 +303,9 @@ class LiveLoop:
         if decided.tf is not None and isinstance(poses, TfPoses):
             poses = TfPoses(decided.tf, self.cfg.world_frame, self.cfg.base_frame)
         if builder is None:  # this set's own calibration, from the tree it was decided under
-            rig = rig_from_tf(decided.tf or self.tf, self.cfg.base_frame, images, infos, lidar,
-                              radars, decided.masked, decided.static_tf)
+            rig = rig_from_tf(decided.tf or self.tf, self.cfg.base_frame,
+                              tuple(self.topics.images), images, infos, lidar, radars,
+                              decided.masked, decided.static_tf)
             builder = FrameBuilder(rig, self.model_cfg.modality, self.model_cfg.radar_reading,
                                    image_hw=self.model_cfg.decode_hw)
         frame, report = builder.build(stamp, images, infos, lidar=lidar, radars=radars,
@@ -323,7 +327,8 @@ class LiveLoop:
     def blame(self, error: Exception) -> str:
         """The input topic a ``prepare`` error names (its camera's image topic), else
         "frame"."""
-        return next((t for c, t in self.topics.images.items() if str(error).startswith(c)),
+        return next((t for c, t in self.topics.images.items()
+                     if str(error).startswith(f"{c}:") or str(error).startswith(f"{c} ")),
                     "frame")
 
 

@@ -39,7 +39,7 @@ def _serve(conn, checkpoint: str, device: str, threads: int, bf16: bool,
         import torch
 
         from oebevseg_core.deploy.backends import load_model
-        from oebevseg_core.engine.batch import predict_prepared, warm_up
+        from oebevseg_core.engine.batch import predict_prepared, required_cameras, warm_up
         from oebevseg_core.engine.device import resolve_device
         from oebevseg_core.util.heap import keep_freed_memory
 
@@ -59,7 +59,8 @@ def _serve(conn, checkpoint: str, device: str, threads: int, bf16: bool,
         return
     # The model's config goes to the parent, which then needs no copy of the model (and does
     # not read the checkpoint a second time).
-    conn.send(("ready", (torch.get_num_threads(), model.cfg.to_dict(), warm_s)))
+    conn.send(("ready", (torch.get_num_threads(), model.cfg.to_dict(), warm_s,
+                         required_cameras(model))))
     reader = BlockReader()
     try:
         _serve_frames(conn, model, reader, predict_prepared, bf16)
@@ -117,6 +118,7 @@ class ModelProcess:
         self.timeouts = 0
         self.threads = None
         self.model_config = None  # the checkpoint's ModelConfig, from the child
+        self.cameras = None  # how many cameras the model takes (None: any), from the child
         self.last_model_s = float("nan")  # the child's own time for the last call
         self.warm_up_s = float("nan")  # its warm-up forward at start-up (engine.batch.warm_up)
         self._proc = self._conn = None
@@ -147,7 +149,7 @@ class ModelProcess:
             raise ModelProcessError(f"the model process {value}")
         from oebevseg_core.models.config import ModelConfig
 
-        threads, cfg, self.warm_up_s = value
+        threads, cfg, self.warm_up_s, self.cameras = value
         self.threads, self.model_config = threads, ModelConfig.from_dict(cfg)
 
     @property
@@ -250,6 +252,7 @@ class ModelPool:
             self._free.put(p)
         first = started[0]
         self.threads, self.model_config = first.threads, first.model_config
+        self.cameras = first.cameras
 
     @property
     def pids(self) -> list[int | None]:
@@ -294,11 +297,11 @@ class InThreadModel:
                  backend: str = "auto") -> None:
         from live_runtime.loop import in_thread_predictor
         from oebevseg_core.deploy.backends import load_model
-        from oebevseg_core.engine.batch import warm_up
+        from oebevseg_core.engine.batch import required_cameras, warm_up
 
         model, _ = load_model(checkpoint, device, backend, bf16=bf16)
         model.eval()
-        self.model_config = model.cfg
+        self.model_config, self.cameras = model.cfg, required_cameras(model)
         self.warm_up_s = warm_up(model, bf16)  # the first frame then runs at speed
         self.predict = in_thread_predictor(model, bf16)
 

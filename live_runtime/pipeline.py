@@ -33,7 +33,7 @@ from live_runtime.topics import LiveTopics
 from msg_adapters.common import message_stamp_ns
 from msg_adapters.errors import MessageError, PartlyUsedMessage
 from oebevseg_core.models.config import ModelConfig
-from oebevseg_core.types import CAMERA_ORDER, CameraRig
+from oebevseg_core.types import CameraRig
 
 log = logging.getLogger(__name__)
 
@@ -43,10 +43,11 @@ __all__ = ["LiveConfig", "LiveOutput", "LivePipeline", "LiveTopics", "percentile
 
 
 def short_reason(reason: str) -> str:
-    """A reason as a /diagnostics key: without the sensor it starts with (the key names the
-    topic) and without the details in parentheses, at most 80 characters."""
+    """A reason as a /diagnostics key: without the sensor it starts with (one word before a
+    colon: the key names the topic) and without the details in parentheses, at most 80
+    characters."""
     head, sep, rest = reason.partition(": ")
-    if sep and (head in CAMERA_ORDER or head == "LIDAR_TOP" or head.startswith("RADAR_")):
+    if sep and re.fullmatch(r"[A-Za-z_][\w/]*", head):
         reason = rest
     reason = re.sub(r"\s*\([^()]*\)", "", reason)
     return reason if len(reason) <= 80 else reason[:77] + "..."
@@ -308,8 +309,8 @@ class LivePipeline:
                 if last is None or now - last > self.cfg.stale_timeout_ns:
                     stale.append(t)
             if self.cfg.degraded_mode:
-                masked = tuple(c for c in CAMERA_ORDER if self.topics.images[c] in stale)
-                if len(masked) == len(CAMERA_ORDER):
+                masked = tuple(c for c, t in self.topics.images.items() if t in stale)
+                if len(masked) == len(self.topics.images):
                     masked = ()  # nothing left to run on
                 self.loop.set_masked(masked)
             return stale

@@ -21,6 +21,23 @@ def percentile(values, q: float) -> float:
     return v[max(0, min(len(v), math.ceil(q / 100 * len(v))) - 1)]
 
 
+def frame_quality(report: FrameReport, masked: tuple[str, ...], motion_asked: bool
+                  ) -> tuple[list[str], dict[str, str]]:
+    """What made a frame less than whole (empty: it was whole) and the values that describe
+    it, for its ``frame_status``: the node's and eval-bag's output say both per frame.
+    Degraded: static poses where ego motion was asked for (/tf or odometry), masked
+    cameras."""
+    degraded = []
+    if motion_asked and report.poses.get("static"):
+        degraded.append(f"no ego motion ({report.static_reason or 'static poses'})")
+    if masked:
+        degraded.append(f"cameras masked: {', '.join(masked)}")
+    values = {"ego motion": report.motion if motion_asked else "not asked for",
+              "masked cameras": ", ".join(masked) or "none",
+              "non-finite points dropped": str(report.nonfinite_points)}
+    return degraded, values
+
+
 @dataclass
 class LiveConfig:
     reference: str  # the topic whose messages anchor the sets

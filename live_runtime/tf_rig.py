@@ -18,7 +18,7 @@ from live_runtime.tf_buffer import StaticEdges, TfBuffer, TfError
 from msg_adapters.camera_info import camera_info_to_intrinsics
 from msg_adapters.common import header_stamp_ns
 from msg_adapters.errors import MessageError
-from oebevseg_core.types import CAMERA_ORDER, CameraModel, CameraRig
+from oebevseg_core.types import CameraModel, CameraRig
 
 
 def _frame(msg) -> str:
@@ -32,15 +32,16 @@ def _mounting(tf: TfBuffer, base: str, what: str, msg, static: StaticEdges | Non
         raise MessageError(f"{what}: {e}") from None
 
 
-def rig_from_tf(tf: TfBuffer, base: str, images: Mapping[str, object],
+def rig_from_tf(tf: TfBuffer, base: str, order: tuple[str, ...], images: Mapping[str, object],
                 infos: Mapping[str, object], lidar: list | None = None,
                 radars: Mapping[str, list] | None = None, masked: tuple[str, ...] = (),
                 static: StaticEdges | None = None) -> CameraRig:
-    """``images`` / ``infos``: per camera, the set's messages; ``lidar``: its sweeps newest
-    first; ``radars``: per channel, its sweeps newest first; ``static``: the static tree the
-    set was decided under (default: the buffer's now)."""
+    """``order``: the cameras in the model's slot order; ``images`` / ``infos``: per camera,
+    the set's messages; ``lidar``: its sweeps newest first; ``radars``: per channel, its
+    sweeps newest first; ``static``: the static tree the set was decided under (default: the
+    buffer's now)."""
     cameras: dict[str, CameraModel] = {}
-    for cam in CAMERA_ORDER:
+    for cam in order:
         info = infos.get(cam)
         if cam in masked:
             continue
@@ -65,7 +66,7 @@ def rig_from_tf(tf: TfBuffer, base: str, images: Mapping[str, object],
     for cam in masked:  # only their size matters: a black image of the others' size
         cameras[cam] = CameraModel(cam, some.width, some.height, some.pix_T_cam,
                                    np.eye(4))
-    ego_T_lidar = _mounting(tf, base, "LIDAR_TOP", lidar[0], static) if lidar else None
+    ego_T_lidar = _mounting(tf, base, "LiDAR", lidar[0], static) if lidar else None
     ego_T_radars = {ch: _mounting(tf, base, ch, ms[0], static)
                     for ch, ms in (radars or {}).items() if ms}
-    return CameraRig(tuple(cameras[c] for c in CAMERA_ORDER), ego_T_lidar, ego_T_radars)
+    return CameraRig(tuple(cameras[c] for c in order), ego_T_lidar, ego_T_radars)

@@ -8,7 +8,7 @@ sensor points to ``base_link`` (x forward, y left, z up); camera frames are opti
     source: <free text, e.g. the nuScenes scene>
     grid: {xmin: -50.0, xmax: 50.0, ymin: -50.0, ymax: 50.0, zmin: -5.0, zmax: 5.0,
            resolution: 0.5, z_bins: 8}
-    cameras:            # exactly the six cameras, in CAMERA_ORDER
+    cameras:            # the rig's cameras (nuScenes' six, in CAMERA_ORDER, from convert)
       - channel: CAM_FRONT_LEFT
         frame_id: CAM_FRONT_LEFT_optical
         width: 1600
@@ -88,8 +88,9 @@ def write_rig_yaml(path: str | Path, rig: CameraRig, grid: BevGrid, source: str 
     return path
 
 
-def load_rig(path: str | Path) -> CameraRig:
-    """Read and check a rig file; returns CameraRig with ``grid`` set."""
+def load_rig(path: str | Path, cameras: tuple[str, ...] = CAMERA_ORDER) -> CameraRig:
+    """Read and check a rig file; returns CameraRig with ``grid`` set, holding ``cameras`` in
+    that order (each must be in the file; others it lists are left out)."""
     path = Path(path)
     if path.is_dir():
         raise RigError(f"rig file {path} is a directory, not a rig YAML")
@@ -104,18 +105,18 @@ def load_rig(path: str | Path) -> CameraRig:
                        f"{d.get('format') if isinstance(d, dict) else type(d).__name__!r}")
     cams = d.get("cameras")
     if not isinstance(cams, list):
-        raise RigError(f"rig file {path}: 'cameras' must be a list of the six cameras")
+        raise RigError(f"rig file {path}: 'cameras' must be a list of cameras")
     listed = [c.get("channel") for c in cams if isinstance(c, dict)]
     twice = sorted({ch for ch in listed if listed.count(ch) > 1}, key=str)
     if twice:
         raise RigError(f"rig file {path}: cameras {twice} are listed more than once (which "
                        "one is meant?)")
     by_channel = {c.get("channel"): c for c in cams if isinstance(c, dict)}
-    missing = [ch for ch in CAMERA_ORDER if ch not in by_channel]
+    missing = [ch for ch in cameras if ch not in by_channel]
     if missing:
         raise RigError(f"rig file {path}: cameras {missing} missing")
     models = []
-    for ch in CAMERA_ORDER:
+    for ch in cameras:
         c = by_channel[ch]
         where = f"{path}: camera {ch}"
         for key in ("width", "height", "K", "ego_T_cam"):

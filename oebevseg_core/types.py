@@ -59,7 +59,8 @@ class CameraModel:
 
 @dataclass(frozen=True)
 class CameraRig:
-    """The sensor rig: six cameras in CAMERA_ORDER plus LiDAR/radar mountings."""
+    """The sensor rig: its cameras in the order the model's slots take them (nuScenes' six in
+    CAMERA_ORDER, or any other set) plus LiDAR/radar mountings."""
 
     cameras: tuple[CameraModel, ...]
     ego_T_lidar: np.ndarray | None = None
@@ -67,9 +68,16 @@ class CameraRig:
     grid: "object | None" = None  # the BevGrid the calibration was written for, if known
 
     def __post_init__(self) -> None:
-        names = tuple(c.channel for c in self.cameras)
-        if names != CAMERA_ORDER:
-            raise ValueError(f"CameraRig cameras must be {list(CAMERA_ORDER)}, got {list(names)}")
+        names = self.names
+        if not names:
+            raise ValueError("CameraRig needs at least one camera")
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise ValueError(f"CameraRig cameras {twice} are listed more than once")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(c.channel for c in self.cameras)
 
     @property
     def intrinsics(self) -> np.ndarray:
@@ -85,18 +93,21 @@ class SensorFrame:
     """One synchronised set of sensor data in base_link (see module docstring for frames)."""
 
     stamp_ns: int
-    images: np.ndarray  # uint8 (6, H, W, 3) RGB in CAMERA_ORDER
-    intrinsics: np.ndarray  # float (6, 3, 3) for those pixels
-    ego_T_cams: np.ndarray  # float (6, 4, 4) camera optical -> base_link
+    images: np.ndarray  # uint8 (N, H, W, 3) RGB in the rig's camera order (N 6: CAMERA_ORDER)
+    intrinsics: np.ndarray  # float (N, 3, 3) for those pixels
+    ego_T_cams: np.ndarray  # float (N, 4, 4) camera optical -> base_link
     lidar: np.ndarray | None = None  # float32 (N, 4) x, y, z, intensity in base_link
     radar: np.ndarray | None = None  # float32 (M, 19): RADAR_COLUMNS, in base_link
 
     def __post_init__(self) -> None:
         if self.images.dtype != np.uint8:
             raise ValueError(f"SensorFrame.images must be uint8, got {self.images.dtype}")
-        _check_shape("SensorFrame.images", self.images, (len(CAMERA_ORDER), None, None, 3))
-        _check_shape("SensorFrame.intrinsics", self.intrinsics, (len(CAMERA_ORDER), 3, 3))
-        _check_shape("SensorFrame.ego_T_cams", self.ego_T_cams, (len(CAMERA_ORDER), 4, 4))
+        _check_shape("SensorFrame.images", self.images, (None, None, None, 3))
+        n = len(self.images)
+        if n == 0:
+            raise ValueError("SensorFrame.images holds no camera")
+        _check_shape("SensorFrame.intrinsics", self.intrinsics, (n, 3, 3))
+        _check_shape("SensorFrame.ego_T_cams", self.ego_T_cams, (n, 4, 4))
         if self.lidar is not None:
             _check_shape("SensorFrame.lidar", self.lidar, (None, 4))
         if self.radar is not None:

@@ -34,17 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
-from bags.convert import T_GRID
-from bags.eval_bag import T_IMAGE32
 from live_runtime.topics import (
-    DETECTIONS_OUT,
-    GRID_OUT,
     GT_TOPIC,
-    HEATMAP_OUT,
-    OBJECTS_OUT,
+    OUTPUTS_OF_NODE,
 )
 from msg_adapters.grid import occupied_cells
-from msg_adapters.objects import T_DETECTIONS, T_MARKERS
+from msg_adapters.outputs import OUTPUTS
 from oebevseg_core.deploy.agreement import BACKEND_TOLERANCE, backend_agreement
 from oebevseg_ros.demo_bags import camera_images, read_ground_truth, read_live, same_boxes
 from oebevseg_ros.live_run import LiveRunError, forget_unmarked_recording, run_live
@@ -52,14 +47,14 @@ from oebevseg_ros.package_files import DEMO_CHECKPOINT
 
 T_FLOAT = "std_msgs/msg/Float64"
 T_DIAG = "diagnostic_msgs/msg/DiagnosticArray"
-RECORDED = {GRID_OUT: T_GRID, HEATMAP_OUT: T_IMAGE32, OBJECTS_OUT: T_MARKERS,
-            DETECTIONS_OUT: T_DETECTIONS, "/diagnostics": T_DIAG,
+RECORDED = {OUTPUTS_OF_NODE[name]: t for name, t in OUTPUTS.items()} | {
+            "/diagnostics": T_DIAG,
             "/bev_node/debug/processing_time_ms": T_FLOAT,
             "/bev_node/debug/pipeline_latency_ms": T_FLOAT}
 
 
 # What eval-bag writes into its output bag (an earlier demo's, unmarked, is replaced).
-EVAL_BAG_TOPICS = {GRID_OUT, HEATMAP_OUT, OBJECTS_OUT, DETECTIONS_OUT, GT_TOPIC}
+EVAL_BAG_TOPICS = {*OUTPUTS_OF_NODE.values(), GT_TOPIC}
 
 # What the demo writes under --out (sample.png: what an earlier `make demo` drew); anything else
 # there makes it refuse the directory, so it never replaces a user's data.

@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from live_runtime.topics import GRID_OUT
+from live_runtime.topics import GRID_OUT, NODE_NAME
 from oebevseg_ros.dds import use_large_data_transport
 from oebevseg_ros.package_files import package_file
 
@@ -94,10 +94,10 @@ class _Session:
 
     def replay_bags(self, bags: list[Path], rate: float, bar) -> None:
         self.log(f"  bev_node is up ({self.up_s:.1f} s); replaying "
-                 + ", ".join(b.name for b in bags))
+                 + ", ".join(b.name for b in bags) + " into its inputs (/bev_node/input/*)")
         self.replay = subprocess.Popen(
             [sys.executable, "-m", "oebevseg_ros.cli", "replay", *map(str, bags), "--rate",
-             str(rate), "--delay", str(REPLAY_DELAY_S), "--wait-for-node", "bev_node"],
+             str(rate), "--delay", str(REPLAY_DELAY_S), "--to-node", NODE_NAME],
             env=self.env, stdout=self.logs["replay"][1], stderr=subprocess.STDOUT)
         while self.replay.poll() is None:
             bar.n = self.recorder.counts[GRID_OUT]

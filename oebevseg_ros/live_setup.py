@@ -7,15 +7,8 @@ import logging
 import os
 
 from live_runtime.pipeline import LiveConfig, LivePipeline
-from live_runtime.topics import (
-    IMAGE_TOPIC,
-    RAW_IMAGE_TOPIC,
-    TF_STATIC_TOPIC,
-    TF_TOPIC,
-    LiveTopics,
-)
+from live_runtime.topics import LiveTopics
 from oebevseg_core.instances import InstanceConfig
-from oebevseg_core.types import RADAR_CHANNELS
 from oebevseg_ros.package_files import resolve_package_url
 from oebevseg_ros.params import model_layout
 
@@ -64,44 +57,42 @@ def open_model(v: dict):
         raise StartupError(str(e)) from None
 
 
-def camera_topic(v: dict) -> str:
-    """The image topic pattern: ``camera_topic``, or for 'auto' the one ``image_transport``
-    implies (so that `image_transport: raw` alone is enough)."""
-    if v["camera_topic"] != "auto":
-        return v["camera_topic"]
-    return RAW_IMAGE_TOPIC if v["image_transport"] == "raw" else IMAGE_TOPIC
+def uses_pointcloud(v: dict, model_cfg, rig) -> bool:
+    """Whether the node subscribes ~/input/pointcloud: a camera + LiDAR model's input, and
+    the reference for the others unless ``reference`` names a camera (or a rig without a
+    LiDAR leaves none)."""
+    if model_cfg.modality.uses_lidar or v["reference"] == "pointcloud":
+        return True
+    return v["reference"] == "auto" and (rig is None or rig.ego_T_lidar is not None)
 
 
 def live_topics(v: dict, model_cfg, rig) -> LiveTopics:
-    """Input topics by role: the LiDAR where the model or the rig has one (it may anchor the
-    sets), the rig's radars for a radar model; with calibration from TF (``rig`` None) the
-    LiDAR topic unless it is '', every nuScenes radar channel, and /tf_static. Ego motion:
-    /tf or the odometry topic, as ``ego_motion_source`` says."""
+    """Input topics by role, the node's own names (``LiveTopics.node_inputs``): the
+    ``cameras``, the point cloud where ``uses_pointcloud``, the radars of a radar model (the
+    ``radars`` with calibration from TF, the rig's otherwise), /tf_static with calibration
+    from TF. Ego motion: /tf or ~/input/odometry, as ``ego_motion_source`` says."""
     motion = v["ego_motion_source"]
-    tf = TF_TOPIC if motion == "tf" else None
-    odom = v["odom_topic"] if motion == "odom" else None
-    if rig is None:
-        return LiveTopics.of(camera=camera_topic(v), camera_info=v["camera_info_topic"],
-                             lidar=v["lidar_topic"], radar=v["radar_topic"],
-                             radar_channels=RADAR_CHANNELS if model_cfg.modality.uses_radar
-                             else (), odom=odom, tf=tf, tf_static=TF_STATIC_TOPIC)
-    if model_cfg.modality.uses_lidar and rig.ego_T_lidar is None:
-        raise StartupError(f"checkpoint {v['checkpoint']} is a camera + LiDAR model but the "
-                           f"rig {v['rig_calibration']} has no LiDAR mounting")
-    if model_cfg.modality.uses_radar and not rig.ego_T_radars:
-        raise StartupError(f"checkpoint {v['checkpoint']} is a camera + radar model but the "
-                           f"rig {v['rig_calibration']} has no radar mountings")
-    has_lidar = model_cfg.modality.uses_lidar or rig.ego_T_lidar is not None
-    return LiveTopics.of(camera=camera_topic(v), camera_info=v["camera_info_topic"],
-                         lidar=v["lidar_topic"] if has_lidar else None, radar=v["radar_topic"],
-                         radar_channels=rig.ego_T_radars if model_cfg.modality.uses_radar
-                         else (), odom=odom, tf=tf)
+    if rig is not None:
+        if model_cfg.modality.uses_lidar and rig.ego_T_lidar is None:
+            raise StartupError(f"checkpoint {v['checkpoint']} is a camera + LiDAR model but "
+                               f"the rig {v['rig_calibration']} has no LiDAR mounting")
+        if model_cfg.modality.uses_radar and not rig.ego_T_radars:
+            raise StartupError(f"checkpoint {v['checkpoint']} is a camera + radar model but "
+                               f"the rig {v['rig_calibration']} has no radar mountings")
+    radars = (v["radars"] if rig is None else list(rig.ego_T_radars)) \
+        if model_cfg.modality.uses_radar else ()
+    return LiveTopics.node_inputs(v["cameras"], v["image_transport"],
+                                  lidar=uses_pointcloud(v, model_cfg, rig), radars=radars,
+                                  odom=motion == "odom", tf=motion == "tf",
+                                  tf_static=rig is None)
 
 
 def live_config(v: dict, topics: LiveTopics) -> LiveConfig:
+    """The loop's configuration; ``topics`` as the node subscribes them (resolved)."""
     reference = v["reference"]
     if reference == "auto":
-        reference = topics.lidar or topics.images["CAM_FRONT"]
+        reference = "pointcloud" if topics.lidar else v["cameras"][0]
+    reference = topics.lidar if reference == "pointcloud" else topics.images[reference]
     offsets = dict(zip(topics.images.values(), (int(ms * 1e6) for ms in
                                                 v["camera_offsets_ms"])))
     return LiveConfig(reference=reference, slop_ns=int(v["slop_ms"] * 1e6),
@@ -123,9 +114,14 @@ def open_pipeline(v: dict, resolve=None):
     the node's remappings give it."""
     from oebevseg_core.rig_yaml import check_rig_grid, load_rig
 
-    rig = load_rig(v["rig_calibration"]) if v["extrinsics_source"] == "rig" else None
+    rig = load_rig(v["rig_calibration"], tuple(v["cameras"])) \
+        if v["extrinsics_source"] == "rig" else None
     model = open_model(v)
     try:
+        need = model.cameras
+        if need is not None and need != len(v["cameras"]):
+            raise StartupError(f"model {v['checkpoint']} takes {need} cameras but cameras "
+                               f"lists {len(v['cameras'])} ({', '.join(v['cameras'])})")
         if rig is not None:
             note = check_rig_grid(rig, model.model_config.grid, v["rig_calibration"])
             if note:
@@ -133,8 +129,6 @@ def open_pipeline(v: dict, resolve=None):
         topics = live_topics(v, model.model_config, rig)
         if resolve is not None:
             topics = topics.resolved(resolve)
-            if v["reference"] != "auto":
-                v = dict(v, reference=resolve(v["reference"]))
         cfg = live_config(v, topics)
         try:
             pipeline = LivePipeline(model.model_config, rig, topics, cfg,

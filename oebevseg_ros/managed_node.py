@@ -24,8 +24,8 @@ import sys
 
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
-from oebevseg_ros.bev_node import BevParts, _startup_error
-from oebevseg_ros.bev_node import main as _main
+from oebevseg_ros.bev_node import BevParts
+from oebevseg_ros.node_process import run, startup_error
 
 SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
 
@@ -61,8 +61,8 @@ class ManagedBevNode(BevParts, LifecycleNode):
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
             self.load()
-        except Exception as e:  # noqa: BLE001 - sorted by _startup_error
-            if not _startup_error(e):
+        except Exception as e:  # noqa: BLE001 - sorted by startup_error
+            if not startup_error(e):
                 raise
             self.get_logger().error(f"configure failed: {e}")
             return FAILURE
@@ -105,7 +105,7 @@ class ManagedBevNode(BevParts, LifecycleNode):
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of `ros2 run oebevseg_ros bev_managed_node`."""
-    return _main(argv, ManagedBevNode)
+    return run(ManagedBevNode, argv)
 
 
 if __name__ == "__main__":

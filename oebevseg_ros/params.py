@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import sys
 from dataclasses import dataclass
 
+from live_runtime.topics import TRANSPORTS
 from oebevseg_core.deploy import BACKENDS
-from oebevseg_core.types import CAMERA_ORDER
+from oebevseg_core.types import CAMERA_ORDER, RADAR_CHANNELS
 
-TRANSPORTS = ("compressed", "raw")
 EXTRINSICS = ("tf", "rig")
 EGO_MOTION = ("tf", "odom", "none")
 
@@ -22,35 +23,50 @@ EGO_MOTION = ("tf", "odom", "none")
 @dataclass(frozen=True)
 class Param:
     name: str
-    default: object  # its type is the parameter's: str, float, int, bool or a list of floats
+    default: object  # its type is the parameter's: str, float, int, bool, a list of floats
+    # (or of strings)
     description: str
     range: tuple[float, float] | None = None  # inclusive, for numbers and each list element
     read_only: bool = True  # fixed at start-up; False: `ros2 param set` may change it
     choices: tuple[str, ...] = ()
     required: bool = False  # a non-empty string is needed
-    length: int | None = None  # for lists
     example: object = None  # what the YAML mirror shows where the default is empty
 
     @property
+    def strings(self) -> bool:
+        """A list of strings (a string array parameter)."""
+        return isinstance(self.default, list) and bool(self.default) and \
+            isinstance(self.default[0], str)
+
+    @property
     def kind(self) -> str:
+        if self.strings:
+            return "string[]"
         return {bool: "bool", int: "int", float: "double", str: "string",
                 list: "double[]"}[type(self.default)]
 
     def problem(self, value) -> str | None:
         """Why ``value`` is not acceptable for this parameter, or None."""
+        if self.strings:
+            bad = [v for v in value if not _NAME.fullmatch(str(v))]
+            if not value or bad or len(set(value)) != len(value):
+                return f"{self.name} must be distinct names of letters, digits and '_' " \
+                       f"(a ROS name token each, not starting with a digit), got {list(value)!r}"
         if self.range is not None:
-            values = list(value) if self.length else [value]
+            values = list(value) if isinstance(self.default, list) else [value]
             lo, hi = self.range
             if any(isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v)
-                   or not lo <= v <= hi for v in values) or \
-                    (self.length and len(values) != self.length):
-                what = f"{self.length} values in" if self.length else "in"
+                   or not lo <= v <= hi for v in values):
+                what = "values in" if isinstance(self.default, list) else "in"
                 return f"{self.name} must be {what} [{_num(lo)}, {_num(hi)}], got {value!r}"
         if self.choices and value not in self.choices:
             return f"{self.name} must be one of {self.choices}, got {value!r}"
         if self.required and not value:
             return f"parameter {self.name} is required (a file path)"
         return None
+
+
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 
 def _num(v: float) -> str:
@@ -72,28 +88,31 @@ PARAMS = (
     Param("rig_calibration", "", "rig YAML written by `oebevseg convert` (<bag>.rig.yaml); "
                                  "needed with extrinsics_source rig"),
     Param("ego_motion_source", "tf", "motion compensation from tf (world_frame -> frame_id "
-                                     "on /tf), odom (odom_topic) or none", choices=EGO_MOTION),
+                                     "on /tf), odom (~/input/odometry) or none",
+          choices=EGO_MOTION),
     Param("world_frame", "map", "fixed frame of the ego poses on /tf"),
     Param("device", "cpu", "cpu, cuda or cuda:N; an unavailable device is an error"),
-    Param("image_transport", "compressed", "what the cameras publish: compressed "
-                                           "(CompressedImage) or raw (Image)",
+    Param("cameras", list(CAMERA_ORDER), "the cameras, in the order the model's slots take "
+                                          "them; each subscribes ~/input/<camera>/image "
+                                          "(+ /compressed) and ~/input/<camera>/camera_info"),
+    Param("radars", list(RADAR_CHANNELS), "the radars a camera + radar model takes with "
+                                          "extrinsics_source tf, each on "
+                                          "~/input/radar/<radar> (with a rig: the rig's)"),
+    Param("image_transport", "compressed", "image_transport's plugin the cameras publish "
+                                           "with: compressed (~/input/<camera>/image/"
+                                           "compressed, CompressedImage) or raw "
+                                           "(~/input/<camera>/image, Image)",
           choices=TRANSPORTS),
-    Param("camera_topic", "auto", "image topic, {camera} = channel; auto: "
-                                  "/{camera}/image_rect_compressed (compressed, as convert "
-                                  "writes) or /{camera}/image_rect (raw)"),
-    Param("camera_info_topic", "/{camera}/camera_info", "camera_info topic, {camera} = channel"),
-    Param("lidar_topic", "/LIDAR_TOP", "PointCloud2 of the LiDAR (camera + LiDAR models)"),
-    Param("radar_topic", "/{radar}", "PointCloud2 per rig radar, {radar} = channel (camera + "
-                                     "radar models)"),
-    Param("odom_topic", "/odom", "nav_msgs/Odometry, for ego_motion_source odom"),
-    Param("reference", "auto", "topic anchoring each set; auto: the LiDAR topic if the model or "
-                               "the rig has one, else CAM_FRONT's image topic"),
+    Param("reference", "auto", "the sensor anchoring each set: pointcloud (~/input/"
+                               "pointcloud) or one of cameras; auto: pointcloud unless a rig "
+                               "without a LiDAR is given to a model without one, then the "
+                               "first camera"),
     Param("slop_ms", 60.0, "sync window around the reference stamp", range=(0.0, 1000.0),
           read_only=False),
     Param("max_delay_ms", 0.0, "how far out of order messages may arrive", range=(0.0, 5000.0)),
     Param("camera_offsets_ms", [0.0] * len(CAMERA_ORDER),
-          "per-camera trigger offsets in camera order, subtracted from their stamps before "
-          "matching", range=(-1000.0, 1000.0), length=len(CAMERA_ORDER)),
+          "per-camera trigger offsets, one per camera in cameras' order, subtracted from their "
+          "stamps before matching", range=(-1000.0, 1000.0)),
     Param("queue_size", 10, "messages kept per synchronised topic", range=(1, 1000)),
     Param("max_cloud_points", 2_000_000, "a PointCloud2 with more points is dropped before it "
                                          "is read (counted on /diagnostics)",
@@ -107,17 +126,7 @@ PARAMS = (
                                   "5 s)", range=(0.0, 3600.0)),
     Param("degraded_mode", False, "keep running without stale cameras (masked out)",
           read_only=False),
-    Param("grid_topic", "bev/vehicle_grid", "OccupancyGrid output (relative: under the node's "
-                                            "namespace)"),
-    Param("heatmap_topic", "bev/center_heatmap", "32FC1 center heatmap output, forward up and "
-                                                 "left on the left as in the project's pictures"),
-    Param("publish_heatmap", True, "publish the center heatmap", read_only=False),
-    Param("objects_topic", "~/output/objects", "visualization_msgs/MarkerArray of the "
-                                               "vehicles: one box each, the last frame's "
-                                               "cleared"),
-    Param("detections_topic", "~/output/detections", "vision_msgs/Detection3DArray of the "
-                                                     "vehicles (class_id vehicle, score, "
-                                                     "pose, size)"),
+    Param("publish_heatmap", True, "publish ~/output/center_heatmap", read_only=False),
     Param("peak_kernel", 5, "vehicle centres: maxima of the center heatmap over this odd "
                             "square of cells", range=(1, 99)),
     Param("peak_threshold", 0.2, "vehicle centres: heat above this", range=(0.0, 0.99)),
@@ -148,8 +157,13 @@ def check_values(values: dict) -> str | None:
     if problem is None and values["peak_kernel"] % 2 == 0:
         problem = f"peak_kernel must be odd (a square centred on its cell), got " \
                   f"{values['peak_kernel']}"
-    if problem is None and values["ego_motion_source"] == "odom" and not values["odom_topic"]:
-        problem = "ego_motion_source odom needs an odom_topic"
+    cameras, offsets = values["cameras"], values["camera_offsets_ms"]
+    if problem is None and len(offsets) != len(cameras):
+        problem = f"camera_offsets_ms has {len(offsets)} values but cameras lists " \
+                  f"{len(cameras)}: give one per camera, in cameras' order"
+    if problem is None and values["reference"] not in ("auto", "pointcloud", *cameras):
+        problem = f"reference must be auto, pointcloud or one of cameras {list(cameras)}, " \
+                  f"got {values['reference']!r}"
     return problem
 
 
@@ -225,9 +239,11 @@ def param_schema() -> str:
         limits = {}
         if p.range is not None:
             limits = {"minimum": p.range[0], "maximum": p.range[1]}
-        if p.length:
-            prop |= {"items": {"type": "number"} | limits, "minItems": p.length,
-                     "maxItems": p.length}
+        if p.strings:
+            prop |= {"items": {"type": "string", "pattern": f"^{_NAME.pattern}$"},
+                     "minItems": 1, "uniqueItems": True}
+        elif isinstance(p.default, list):
+            prop |= {"items": {"type": "number"} | limits}
         else:
             prop |= limits
         if p.choices:

@@ -188,7 +188,7 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
            start_s: float = 0.0, delay_s: float = 0.5, topics: list[str] | None = None,
            log=print, linger_s: float = 0.5, wait_for_node: str | None = None,
            wait_timeout_s: float = 30.0, clock_hz: float | None = None,
-           remap: list[str] = ()) -> ReplayStats:
+           remap: list[str] = (), to_node: str | None = None) -> ReplayStats:
     """Publish ``bags`` one after the other until the last ends (or forever with ``loop``);
     Ctrl-C and SIGTERM stop cleanly with the summary. Every bag is opened (and its chunk
     CRCs checked) before anything is published; ``start_s`` applies to each.
@@ -200,7 +200,9 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
     and Fast DDS discovery can take seconds on a loaded machine. ``clock_hz`` publishes
     /clock from the bags' time at that rate (``SimClock``), for nodes under use_sim_time.
     ``remap`` ("FROM:=TO" rules, as ``ros2 bag play --remap``) publishes a bag topic under
-    another name: ROS's own remapping, applied to replay's node."""
+    another name: ROS's own remapping, applied to replay's node. ``to_node`` (a node name)
+    publishes the converter's sensor topics under that node's inputs (``node_input_rules``)
+    and waits for it, unless ``wait_for_node`` names another."""
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 
@@ -213,8 +215,14 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
         if not (sep and source.strip() and target.strip()):
             raise ValueError(f"--remap {rule!r} is not FROM:=TO (e.g. "
                              "/LIDAR_TOP:=/sensing/lidar/top/points)")
+    if to_node is not None:
+        node_namespace_and_name(to_node, "--to-node")  # a bad name fails before the bags open
+        wait_for_node = wait_for_node or to_node
     stats = ReplayStats()
     readers = _open_all(bags, start_s)
+    if to_node is not None:
+        present = {c.topic for r in readers for c in r.connections}
+        remap = [*node_input_rules(to_node, present), *remap]
     use_large_data_transport()  # a 64 MiB SHM segment, so best-effort sweeps are not lost
     note = transport_note()
     if note:
@@ -258,7 +266,22 @@ def replay(bags: str | Path | list[str | Path], rate: float = 1.0, loop: bool = 
     return stats
 
 
-def node_namespace_and_name(target: str) -> tuple[str, str]:
+def node_input_rules(node: str, present: set[str]) -> list[str]:
+    """"FROM:=TO" rules that publish the converter's topics among ``present`` under
+    ``node``'s inputs (``live_runtime.topics.bag_remaps`` the other way round), for every
+    camera and radar the bag has."""
+    from live_runtime.topics import bag_remaps, info_topic
+
+    ns, name = node_namespace_and_name(node, "--to-node")
+    cameras = sorted(t.split("/")[1] for t in present
+                     if t.count("/") == 2 and t == info_topic(t.split("/")[1]))
+    radars = sorted(t[1:] for t in present if t.startswith("/RADAR_") and t.count("/") == 1)
+    private = ns.rstrip("/") + "/" + name
+    return [f"{topic}:={private}{inp[1:]}" for inp, topic in bag_remaps(cameras, radars)
+            if topic in present]
+
+
+def node_namespace_and_name(target: str, option: str = "--wait-for-node") -> tuple[str, str]:
     """("/ns", "name") of "name", "ns/name" or "/ns/name" (relative to "/", where replay's own
     node lives), checked by rclpy's validators; ValueError says what is wrong."""
     from rclpy.exceptions import InvalidNamespaceException, InvalidNodeNameException
@@ -272,7 +295,7 @@ def node_namespace_and_name(target: str) -> tuple[str, str]:
         validate_namespace(ns)
     except (InvalidNodeNameException, InvalidNamespaceException) as e:
         reason = str(e).splitlines()[0].rstrip(":")
-        raise ValueError(f"--wait-for-node {target!r} is not a node name ({reason})") from None
+        raise ValueError(f"{option} {target!r} is not a node name ({reason})") from None
     return ns, name
 
 

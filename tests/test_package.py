@@ -143,7 +143,7 @@ def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
                                      *extra], env=env, cwd=elsewhere, stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True)
             listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-                                 "/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+                                 "/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
                                  "/bev_node/output/detections":
                                      "vision_msgs/msg/Detection3DArray"})
             try:
@@ -153,12 +153,13 @@ def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
                 # The installed replay feeds it a converted bag; the 1 MB sweeps must arrive.
                 replay = subprocess.run(
                     [str(Path(prefix) / "lib" / "oebevseg_ros" / "oebevseg"), "replay",
-                     str(bag), "--wait-for-node", "bev_node", "--delay", "0.5",
-                     "--rate", "0.5"],
+                     str(bag), "--to-node", "bev_node", "--delay", "0.5",
+                     "--rate", "0.25"],
                     env=env, cwd=elsewhere, capture_output=True, text=True, timeout=120)
                 assert replay.returncode == 0, replay.stderr
                 assert "no Fast DDS profile" not in replay.stderr, replay.stderr
-                grids = listener.wait_for("/bev/vehicle_grid", n=3, timeout=60, proc=proc)
+                grids = listener.wait_for("/bev_node/output/vehicle_grid", n=3, timeout=60,
+                                          proc=proc)
                 if extra:
                     dets = listener.wait_for("/bev_node/output/detections", n=3, timeout=60,
                                              proc=proc)

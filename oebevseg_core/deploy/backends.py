@@ -151,6 +151,8 @@ class OnnxModel:
             raise CheckpointError(f"model {self.path} has inputs {self.inputs}, its config "
                                   f"needs {list(ox.input_names(self.cfg))}")
         self.batch = int(self.session.get_inputs()[0].shape[0])
+        cams = self.session.get_inputs()[0].shape[1]  # exported with a fixed camera count
+        self.cameras = cams if isinstance(cams, int) else None
 
     def eval(self) -> "OnnxModel":
         return self

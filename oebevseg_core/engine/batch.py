@@ -147,6 +147,13 @@ def run_batch(model: nn.Module, batch: dict[str, torch.Tensor],
     return BatchResult(out, loss, losses, metrics)
 
 
+def required_cameras(model) -> int | None:
+    """How many cameras ``model`` takes: None for a PyTorch model (its lifting averages over
+    however many see a voxel), the exported count for an ONNX one (``OnnxModel.cameras``)."""
+    cameras = getattr(model, "cameras", None)
+    return cameras if isinstance(cameras, int) else None
+
+
 def model_device(model) -> torch.device:
     """The device a model runs on: its parameters', or a backend's ``device`` (``deploy``)."""
     device = getattr(model, "device", None)

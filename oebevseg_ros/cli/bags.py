@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from live_runtime.topics import IMAGE_TOPIC, INFO_TOPIC, LIDAR_TOPIC
+from oebevseg_core.types import CAMERA_ORDER
 from oebevseg_core.util.argtypes import float_in, non_negative_int
 from oebevseg_ros.cli.common import (
     add_backend,
@@ -36,18 +38,24 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 def _cmd_eval_bag(args: argparse.Namespace) -> int:
     from bags.eval_bag import evaluate_bags
-    from live_runtime.topics import GT_OBJECTS_TOPIC
+    from live_runtime.topics import GT_OBJECTS_TOPIC, BagLayout
     from oebevseg_core.engine.evaluate import format_iou_table, results_json
     from oebevseg_core.engine.instance_metric import format_instance_table
     from oebevseg_core.util.heap import keep_freed_memory
 
     keep_freed_memory()  # the model runs in this process (util.heap)
+    try:
+        layout = BagLayout(tuple(args.cameras), args.camera_topic, args.camera_info_topic,
+                           args.lidar_topic)
+    except ValueError as e:
+        raise SystemExit(f"oebevseg eval-bag: error: {e}") from None
     result, _ = evaluate_bags(args.checkpoint, args.bag, args.out, device=args.device,
                               force=args.force, workers=args.workers, bf16=args.bf16,
                               slop_ms=args.slop_ms, rigs=args.rig, progress=not args.quiet,
                               calibration=args.calibration,
                               allow_count_mismatch=args.allow_count_mismatch,
-                              instances=instance_config(args), backend=args.backend)
+                              instances=instance_config(args), backend=args.backend,
+                              layout=layout)
     print(f"bags {', '.join(map(str, args.bag))}")
     print(format_iou_table({str(args.checkpoint): result.counts}, "center"))
     if result.instances.frames:
@@ -90,12 +98,23 @@ def register(sub) -> None:
     b.add_argument("--rig", nargs="+", default=None,
                    help="rig calibration per bag, for --calibration rig (default: "
                         "<bag>.rig.yaml beside each)")
+    b.add_argument("--cameras", nargs="+", default=list(CAMERA_ORDER), metavar="NAME",
+                   help="the cameras, in the order the model's slots take them (default: "
+                        "nuScenes' six)")
+    b.add_argument("--camera-topic", default=IMAGE_TOPIC, metavar="PATTERN",
+                   help="each camera's CompressedImage topic, {camera} its name (default: "
+                        "%(default)s, as convert writes)")
+    b.add_argument("--camera-info-topic", default=INFO_TOPIC, metavar="PATTERN",
+                   help="each camera's CameraInfo topic (default: %(default)s)")
+    b.add_argument("--lidar-topic", default=LIDAR_TOPIC, metavar="TOPIC",
+                   help="the LiDAR's PointCloud2, whose sweeps are the keyframes' reference "
+                        "(default: %(default)s)")
     b.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     b.add_argument("--workers", type=non_negative_int, default=None,
                    help="decoding threads, which run while the model does (0: decode in the "
                         "main thread; default: 2 on a GPU or with spare cores, else 0)")
     b.add_argument("--slop-ms", type=float_in(0.0), default=60.0,
-                   help="sync window around each LIDAR_TOP keyframe")
+                   help="sync window around each LiDAR keyframe")
     add_bool(b, "--bf16", "bf16 autocast")
     add_backend(b)
     add_instance_args(b)

@@ -24,7 +24,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     stats = replay([Path(b) for b in args.bag], rate=args.rate, loop=args.loop, start_s=args.start,
                    delay_s=args.delay, wait_for_node=args.wait_for_node,
                    wait_timeout_s=args.wait_timeout, clock_hz=args.clock,
-                   remap=args.remap)
+                   remap=args.remap, to_node=args.to_node)
     print(stats.summary())
     return 0
 
@@ -79,6 +79,10 @@ def register(sub) -> None:
     y.add_argument("--wait-for-node", metavar="NAME",
                    help="first wait until this node (e.g. bev_node) is discovered and its "
                         "subscriptions to the bags' topics are matched")
+    y.add_argument("--to-node", metavar="NAME",
+                   help="publish the sensor topics under this bev_node's inputs "
+                        "(~/input/*: e.g. /CAM_FRONT/image_rect_compressed as "
+                        "/bev_node/input/CAM_FRONT/image/compressed) and wait for it")
     y.add_argument("--wait-timeout", type=float_in(0.0, lo_open=True), default=30.0,
                    help="seconds --wait-for-node may take before replay gives up")
     y.add_argument("--clock", nargs="?", type=float_in(0.0, lo_open=True), const=40.0,

@@ -17,6 +17,7 @@ from bags.eval_bag import evaluate_bags, rig_path_for
 from bags.typestore import TYPESTORE
 from live_runtime.topics import (
     DETECTIONS_OUT,
+    FRAME_STATUS_OUT,
     GRID_OUT,
     GT_TOPIC,
     HEATMAP_OUT,
@@ -26,6 +27,7 @@ from live_runtime.topics import (
 from msg_adapters.common import stamp_to_ns
 from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
 from msg_adapters.objects import detections_to_boxes
+from msg_adapters.status import status_values
 from oebevseg_core.data import NuScenesBevDataset
 from oebevseg_core.engine.batch import predict
 from oebevseg_core.engine.checkpoint import load_checkpoint, save_checkpoint
@@ -142,8 +144,14 @@ def test_output_bag_reads_back_with_rosbags_and_mcap(demo_eval_bag, bags_dir):
         assert stamp_to_ns(header.stamp) == t
         by_topic.setdefault(topic, {})[t] = (msg, raw)
     stamps = sorted(s for _, s in result.scored)
-    for topic in (GRID_OUT, HEATMAP_OUT, OBJECTS_OUT, DETECTIONS_OUT, GT_TOPIC):
+    for topic in (GRID_OUT, HEATMAP_OUT, OBJECTS_OUT, DETECTIONS_OUT, FRAME_STATUS_OUT,
+                  GT_TOPIC):
         assert sorted(by_topic[topic]) == stamps, topic
+    for stamp in stamps:  # each keyframe's own status: whole, with its ego motion
+        status, _ = by_topic[FRAME_STATUS_OUT][stamp]
+        assert (status.status[0].level, status.status[0].message) == (0, "whole")
+        assert status_values(status)["ego motion"] in ("exact", "interpolated"), status
+    assert not result.degraded
     for key, found in result.objects.items():
         dets = detections_to_boxes(by_topic[DETECTIONS_OUT][key[1]][0])
         assert dets == [pytest.approx((v.x, v.y, v.yaw, v.length, v.width, v.score))
@@ -214,6 +222,27 @@ def test_a_missing_camera_leaves_that_keyframe_unscored_with_the_reason(bags_dir
     assert doc["unscored"][0]["stamp_ns"] == first and cam_back in doc["unscored"][0]["reason"]
     assert doc["bags"] == [str(bag)] and doc["rasterization"] == "center"
     assert set(doc["checkpoints"][str(DEMO)]["iou"]) == {"filtered", "unfiltered"}
+
+
+def test_frames_without_ego_motion_are_scored_but_said_to_be_degraded(bags_dir, tmp_path,
+                                                                      capsys):
+    """A bag whose /tf is gone: every keyframe is built on static poses, and both the
+    summary, the JSON and each keyframe's frame_status in the output bag say so (WARN)."""
+    bag = copy_bag(bags_dir / "scene-0001", tmp_path / "bag", lambda topic, t: topic != "/tf")
+    code, out, err = run_cli(capsys, "--checkpoint", DEMO, "--bag", bag, "--out",
+                             tmp_path / "out", "--json", tmp_path / "r.json")
+    assert code == 0, err
+    assert "3 keyframes scored on degraded frames:" in out and "no ego motion" in out, out
+    doc = json.loads((tmp_path / "r.json").read_text())
+    assert len(doc["degraded"]) == 3 and "no ego motion" in doc["degraded"][0]["reason"]
+    with AnyReader([tmp_path / "out"], default_typestore=TYPESTORE) as r:
+        conns = [c for c in r.connections if c.topic == FRAME_STATUS_OUT]
+        statuses = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages(conns)]
+    assert len(statuses) == 3
+    for msg in statuses:
+        assert msg.status[0].level == 1 and msg.status[0].message.startswith(
+            "degraded: no ego motion"), msg.status[0]
+        assert status_values(msg)["ego motion"] == "static"
 
 
 def test_bad_input_is_one_line_and_leaves_no_output(bags_dir, tmp_path, capsys):

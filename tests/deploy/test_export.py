@@ -258,3 +258,26 @@ def test_eval_scores_an_exported_model_as_it_scores_the_checkpoint(tmp_path_fact
     with pytest.raises(ValueError, match="backend pytorch runs a checkpoint"):
         evaluate_checkpoints([path], str(synth_root), "v1.0-mini", "val", device="cpu",
                              progress=False, backend="pytorch")
+
+
+def test_an_export_takes_its_camera_count_and_the_node_refuses_another(tmp_path_factory):
+    """A PyTorch model lifts from however many cameras it is given (five here); an export
+    has the six it was traced with, and the node says so in one line for a five-camera
+    ``cameras`` instead of failing on the first frame."""
+    from oebevseg_core.engine.batch import required_cameras
+    from oebevseg_ros.live_setup import StartupError, open_pipeline
+    from oebevseg_ros.params import PARAMS
+
+    model, path = export_of("c", tmp_path_factory)
+    images, K, E, _ = random_inputs(model.cfg, seed=4)
+    with torch.no_grad():
+        five, six = model(images[:, :5], K[:, :5], E[:, :5]), model(images, K, E)
+    assert five["seg"].shape == six["seg"].shape and not torch.equal(five["seg"], six["seg"])
+    assert required_cameras(model) is None and required_cameras(OnnxModel(path)) == 6
+    values = {p.name: p.default for p in PARAMS} | {
+        "checkpoint": str(path), "model_process": False,
+        "cameras": ["front", "left", "right", "back_left", "back_right"],
+        "camera_offsets_ms": [0.0] * 5}
+    with pytest.raises(StartupError, match=r"model .*model.onnx takes 6 cameras but cameras "
+                                           r"lists 5 \(front, left, right"):
+        open_pipeline(values)

@@ -63,10 +63,17 @@ def params_file(tmp_path, **values) -> Path:
     return path
 
 
-def start_node(params: Path, env, *extra, module: str = "oebevseg_ros.bev_node"
-               ) -> subprocess.Popen:
+def start_node(params: Path, env, *extra, module: str = "oebevseg_ros.bev_node",
+               converted: bool = True) -> subprocess.Popen:
+    """bev_node on ``params``; ``converted``: its inputs remapped to the converter's topics
+    as the launch file does by default (``oebevseg_ros.remaps``), after the ``extra``
+    arguments (rcl takes the first rule that matches: theirs win)."""
+    from oebevseg_ros.remaps import converted_bag_remaps
+
+    rules = converted_bag_remaps(params) if converted else []
     return subprocess.Popen([sys.executable, "-m", module, "--ros-args",
-                             "--params-file", str(params), *extra], env=env,
+                             "--params-file", str(params), *extra,
+                             *[a for r in rules for a in ("-r", r)]], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 

@@ -32,7 +32,7 @@ def tf():
 
 
 def test_each_camera_is_mounted_by_its_own_frame(lookup, tf):
-    rig = rig_from_tf(tf, "base_link", *_set(lookup))
+    rig = rig_from_tf(tf, "base_link", CAMERA_ORDER, *_set(lookup))
     for i, cam in enumerate(rig.cameras):
         assert cam.ego_T_cam[0, 3] == float(i) and (cam.width, cam.height) == (64, 48)
         np.testing.assert_array_equal(cam.pix_T_cam, K)
@@ -41,12 +41,12 @@ def test_each_camera_is_mounted_by_its_own_frame(lookup, tf):
 def test_an_unknown_frame_or_a_disagreeing_camera_info_names_the_camera(lookup, tf):
     frames = {c: f"{c}_optical" for c in CAMERA_ORDER} | {"CAM_BACK": "somewhere"}
     with pytest.raises(MessageError, match="CAM_BACK: frame 'somewhere' is not in the TF"):
-        rig_from_tf(tf, "base_link", *_set(lookup, frames, frames))
+        rig_from_tf(tf, "base_link", CAMERA_ORDER, *_set(lookup, frames, frames))
     with pytest.raises(MessageError, match="CAM_BACK: the image is in frame 'somewhere' but "
                                            "its camera_info in 'CAM_BACK_optical'"):
-        rig_from_tf(tf, "base_link", *_set(lookup, frames, {c: f"{c}_optical"
+        rig_from_tf(tf, "base_link", CAMERA_ORDER, *_set(lookup, frames, {c: f"{c}_optical"
                                                             for c in CAMERA_ORDER}))
     images, infos = _set(lookup)
     del infos["CAM_FRONT"]
     with pytest.raises(MessageError, match="CAM_FRONT: no camera_info received yet"):
-        rig_from_tf(tf, "base_link", images, infos)
+        rig_from_tf(tf, "base_link", CAMERA_ORDER, images, infos)

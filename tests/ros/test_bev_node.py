@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 
 from bags.eval_bag import evaluate_bags, rig_path_for
+from live_runtime.topics import GRID_OUT, HEATMAP_OUT
 from msg_adapters.common import rclpy_lookup, stamp_to_ns
 from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
+from msg_adapters.status import status_values
 from oebevseg_core.grid import BevGrid
 from oebevseg_ros.listener import Listener
 from oebevseg_ros.params import model_layout
@@ -37,10 +39,11 @@ def ros_env():
         yield env
 
 
-TOPICS = {"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
-          "/bev/center_heatmap": "sensor_msgs/msg/Image",
+TOPICS = {GRID_OUT: "nav_msgs/msg/OccupancyGrid",
+          HEATMAP_OUT: "sensor_msgs/msg/Image",
           "/bev_node/output/objects": "visualization_msgs/msg/MarkerArray",
           "/bev_node/output/detections": "vision_msgs/msg/Detection3DArray",
+          "/bev_node/output/frame_status": "diagnostic_msgs/msg/DiagnosticArray",
           "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
           "/bev_node/debug/processing_time_ms": "std_msgs/msg/Float64"}
 
@@ -74,11 +77,11 @@ def test_replayed_bag_gives_eval_bag_s_grids(live, ros_env):
     res = replay(bag, ros_env, "--rate", "0.25")
     assert res.returncode == 0, res.stderr
     try:
-        grids = listener.wait_for("/bev/vehicle_grid", n=3, proc=proc)
+        grids = listener.wait_for(GRID_OUT, n=3, proc=proc)
     except AssertionError as e:
         raise AssertionError(f"{e}; diagnostics: "
                              f"{values_of(listener.messages('/diagnostics')[-1])}") from None
-    heat = listener.wait_for("/bev/center_heatmap", n=3, proc=proc)
+    heat = listener.wait_for(HEATMAP_OUT, n=3, proc=proc)
     assert listener.wait_for("/bev_node/debug/processing_time_ms", n=3)[0].data > 0
     assert len(result.predictions) == 3
     # Every keyframe, stamped with its LIDAR_TOP stamp, on the 200 x 200 grid of 0.5 m.
@@ -93,6 +96,15 @@ def test_replayed_bag_gives_eval_bag_s_grids(live, ros_env):
     assert all(m.markers[0].action == 3 for m in markers)  # the last frame's cleared first
     # The demo checkpoint finds vehicles in these keyframes.
     assert assert_detections_are_eval_bags(dets, result) >= 3
+    # Each frame's status, stamped as its grid: whole, with its timings.
+    statuses = listener.wait_for("/bev_node/output/frame_status", n=3, proc=proc)
+    assert {stamp_to_ns(m.header.stamp) for m in statuses} == {
+        stamp for _, stamp in result.predictions}
+    for m in statuses:
+        values = status_values(m)
+        assert (m.status[0].level, m.status[0].message) == (b"\x00", "whole"), m.status[0]
+        assert m.header.frame_id == "base_link" and values["masked cameras"] == "none"
+        assert float(values["inference (ms)"]) > 0 and values["ego motion"] != "static"
 
 
 def test_two_bags_of_different_calibrations_are_each_run_on_their_own(live, ros_env, bags_dir,
@@ -116,13 +128,13 @@ def test_two_bags_of_different_calibrations_are_each_run_on_their_own(live, ros_
     nominal = {s: p.vehicle_prob for (_, s), p in runs[1].predictions.items()}
     differ = [np.abs(want[1][s] - nominal[s]).max() for s in nominal]
     assert min(differ) > 0.2, differ  # its own calibration matters
-    before = len(listener.messages("/bev/vehicle_grid"))
+    before = len(listener.messages(GRID_OUT))
     res = replay([bag, other], ros_env, "--rate", "0.25")
     assert res.returncode == 0, res.stderr
     try:
-        grids = listener.wait_for("/bev/vehicle_grid", n=before + 6, proc=proc)[before:]
+        grids = listener.wait_for(GRID_OUT, n=before + 6, proc=proc)[before:]
     except AssertionError as e:
-        got = [stamp_to_ns(g.header.stamp) for g in listener.messages("/bev/vehicle_grid")]
+        got = [stamp_to_ns(g.header.stamp) for g in listener.messages(GRID_OUT)]
         raise AssertionError(f"{e}; got {got}; want {sorted(want[0])}; diagnostics: "
                              f"{values_of(listener.messages('/diagnostics')[-1])}") from None
     assert len(grids) == 6
@@ -266,17 +278,17 @@ def test_an_oversized_cloud_is_refused_unread_and_leaves_memory_where_it_was(liv
 
 def test_loop_replay_keeps_publishing_after_the_time_jump(live, ros_env):
     proc, listener, bag, result = live
-    before = len(listener.messages("/bev/vehicle_grid"))
+    before = len(listener.messages(GRID_OUT))
     p = subprocess.Popen([sys.executable, "-m", "oebevseg_ros.cli", "replay", str(bag),
                           "--loop", "--rate", "0.5", "--delay", "0.5",
                           "--wait-for-node", "bev_node"], env=ros_env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        listener.wait_for("/bev/vehicle_grid", n=before + 5, timeout=60, proc=proc)
+        listener.wait_for(GRID_OUT, n=before + 5, timeout=60, proc=proc)
     finally:
         p.send_signal(signal.SIGINT)
         p.communicate(timeout=10)
-    stamps = [stamp_to_ns(g.header.stamp) for g in listener.messages("/bev/vehicle_grid")]
+    stamps = [stamp_to_ns(g.header.stamp) for g in listener.messages(GRID_OUT)]
     later = stamps[before:]
     assert any(b < a for a, b in zip(later, later[1:])), later  # went round at least once
     assert set(later) <= {s for _, s in result.scored}
@@ -326,56 +338,102 @@ def test_bad_start_up_is_one_line_and_a_non_zero_exit(bags_dir, ros_env, tmp_pat
          "backend onnxruntime runs an exported model (.onnx)"),
         (dict(checkpoint=str(tmp_path / "foreign.pt"), rig_calibration=str(rig),
               backend="tensorrt"), "backend"),
+        (dict(checkpoint=str(DEMO), cameras=["front", "left", "right", "back", "rear"]),
+         "camera_offsets_ms has 6 values but cameras lists 5"),
     ]
-    knob = (dict(checkpoint=str(DEMO)), "OEBEVSEG_SWITCH_INTERVAL must be seconds in (0, 1)")
-    for values, expect in cases + [knob]:
-        env = ros_env | ({"OEBEVSEG_SWITCH_INTERVAL": "abc"} if (values, expect) == knob else {})
-        proc = start_node(params_file(tmp_path, **values), env)
-        out, err = proc.communicate(timeout=60)
-        lines = [ln for ln in err.splitlines() if ln.strip()]
-        assert proc.returncode != 0 and "Traceback" not in err, (values, err)
-        assert any(expect in ln for ln in lines) and len(lines) <= 2, (values, err)
+    knobs = [(dict(checkpoint=str(DEMO)), "OEBEVSEG_SWITCH_INTERVAL must be seconds in (0, 1)",
+              {"OEBEVSEG_SWITCH_INTERVAL": "abc"}),
+             (dict(checkpoint=str(DEMO)), "OEBEVSEG_EXECUTOR must be one of ('events', "
+                                          "'single')", {"OEBEVSEG_EXECUTOR": "multi"})]
+    # All at once (each fails before a model loads): a dozen starts one after another are
+    # the slowest part of the suite's node tests otherwise.
+    procs = []
+    for i, (values, expect, env) in enumerate([(v, e, {}) for v, e in cases] + knobs):
+        own = tmp_path / f"case{i}"
+        own.mkdir()
+        procs.append((values, expect, start_node(params_file(own, **values), ros_env | env)))
+    try:
+        for values, expect, proc in procs:
+            out, err = proc.communicate(timeout=90)
+            lines = [ln for ln in err.splitlines() if ln.strip()]
+            assert proc.returncode != 0 and "Traceback" not in err, (values, err)
+            assert any(expect in ln for ln in lines) and len(lines) <= 2, (values, err)
+    finally:  # a node that started after all must not outlive the test
+        for _, _, proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait(timeout=10)
     # A malformed ROS argument (an empty -p value) is rcl's to refuse: one line, exit 2.
     proc = start_node(params_file(tmp_path, checkpoint=str(DEMO)), ros_env, "-p",
-                      "camera_topic:=")
+                      "reference:=")
     _, err = proc.communicate(timeout=60)
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert proc.returncode == 2 and "Traceback" not in err, err
-    assert "bev_node: error:" in err and "camera_topic:=" in err and len(lines) <= 2, err
+    assert "bev_node: error:" in err and "reference:=" in err and len(lines) <= 2, err
 
 
-def test_remapped_inputs_are_named_as_remapped(bags_dir, ros_env, tmp_path):
-    """`-r /LIDAR_TOP:=/sensing/lidar/top/points`: the start-up line's reference and the
-    stale inputs on /diagnostics name the topic the node really listens on, and `replay
-    --remap` with the same rules feeds it."""
-    rules = ["/LIDAR_TOP:=/sensing/lidar/top/points",
-             "/CAM_FRONT/image_rect_compressed:=/sensing/camera/front/image/compressed"]
-    params = params_file(tmp_path, checkpoint=str(DEMO), stale_timeout_s=0.5, slop_ms=45.5)
-    proc = start_node(params, ros_env, "-r", "__ns:=/remapped",
-                      *[a for rule in rules for a in ("-r", rule)])
+def test_a_robot_that_is_not_nuscenes_runs_as_eval_bag_scores_its_bag(bags_dir, ros_env,
+                                                                        tmp_path):
+    """Five cameras of other names, intrinsics and mountings on Autoware-like topics, the
+    LiDAR on /sensing/lidar/top/points (tests.bagtools.other_robot_copy): `cameras` lists
+    them, the launch-style remaps connect ~/input/* to that bag's topics, and every keyframe
+    the node publishes is eval-bag's on the same bag (told the same layout), box for box.
+    The start-up line and /diagnostics name the remapped topics, not ~/input/* or nuScenes'."""
+    from bags.eval_bag import evaluate_bags
+    from live_runtime.topics import BagLayout, image_input, info_input
+    from tests.bagtools import (
+        OTHER_CAMERA_TOPIC,
+        OTHER_INFO_TOPIC,
+        OTHER_LIDAR_TOPIC,
+        OTHER_ROBOT,
+        other_robot_copy,
+    )
+
+    cams = list(OTHER_ROBOT.values())
+    bag = other_robot_copy(bags_dir / SCENE, tmp_path / "other-robot")
+    rules = [f"~/input/pointcloud:={OTHER_LIDAR_TOPIC}"]
+    for cam in cams:
+        rules += [f"{image_input(cam)}:={OTHER_CAMERA_TOPIC.format(camera=cam)}",
+                  f"{info_input(cam)}:={OTHER_INFO_TOPIC.format(camera=cam)}"]
+    params = params_file(tmp_path, checkpoint=str(DEMO), cameras=cams, slop_ms=45.5,
+                         camera_offsets_ms=[0.0] * len(cams), stale_timeout_s=0.5,
+                         output_timeout_s=3600.0)
+    proc = start_node(params, ros_env, "-r", "__ns:=/robot",
+                      *[a for rule in rules for a in ("-r", rule)], converted=False)
     listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-                         "/remapped/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid"})
+                         "/robot/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+                         "/robot/bev_node/output/detections":
+                             "vision_msgs/msg/Detection3DArray"})
     try:
+        result, _ = evaluate_bags(
+            DEMO, [bag], tmp_path / "eval_bag", device="cpu", keep_predictions=True,
+            progress=False, slop_ms=45.5,
+            layout=BagLayout(tuple(cams), OTHER_CAMERA_TOPIC, OTHER_INFO_TOPIC,
+                             OTHER_LIDAR_TOPIC))
+        assert len(result.predictions) == 3
         t0 = time.monotonic()  # another bev_node of this module may publish /diagnostics too
         while True:
             mine = [d.status[0] for d in listener.messages("/diagnostics")
-                    if d.status[0].name == "oebevseg: /remapped/bev_node"]
+                    if d.status[0].name == "oebevseg: /robot/bev_node"]
             said = " ".join(f"{kv.key} {kv.value}" for st in mine for kv in st.values)
-            if "/sensing/lidar/top/points" in said:
+            if OTHER_LIDAR_TOPIC in said:
                 break
             assert proc.poll() is None and time.monotonic() - t0 < 60, said or "no diagnostics"
             time.sleep(0.2)
-        assert "/sensing/camera/front/image/compressed" in said, said
-        assert "/LIDAR_TOP" not in said and "/CAM_FRONT/image_rect" not in said, said
-        res = replay(bags_dir / SCENE, ros_env, "--wait-for-node", "/remapped/bev_node",
-                     *[a for rule in rules for a in ("--remap", rule)])
+        assert OTHER_CAMERA_TOPIC.format(camera="back_left") in said, said
+        assert "/input/" not in said and "/LIDAR_TOP" not in said and "CAM_" not in said, said
+        res = replay(bag, ros_env, "--rate", "0.25", "--wait-for-node", "/robot/bev_node")
         assert res.returncode == 0, res.stderr
-        assert len(listener.wait_for("/remapped/bev/vehicle_grid", n=3, proc=proc)) >= 3
+        grids = listener.wait_for("/robot/bev_node/output/vehicle_grid", n=3, proc=proc)
+        assert_grids_are_eval_bags(grids, result, BevGrid())
+        dets = listener.wait_for("/robot/bev_node/output/detections", n=3, proc=proc)
+        assert assert_detections_are_eval_bags(dets, result) >= 1
     finally:
         proc.terminate()
         _, err = proc.communicate(timeout=15)
         listener.close()
-    assert "reference /sensing/lidar/top/points" in err, err
+    assert f"reference {OTHER_LIDAR_TOPIC}" in err, err
+    assert "cameras front, front_left, front_right, back_left, back_right" in err, err
 
 
 def test_a_namespace_moves_every_output_and_replay_says_how_to_wait_for_it(bags_dir, ros_env,
@@ -385,8 +443,8 @@ def test_a_namespace_moves_every_output_and_replay_says_how_to_wait_for_it(bags_
     (Last in the module: the module's other bev_node has stopped by now.)"""
     params = params_file(tmp_path, checkpoint=str(DEMO), slop_ms=45.5)
     proc = start_node(params, ros_env, "-r", "__ns:=/perception")
-    listener = Listener({"/perception/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
-                         "/perception/bev/center_heatmap": "sensor_msgs/msg/Image",
+    listener = Listener({"/perception/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+                         "/perception/bev_node/output/center_heatmap": "sensor_msgs/msg/Image",
                          "/perception/bev_node/debug/processing_time/inference_ms":
                              "std_msgs/msg/Float64",
                          "/perception/bev_node/debug/pipeline_latency_ms":
@@ -408,7 +466,8 @@ def test_a_namespace_moves_every_output_and_replay_says_how_to_wait_for_it(bags_
                               "/perception/bev_node"], env=ros_env, capture_output=True,
                              text=True, timeout=120)
         assert res.returncode == 0, res.stderr
-        for topic in ("/perception/bev/vehicle_grid", "/perception/bev/center_heatmap",
+        for topic in ("/perception/bev_node/output/vehicle_grid",
+                      "/perception/bev_node/output/center_heatmap",
                       "/perception/bev_node/debug/processing_time/inference_ms",
                       "/perception/bev_node/debug/pipeline_latency_ms"):
             listener.wait_for(topic, n=3, proc=proc)

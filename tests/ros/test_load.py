@@ -42,7 +42,7 @@ def test_nuscenes_rates_newest_wins_and_published_keyframes_are_eval_bag_s(
     want = {s: p.vehicle_prob for (_, s), p in truth.predictions.items()}
     assert len(want) == 4
     proc = start_node(params_file(tmp_path, checkpoint=str(DEMO)), ros_env)
-    listener = Listener({"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+    listener = Listener({"/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
                          "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
     try:
         listener.wait_for("/diagnostics", proc=proc, timeout=60)
@@ -56,7 +56,7 @@ def test_nuscenes_rates_newest_wins_and_published_keyframes_are_eval_bag_s(
         assert replay.returncode == 0, err
         time.sleep(2.0)  # the last frames and one more /diagnostics
         assert proc.poll() is None
-        grids = listener.messages("/bev/vehicle_grid")
+        grids = listener.messages("/bev_node/output/vehicle_grid")
         keyframes = [g for g in grids if stamp_to_ns(g.header.stamp) in want]
         assert len(grids) >= 5 and keyframes, (len(grids), len(keyframes))
         for g in keyframes:
@@ -64,9 +64,12 @@ def test_nuscenes_rates_newest_wins_and_published_keyframes_are_eval_bag_s(
             expected = probability_to_occupancy(want[stamp_to_ns(g.header.stamp)])
             assert np.abs(values - expected).max() <= 1
             assert (values == expected).mean() > 0.999
-        v = values_of(listener.messages("/diagnostics")[-1])
+        # A /diagnostics sent wholly after these grids arrived (the next may still be on its
+        # way when the last grid comes) counts each of them.
+        seen = len(listener.messages("/diagnostics"))
+        v = values_of(listener.wait_for("/diagnostics", n=seen + 2, proc=proc)[-1])
         assert int(v["sets superseded (newest wins)"]) > 0, v  # more sets than it can run
-        assert int(v["frames published"]) >= len(grids)
+        assert int(v["frames published"]) >= len(grids), (v, len(grids))
     finally:
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=30)

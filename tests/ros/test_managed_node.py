@@ -7,7 +7,6 @@ lacks is refused and changes nothing."""
 
 import re
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -15,7 +14,7 @@ import pytest
 
 from msg_adapters.common import rclpy_lookup
 from oebevseg_ros.listener import Listener
-from tests.helpers.node import DEMO, SCENE, params_file, replay, ros_environment
+from tests.helpers.node import DEMO, SCENE, params_file, replay, ros_environment, start_node
 
 
 @pytest.fixture(scope="module")
@@ -40,10 +39,8 @@ def children(pid: int) -> list[str]:
 @pytest.fixture
 def managed(ros_env, tmp_path):
     params = params_file(tmp_path, checkpoint=str(tmp_path / "missing.pt"), slop_ms=45.5)
-    proc = subprocess.Popen([sys.executable, "-m", "oebevseg_ros.managed_node", "--ros-args",
-                             "--params-file", str(params)], env=ros_env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    listener = Listener({"/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+    proc = start_node(params, ros_env, module="oebevseg_ros.managed_node")
+    listener = Listener({"/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
                          "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
     try:
         yield proc, listener
@@ -111,9 +108,9 @@ def test_the_lifecycle_over_its_services(managed, bags_dir, ros_env):
     assert change(ACTIVATE) and state() == ACTIVE
     listener.wait_for("/diagnostics", proc=proc, timeout=30)
     nothing_else_moves_it(ACTIVE)
-    res = replay(bags_dir / SCENE, ros_env, "--rate", "0.5")
+    res = replay(bags_dir / SCENE, ros_env, "--rate", "0.25")
     assert res.returncode == 0, res.stderr
-    listener.wait_for("/bev/vehicle_grid", n=3, proc=proc)
+    listener.wait_for("/bev_node/output/vehicle_grid", n=3, proc=proc)
 
     assert change(DEACTIVATE) and state() == INACTIVE
     time.sleep(1.5)

@@ -23,15 +23,16 @@ def test_diagnostics_without_clock_then_bag_time_with_it(bags_dir, ros_env, tmp_
     params = params_file(tmp_path, checkpoint=str(DEMO), slop_ms=45.5)
     proc = start_node(params, ros_env, "-p", "use_sim_time:=true")
     listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-                         "/bev/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+                         "/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
                          "/clock": "rosgraph_msgs/msg/Clock"})
     try:
         # No /clock yet: simulated time stands at 0, and diagnostics still come every second.
         first = listener.wait_for("/diagnostics", n=2, proc=proc, timeout=60)
         assert all(stamp_to_ns(d.header.stamp) == 0 for d in first)
-        res = replay(bags_dir / SCENE, ros_env, "--rate", "0.5", "--clock")
+        # A quarter of the recorded rate: every keyframe, on a loaded host too.
+        res = replay(bags_dir / SCENE, ros_env, "--rate", "0.25", "--clock")
         assert res.returncode == 0, res.stderr
-        grids = listener.wait_for("/bev/vehicle_grid", n=3, proc=proc, timeout=60)
+        grids = listener.wait_for("/bev_node/output/vehicle_grid", n=3, proc=proc, timeout=60)
         clock = [stamp_to_ns(c.clock) for c in listener.messages("/clock")]
         assert len(clock) > 20 and clock == sorted(clock)  # 40 Hz of bag time, forward
         stamps = sorted(stamp_to_ns(g.header.stamp) for g in grids)
