@@ -37,13 +37,16 @@ def ground_truth(msg, grid: BevGrid, bag: Path) -> tuple[np.ndarray, np.ndarray]
 def ground_truth_instances(msg, visibility: np.ndarray, grid: BevGrid
                            ) -> tuple[list[EgoBox], np.ndarray]:
     """/gt/objects (and /gt/vehicle_grid's visibility) -> the boxes with their visibility
-    levels and the instance map, as the dataset's targets have them: a box's level is that of
-    its cells in the grid (4 for a box with no cell), and the map is drawn from the boxes by
-    the same rasterisation in the same order."""
+    levels and the instance map, as the dataset's targets have them. ``make_target`` draws
+    the boxes in increasing visibility, each over the ones before, so a box's own level is the
+    lowest of its cells in the grid (a higher one is a more visible box over it); a box with
+    no cell of its own left gets the lowest level over it, and 4 with no cell at all. The map
+    is drawn from the boxes by the same rasterisation in the same order."""
     boxes = []
     for x, y, yaw, length, width, _ in detections_to_boxes(msg):
         box = EgoBox((x, y, 0.0), (width, length, 0.0), yaw, 4)
         cells = visibility[footprint_mask(grid, box)]
-        level = int(cells.max()) if cells.size else 0
+        cells = cells[cells > 0]
+        level = int(cells.min()) if cells.size else 0
         boxes.append(EgoBox(box.center, box.size, yaw, level if level > 0 else 4))
     return boxes, make_target(grid, boxes).instance

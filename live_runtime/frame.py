@@ -54,6 +54,7 @@ class FrameReport:
     poses: Counter = field(default_factory=Counter)  # kind -> messages
     static_reason: str = ""  # why the static rig was used, if it was
     nonfinite_points: int = 0
+    empty_sweeps: int = 0  # LiDAR sweeps of the frame with no (finite) point
 
     @property
     def motion(self) -> str:
@@ -243,6 +244,7 @@ class FrameBuilder:
                 raise MessageError(f"LiDAR: {e}") from None
             ok = np.isfinite(pts).all(1)
             report.nonfinite_points += int((~ok).sum())
+            report.empty_sweeps += int(not ok.any())  # used, and the frame said degraded
             chunks.append(lidar_to_ref(pts[ok], place(msg, self.rig.ego_T_lidar)))
         return stack_lidar(chunks)
 

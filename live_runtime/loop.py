@@ -325,11 +325,14 @@ class LiveLoop:
         return self.instances(pred)[0]
 
     def blame(self, error: Exception) -> str:
-        """The input topic a ``prepare`` error names (its camera's image topic), else
-        "frame"."""
-        return next((t for c, t in self.topics.images.items()
-                     if str(error).startswith(f"{c}:") or str(error).startswith(f"{c} ")),
-                    "frame")
+        """The input topic a ``prepare`` error names (its camera's image topic, the LiDAR's or
+        a radar's), else "frame"."""
+        text = str(error)
+        named = {**self.topics.images, **self.topics.radars}
+        if self.topics.lidar:
+            named["LiDAR"] = self.topics.lidar
+        return next((t for who, t in named.items()
+                     if text.startswith(f"{who}:") or text.startswith(f"{who} ")), "frame")
 
 
 def threshold(prob: np.ndarray, below: float) -> np.ndarray:

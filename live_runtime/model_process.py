@@ -102,11 +102,14 @@ class ModelProcess:
 
     If the child dies, or does not answer within the reply timeout (hung, or stopped), the
     call raises ModelProcessError, a hung child is killed, and the next call starts a new one
-    (``restarts`` and ``timeouts`` count them). The reply timeout is ``reply_timeout_s``, or
-    by default REPLY_FACTOR times the warm-up forward, at least MIN_REPLY_S."""
+    (``restarts`` and ``timeouts`` count them); ``revive`` starts a dead one at once. The reply
+    timeout is ``reply_timeout_s``, or by default REPLY_FACTOR times the warm-up forward, at
+    least MIN_REPLY_S and at most MAX_EXTRA_S more than the warm-up (a warm-up measured on a
+    loaded host would otherwise leave a hung model unnoticed for a minute or more)."""
 
     REPLY_FACTOR = 20.0
     MIN_REPLY_S = 5.0
+    MAX_EXTRA_S = 30.0
 
     def __init__(self, checkpoint: str | Path, device: str = "cpu", threads: int = 0,
                  bf16: bool = False, start_timeout_s: float = 300.0,
@@ -160,7 +163,25 @@ class ModelProcess:
     def reply_timeout_s(self) -> float:
         if self._reply_timeout_s:
             return self._reply_timeout_s
-        return max(self.MIN_REPLY_S, self.REPLY_FACTOR * self.warm_up_s)
+        return max(self.MIN_REPLY_S, min(self.REPLY_FACTOR * self.warm_up_s,
+                                         self.warm_up_s + self.MAX_EXTRA_S))
+
+    @property
+    def dead(self) -> str | None:
+        """How the child ended ("pid N, exit code C") if it died since it last answered, else
+        None (a closed one starts again with the next frame)."""
+        if self._proc is None or self._proc.is_alive():
+            return None
+        return f"pid {self._proc.pid}, exit code {self._proc.exitcode}"
+
+    def revive(self) -> bool:
+        """Start a new child now if this one died; True if it did."""
+        if self.dead is None:
+            return False
+        self.restarts += 1
+        self.close()
+        self._start()
+        return True
 
     def predict(self, prepared: list[dict[str, np.ndarray]], stamps_ns: list[int]
                 ) -> list[BevPrediction]:
@@ -266,13 +287,24 @@ class ModelPool:
     def timeouts(self) -> int:
         return sum(p.timeouts for p in self.processes)
 
+    def dead(self) -> list[str]:
+        """The processes that died since they last answered ("pid N, exit code C")."""
+        return [d for p in self.processes if (d := p.dead) is not None]
+
+    def revive(self) -> int:
+        """Start every dead process again (none may be running a frame: the node calls it
+        before it starts inferring); how many were."""
+        return sum(p.revive() for p in self.processes)
+
     def describe(self) -> str:
         n = len(self.processes)
+        dead = self.dead()
         return (f"{n} process{'es' if n > 1 else ''} (pid {', '.join(map(str, self.pids))}), "
                 f"{self.threads} thread{'s' if self.threads != 1 else ''} each, warm-up "
                 f"{max(p.warm_up_s for p in self.processes):.2f} s, reply timeout "
                 f"{self.processes[0].reply_timeout_s:.1f} s, restarts {self.restarts}, "
-                f"hung and killed {self.timeouts}")
+                f"hung and killed {self.timeouts}" +
+                (f"; dead: {'; '.join(dead)} (replaced at the next frame)" if dead else ""))
 
     def predict(self, prepared: list[dict[str, np.ndarray]], stamps_ns: list[int]
                 ) -> list[BevPrediction]:
@@ -307,6 +339,12 @@ class InThreadModel:
 
     def describe(self) -> str:
         return f"a thread of the node (no model process), warm-up {self.warm_up_s:.2f} s"
+
+    def dead(self) -> list[str]:
+        return []
+
+    def revive(self) -> int:
+        return 0
 
     def close(self) -> None:
         pass

@@ -42,6 +42,19 @@ OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 __all__ = ["LiveConfig", "LiveOutput", "LivePipeline", "LiveTopics", "percentile"]
 
 
+# /diagnostics' error table: at most this many (topic, kind) keys (a flaky sensor's distinct
+# sizes and stamps must not grow it without bound), WARN while the last bad message is younger
+# than ERROR_HOLD_NS, back to OK after that (the counts stay).
+MAX_ERROR_KEYS = 32
+OVERFLOW_KEY = ("(any topic)", "other errors (the table is full)")
+ERROR_HOLD_NS = 10_000_000_000
+
+
+def error_kind(reason: str) -> str:
+    """What a reason is, without its numbers (sizes, counts, stamps): one key per kind."""
+    return re.sub(r"(?<![A-Za-z_\d])\d+(\.\d+)?", "N", short_reason(reason))
+
+
 def short_reason(reason: str) -> str:
     """A reason as a /diagnostics key: without the sensor it starts with (one word before a
     colon: the key names the topic) and without the details in parentheses, at most 80
@@ -71,8 +84,10 @@ class LivePipeline:
         self.model_cfg, self.topics, self.cfg, self.clock = model_cfg, topics, cfg, clock
         self.loop = LiveLoop(model_cfg, rig, topics, cfg, predictor)
         self.rates = _Rate()
-        self.errors: Counter = Counter()  # (topic or "frame", reason) -> count
+        self.errors: Counter = Counter()  # (topic or "frame", kind) -> count
+        self.error_details: dict = {}  # (topic or "frame", kind) -> the last one's reason
         self.recent_errors: deque = deque(maxlen=20)
+        self._last_error_ns: int | None = None
         self.superseded = 0
         self.published = 0
         self.latency_ms: deque = deque(maxlen=200)
@@ -198,8 +213,12 @@ class LivePipeline:
 
     def _error(self, topic: str, reason: str) -> None:
         """Count (lock held); the node logs ``recent_errors`` at a limited rate."""
-        short = short_reason(reason)
-        self.errors[(topic, short)] += 1
+        key = (topic, error_kind(reason))
+        if key not in self.errors and len(self.errors) >= MAX_ERROR_KEYS - 1:
+            key, reason = OVERFLOW_KEY, f"{topic}: {reason}"  # the table's last key
+        self.errors[key] += 1
+        self.error_details[key] = reason if len(reason) <= 200 else reason[:197] + "..."
+        self._last_error_ns = self.clock()
         self.recent_errors.append(f"{topic}: {reason}")
 
     # -- inference (its own thread) --------------------------------------------------------
@@ -335,8 +354,8 @@ class LivePipeline:
                 values[f"sync drops {t}: {reason}"] = str(n)
             values["sets superseded (newest wins)"] = str(self.superseded)
             values["sync time jumps"] = str(self.sync.jumps)
-            for (t, reason), n in sorted(self.errors.items()):
-                values[f"errors {t}: {reason}"] = str(n)
+            for (t, kind), n in sorted(self.errors.items()):
+                values[f"errors {t}: {kind}"] = f"{n} (last: {self.error_details[(t, kind)]})"
             values["frames published"] = str(self.published)
             if self.latency_ms:
                 lat = sorted(self.latency_ms)
@@ -357,6 +376,7 @@ class LivePipeline:
                 "compensated" if self.published else "no frame yet"
             values["masked cameras"] = ", ".join(self.loop.masked) or "none"
             errors = sum(self.errors.values())
+            since = None if self._last_error_ns is None else (now - self._last_error_ns) / 1e9
             silent = self._silent_s(now, stale)
         if silent is not None:
             return ERROR, (f"inputs arrive but nothing was published for {silent:.0f} s "
@@ -366,6 +386,9 @@ class LivePipeline:
         if no_motion:
             return WARN, (f"no ego motion: the last frame was built with static poses "
                           f"({no_motion})"), values
-        if errors:
-            return WARN, f"{errors} bad messages so far", values
+        if since is not None and since * 1e9 < ERROR_HOLD_NS:
+            return WARN, (f"{errors} bad messages so far, the last {since:.0f} s ago (see the "
+                          "errors)"), values
+        if errors:  # inputs good for a while: running again, the counts stay in the values
+            return OK, f"running ({errors} bad messages so far, none for {since:.0f} s)", values
         return OK, "running", values

@@ -26,15 +26,18 @@ def frame_quality(report: FrameReport, masked: tuple[str, ...], motion_asked: bo
     """What made a frame less than whole (empty: it was whole) and the values that describe
     it, for its ``frame_status``: the node's and eval-bag's output say both per frame.
     Degraded: static poses where ego motion was asked for (/tf or odometry), masked
-    cameras."""
+    cameras, a LiDAR sweep without points (the frame is still used)."""
     degraded = []
     if motion_asked and report.poses.get("static"):
         degraded.append(f"no ego motion ({report.static_reason or 'static poses'})")
     if masked:
         degraded.append(f"cameras masked: {', '.join(masked)}")
+    if report.empty_sweeps:
+        degraded.append(f"{report.empty_sweeps} LiDAR sweep(s) without points")
     values = {"ego motion": report.motion if motion_asked else "not asked for",
               "masked cameras": ", ".join(masked) or "none",
-              "non-finite points dropped": str(report.nonfinite_points)}
+              "non-finite points dropped": str(report.nonfinite_points),
+              "empty LiDAR sweeps": str(report.empty_sweeps)}
     return degraded, values
 
 

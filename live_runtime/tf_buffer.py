@@ -68,12 +68,20 @@ class TfBuffer:
 
     def set_static(self, parent: str, child: str, translation, rotation_wxyz) -> None:
         """A time-independent edge ``parent -> child`` (replaces any edge to ``child``)."""
-        T = _checked(parent, child, translation, rotation_wxyz)
+        self._set_statics({child: (parent, _checked(parent, child, translation,
+                                                    rotation_wxyz))})
+
+    def _set_statics(self, new: dict[str, tuple[str, np.ndarray]]) -> None:
+        """Checked static edges (child -> (parent, T)) in one copy of the table: a message of
+        thousands of frames costs one copy, not one per frame."""
+        if not new:
+            return
         with self._lock:
             edges = dict(self._static)
-            edges[child] = (parent, T)
+            edges.update(new)
             self._static = MappingProxyType(edges)
-            self._dynamic.pop(child, None)
+            for child in new:
+                self._dynamic.pop(child, None)
 
     def add(self, stamp_ns: int, parent: str, child: str, translation, rotation_wxyz) -> None:
         """A stamped edge ``parent -> child``. A new parent for ``child`` replaces its edge;
@@ -100,15 +108,15 @@ class TfBuffer:
         bad one (non-finite, a zero quaternion, a missing frame) is skipped and the rest are
         stored. Returns what was wrong, one line each: the bad transforms by place and frames,
         and a child given two parents in one message (the later is kept, as tf2 keeps it)."""
-        problems, parents = [], {}
+        problems, parents, statics = [], {}, {}
         total = len(msg.transforms)
         for i, t in enumerate(msg.transforms, start=1):
             parent, child = t.header.frame_id.lstrip("/"), t.child_frame_id.lstrip("/")
             tr, q = t.transform.translation, t.transform.rotation
             args = (parent, child, (tr.x, tr.y, tr.z), (q.w, q.x, q.y, q.z))
             try:
-                if static:
-                    self.set_static(*args)
+                if static:  # stored together once the message is read
+                    statics[child] = (parent, _checked(*args))
                 else:
                     stamp = int(t.header.stamp.sec) * 1_000_000_000 + \
                         int(t.header.stamp.nanosec)
@@ -121,6 +129,7 @@ class TfBuffer:
                 problems.append(f"{child} has two parents in one message: {parents[child]} "
                                 f"and {parent}; {parent}'s transform is kept")
             parents[child] = parent
+        self._set_statics(statics)
         return problems
 
     def frozen(self) -> TfBuffer:

@@ -35,7 +35,7 @@ from live_runtime.records import frame_quality
 from live_runtime.runner import LiveRunner
 from live_runtime.topics import OUTPUT_TOPICS
 from msg_adapters.common import LazyMessage, rclpy_lookup
-from msg_adapters.outputs import OUTPUTS, frame_status, output_messages
+from msg_adapters.outputs import OUTPUTS, WARN, frame_status, output_messages
 from msg_adapters.status import diagnostic_array
 from oebevseg_ros import ros_params
 from oebevseg_ros.live_setup import StartupError, open_pipeline
@@ -95,6 +95,11 @@ class BevParts:
             f"model {os.path.basename(self.values['checkpoint'])}"
 
     def start(self) -> None:
+        """Subscribe and infer; a model process that died meanwhile (a managed node's while
+        inactive) is started again first."""
+        if self.model.revive():
+            self.get_logger().warning(f"a model process had died: started again "
+                                      f"({self.model.describe()})")
         self._make_subscriptions()
         self.runner = LiveRunner(self.pipeline, self._publish,
                                  max(1, len(self.model.processes)),
@@ -222,6 +227,10 @@ class BevParts:
     def _publish_diagnostics(self) -> None:
         level, message, values = self.pipeline.diagnostics()
         values["model process"] = self.model.describe()
+        dead = self.model.dead()
+        if dead and level < WARN:  # seen here, not only when a frame needs it
+            level, message = WARN, f"a model process died ({'; '.join(dead)}): replaced at " \
+                                   "the next frame"
         self.diag_pub.publish(diagnostic_array(
             L, self.get_clock().now().nanoseconds, f"oebevseg: {self.get_fully_qualified_name()}",
             level, message, values, self.hardware_id))

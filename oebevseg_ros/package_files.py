@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 SOURCE_ROOT = Path(__file__).resolve().parents[1]
@@ -35,6 +36,13 @@ def resolve_package_url(value: str) -> str:
     package, _, rel = value[len(PACKAGE_URL):].partition("/")
     if not package or not rel:
         raise FileNotFoundError(f"{value!r} is not package://<package>/<path>")
+    inside = os.path.normpath(rel)
+    if os.path.isabs(rel) or inside == ".." or inside.startswith(".." + os.sep):
+        # Lexically, not by resolving links: a symlink-install's share files are links into
+        # the source tree, and they are the package's own.
+        raise FileNotFoundError(f"{value}: the path leaves package {package}'s directory; "
+                                "package:// names a file inside it")
+    rel = inside
     if package == "oebevseg_ros":
         found = package_file(rel)
         if found is None:

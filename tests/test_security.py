@@ -8,6 +8,7 @@ import stat
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("oebevseg_core", "msg_adapters", "live_runtime", "bags", "oebevseg_ros", "bench")
@@ -57,3 +58,37 @@ def test_staged_bags_and_shared_frames_are_the_owner_s_only(tmp_path):
         assert mode & 0o077 == 0, oct(mode)
     finally:
         block.close()
+
+
+def test_package_urls_cannot_leave_their_package():
+    """package:// names a file inside the package: a path that climbs out of it is refused
+    before anything opens it (checked lexically: a symlink-install's links stay usable)."""
+    from oebevseg_ros.package_files import resolve_package_url
+
+    for bad in ("package://oebevseg_ros/../../../etc/passwd",
+                "package://oebevseg_ros/models/../../../tmp/x.pt",
+                "package://oebevseg_ros//etc/passwd", "package://other_pkg/../x.pt"):
+        with pytest.raises(FileNotFoundError, match="leaves package .*'s directory"):
+            resolve_package_url(bad)
+    assert resolve_package_url("package://oebevseg_ros/models/../models/demo_cl.pt") \
+        .endswith("models/demo_cl.pt")
+
+
+def test_a_pickled_object_in_a_checkpoint_is_refused_as_unsafe(tmp_path):
+    """torch.save of an object that runs code when unpickled: the weights-only load refuses
+    it, and the message says why rather than calling the file damaged."""
+    import torch
+
+    from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
+
+    class Runs:
+        def __reduce__(self):
+            return (print, ("ran",))
+
+    path = tmp_path / "evil.pt"
+    torch.save({"model_config": {}, "state_dict": Runs()}, path)
+    with pytest.raises(CheckpointError, match=r"holds a Python object \(GLOBAL .*print\) that "
+                                              r"a weights-only load does not run: refused as "
+                                              r"unsafe") as e:
+        load_checkpoint(path)
+    assert "damaged" not in str(e.value)

@@ -4,6 +4,8 @@ written, so that CheckpointError can be caught where nothing else needs it."""
 
 from __future__ import annotations
 
+import pickle
+import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -49,6 +51,16 @@ def _migrated_model_config(payload: dict) -> dict:
     return model
 
 
+def _is_onnx(path: Path) -> bool:
+    """Whether ``path`` parses as an ONNX model (only asked of a file torch refused)."""
+    try:
+        import onnx
+
+        return bool(onnx.load(str(path), load_external_data=False).graph.node)
+    except Exception:  # noqa: BLE001 - protobuf raises several types for other files
+        return False
+
+
 def describe_unreadable(path: Path, error: Exception) -> str:
     """What is wrong with a file torch.load refused, in words: torch's checkpoints are zip
     archives, and its message for anything else is a bare byte value."""
@@ -58,12 +70,21 @@ def describe_unreadable(path: Path, error: Exception) -> str:
     if not head:
         return "the file is empty"
     if not head.startswith(b"PK\x03\x04"):
+        if _is_onnx(path):
+            return ("an ONNX model (as `oebevseg export` writes), not a checkpoint: name it "
+                    ".onnx, or pass the onnxruntime backend")
         try:
             head.decode("utf-8")
             kind = "text"
         except UnicodeDecodeError:
             kind = "binary data"
         return f"{size} bytes of {kind}, not a zip archive as torch.save writes"
+    if isinstance(error, pickle.UnpicklingError) and "Weights only load failed" in str(error):
+        found = re.findall(r"GLOBAL [\w.]+", str(error))
+        what = f" ({found[0]})" if found else ""
+        return (f"it holds a Python object{what} that a weights-only load does not run: "
+                "refused as unsafe (this project's checkpoints hold tensors and plain data "
+                "only)")
     lines = str(error).strip().splitlines() or [type(error).__name__]
     return f"a zip archive of {size} bytes that torch cannot load (truncated or damaged?): " \
         f"{lines[0].split('. ')[0][:120]}"

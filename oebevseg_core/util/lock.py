@@ -20,6 +20,10 @@ class OutputInUse(OSError):
     """Another live process holds the output; the message names it."""
 
 
+class OutputNotWritable(OSError):
+    """The output's directory cannot be written (or made); the message names it."""
+
+
 def lock_path(out: str | Path) -> Path:
     out = Path(os.path.abspath(out))
     return out.parent / f".{out.name}.lock"
@@ -29,9 +33,13 @@ def lock_path(out: str | Path) -> Path:
 def output_lock(out: str | Path, holder: str):
     """Hold ``out`` for the ``with`` block; OutputInUse when another process holds it."""
     path = lock_path(out)
-    path.parent.mkdir(parents=True, exist_ok=True)
     while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:  # the lock is the first thing written: say where, not its name
+            raise OutputNotWritable(f"cannot write to {path.parent} ({e.strerror}), where "
+                                    f"{Path(out).name} would go") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

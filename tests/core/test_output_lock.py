@@ -82,3 +82,26 @@ def test_each_writing_command_holds_its_output(monkeypatch):
     for argv in (["eval", "--checkpoint", "c", "--dataroot", "d"], ["replay", "b"]):
         args = parse(argv)
         assert args.writes is None, argv
+
+
+def test_an_output_where_nothing_can_be_written_is_named_as_such(tmp_path, capsys):
+    """The lock is the first file a command writes: its failure says which directory cannot
+    be written, not the hidden lock file's name."""
+    from oebevseg_core.util.lock import OutputNotWritable
+    from oebevseg_ros.cli import main
+
+    with pytest.raises(OutputNotWritable, match=r"cannot write to /proc \(.*\), where x would "
+                                                r"go"):
+        with output_lock("/proc/x", "test"):
+            pass
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        if os.access(ro, os.W_OK):  # root writes anyway: /proc shows the CLI's line instead
+            ro = "/proc"
+        assert main(["convert", "--dataroot", str(tmp_path), "--out", f"{ro}/bags"]) == 2
+    finally:
+        (tmp_path / "ro").chmod(0o700)
+    err = capsys.readouterr().err
+    assert f"oebevseg convert: error: cannot write to {ro} (" in err and ".lock" not in err, err

@@ -281,3 +281,14 @@ def test_an_export_takes_its_camera_count_and_the_node_refuses_another(tmp_path_
     with pytest.raises(StartupError, match=r"model .*model.onnx takes 6 cameras but cameras "
                                            r"lists 5 \(front, left, right"):
         open_pipeline(values)
+
+
+def test_an_export_renamed_pt_is_recognised_as_onnx(tmp_path_factory, tmp_path):
+    from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
+
+    _, path = export_of("c", tmp_path_factory)
+    renamed = tmp_path / "model.pt"
+    renamed.write_bytes(path.read_bytes())
+    with pytest.raises(CheckpointError, match="an ONNX model .*not a checkpoint: name it "
+                                              ".onnx, or pass the onnxruntime backend"):
+        load_checkpoint(renamed)

@@ -60,6 +60,15 @@ def test_distance_thresholds_and_the_2m_errors():
     assert r["orientation_error_rad"] == pytest.approx(0.05)
 
 
+def test_a_prediction_exactly_at_a_threshold_is_a_miss_as_in_the_devkit():
+    """The devkit's accumulate (nuscenes/eval/detection/algo.py) matches at ``min_dist <
+    dist_th``: a vehicle exactly 1 m off is a miss at 1 m and a hit at 2 m."""
+    counts = InstanceCounts(GRID)
+    frame(counts, [car(11.0, 5.0, 0.9)], [box(10.0, 5.0)])
+    assert counts.result()["unfiltered"]["ap"] == pytest.approx(
+        {"0.5": 0.0, "1": 0.0, "2": 1.0, "4": 1.0})
+
+
 def test_greedy_matching_by_score_within_a_frame():
     counts = InstanceCounts(GRID)
     # Two predictions near one box: the stronger takes it, the other is a false positive.

@@ -241,6 +241,20 @@ def test_a_checkpoint_from_before_a_field_existed_resumes_with_its_default(train
         check_resume(path, payload, net.cfg, replace(cfg, schedule="constant"))
 
 
+def test_the_trainer_itself_refuses_a_resume_under_another_model_config(trained_run,
+                                                                       tmp_path):
+    """The CLI refuses first; a Python caller reaches the Trainer's own check, which names
+    the field."""
+    last = trained_run / "last.pt"
+    _, payload = load_checkpoint(last)
+    cfg = TrainConfig.from_dict(payload["train_config"])
+    other = replace(SMALL_MODEL, lidar_sweeps=SMALL_MODEL.lidar_sweeps + 2)
+    with pytest.raises(CheckpointError, match="trained with another config: model "
+                                              "lidar_sweeps"):
+        Trainer(other, cfg, tmp_path / "run", device="cpu", resume=last, progress=False,
+                tensorboard=False)
+
+
 def test_predict_is_run_batch_on_prepared_frames(train_cfg, tmp_path):
     from oebevseg_core.engine.data import BevTrainingData, collate_numpy, open_split
 

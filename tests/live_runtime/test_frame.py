@@ -171,3 +171,27 @@ def test_raw_images_are_accepted_as_well(lookup):
                                          "x")
     with pytest.raises(MessageError, match="CAM_FRONT.*not a camera image"):
         FrameBuilder(rig(), "c").build(T0, images)
+
+
+def test_an_empty_sweep_is_used_but_said_and_a_cut_jpeg_is_refused(lookup):
+    """An empty PointCloud2 gives a frame with no points: built, counted in the report, and
+    the frame's status says degraded. A JPEG cut short (which libjpeg would fill grey) is
+    refused, naming the camera, so its set is dropped and counted."""
+    from live_runtime.records import frame_quality
+
+    images, infos = camera_set(lookup, [T0] * 6)
+    empty = cloud(lookup, T0, np.zeros((0, 4)))
+    frame, report = FrameBuilder(rig(), "cl").build(T0, images, infos, lidar=[empty])
+    assert len(frame.lidar) == 0 and report.empty_sweeps == 1
+    degraded, values = frame_quality(report, (), motion_asked=False)
+    assert degraded == ["1 LiDAR sweep(s) without points"] and \
+        values["empty LiDAR sweeps"] == "1"
+    full = jpeg(80)
+    images["CAM_BACK"] = make_compressed_image(lookup, full[:len(full) // 2], "jpeg", T0,
+                                               "CAM_BACK_optical")
+    with pytest.raises(MessageError, match=r"CAM_BACK: .*truncated JPEG"):
+        FrameBuilder(rig(), "cl").build(T0, images, infos,
+                                        lidar=[cloud(lookup, T0, [[5.0, 0, 0, 1]])])
+    padded = make_compressed_image(lookup, full + b"\0\0", "jpeg", T0, "CAM_BACK_optical")
+    images["CAM_BACK"] = padded  # zero padding after the marker is fine
+    FrameBuilder(rig(), "cl").build(T0, images, infos, lidar=[cloud(lookup, T0, [[5.0, 0, 0, 1]])])

@@ -305,3 +305,43 @@ def test_frames_without_ego_motion_are_a_warning(bags_dir):
     level, message, values = said["with odometry"]
     assert "no ego motion" not in message and values["ego motion of the last frame"] == \
         "compensated", (level, message)
+
+
+def test_the_error_table_is_keyed_by_kind_bounded_and_the_level_recovers(bags_dir):
+    """A flaky sensor's errors of one kind but ever new sizes are one key (the details in the
+    value), the table never holds more than MAX_ERROR_KEYS, and once the inputs have been good
+    for ERROR_HOLD_NS the level is OK again with the counts kept."""
+    from live_runtime.pipeline import ERROR_HOLD_NS, MAX_ERROR_KEYS, OK
+
+    bag = bags_dir / "scene-0001"
+    clock = Clock()
+    pipe = LivePipeline(preset("tiny", modality="cl", image_hw=(64, 112)),
+                        load_rig(rig_path_for(bag)), TOPICS,
+                        LiveConfig(reference=LIDAR_TOPIC, stale_timeout_ns=10**12),
+                        clock=clock, predictor=lambda *a: [])
+    for n in range(100):
+        pipe.count_error(LIDAR_TOPIC, f"PointCloud2 of {2_000_000 + n} points over "
+                                      "max_cloud_points 1000000, dropped unread")
+    for i in range(2 * MAX_ERROR_KEYS):
+        pipe.count_error("/CAM_FRONT/image_rect_compressed", f"odd kind {'x' * i}")
+    for topic in pipe.sync_topics():
+        pipe.rates.add(topic, clock.t)
+    level, message, values = pipe.diagnostics()
+    errors = {k: v for k, v in values.items() if k.startswith("errors")}
+    key = f"errors {LIDAR_TOPIC}: PointCloud2 of N points over max_cloud_points N, dropped " \
+          "unread"
+    assert errors[key] == "100 (last: PointCloud2 of 2000099 points over max_cloud_points " \
+                          "1000000, dropped unread)"
+    assert len(errors) == MAX_ERROR_KEYS
+    # The LiDAR's kind and 30 of the camera's have keys; the rest share the last one.
+    other = "errors (any topic): other errors (the table is full)"
+    assert errors[other] == f"{2 * MAX_ERROR_KEYS - (MAX_ERROR_KEYS - 2)} (last: " \
+                            f"/CAM_FRONT/image_rect_compressed: odd kind {'x' * 63})"
+    assert level == WARN and message.startswith(f"{100 + 2 * MAX_ERROR_KEYS} bad messages")
+    clock.t += ERROR_HOLD_NS + 10**9
+    for topic in pipe.sync_topics():
+        pipe.rates.add(topic, clock.t)
+    level, message, values = pipe.diagnostics()
+    assert level == OK and message == (f"running ({100 + 2 * MAX_ERROR_KEYS} bad messages so "
+                                       "far, none for 11 s)"), message
+    assert values[key].startswith("100 ")

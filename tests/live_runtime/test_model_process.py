@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from live_runtime.model_process import ModelProcess, ModelProcessError
+from live_runtime.model_process import ModelPool, ModelProcess, ModelProcessError
 from oebevseg_core.engine.batch import predict_prepared, warm_up
 from oebevseg_core.engine.checkpoint import load_checkpoint, save_checkpoint
 from oebevseg_core.models import preset
@@ -201,6 +201,7 @@ def test_a_pool_that_cannot_start_one_process_leaves_none(tmp_path):
         ModelPool(bad, workers=0)
 
 
+@pytest.mark.timeout(90)  # a watchdog that never fires fails here instead of hanging
 def test_a_hung_child_is_killed_after_the_reply_timeout_and_replaced(checkpoint, frames):
     """SIGSTOP: the frame's reply never comes. The call gives up after the timeout, naming
     it, the stopped child is killed (not left behind) and the next frame runs on a new one."""
@@ -219,3 +220,28 @@ def test_a_hung_child_is_killed_after_the_reply_timeout_and_replaced(checkpoint,
         assert mp.predict(frames[:1], [2])[0].stamp_ns == 2 and mp.restarts == 1
     finally:
         mp.close()
+
+
+@pytest.mark.timeout(120)
+def test_a_dead_child_is_seen_before_a_frame_needs_it_and_revived(checkpoint):
+    """SIGKILL while nothing asks for a frame (a managed node inactive): ``dead`` says so at
+    once (the node's diagnostics timer asks), and ``revive`` (the node's activate) starts a
+    new one. The reply timeout stays within 30 s of the warm-up however slow that was."""
+    pool = ModelPool(checkpoint, threads=1, workers=2)
+    try:
+        first = pool.pids[0]
+        os.kill(first, signal.SIGKILL)
+        t0 = time.monotonic()
+        while not pool.dead() and time.monotonic() - t0 < 10:
+            time.sleep(0.05)
+        assert pool.dead() == [f"pid {first}, exit code -9"]
+        assert f"dead: pid {first}, exit code -9 (replaced at the next frame)" in \
+            pool.describe()
+        assert pool.revive() == 1 and pool.restarts == 1 and not pool.dead()
+        assert first not in pool.pids and all(pool.pids)
+        one = pool.processes[1]
+        for warm, timeout in ((0.1, 5.0), (0.5, 10.0), (4.25, 34.25), (40.0, 70.0)):
+            one.warm_up_s = warm
+            assert one.reply_timeout_s == pytest.approx(timeout), warm
+    finally:
+        pool.close()

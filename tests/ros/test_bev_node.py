@@ -1,6 +1,7 @@
 """bev_node as a real process on real DDS (loopback): `oebevseg replay` feeds it, a plain rclpy
 listener here receives what it publishes."""
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -129,22 +130,32 @@ def test_two_bags_of_different_calibrations_are_each_run_on_their_own(live, ros_
     differ = [np.abs(want[1][s] - nominal[s]).max() for s in nominal]
     assert min(differ) > 0.2, differ  # its own calibration matters
     before = len(listener.messages(GRID_OUT))
+    superseded = int(values_of(listener.messages("/diagnostics")[-1])[
+        "sets superseded (newest wins)"])
     res = replay([bag, other], ros_env, "--rate", "0.25")
     assert res.returncode == 0, res.stderr
     try:
-        grids = listener.wait_for(GRID_OUT, n=before + 6, proc=proc)[before:]
+        listener.wait_for(GRID_OUT, n=before + 5, proc=proc)
     except AssertionError as e:
         got = [stamp_to_ns(g.header.stamp) for g in listener.messages(GRID_OUT)]
         raise AssertionError(f"{e}; got {got}; want {sorted(want[0])}; diagnostics: "
                              f"{values_of(listener.messages('/diagnostics')[-1])}") from None
-    assert len(grids) == 6
-    assert [stamp_to_ns(g.header.stamp) for g in grids] == sorted(want[0]) + sorted(want[1])
-    for i, grid in enumerate(grids):  # bag 1's three keyframes, then bag 2's
+    with contextlib.suppress(AssertionError):  # the sixth, unless newest-wins dropped one
+        listener.wait_for(GRID_OUT, n=before + 6, proc=proc, timeout=10)
+    grids = listener.messages(GRID_OUT)[before:]
+    stamps = [stamp_to_ns(g.header.stamp) for g in grids]
+    assert stamps == [s for s in sorted(want[0]) + sorted(want[1]) if s in stamps]
+    if len(grids) < 6:  # a loaded host: one keyframe superseded, and said so
+        v = values_of(listener.wait_for("/diagnostics", n=len(
+            listener.messages("/diagnostics")) + 2, proc=proc)[-1])
+        assert len(grids) == 5 and int(v["sets superseded (newest wins)"]) > superseded, v
+    for grid in grids:  # bag 1's keyframes, then bag 2's, each as eval-bag has it
         stamp = stamp_to_ns(grid.header.stamp)
-        expected = probability_to_occupancy(want[i // 3][stamp])
+        expected = probability_to_occupancy(want[0][stamp] if stamp in want[0] else
+                                             want[1][stamp])
         values = occupancy_to_array(grid)[0].astype(int)
-        assert np.abs(values - expected).max() <= 1, (i, stamp)
-        assert (values == expected).mean() > 0.999, (i, stamp)
+        assert np.abs(values - expected).max() <= 1, stamp
+        assert (values == expected).mean() > 0.999, stamp
 
 
 def test_parameters_from_the_yaml_are_in_effect_and_bad_values_are_refused(live):
@@ -243,18 +254,23 @@ def test_an_oversized_cloud_is_refused_unread_and_leaves_memory_where_it_was(liv
     pts = np.zeros(2_000_000, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
                                      ("intensity", "<f4")])
     stamp = 1_950_000_000 * 10**9
-    key = ("errors /LIDAR_TOP: PointCloud2 of 2000000 points over max_cloud_points 1000000, "
-           "dropped unread")
+    key = ("errors /LIDAR_TOP: PointCloud2 of N points over max_cloud_points N, "
+           "dropped unread")  # one key for the kind; the value says the last one's sizes
+
+    def count(v):
+        return int(v.get(key, "0").split()[0])
+
     v = {}
     for i in range(3):  # each refused and counted before the next goes out
         listener.publish("/LIDAR_TOP", array_to_pointcloud2(rclpy_lookup, pts, stamp + i * 10**8,
                                                              "LIDAR_TOP"))
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 20 and int(v.get(key, 0)) <= i:
+        while time.monotonic() - t0 < 20 and count(v) <= i:
             v = values_of(listener.messages("/diagnostics")[-1])
             time.sleep(0.3)
     del pts
-    assert int(v.get(key, 0)) >= 1, [k for k in v if k.startswith("errors")]
+    assert count(v) >= 1, [k for k in v if k.startswith("errors")]
+    assert "(last: PointCloud2 of 2000000 points over max_cloud_points 1000000" in v[key], v
     assert proc.poll() is None
     t0 = time.monotonic()
     while rss_anon_mb(proc.pid) > 1.1 * base and time.monotonic() - t0 < 60:
