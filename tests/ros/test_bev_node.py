@@ -477,10 +477,11 @@ def test_a_namespace_moves_every_output_and_replay_says_how_to_wait_for_it(bags_
         bare = replay(bags_dir / SCENE, ros_env, "--wait-timeout", "8")
         assert bare.returncode != 0
         assert "--wait-for-node /perception/bev_node" in bare.stderr, bare.stderr
+        # A quarter of the recorded rate: every keyframe, on a loaded host too.
         res = subprocess.run([sys.executable, "-m", "oebevseg_ros.cli", "replay",
-                              str(bags_dir / SCENE), "--delay", "0.5", "--wait-for-node",
-                              "/perception/bev_node"], env=ros_env, capture_output=True,
-                             text=True, timeout=120)
+                              str(bags_dir / SCENE), "--delay", "0.5", "--rate", "0.25",
+                              "--wait-for-node", "/perception/bev_node"], env=ros_env,
+                             capture_output=True, text=True, timeout=120)
         assert res.returncode == 0, res.stderr
         for topic in ("/perception/bev_node/output/vehicle_grid",
                       "/perception/bev_node/output/center_heatmap",
