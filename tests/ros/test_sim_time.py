@@ -36,7 +36,10 @@ def test_diagnostics_without_clock_then_bag_time_with_it(bags_dir, ros_env, tmp_
         clock = [stamp_to_ns(c.clock) for c in listener.messages("/clock")]
         assert len(clock) > 20 and clock == sorted(clock)  # 40 Hz of bag time, forward
         stamps = sorted(stamp_to_ns(g.header.stamp) for g in grids)
-        assert clock[0] <= stamps[0] and stamps[-1] <= clock[-1]
+        # In the bag's time: within its /clock (the listener may hear /clock only from a
+        # moment in, as its subscription is matched while replay runs: 2 s of slack there).
+        assert clock[0] - 2_000_000_000 <= stamps[0] and stamps[-1] <= clock[-1], (clock[0],
+                                                                                  stamps)
         time.sleep(2.5)  # diagnostics after the bag, in its time
         diags = listener.messages("/diagnostics")
         assert clock[0] <= stamp_to_ns(diags[-1].header.stamp) <= clock[-1] + 1_000_000_000
