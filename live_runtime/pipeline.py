@@ -32,12 +32,12 @@ from live_runtime.records import (
 from live_runtime.topics import LiveTopics
 from msg_adapters.common import message_stamp_ns
 from msg_adapters.errors import MessageError, PartlyUsedMessage
+from msg_adapters.status import ERROR, OK, WARN
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.types import CameraRig
 
 log = logging.getLogger(__name__)
 
-OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 
 __all__ = ["LiveConfig", "LiveOutput", "LivePipeline", "LiveTopics", "percentile"]
 

@@ -8,9 +8,8 @@ from __future__ import annotations
 from msg_adapters.common import Lookup
 from msg_adapters.grid import GridInfo, bev_to_image32, occupancy_grid, probability_to_occupancy
 from msg_adapters.objects import T_DETECTIONS, T_MARKERS, detection_array, marker_array
-from msg_adapters.status import T_DIAGNOSTICS, diagnostic_array
+from msg_adapters.status import OK, T_DIAGNOSTICS, WARN, diagnostic_array
 
-OK, WARN = 0, 1  # diagnostic_msgs/DiagnosticStatus levels
 # output -> message type, in publishing order
 OUTPUTS = {"vehicle_grid": "nav_msgs/msg/OccupancyGrid",
            "center_heatmap": "sensor_msgs/msg/Image",

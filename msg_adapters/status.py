@@ -7,6 +7,7 @@ from __future__ import annotations
 from msg_adapters.common import Lookup, make_header
 
 T_DIAGNOSTICS = "diagnostic_msgs/msg/DiagnosticArray"
+OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 
 
 def _level(cls, level: int):

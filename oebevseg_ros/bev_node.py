@@ -35,8 +35,8 @@ from live_runtime.records import frame_quality
 from live_runtime.runner import LiveRunner
 from live_runtime.topics import OUTPUT_TOPICS
 from msg_adapters.common import LazyMessage, rclpy_lookup
-from msg_adapters.outputs import OUTPUTS, WARN, frame_status, output_messages
-from msg_adapters.status import diagnostic_array
+from msg_adapters.outputs import OUTPUTS, frame_status, output_messages
+from msg_adapters.status import WARN, diagnostic_array
 from oebevseg_ros import ros_params
 from oebevseg_ros.live_setup import StartupError, open_pipeline
 from oebevseg_ros.node_process import run
