@@ -27,8 +27,8 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- PyTorch (CPU or CUDA build to taste), rosbags, mcap and nuscenes-devkit come from pip:
-       see requirements.txt; they have no rosdep keys we can rely on. -->
+  <!-- PyTorch (CPU or CUDA build to taste), rosbags, mcap, simplejpeg and nuscenes-devkit
+       come from pip: see requirements.txt; they have no rosdep keys we can rely on. -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -1,14 +1,18 @@
 """Compressed images decoded whole, or not at all.
 
-cv2 decodes a truncated JPEG into a partly grey image and only warns on stderr, so a cut file
-would reach the model as data. A JPEG must start with its SOI marker and end with its EOI
-marker (zero padding after it is tolerated); a PNG must end with its IEND chunk.
+cv2 decodes a truncated or corrupt JPEG into a partly grey image and only warns on stderr
+(libjpeg's "Corrupt JPEG data"), so a damaged file would reach the model as data. A JPEG must
+start with its SOI marker and end with its EOI marker (zero padding after it is tolerated),
+and is decoded by libjpeg-turbo through simplejpeg in strict mode, which turns each of
+libjpeg's warnings into an error; its pixels equal cv2's (tests/core/test_images.py). A PNG
+must end with its IEND chunk and is decoded by cv2.
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+import simplejpeg
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -46,7 +50,21 @@ def decode_rgb(data: bytes, reduction: int = 1) -> np.ndarray:
         raise ValueError(problem)
     if reduction not in REDUCTIONS:
         raise ValueError(f"reduction must be one of {sorted(REDUCTIONS)}, got {reduction}")
+    if bytes(data[:2]) == b"\xff\xd8":
+        return _decode_jpeg(data, reduction)
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), REDUCTIONS[reduction])
     if img is None:
         raise ValueError(f"image data ({len(data)} bytes) does not decode")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _decode_jpeg(data: bytes, reduction: int) -> np.ndarray:
+    """A JPEG at 1/``reduction`` scale (libjpeg's DCT scaling, as cv2's IMREAD_REDUCED_*),
+    RGB; ValueError for any libjpeg warning (corrupt data), naming it."""
+    try:
+        h, w, _, _ = simplejpeg.decode_jpeg_header(data)
+        return simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True,
+                                      min_height=-(-h // reduction),
+                                      min_width=-(-w // reduction))
+    except ValueError as e:
+        raise ValueError(f"corrupt JPEG ({len(data)} bytes): {e}") from None
