@@ -55,6 +55,7 @@ class FrameReport:
     static_reason: str = ""  # why the static rig was used, if it was
     nonfinite_points: int = 0
     empty_sweeps: int = 0  # LiDAR sweeps of the frame with no (finite) point
+    lost_sweeps: Counter = field(default_factory=Counter)  # point topic -> sweeps lost on the way
 
     @property
     def motion(self) -> str:
@@ -120,13 +121,35 @@ class SweepHistory:
     def clear(self) -> None:
         self._msgs.clear()
 
-    def sweeps(self, topic: str, msg, n: int, stamp_ns: int | None = None) -> list:
+    def sweeps(self, topic: str, msg, n: int, stamp_ns: int | None = None
+               ) -> tuple[list, int]:
         """``msg`` (stamped ``stamp_ns``, default its header's) and up to ``n - 1`` messages
-        before it on ``topic``, newest first."""
+        before it on ``topic``, newest first; and how many sweeps that stack lacks because
+        they were lost on the way (sensor topics are best effort): each gap between stacked
+        stamps over LOST_GAP periods of the topic (the median interval of its history) counts
+        the periods missing in it. The stack is still used, its older sweeps in place of the
+        lost ones, as the dataset's ``prev`` chain would; the frame says it is degraded."""
         stamp = header_stamp_ns(msg) if stamp_ns is None else stamp_ns
         q = self._msgs.get(topic, ())
-        older = [m for s, m in q if s < stamp]
-        return [msg] + older[::-1][:n - 1]
+        older = [(s, m) for s, m in q if s < stamp][::-1][:n - 1]
+        stamps = [stamp] + [s for s, _ in older]
+        return [msg] + [m for _, m in older], _missing(stamps, [s for s, _ in q])
+
+
+# A gap of more than this many typical periods between two stacked sweeps lost some.
+LOST_GAP = 1.5
+
+
+def _missing(stacked: list[int], history: list[int]) -> int:
+    """Sweeps missing between the ``stacked`` stamps (newest first), judged by the median
+    interval of ``history`` (at least three intervals; fewer: nothing is judged)."""
+    if len(stacked) < 2 or len(history) < 4:
+        return 0
+    period = float(np.median(np.diff(history)))
+    if period <= 0:
+        return 0
+    gaps = -np.diff(np.asarray(stacked, dtype=np.float64)) / period
+    return int(sum(round(g) - 1 for g in gaps if g > LOST_GAP))
 
 
 @dataclass

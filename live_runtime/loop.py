@@ -97,6 +97,7 @@ class LiveLoop:
         self.sync = self._make_sync()
         self._waiting: deque[DecidedSet] = deque()  # decided, waiting for their ego poses
         self._previous = None  # the poses (or TF tree) of the pass before a jump back in time
+        self.odom_jumps = 0  # /odom going back in time (the poses started afresh)
 
     # -- what is synchronised --------------------------------------------------------------
 
@@ -183,15 +184,15 @@ class LiveLoop:
 
     def _add_transforms(self, msg, static: bool) -> tuple[list[DecidedSet], list[str]]:
         """A TFMessage into the tree. A /tf_static that moves a mounting (a recalibration,
-        the next bag of another car) first decides every set still open, each with a frozen
-        copy of the tree as it was: their messages were taken under the old calibration.
-        A /tf going back in time (ego poses from /tf) keeps a frozen copy for the sets of
+        the next bag of another car) first decides every set still open, each with a snapshot
+        of the tree as it was: their messages were taken under the old calibration.
+        A /tf going back in time (ego poses from /tf) keeps a snapshot for the sets of
         the pass before (``_previous``). Returns those sets and the transforms skipped
         (``TfBuffer.add_message``)."""
         decided = []
         try:
             if static and self.rig is None and self.tf.changes_static(msg):
-                before = self.tf.frozen()
+                before = self.tf.snapshot()
                 decided = self._decided(self.sync.flush())
                 for d in decided:
                     d.tf, d.static_tf = before, before.static_edges
@@ -199,7 +200,7 @@ class LiveLoop:
             elif not static and isinstance(self.poses, TfPoses) and any(
                     t.child_frame_id.lstrip("/") == self.cfg.base_frame
                     and self._jumps_back(stamp_to_ns(t.header.stamp)) for t in msg.transforms):
-                self._previous = self.tf.frozen()  # the base's own edge went back in time
+                self._previous = self.tf.snapshot()  # the base's own edge went back in time
             problems = self.tf.add_message(msg, static=static)
         except (ValueError, AttributeError) as e:  # not a TFMessage at all
             raise MessageError(f"bad transform: {e}") from None
@@ -209,8 +210,8 @@ class LiveLoop:
         if self.poses is None:
             return []
         if self._jumps_back(stamp):  # start afresh, keeping the pass before for its sets
-            self._previous = self.poses.copy()
-            self.poses.clear()
+            self._previous, self.odom_jumps = self.poses, self.odom_jumps + 1
+            self.poses = PoseBuffer(capacity=self.cfg.pose_capacity)
         if isinstance(msg, LazyMessage):  # deserialised only if a frame looks it up
             self.poses.add_deferred(stamp, functools.partial(odometry_pose, msg))
         else:
@@ -225,6 +226,17 @@ class LiveLoop:
         the poses then start afresh."""
         span = self.poses.span_ns
         return bool(span) and stamp_ns < span[1] - POSE_JUMP_BACK_NS
+
+    @property
+    def ego_topic(self) -> str | None:
+        """The topic the ego poses come from (``topics.odom`` or ``topics.tf``), or None."""
+        return None if self.poses is None else self.topics.odom or self.topics.tf
+
+    @property
+    def pose_jumps(self) -> int:
+        """Times a pose history started afresh because its stamps went back in time: /odom's,
+        or any /tf edge's (``TfBuffer.jumps``)."""
+        return self.odom_jumps + (self.tf.jumps if self.tf is not None else 0)
 
     def advance_to(self, stamp_ns: int) -> list[DecidedSet]:
         """Decide the sets whose window has closed by ``stamp_ns`` although no message came
@@ -243,12 +255,23 @@ class LiveLoop:
         self._waiting.extend(decided)
         out = []
         while self._waiting and (everything or self._posed(self._waiting[0], now_ns)):
-            out.append(self._with_poses_of_its_pass(self._waiting.popleft()))
+            out.append(self._pinned(self._with_poses_of_its_pass(self._waiting.popleft())))
         return out
+
+    def _pinned(self, decided: DecidedSet) -> DecidedSet:
+        """A set handed out keeps the ego poses it was handed out with, however long it waits
+        for the prepare thread: a jump back in time after that replaces the loop's poses (the
+        next pass of a looping bag), not the set's."""
+        if decided.poses is None and decided.tf is None:
+            if isinstance(self.poses, TfPoses):
+                decided.tf = self.tf.snapshot()
+            elif self.poses is not None:
+                decided.poses = self.poses
+        return decided
 
     def _with_poses_of_its_pass(self, decided: DecidedSet) -> DecidedSet:
         """A set of the pass before the poses went back in time (decided, or still waiting,
-        when they did) gets the frozen poses of that pass: the new ones do not cover it."""
+        when they did) gets the poses of that pass: the new ones do not cover it."""
         previous = self._previous
         if previous is None or decided.poses is not None or decided.tf is not None:
             return decided
@@ -277,11 +300,15 @@ class LiveLoop:
     def _decided(self, sets: list[SyncedSet]) -> list[DecidedSet]:
         """Each set with its sweeps, taken now: by the time its frame is built, newer sweeps
         may have pushed its earlier ones out of the bounded history."""
-        return [DecidedSet(s, {t: self.history.sweeps(t, s.messages[t], n, s.stamps_ns[t])
-                               for t, n in self.sweep_counts.items() if t in s.messages},
-                           dict(self.infos), self.masked,
-                           static_tf=self.tf.static_edges if self.tf else None)
-                for s in sets]
+        out = []
+        for s in sets:
+            stacks = {t: self.history.sweeps(t, s.messages[t], n, s.stamps_ns[t])
+                      for t, n in self.sweep_counts.items() if t in s.messages}
+            out.append(DecidedSet(s, {t: msgs for t, (msgs, _) in stacks.items()},
+                                  dict(self.infos), self.masked,
+                                  {t: lost for t, (_, lost) in stacks.items() if lost},
+                                  static_tf=self.tf.static_edges if self.tf else None))
+        return out
 
     # -- frames and predictions ------------------------------------------------------------
 
@@ -310,6 +337,7 @@ class LiveLoop:
                                    image_hw=self.model_cfg.decode_hw)
         frame, report = builder.build(stamp, images, infos, lidar=lidar, radars=radars,
                                       poses=poses, masked=decided.masked)
+        report.lost_sweeps.update(decided.lost_sweeps)
         return PreparedFrame(decided, stamp, prepare_frame(frame, self.model_cfg), report)
 
     def predict(self, frames: list[PreparedFrame]) -> list[BevPrediction]:

@@ -99,6 +99,7 @@ class LivePipeline:
         self.sync_wait_ms: deque = deque(maxlen=200)
         self.model_wait_ms: deque = deque(maxlen=200)
         self.motion: Counter = Counter()
+        self.short_stacks: Counter = Counter()  # point topic -> frames that lacked lost sweeps
         self._lock = threading.Lock()
         self._ready = threading.Condition(self._lock)
         self._pending: DecidedSet | None = None
@@ -123,6 +124,12 @@ class LivePipeline:
 
     def sync_topics(self, masked: tuple[str, ...] = ()) -> list[str]:
         return self.loop.sync_topics(masked)
+
+    def watched_topics(self) -> list[str]:
+        """The topics whose rates /diagnostics shows and whose silence is stale: the
+        synchronised ones and the ego motion's (/tf or /odom, when asked for)."""
+        ego = self.loop.ego_topic
+        return self.sync_topics() + ([ego] if ego else [])
 
     # -- inputs (callback threads) ----------------------------------------------------------
 
@@ -181,6 +188,7 @@ class LivePipeline:
         if self.topics.odom is None:
             return
         with self._lock:
+            self.rates.add(self.topics.odom, self.clock())
             try:
                 sets = self.loop.feed(self.topics.odom, msg)
             except MessageError as e:
@@ -191,6 +199,7 @@ class LivePipeline:
     def on_transforms(self, topic: str, msg) -> None:
         """A tf2_msgs/TFMessage of /tf or /tf_static."""
         with self._lock:
+            self.rates.add(topic, self.clock())
             try:
                 sets = self.loop.feed(topic, msg)
             except PartlyUsedMessage as e:  # the good transforms are in; the bad are said
@@ -301,6 +310,7 @@ class LivePipeline:
             self.sync_wait_ms.append((built.decided.decided_ns - built.decided.received_ns) / 1e6)
             self.model_wait_ms.append((out.model_started_ns - built.prepared_ns) / 1e6)
             self.motion.update(built.report.poses)
+            self.short_stacks.update(built.report.lost_sweeps.keys())
             # Ego motion was asked for (/tf or /odom) but this frame had none: said while it
             # lasts (until a frame is compensated again).
             asked = self.topics.tf is not None or self.topics.odom is not None
@@ -323,7 +333,7 @@ class LivePipeline:
         now = self.clock()
         with self._lock:
             stale = []
-            for t in self.sync_topics():
+            for t in self.watched_topics():
                 last = self.rates.last(t)
                 if last is None or now - last > self.cfg.stale_timeout_ns:
                     stale.append(t)
@@ -349,11 +359,12 @@ class LivePipeline:
         now = self.clock()
         with self._lock:
             values = {f"rate {t} (Hz)": f"{self.rates.hz(t, now):.2f}"
-                      for t in self.sync_topics()}
+                      for t in self.watched_topics()}
             for (t, reason), n in sorted(self.sync.drop_counts.items()):
                 values[f"sync drops {t}: {reason}"] = str(n)
             values["sets superseded (newest wins)"] = str(self.superseded)
             values["sync time jumps"] = str(self.sync.jumps)
+            values["ego pose time jumps (history started afresh)"] = str(self.loop.pose_jumps)
             for (t, kind), n in sorted(self.errors.items()):
                 values[f"errors {t}: {kind}"] = f"{n} (last: {self.error_details[(t, kind)]})"
             values["frames published"] = str(self.published)
@@ -368,6 +379,8 @@ class LivePipeline:
                     f"{statistics.median(self.sync_wait_ms):.1f}"
                 values["latency: frame waits for the model p50 (ms)"] = \
                     f"{statistics.median(self.model_wait_ms):.1f}"
+            for t, n in sorted(self.short_stacks.items()):
+                values[f"frames with sweeps lost on the way {t}"] = str(n)
             for kind, n in sorted(self.motion.items()):
                 values[f"motion compensation: {kind}"] = str(n)
             values["stale topics"] = ", ".join(stale) or "none"
@@ -381,14 +394,15 @@ class LivePipeline:
         if silent is not None:
             return ERROR, (f"inputs arrive but nothing was published for {silent:.0f} s "
                            "(the model hung or every set is dropped: see the counts)"), values
-        if stale:
-            return WARN, f"stale: {', '.join(stale)}", values
+        warnings = [f"stale: {', '.join(stale)}"] if stale else []
         if no_motion:
-            return WARN, (f"no ego motion: the last frame was built with static poses "
-                          f"({no_motion})"), values
+            warnings.append(f"no ego motion: the last frame was built with static poses "
+                            f"({no_motion})")
         if since is not None and since * 1e9 < ERROR_HOLD_NS:
-            return WARN, (f"{errors} bad messages so far, the last {since:.0f} s ago (see the "
-                          "errors)"), values
+            warnings.append(f"{errors} bad messages so far, the last {since:.0f} s ago (see "
+                            "the errors)")
+        if warnings:
+            return WARN, "; ".join(warnings), values
         if errors:  # inputs good for a while: running again, the counts stay in the values
             return OK, f"running ({errors} bad messages so far, none for {since:.0f} s)", values
         return OK, "running", values

@@ -26,7 +26,8 @@ def frame_quality(report: FrameReport, masked: tuple[str, ...], motion_asked: bo
     """What made a frame less than whole (empty: it was whole) and the values that describe
     it, for its ``frame_status``: the node's and eval-bag's output say both per frame.
     Degraded: static poses where ego motion was asked for (/tf or odometry), masked
-    cameras, a LiDAR sweep without points (the frame is still used)."""
+    cameras, a LiDAR sweep without points, sweeps lost on the way (the frame is still used
+    in each case)."""
     degraded = []
     if motion_asked and report.poses.get("static"):
         degraded.append(f"no ego motion ({report.static_reason or 'static poses'})")
@@ -34,10 +35,14 @@ def frame_quality(report: FrameReport, masked: tuple[str, ...], motion_asked: bo
         degraded.append(f"cameras masked: {', '.join(masked)}")
     if report.empty_sweeps:
         degraded.append(f"{report.empty_sweeps} LiDAR sweep(s) without points")
+    lost = ", ".join(f"{t} {n}" for t, n in sorted(report.lost_sweeps.items()))
+    if lost:
+        degraded.append(f"sweeps lost on the way, older ones stacked in their place: {lost}")
     values = {"ego motion": report.motion if motion_asked else "not asked for",
               "masked cameras": ", ".join(masked) or "none",
               "non-finite points dropped": str(report.nonfinite_points),
-              "empty LiDAR sweeps": str(report.empty_sweeps)}
+              "empty LiDAR sweeps": str(report.empty_sweeps),
+              "sweeps lost on the way": lost or "none"}
     return degraded, values
 
 
@@ -92,11 +97,14 @@ class DecidedSet:
     sweeps: dict[str, list]  # point topic -> the set's message and its earlier sweeps
     infos: dict[str, object]  # camera -> its camera_info when the set was decided
     masked: tuple[str, ...] = ()  # cameras left out (degraded mode)
+    lost_sweeps: dict[str, int] = field(default_factory=dict)  # point topic -> lost on the way
     received_ns: int = 0  # when the reference message arrived (the node's clock)
     decided_ns: int = 0  # when the sync decided the set
     static_tf: object = None  # the static TF tree when it was decided (calibration from TF)
-    tf: object = None  # a frozen TfBuffer for sets decided at a recalibration, else None
-    poses: object = None  # frozen poses of the pass before a jump back in time, or None
+    # The ego poses its frame is built with, pinned when the loop hands the set out: a
+    # TfBuffer snapshot (ego motion or calibration from TF) or a PoseBuffer (from /odom).
+    tf: object = None
+    poses: object = None
 
     @property
     def newest_ns(self) -> int:

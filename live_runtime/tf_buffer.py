@@ -63,6 +63,7 @@ class TfBuffer:
         self._static: StaticEdges = MappingProxyType({})
         self._dynamic: dict[str, tuple[str, PoseBuffer]] = {}
         self._lock = threading.Lock()
+        self.jumps = 0  # dynamic edges started afresh because their stamps went back
 
     # -- edges in --------------------------------------------------------------------------
 
@@ -85,8 +86,10 @@ class TfBuffer:
 
     def add(self, stamp_ns: int, parent: str, child: str, translation, rotation_wxyz) -> None:
         """A stamped edge ``parent -> child``. A new parent for ``child`` replaces its edge;
-        a stamp more than JUMP_BACK_NS before the edge's newest starts its history afresh.
-        ValueError (nothing stored) for non-finite values or a zero quaternion."""
+        a stamp more than JUMP_BACK_NS before the edge's newest starts its history afresh
+        (counted in ``jumps``). Either way the edge's history is replaced, never emptied in
+        place, so a ``snapshot`` taken before keeps the poses of its pass. ValueError
+        (nothing stored) for non-finite values or a zero quaternion."""
         _checked(parent, child, translation, rotation_wxyz)
         with self._lock:
             if child in self._static:
@@ -94,13 +97,13 @@ class TfBuffer:
                 del edges[child]
                 self._static = MappingProxyType(edges)
             entry = self._dynamic.get(child)
-            if entry is None or entry[0] != parent:
+            jumped = entry is not None and entry[0] == parent and \
+                (span := entry[1].span_ns) is not None and stamp_ns < span[1] - JUMP_BACK_NS
+            if entry is None or entry[0] != parent or jumped:
                 entry = self._dynamic[child] = (parent, PoseBuffer(self.capacity,
                                                                    self.max_hold_ns))
+            self.jumps += jumped
             buf = entry[1]
-        span = buf.span_ns
-        if span and stamp_ns < span[1] - JUMP_BACK_NS:
-            buf.clear()
         buf.add(stamp_ns, translation, rotation_wxyz)
 
     def add_message(self, msg, static: bool) -> list[str]:
@@ -132,12 +135,14 @@ class TfBuffer:
         self._set_statics(statics)
         return problems
 
-    def frozen(self) -> TfBuffer:
-        """A copy that later updates of this buffer do not change."""
+    def snapshot(self) -> TfBuffer:
+        """This tree as it is now, at the cost of one small dict: a later static change, a new
+        parent or a jump back in time replaces an edge here rather than changing it, so none
+        of them reaches the snapshot. Poses added later to an edge it shares extend that
+        edge's history, as they would for a lookup made now."""
         out = TfBuffer(self.capacity, self.max_hold_ns)
         with self._lock:
-            out._static = self._static
-            out._dynamic = {c: (p, buf.copy()) for c, (p, buf) in self._dynamic.items()}
+            out._static, out._dynamic = self._static, dict(self._dynamic)
         return out
 
     def changes_static(self, msg) -> bool:
@@ -158,9 +163,9 @@ class TfBuffer:
         return False
 
     def clear_dynamic(self) -> None:
-        """Forget every /tf edge (a time jump); the static tree stays."""
+        """Forget every /tf edge (a time jump); the static tree and snapshots stay."""
         with self._lock:
-            self._dynamic.clear()
+            self._dynamic = {}
 
     # -- what is known ---------------------------------------------------------------------
 

@@ -57,13 +57,6 @@ class PoseBuffer:
     def __len__(self) -> int:
         return len(self._stamps)
 
-    def copy(self) -> PoseBuffer:
-        """A copy that later additions to this buffer do not change."""
-        out = PoseBuffer(self.capacity, self.max_hold_ns)
-        with self._lock:
-            out._stamps, out._poses = list(self._stamps), list(self._poses)
-        return out
-
     def clear(self) -> None:
         with self._lock:
             self._stamps.clear()

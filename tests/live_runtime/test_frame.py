@@ -13,6 +13,7 @@ from msg_adapters.pointcloud2 import array_to_pointcloud2
 from oebevseg_core.geometry import make_transform, yaw_to_quat
 from oebevseg_core.poses import PoseBuffer, slerp
 from oebevseg_core.types import CAMERA_ORDER, CameraModel, CameraRig
+from tests.helpers.jpeg import corrupted, encoded, textured
 
 MS = 1_000_000
 T0 = 1_600_000_000 * 1_000_000_000
@@ -132,10 +133,22 @@ def test_sweep_history_gives_earlier_sweeps_newest_first(lookup):
     msgs = [cloud(lookup, T0 + 50 * MS * k, [[k, 0, 0, 0]]) for k in range(6)]
     for m in msgs:
         h.add("/LIDAR_TOP", m)
-    assert h.sweeps("/LIDAR_TOP", msgs[4], 3) == [msgs[4], msgs[3], msgs[2]]
-    assert h.sweeps("/LIDAR_TOP", msgs[5], 10) == [msgs[5], msgs[4], msgs[3], msgs[2]]
+    assert h.sweeps("/LIDAR_TOP", msgs[4], 3) == ([msgs[4], msgs[3], msgs[2]], 0)
+    assert h.sweeps("/LIDAR_TOP", msgs[5], 10) == ([msgs[5], msgs[4], msgs[3], msgs[2]], 0)
     h.add("/LIDAR_TOP", msgs[0])  # time jumped back (a bag loop): history restarts
-    assert h.sweeps("/LIDAR_TOP", msgs[0], 3) == [msgs[0]]
+    assert h.sweeps("/LIDAR_TOP", msgs[0], 3) == ([msgs[0]], 0)
+
+
+def test_a_sweep_lost_on_the_way_is_counted_and_its_older_neighbour_stacked(lookup):
+    """Best-effort transport loses a LiDAR sweep: the stack reaches one further back (as the
+    dataset's chain would), and says how many it lacks, by the topic's own period."""
+    h = SweepHistory(keep=40)
+    msgs = [cloud(lookup, T0 + 50 * MS * k, [[k, 0, 0, 0]]) for k in range(12)]
+    for m in msgs[:6] + msgs[7:9] + msgs[11:]:  # 6, then 9 and 10 lost
+        h.add("/LIDAR_TOP", m)
+    assert h.sweeps("/LIDAR_TOP", msgs[8], 3) == ([msgs[8], msgs[7], msgs[5]], 1)
+    assert h.sweeps("/LIDAR_TOP", msgs[11], 4) == ([msgs[11], msgs[8], msgs[7], msgs[5]], 3)
+    assert h.sweeps("/LIDAR_TOP", msgs[5], 5)[1] == 0
 
 
 def test_pose_buffer_slerp_and_bounds():
@@ -173,10 +186,11 @@ def test_raw_images_are_accepted_as_well(lookup):
         FrameBuilder(rig(), "c").build(T0, images)
 
 
-def test_an_empty_sweep_is_used_but_said_and_a_cut_jpeg_is_refused(lookup):
+def test_an_empty_sweep_is_used_but_said_and_a_cut_or_corrupt_jpeg_is_refused(lookup):
     """An empty PointCloud2 gives a frame with no points: built, counted in the report, and
-    the frame's status says degraded. A JPEG cut short (which libjpeg would fill grey) is
-    refused, naming the camera, so its set is dropped and counted."""
+    the frame's status says degraded. A JPEG cut short (which libjpeg would fill grey) or
+    with corrupt data in its scan (which libjpeg decodes, warning on stderr only) is refused,
+    naming the camera, so its set is dropped and counted."""
     from live_runtime.records import frame_quality
 
     images, infos = camera_set(lookup, [T0] * 6)
@@ -190,6 +204,11 @@ def test_an_empty_sweep_is_used_but_said_and_a_cut_jpeg_is_refused(lookup):
     images["CAM_BACK"] = make_compressed_image(lookup, full[:len(full) // 2], "jpeg", T0,
                                                "CAM_BACK_optical")
     with pytest.raises(MessageError, match=r"CAM_BACK: .*truncated JPEG"):
+        FrameBuilder(rig(), "cl").build(T0, images, infos,
+                                        lidar=[cloud(lookup, T0, [[5.0, 0, 0, 1]])])
+    images["CAM_BACK"] = make_compressed_image(lookup, corrupted(encoded(textured(48, 64))),
+                                               "jpeg", T0, "CAM_BACK_optical")
+    with pytest.raises(MessageError, match=r"CAM_BACK: .*corrupt JPEG .*Corrupt JPEG data"):
         FrameBuilder(rig(), "cl").build(T0, images, infos,
                                         lidar=[cloud(lookup, T0, [[5.0, 0, 0, 1]])])
     padded = make_compressed_image(lookup, full + b"\0\0", "jpeg", T0, "CAM_BACK_optical")

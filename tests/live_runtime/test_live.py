@@ -269,11 +269,11 @@ def test_inputs_without_outputs_for_the_output_timeout_turn_diagnostics_error(ba
     msgs = bag_messages(bag)
     sets = feed(pipe, msgs)  # inputs arrive (at clock 0); nothing is processed
     clock.t = 2 * 10**9
-    for topic in pipe.sync_topics():
+    for topic in pipe.watched_topics():
         pipe.rates.add(topic, clock.t)
     assert pipe.diagnostics()[0] != ERROR  # 2 s without output: not yet
     clock.t = 4 * 10**9
-    for topic in pipe.sync_topics():
+    for topic in pipe.watched_topics():
         pipe.rates.add(topic, clock.t)
     level, message = pipe.diagnostics()[:2]
     assert level == ERROR and "nothing was published for 4 s" in message, message
@@ -284,24 +284,32 @@ def test_inputs_without_outputs_for_the_output_timeout_turn_diagnostics_error(ba
 
 
 def test_frames_without_ego_motion_are_a_warning(bags_dir):
-    """Odometry asked for but none comes: each frame goes out with static poses, and
-    /diagnostics says so (WARN, with the reason) instead of "running"; with odometry, not."""
+    """Odometry (or /tf) asked for but none comes: each frame goes out with static poses,
+    and /diagnostics says so (WARN, the silent topic stale and the reason) instead of
+    "running"; with odometry, not."""
     from live_runtime.pipeline import WARN
 
     bag = bags_dir / "scene-0001"
     model, _ = load_checkpoint(DEMO)
     said = {}
-    for name, skip in (("with odometry", ()), ("without", (ODOM_TOPIC,))):
-        pipe = LivePipeline(model, load_rig(rig_path_for(bag)), TOPICS,
+    from_tf = LiveTopics(TOPICS.images, TOPICS.infos, TOPICS.lidar, tf="/tf")
+    for name, topics, skip in (("with odometry", TOPICS, ()), ("without", TOPICS, (ODOM_TOPIC,)),
+                               ("from a silent /tf", from_tf, ())):
+        pipe = LivePipeline(model, load_rig(rig_path_for(bag)), topics,
                             LiveConfig(reference=LIDAR_TOPIC, stale_timeout_ns=10**12))
         sets = feed(pipe, bag_messages(bag), skip=skip)
         assert sets and pipe.diagnostics()[2]["ego motion of the last frame"] == "no frame yet"
         pipe.process(sets[0])
         said[name] = pipe.diagnostics()
     level, message, values = said["without"]
-    assert level == WARN and message.startswith("no ego motion: the last frame was built with "
-                                                "static poses (no odometry received)"), message
+    assert level == WARN and message == ("stale: /odom; no ego motion: the last frame was built "
+                                         "with static poses (no odometry received)"), message
+    assert values["stale topics"] == "/odom" and values["rate /odom (Hz)"] == "0.00"
     assert values["ego motion of the last frame"] == "none: no odometry received"
+    level, message, values = said["from a silent /tf"]
+    assert level == WARN and message.startswith("stale: /tf; no ego motion: the last frame was "
+                                                "built with static poses"), message
+    assert values["stale topics"] == "/tf", values
     level, message, values = said["with odometry"]
     assert "no ego motion" not in message and values["ego motion of the last frame"] == \
         "compensated", (level, message)
@@ -324,7 +332,7 @@ def test_the_error_table_is_keyed_by_kind_bounded_and_the_level_recovers(bags_di
                                       "max_cloud_points 1000000, dropped unread")
     for i in range(2 * MAX_ERROR_KEYS):
         pipe.count_error("/CAM_FRONT/image_rect_compressed", f"odd kind {'x' * i}")
-    for topic in pipe.sync_topics():
+    for topic in pipe.watched_topics():
         pipe.rates.add(topic, clock.t)
     level, message, values = pipe.diagnostics()
     errors = {k: v for k, v in values.items() if k.startswith("errors")}
@@ -339,7 +347,7 @@ def test_the_error_table_is_keyed_by_kind_bounded_and_the_level_recovers(bags_di
                             f"/CAM_FRONT/image_rect_compressed: odd kind {'x' * 63})"
     assert level == WARN and message.startswith(f"{100 + 2 * MAX_ERROR_KEYS} bad messages")
     clock.t += ERROR_HOLD_NS + 10**9
-    for topic in pipe.sync_topics():
+    for topic in pipe.watched_topics():
         pipe.rates.add(topic, clock.t)
     level, message, values = pipe.diagnostics()
     assert level == OK and message == (f"running ({100 + 2 * MAX_ERROR_KEYS} bad messages so "

@@ -65,11 +65,16 @@ def _odometry_late(messages):
     return out
 
 
-def _prepared_as_handed_out(loop, messages):
+def _prepared_as_handed_out(loop, messages, behind: int = 0):
     """Each set prepared the moment the loop hands it out (what the node's prepare thread
-    does while messages keep coming)."""
-    frames = [loop.prepare(d) for topic, msg in messages for d in loop.feed(topic, msg)]
-    return frames + [loop.prepare(d) for d in loop.flush()]
+    does while messages keep coming), or once ``behind`` more messages went in (a prepare
+    thread that lags)."""
+    waiting, frames = [], []
+    for topic, msg in messages:
+        waiting += [[d, behind] for d in loop.feed(topic, msg)]
+        frames += [loop.prepare(d) for d, n in waiting if n == 0]
+        waiting = [[d, n - 1] for d, n in waiting if n > 0]
+    return frames + [loop.prepare(d) for d in [d for d, _ in waiting] + loop.flush()]
 
 
 def test_a_set_waits_for_the_odometry_of_its_last_message(sweeps_bag):
@@ -125,9 +130,11 @@ def test_without_its_odometry_a_set_goes_on_after_the_pose_wait(bags_dir):
 
 @pytest.mark.parametrize("ego", ["odom", "tf"])
 def test_a_bag_played_in_a_loop_gives_the_frames_of_one_pass(sweeps_bag, ego):
-    """Each new pass starts with odometry back in time, which empties the pose buffer while
-    the pass's last set is still open (or waiting for its pose): that set keeps a frozen copy
-    of its pass's poses, so that its frame is the one a single pass gives."""
+    """Each new pass starts with odometry back in time, which starts the poses afresh while
+    the pass's last set is still open (or waiting for its pose, or handed out and waiting for
+    a prepare thread that lags): that set keeps its pass's poses, so that its frame is the
+    one a single pass gives (before, a set handed out was built on static poses if the jump
+    came before the prepare thread took it: only the live node, never eval-bag, met that)."""
     model, _ = load_checkpoint(DEMO)
 
     topics = LiveTopics.of() if ego == "odom" else \
@@ -139,9 +146,10 @@ def test_a_bag_played_in_a_loop_gives_the_frames_of_one_pass(sweeps_bag, ego):
 
     in_order = _bag_in_order(sweeps_bag, tf=ego == "tf")
     once = {f.stamp_ns: f for f in _prepared_as_handed_out(loop(), in_order)}
-    for messages in (in_order, _odometry_late(in_order)):
-        frames = _prepared_as_handed_out(loop(), messages + messages)
-        assert len(frames) == 2 * len(once)
+    for messages, behind in ((in_order, 0), (_odometry_late(in_order), 0), (in_order, 40)):
+        live = loop()
+        frames = _prepared_as_handed_out(live, messages + messages, behind)
+        assert live.pose_jumps == 1 and len(frames) == 2 * len(once)
         for frame in frames:
             assert "static" not in frame.report.poses, (frame.stamp_ns, frame.report)
             for key, value in once[frame.stamp_ns].inputs.items():
@@ -203,3 +211,35 @@ def test_a_tf_static_with_one_bad_transform_still_calibrates_every_frame(bags_di
     for a, b in zip(good, broken):
         for key, value in a.inputs.items():
             assert np.array_equal(b.inputs[key], value), key
+
+
+def test_a_radar_sweep_lost_on_the_way_makes_its_frames_say_degraded(bags_dir):
+    """One radar message lost in transport: the frames stacking across the gap take an older
+    sweep in its place (still built and used) and say so in their report and frame_status;
+    the others stay whole."""
+    from live_runtime.records import frame_quality
+
+    bag = bags_dir / "scene-0001"
+    rig = load_rig(rig_path_for(bag))
+    topics = LiveTopics.of(radar_channels=rig.ego_T_radars)
+    cfg = preset("tiny", modality="cr", image_hw=(64, 112), radar_sweeps=3)
+    radar = radar_topic(next(iter(rig.ego_T_radars)))
+    messages = _bag_in_order(bag)
+
+    def decided(messages):
+        loop = LiveLoop(cfg, rig, topics, LiveConfig(reference=LIDAR_TOPIC), lambda *a: [])
+        return loop, [d for t, m in messages for d in loop.feed(t, m)] + loop.flush()
+
+    _, whole = decided(messages)  # lose the second sweep of the second set's stack
+    assert [len(d.sweeps[radar]) for d in whole][1:] == [3, 3] and not whole[1].lost_sweeps
+    lost = next(i for i, (t, m) in enumerate(messages) if m is whole[1].sweeps[radar][1])
+    loop, sets = decided(messages[:lost] + messages[lost + 1:])
+    frames = [loop.prepare(d) for d in sets]
+    short = [f for f in frames if f.report.lost_sweeps]
+    assert short and len(short) < len(frames)
+    for f in short:
+        assert dict(f.report.lost_sweeps) == {radar: 1}, f.report.lost_sweeps
+        degraded, values = frame_quality(f.report, (), motion_asked=True)
+        assert degraded == [f"sweeps lost on the way, older ones stacked in their place: "
+                            f"{radar} 1"] and values["sweeps lost on the way"] == f"{radar} 1"
+    assert all(frame_quality(f.report, (), True)[0] == [] for f in frames if f not in short)

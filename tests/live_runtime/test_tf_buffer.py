@@ -92,13 +92,22 @@ def test_a_new_static_edge_replaces_the_old_and_snapshots_stay(tree):
                                hand(1, 0, 1.5, 90), atol=1e-12)
 
 
-def test_history_is_bounded_and_a_jump_back_starts_afresh():
+def test_history_is_bounded_and_a_jump_back_starts_afresh_and_is_counted():
+    """A jump back starts the edge afresh (counted in ``jumps``, not interpolated across); a
+    snapshot taken before keeps the pass it was taken in (it is what a set handed to the
+    prepare thread holds)."""
     tf = TfBuffer(capacity=3)
     for i in range(5):
         tf.add(i * 1_000_000_000, "map", "base_link", (float(i), 0, 0), rot_z(0))
     assert tf.span_ns("map", "base_link") == (2_000_000_000, 4_000_000_000)
-    tf.add(0, "map", "base_link", (7.0, 0, 0), rot_z(0))  # 4 s back: another bag
-    assert tf.span_ns("map", "base_link") == (0, 0)
+    before = tf.snapshot()
+    tf.add(3_500_000_000, "map", "base_link", (9.0, 0, 0), rot_z(0))  # out of order
+    assert tf.jumps == 0
+    tf.add(0, "map", "base_link", (7.0, 0, 0), rot_z(0))  # 4 s back: the bag loops
+    assert tf.span_ns("map", "base_link") == (0, 0) and tf.jumps == 1
+    assert before.span_ns("map", "base_link") == (3_000_000_000, 4_000_000_000)
+    np.testing.assert_allclose(before.lookup("map", "base_link", 4_000_000_000).matrix,
+                               hand(4, 0, 0, 0), atol=1e-12)
     tf.clear_dynamic()
     with pytest.raises(TfError, match="not in the TF tree"):
         tf.lookup("map", "base_link", 0)
