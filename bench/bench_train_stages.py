@@ -1,7 +1,8 @@
 """Where a training step's time goes, stage by stage: the baseline row against the full model.
 
     .venv/bin/python bench/bench_train_stages.py [--presets tiny paper] [--rounds 3]
-        [--steps 1] [--warmup 2] [--image-size 800x448] [--bf16] [--malloc kept|system|both]
+        [--steps 1] [--warmup 2] [--image-size 800x448] [--bev-resolution 0.5] [--bf16]
+        [--malloc kept|system|both]
 
 One training step = zero_grad + forward + loss + backward + clip 5 + AdamW step, batch 1, six
 cameras, random inputs and targets. Forward time per top-level module comes from forward
@@ -35,7 +36,7 @@ from pathlib import Path
 from common import host_line
 
 from oebevseg_core.models.config import PRESETS
-from oebevseg_core.util.argtypes import image_size, positive_int
+from oebevseg_core.util.argtypes import float_in, image_size, positive_int
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,7 +57,8 @@ MALLOCS = ("kept", "system")
 
 
 def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool,
-            steps: int = 1, malloc: str = "kept", warmup: int = 2) -> dict:
+            steps: int = 1, malloc: str = "kept", warmup: int = 2,
+            bev_resolution: float | None = None) -> dict:
     """``warmup`` untimed steps, then ``steps`` timed steps of one model; per-stage medians
     over them, in seconds. With freed memory kept, the heap grows for two steps (the second
     still faults in pages: the backward's sizes first meet a heap laid out by the forward's),
@@ -70,11 +72,13 @@ def measure(preset_name: str, row: str, image_hw: tuple[int, int], bf16: bool,
 
     from oebevseg_core.engine.batch import autocast_context
     from oebevseg_core.engine.examples import random_inputs as inputs
+    from oebevseg_core.grid import BevGrid
     from oebevseg_core.models import OEBevSeg, preset
     from oebevseg_core.models.losses import OEBevSegLoss
 
     torch.manual_seed(0)
-    cfg = preset(preset_name, image_hw=image_hw, modality="c", **ROWS[row])
+    grid = {} if bev_resolution is None else {"grid": BevGrid(resolution=bev_resolution)}
+    cfg = preset(preset_name, image_hw=image_hw, modality="c", **ROWS[row], **grid)
     model = OEBevSeg(cfg).train()
     loss_fn = OEBevSegLoss()
     opt = torch.optim.AdamW(list(model.parameters()) + list(loss_fn.parameters()), lr=5e-4,
@@ -173,13 +177,26 @@ def main() -> None:
                    help="untimed steps per process before the timed ones")
     p.add_argument("--malloc", choices=MALLOCS + ("both",), default="kept",
                    help="glibc malloc as training sets it, glibc's default, or both")
+    p.add_argument("--bev-resolution", type=float_in(0, 100, lo_open=True), default=None,
+                   metavar="M",
+                   help="metres per BEV cell over the same 100 m (default: the preset's 0.5, "
+                        "200 x 200 cells); coarser for a quick run")
     p.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
     w, h = args.image_size
     if args.child:
         print(json.dumps(measure(args.child[0], args.child[1], (h, w), args.bf16,
-                                args.steps, args.malloc, args.warmup)))
+                                args.steps, args.malloc, args.warmup, args.bev_resolution)))
         return
+    if args.bev_resolution is not None:  # refused here in one line, not in every child
+        from oebevseg_core.grid import BevGrid
+        from oebevseg_core.models import preset
+
+        try:
+            for name in args.presets:
+                preset(name, image_hw=(h, w), grid=BevGrid(resolution=args.bev_resolution))
+        except ValueError as e:
+            p.error(f"--bev-resolution {args.bev_resolution:g}: {e}")
     mallocs = MALLOCS if args.malloc == "both" else (args.malloc,)
     from oebevseg_core.util.heap import user_malloc_settings
 
@@ -199,8 +216,11 @@ def main() -> None:
     except KeyboardInterrupt:  # subprocess.run has ended the running child; nothing written
         p.exit(130, "bench_train_stages.py: interrupted\n")
     print(host_line())
-    print(f"training step, batch 1, six cameras at {h}x{w}, {'bf16' if args.bf16 else 'float32'}"
-          f", medians of {args.rounds} interleaved rounds x {args.steps} steps (seconds)")
+    cells = "" if args.bev_resolution is None else \
+        f", BEV cells of {args.bev_resolution:g} m (not the paper's 0.5)"
+    print(f"training step, batch 1, six cameras at {h}x{w}{cells}, "
+          f"{'bf16' if args.bf16 else 'float32'}, medians of {args.rounds} interleaved rounds x "
+          f"{args.steps} steps (seconds)")
     for preset_name in args.presets:
         for malloc in mallocs:
             report(f"{preset_name} preset, malloc {malloc}",
@@ -212,6 +232,8 @@ def child(args: argparse.Namespace, preset_name: str, row: str, malloc: str) -> 
     w, h = args.image_size
     cmd = [sys.executable, __file__, "--child", preset_name, row, "--image-size", f"{w}x{h}",
            "--steps", str(args.steps), "--malloc", malloc, "--warmup", str(args.warmup)]
+    if args.bev_resolution is not None:
+        cmd += ["--bev-resolution", str(args.bev_resolution)]
     cmd += ["--bf16"] if args.bf16 else []
     out = subprocess.run(cmd, capture_output=True, text=True)
     if out.returncode:

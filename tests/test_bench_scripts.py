@@ -32,13 +32,15 @@ def test_model_benchmark_runs_at_small_sizes():
 
 def test_training_stage_benchmark_runs_at_small_sizes():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_train_stages.py"),
-                          "--presets", "tiny", "--rounds", "1", "--steps", "2",
-                          "--image-size", "112x64", "--malloc", "both", "--warmup", "1"],
+                          "--presets", "tiny", "--rounds", "1", "--steps", "1",
+                          "--image-size", "112x64", "--malloc", "both", "--warmup", "1",
+                          "--bev-resolution", "1.5625"],  # 64 x 64 cells
                          capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     for needle in ("tiny preset, malloc kept", "tiny preset, malloc system", "encoder", "ebc",
                    "pv_enhance", "other (between)", "optimizer", "full / baseline", "peak RSS",
-                   "page faults / step", "system CPU s / step", "x 2 steps", "host: ",
+                   "page faults / step", "system CPU s / step", "x 1 steps", "host: ",
+                   "BEV cells of 1.5625 m (not the paper's 0.5)",
                    "(target 1.25x)", "(target 1.2x)"):
         assert needle in out.stdout, out.stdout
     ebc = next(line for line in out.stdout.splitlines() if line.strip().startswith("ebc "))
@@ -196,9 +198,14 @@ def test_bev_backward_benchmark_checks_and_times_both_passes():
         assert torch_ms > 0 and ours_ms > 0
 
 
-def test_training_stage_benchmark_says_when_the_environment_sets_malloc():
+def test_training_stage_benchmark_refuses_a_set_malloc_and_an_unusable_grid():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_train_stages.py"),
                           "--presets", "tiny"], capture_output=True, text=True, timeout=60,
                          cwd=ROOT, env={**os.environ, "MALLOC_TRIM_THRESHOLD_": "0"})
     assert out.returncode == 2
     assert "MALLOC_TRIM_THRESHOLD_" in out.stderr and "--malloc system" in out.stderr
+    bad = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_train_stages.py"),
+                          "--presets", "tiny", "--bev-resolution", "2"], capture_output=True,
+                         text=True, timeout=60, cwd=ROOT)
+    assert bad.returncode == 2 and "--bev-resolution 2: grid 50x50 must be divisible" in \
+        bad.stderr and "Traceback" not in bad.stderr, bad.stderr

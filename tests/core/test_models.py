@@ -81,25 +81,26 @@ def test_lite_preset_is_cpu_with_narrower_bev_and_coarser_scan_tokens():
 
 @pytest.mark.parametrize("row,modality", list(itertools.product(ROWS, MODALITIES)))
 def test_tiny_every_ablation_and_modality(row, modality):
-    """Small images (the BEV side, where the switches act, keeps its 200 x 200 grid; the
-    448 x 800 encoder shapes are checked above)."""
+    """Small images and a 48 x 48 grid: each switch acts alike on any grid (the 448 x 800
+    encoder shapes and the 200 x 200 grid's are checked above, the paper's widths below)."""
     ebc, bev, pv = row
     check_forward_backward(preset("tiny", image_hw=(64, 112), ebc=ebc, cioe_bev=bev, cioe_pv=pv,
-                                  modality=modality))
+                                  modality=modality, grid=SMALL_GRID))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("row,modality", [(ROWS[0], "cr"), (ROWS[0], "cl"), (ROWS[-1], "c")])
 def test_paper_widths(row, modality):
-    """The paper preset's full widths, on small images and a 128 x 128 grid so that a CPU
+    """The paper preset's full widths, on small images and a 64 x 64 grid so that a CPU
     runs them in seconds: the same modules and channels as on the paper's 200 x 200 grid
-    (41 % of its cells), every stride of the decoder dividing it as it does 200. The full
+    (a tenth of its cells, a quarter of the time a 128 x 128 one takes), every stride of the
+    decoder dividing it as it does 200. The full
     model with each point branch, and the camera-only baseline (the camera-only full model
     is the cr one without its radar input: test_tiny_every_ablation_and_modality runs it)."""
     ebc, bev, pv = row
     check_forward_backward(preset("paper", image_hw=(64, 112), ebc=ebc, cioe_bev=bev,
                                   cioe_pv=pv, modality=modality,
-                                  grid=BevGrid(resolution=100 / 128)))
+                                  grid=BevGrid(resolution=100 / 64)))
 
 
 @pytest.mark.parametrize("modality", MODALITIES)

@@ -1,6 +1,6 @@
-"""`oebevseg export` and the onnxruntime backend: a small random model of each modality
-exported, run by onnxruntime and held to PyTorch's outputs; the file's metadata, operators and
-the command's refusals."""
+"""`oebevseg export` and the onnxruntime backend: a small random model with and without
+points exported, run by onnxruntime and held to PyTorch's outputs; the file's metadata,
+operators and the command's refusals."""
 
 import numpy as np
 import onnx
@@ -30,7 +30,9 @@ def export_of(modality: str, tmp_path_factory):
     return _EXPORTS[modality]
 
 
-@pytest.fixture(scope="module", params=["c", "cr", "cl"])
+# Camera-only and camera + points: radar and LiDAR reach the model alike, as a points_bev of
+# their own channel count (each export takes half a minute or more on two cores).
+@pytest.fixture(scope="module", params=["c", "cl"])
 def exported(request, tmp_path_factory):
     return export_of(request.param, tmp_path_factory)
 
