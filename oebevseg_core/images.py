@@ -66,5 +66,6 @@ def _decode_jpeg(data: bytes, reduction: int) -> np.ndarray:
         return simplejpeg.decode_jpeg(data, colorspace="RGB", strict=True,
                                       min_height=-(-h // reduction),
                                       min_width=-(-w // reduction))
-    except ValueError as e:
-        raise ValueError(f"corrupt JPEG ({len(data)} bytes): {e}") from None
+    except ValueError as e:  # the details in parentheses: /diagnostics keys leave them out
+        said = str(e).replace("(", "").replace(")", "")
+        raise ValueError(f"corrupt JPEG ({len(data)} bytes; libjpeg: {said})") from None

@@ -30,5 +30,6 @@ def test_a_corrupt_jpeg_is_refused_where_cv2_would_decode_it():
     data = corrupted(encoded(textured(240, 320)))
     assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) is not None
     for f in REDUCTIONS:
-        with pytest.raises(ValueError, match=r"corrupt JPEG \(\d+ bytes\): Corrupt JPEG data"):
+        with pytest.raises(ValueError,
+                           match=r"corrupt JPEG \(\d+ bytes; libjpeg: Corrupt JPEG data"):
             decode_rgb(data, f)

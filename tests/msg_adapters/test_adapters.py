@@ -59,7 +59,7 @@ def test_compressed_image_errors(lookup):
         compressed_to_rgb(make_compressed_image(lookup, b"\xff", "bmp", 0, "x"))
     with pytest.raises(MessageError, match="truncated JPEG"):
         compressed_to_rgb(make_compressed_image(lookup, b"\xff\xd8garbage", "jpeg", 0, "x"))
-    with pytest.raises(MessageError, match=r"corrupt JPEG \(11 bytes\)"):
+    with pytest.raises(MessageError, match=r"corrupt JPEG \(11 bytes; libjpeg: "):
         compressed_to_rgb(make_compressed_image(lookup, b"\xff\xd8garbage\xff\xd9", "jpeg", 0,
                                                 "x"))
     with pytest.raises(MessageError, match="empty image"):

@@ -28,17 +28,9 @@ from tests.helpers.node import (
     assert_grids_are_eval_bags,
     params_file,
     replay,
-    ros_environment,
     start_node,
     values_of,
 )
-
-
-@pytest.fixture(scope="module")
-def ros_env():
-    with ros_environment("bev_node") as env:
-        yield env
-
 
 TOPICS = {GRID_OUT: "nav_msgs/msg/OccupancyGrid",
           HEATMAP_OUT: "sensor_msgs/msg/Image",
@@ -228,7 +220,7 @@ def test_garbage_on_every_input_is_counted_and_the_node_keeps_running(live):
     errors = {k: n for k, n in v.items() if k.startswith("errors")}
     assert errors, v
     assert any("/tf: bad transform" in k for k in errors), errors
-    assert any("CompressedImage" in k and "decode" in k for k in errors), errors
+    assert any(k.endswith("CompressedImage: corrupt JPEG") for k in errors), errors
     assert diag.status[0].level == b"\x01"  # WARN
 
 

@@ -10,7 +10,6 @@ import sys
 import time
 
 import numpy as np
-import pytest
 
 from bags.convert import convert
 from bags.eval_bag import evaluate_bags
@@ -19,13 +18,7 @@ from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import generate
 from oebevseg_ros.listener import Listener
-from tests.helpers.node import DEMO, params_file, ros_environment, start_node, values_of
-
-
-@pytest.fixture(scope="module")
-def ros_env():
-    with ros_environment("bev_node") as env:
-        yield env
+from tests.helpers.node import DEMO, params_file, start_node, values_of
 
 LOOP_S = 15.0
 

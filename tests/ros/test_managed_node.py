@@ -14,14 +14,7 @@ import pytest
 
 from msg_adapters.common import rclpy_lookup
 from oebevseg_ros.listener import Listener
-from tests.helpers.node import DEMO, SCENE, params_file, replay, ros_environment, start_node
-
-
-@pytest.fixture(scope="module")
-def ros_env():
-    with ros_environment("bev_node") as env:
-        yield env
-
+from tests.helpers.node import DEMO, SCENE, params_file, replay, start_node
 
 CONFIGURE, CLEANUP, ACTIVATE, DEACTIVATE, INACTIVE_SHUTDOWN = 1, 2, 3, 4, 6
 UNCONFIGURED, INACTIVE, ACTIVE, FINALIZED = 1, 2, 3, 4

@@ -6,8 +6,6 @@ import subprocess
 import sys
 import time
 
-import pytest
-
 from oebevseg_core.grid import BevGrid
 from oebevseg_ros.listener import Listener
 from tests.helpers.node import (
@@ -17,15 +15,8 @@ from tests.helpers.node import (
     assert_grids_are_eval_bags,
     params_file,
     replay,
-    ros_environment,
     start_node,
 )
-
-
-@pytest.fixture(scope="module")
-def ros_env():
-    with ros_environment("bev_node") as env:
-        yield env
 
 
 def test_a_robot_that_is_not_nuscenes_runs_as_eval_bag_scores_its_bag(bags_dir, ros_env,
