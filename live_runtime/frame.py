@@ -3,9 +3,10 @@ the node share, so a bag scored offline and replayed live gives the frames the d
 
 Motion compensation is the training loader's: every message is put into the reference
 stamp's base_link through the ego pose at that message's own stamp
-(``ref_T_sensor(inv(pose(ref)), pose(msg), mounting)``). Poses come from a PoseBuffer filled
-from /odom: exact when a pose shares the stamp, interpolated otherwise, held near the ends;
-without usable odometry the whole frame uses the static mountings. ``FrameReport`` records
+(``ref_T_sensor(inv(pose(ref)), pose(msg), mounting)``). Poses come from /tf (``world_frame ->
+base_link``, through ``TfPoses``, the default) or a PoseBuffer filled from odometry: exact
+when a pose shares the stamp, interpolated otherwise, held near the ends; without usable ego
+poses the whole frame uses the static mountings. ``FrameReport`` records
 which, per message.
 """
 

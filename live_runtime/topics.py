@@ -1,5 +1,6 @@
-"""Topic names: the ones the converter writes and the node and eval-bag consume by default
-(docs/architecture.md's topic table), and ``LiveTopics``, the input topics by role."""
+"""Topic names: the ones the converter writes and eval-bag reads by default, the node's own
+(``~/input/*``, ``~/output/*``: docs/node.md's topic table), and ``LiveTopics``, the input
+topics by role."""
 
 from __future__ import annotations
 

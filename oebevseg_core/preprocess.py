@@ -159,7 +159,8 @@ def _prepare_simplebev(frame: SensorFrame, cfg: ModelConfig,
 
 def collate(prepared: list[dict[str, np.ndarray]], device: str | torch.device = "cpu"
             ) -> dict[str, torch.Tensor]:
-    """Stack prepared frames into a batch of tensors on ``device``."""
+    """Stack prepared frames (or training samples) into a batch of tensors on ``device``: the
+    one collate, of the training and evaluation loaders and of ``engine.batch.predict``."""
     import torch
 
     keys = prepared[0].keys()

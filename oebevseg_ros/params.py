@@ -212,7 +212,7 @@ def param_yaml() -> str:
 
 
 def param_markdown() -> str:
-    """The README's parameter table."""
+    """docs/parameters.md's parameter table."""
     rows = ["| parameter | type | default | range | settable | description |",
             "| --- | --- | --- | --- | --- | --- |"]
     for p in PARAMS:

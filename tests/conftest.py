@@ -24,9 +24,9 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
 # The modules that take longest (a minute or more of a worker's time), longest first. A
 # parallel run hands each worker a whole module at a time: started first, these leave the short
 # modules to fill the end, so that no worker waits long on another's last module.
-LONG_MODULES = ("tests/ros/test_bev_node.py", "tests/engine/test_training.py",
-                "tests/test_bench_scripts.py", "tests/deploy/test_export.py",
-                "tests/core/test_models.py", "tests/live_runtime/test_model_process.py",
+LONG_MODULES = ("tests/ros/test_bev_node.py", "tests/core/engine/test_training.py",
+                "tests/test_bench_scripts.py", "tests/core/deploy/test_export.py",
+                "tests/core/models/test_models.py", "tests/live_runtime/test_model_process.py",
                 "tests/ros/test_replay.py", "tests/ros/test_load.py", "tests/ros/test_demo.py")
 
 

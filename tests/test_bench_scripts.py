@@ -66,7 +66,7 @@ def test_bf16_training_benchmark_runs_two_real_trainings(synth_root, tmp_path):
 def test_iou_thresholds_agrees_with_the_metric_at_one_half(tmp_path):
     import importlib.util
 
-    from oebevseg_core.engine.evaluate import evaluate_checkpoints
+    from oebevseg_core.deploy.scoring import evaluate_checkpoints
     from oebevseg_core.synth.config import SynthConfig
     from oebevseg_core.synth.generate import generate
 
@@ -209,3 +209,13 @@ def test_training_stage_benchmark_refuses_a_set_malloc_and_an_unusable_grid():
                          text=True, timeout=60, cwd=ROOT)
     assert bad.returncode == 2 and "--bev-resolution 2: grid 50x50 must be divisible" in \
         bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+
+def test_decode_benchmark_times_both_decoders_at_every_reduction():
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_decode.py"), "--size",
+                          "320x180", "--rounds", "2"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    rows = [line.split() for line in out.stdout.splitlines() if line.startswith("1/")]
+    assert [r[0] for r in rows] == ["1/1", "1/2", "1/4", "1/8"], out.stdout
+    assert all(float(v) > 0 for r in rows for v in r[1:]), out.stdout

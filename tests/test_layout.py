@@ -54,6 +54,34 @@ def test_every_import_points_down_a_floor_or_stays_on_its_own():
     assert bad == [], "imports from a higher floor:\n" + "\n".join(bad)
 
 
+# Inside oebevseg_core the same rule, one level down: its subpackages on floors, with its
+# top-level modules (the grid, geometry, types and other contracts every layer shares) as one
+# unit under them; the preprocessing step is a top-level module above the models (it reads
+# a ModelConfig) and below the dataset that calls it.
+CORE_FLOORS = {"util": 0, "contracts": 1, "ops": 2, "models": 3, "preprocess": 4, "data": 5,
+               "synth": 6, "engine": 6, "deploy": 7}
+
+
+def core_unit(module: str) -> str:
+    parts = module.split(".")
+    if len(parts) == 1:
+        return "contracts"  # the package's own __init__
+    if (ROOT / "oebevseg_core" / parts[1]).is_dir():
+        return parts[1]
+    return "preprocess" if parts[1] == "preprocess" else "contracts"
+
+
+def test_inside_the_core_every_import_points_down_a_floor_or_stays_in_its_unit():
+    """Lazy imports (inside functions) included: a loop through one is a loop all the same."""
+    units = {core_unit(m) for m in graph() if m.split(".")[0] == "oebevseg_core"}
+    assert units == set(CORE_FLOORS), units
+    bad = [f"{m} -> {i}" for m, deps in graph().items() if m.split(".")[0] == "oebevseg_core"
+           for i in deps if i.split(".")[0] == "oebevseg_core"
+           and core_unit(i) != core_unit(m)
+           and CORE_FLOORS[core_unit(i)] >= CORE_FLOORS[core_unit(m)]]
+    assert bad == [], "imports from a floor not below:\n" + "\n".join(bad)
+
+
 def test_the_import_graph_has_no_circle():
     g = graph()
     # A package's __init__ and the modules it re-exports are one node in Python's eyes only
@@ -95,6 +123,18 @@ def test_bench_imports_no_tests_and_edits_no_sys_path():
         text = p.read_text()
         assert "sys.path" not in text, p.name
         assert not any(i.split(".")[0] == "tests" for i in imports_of(p)), p.name
+
+
+def test_no_test_module_imports_another():
+    """Shared test code lives in tests/helpers/ (or a conftest), so that a test module is run,
+    not imported: one that imports another runs the other's fixtures' imports and hides what
+    each needs."""
+    files = list((ROOT / "tests").rglob("*.py"))
+    names = frozenset(module_name(p) for p in files)
+    test_modules = {module_name(p) for p in files if p.name.startswith("test_")}
+    found = {module_name(p): sorted(imports_of(p, names) & test_modules - {module_name(p)})
+             for p in files}
+    assert {m: i for m, i in found.items() if i} == {}
 
 
 CODE = """

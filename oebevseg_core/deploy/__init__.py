@@ -7,9 +7,7 @@ BACKENDS = ("auto", "pytorch", "onnxruntime")
 # `oebevseg export`'s choices (torch-free too, for the argument parser).
 MIN_OPSET = 16  # GridSample
 DEFAULT_OPSET = 18
-# The selective scan's graph formulations (``ops.graph_mode``): every step unrolled, or ONNX
-# Scan loops. Loops are the default: under onnxruntime as fast as the unrolled steps or
-# faster, a graph of a third to a fifth the nodes, and two to three times quicker to export
-# (bench/bench_onnx.py).
-SCAN_FORMULATIONS = ("unrolled", "loop")
-DEFAULT_SCAN = "loop"
+# The selective scan's graph formulations, torch-free too (their home: scan_formulations.py).
+from oebevseg_core.scan_formulations import DEFAULT_SCAN, SCAN_FORMULATIONS  # noqa: E402
+
+__all__ = ["BACKENDS", "DEFAULT_OPSET", "DEFAULT_SCAN", "MIN_OPSET", "SCAN_FORMULATIONS"]

@@ -28,7 +28,7 @@ from oebevseg_core.engine.batch import prepare_instances, prepare_target
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.geometry import scale_intrinsics
 from oebevseg_core.models.config import ModelConfig
-from oebevseg_core.preprocess import ResizeCrop, prepare_frame, resize_crop_plan
+from oebevseg_core.preprocess import ResizeCrop, collate, prepare_frame, resize_crop_plan
 from oebevseg_core.types import SensorFrame
 
 
@@ -146,14 +146,10 @@ def seed_worker(worker_id: int) -> None:
     random.seed(seed)
 
 
-def collate_numpy(items: list[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]:
-    return {k: torch.from_numpy(np.stack([it[k] for it in items])) for k in items[0]}
-
-
 def make_loader(data: Dataset, sampler: EpochSampler, batch_size: int, workers: int,
                 seed: int, pin_memory: bool) -> DataLoader:
     g = torch.Generator().manual_seed(seed)
     return DataLoader(data, batch_size=batch_size, sampler=sampler, num_workers=workers,
-                      collate_fn=collate_numpy, pin_memory=pin_memory, drop_last=False,
+                      collate_fn=collate, pin_memory=pin_memory, drop_last=False,
                       worker_init_fn=seed_worker, generator=g,
                       persistent_workers=False, prefetch_factor=2 if workers else None)

@@ -1,23 +1,24 @@
-"""`oebevseg eval`: the metrics (IoU and instances) over a split, for one or several
-checkpoints; training's validation calls ``evaluate_model`` too."""
+"""The metrics (IoU and instances) of a model over a split: training's validation and
+`oebevseg eval` (``deploy.scoring.evaluate_checkpoints``, which loads checkpoints and exported
+models alike) both call ``evaluate_model``."""
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass, replace
-from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
 
 from oebevseg_core.engine.batch import boxes_from_rows, run_batch, to_device
 from oebevseg_core.engine.config import TrainConfig
-from oebevseg_core.engine.data import BevTrainingData, collate_numpy, open_split
+from oebevseg_core.engine.data import BevTrainingData, open_split
 from oebevseg_core.engine.instance_metric import InstanceCounts, format_instance_table
 from oebevseg_core.engine.metric import IoUCounts, format_iou_table
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.instances import InstanceConfig, vehicles
 from oebevseg_core.models.oebevseg import OEBevSeg
+from oebevseg_core.preprocess import collate
 from oebevseg_core.types import BevPrediction
 
 
@@ -97,37 +98,7 @@ def eval_loader(model: OEBevSeg, cfg: TrainConfig, split: str, batch_size: int =
     data = BevTrainingData(open_split(cfg, model.cfg, split, nusc=nusc, bev_frame=bev_frame),
                            model.cfg, cfg, augment=False, instances=True)
     return DataLoader(data, batch_size=batch_size, shuffle=False, num_workers=workers,
-                      collate_fn=collate_numpy)
-
-
-def evaluate_checkpoints(checkpoints: list[Path], dataroot: str, version: str, split: str,
-                         rasterization: str = "center", device: str = "auto",
-                         batch_size: int = 1, workers: int = 0, bf16: bool = False,
-                         progress: bool = True,
-                         instances: InstanceConfig = InstanceConfig(),
-                         backend: str = "auto", bev_frame: str = "ego"
-                         ) -> dict[str, Scores]:
-    """Both metrics of each checkpoint (or exported model, through ``backend``:
-    ``deploy.backends``) over ``split``, on a grid in ``bev_frame`` (base_link, or SimpleBEV's
-    front-camera grid: data.targets.BEV_FRAMES); the devkit is loaded once."""
-    from oebevseg_core.data.nuscenes_dataset import load_nuscenes
-    from oebevseg_core.deploy.backends import load_model
-    from oebevseg_core.engine.device import resolve_device
-
-    dev = resolve_device(device)
-    nusc = load_nuscenes(dataroot, version)
-    results = {}
-    for path in checkpoints:
-        model, _ = load_model(path, dev, backend, bf16=bf16)
-        cfg = eval_config(dataroot, version, rasterization)
-        loader = eval_loader(model, cfg, split, batch_size, workers, nusc=nusc,
-                             bev_frame=bev_frame)
-        if len(loader.dataset) == 0:
-            raise ValueError(f"split {split!r} of {dataroot} has no keyframes")
-        name = str(path) if str(path) not in results else f"{path}#{len(results)}"
-        results[name] = evaluate_model(model, loader, dev, bf16=bf16, progress=progress,
-                                       instances=instances)
-    return results
+                      collate_fn=collate)
 
 
 def format_tables(results: dict[str, Scores], rasterization: str) -> str:
@@ -145,5 +116,5 @@ def results_json(results: dict, rasterization: str, **context) -> str:
                       indent=1)
 
 
-__all__ = ["Scores", "evaluate_model", "eval_config", "eval_loader", "evaluate_checkpoints",
-           "format_iou_table", "format_tables", "results_json"]
+__all__ = ["Scores", "evaluate_model", "eval_config", "eval_loader", "format_iou_table",
+           "format_tables", "results_json"]

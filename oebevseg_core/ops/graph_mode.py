@@ -18,7 +18,7 @@ import contextvars
 
 import torch
 
-from oebevseg_core.deploy import SCAN_FORMULATIONS
+from oebevseg_core.scan_formulations import SCAN_FORMULATIONS
 
 _FORCED = contextvars.ContextVar("oebevseg_graph_mode", default=False)
 _SCAN = contextvars.ContextVar("oebevseg_graph_scan", default="unrolled")

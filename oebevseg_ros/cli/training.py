@@ -47,7 +47,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from oebevseg_core.engine.evaluate import evaluate_checkpoints, format_tables, results_json
+    from oebevseg_core.deploy.scoring import evaluate_checkpoints
+    from oebevseg_core.engine.evaluate import format_tables, results_json
     from oebevseg_core.util.heap import keep_freed_memory
 
     version = version_of(args)

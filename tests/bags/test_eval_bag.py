@@ -29,11 +29,11 @@ from msg_adapters.grid import image32_to_bev, occupancy_to_array, occupied_cells
 from msg_adapters.objects import detections_to_boxes
 from msg_adapters.status import status_values
 from oebevseg_core.data import NuScenesBevDataset
+from oebevseg_core.deploy.scoring import evaluate_checkpoints
 from oebevseg_core.engine.batch import predict
 from oebevseg_core.engine.checkpoint import load_checkpoint, save_checkpoint
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.data import open_split
-from oebevseg_core.engine.evaluate import evaluate_checkpoints
 from oebevseg_core.models import preset
 from oebevseg_core.models.oebevseg import OEBevSeg
 from tests.clitools import run_main

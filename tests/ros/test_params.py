@@ -1,6 +1,6 @@
-"""bev_node's parameters without a graph: the YAML and the README mirror the one table, each
-row's checks refuse what they should, and the model layout (processes x threads) follows the
-documented rules."""
+"""bev_node's parameters without a graph: the YAML and docs/parameters.md mirror the one
+table, each row's checks refuse what they should, and the model layout (processes x threads)
+follows the documented rules."""
 
 import json
 from pathlib import Path

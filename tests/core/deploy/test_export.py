@@ -241,7 +241,7 @@ def test_eval_scores_an_exported_model_as_it_scores_the_checkpoint(tmp_path_fact
     """`oebevseg eval` on the .onnx (backend auto) and on its checkpoint, side by side on the
     synthetic world's val split: the same IoU and vehicle scores, up to the cells whose
     probability lies within onnxruntime's rounding of 0.5 (an untrained model has many)."""
-    from oebevseg_core.engine.evaluate import evaluate_checkpoints
+    from oebevseg_core.deploy.scoring import evaluate_checkpoints
 
     model, path = export_of("cl", tmp_path_factory)
     ckpt = save_checkpoint(path.with_suffix(".pt"), model)

@@ -34,7 +34,7 @@ from oebevseg_core.models.bev_resample import ego_plane_T, resample_outputs
 from oebevseg_core.rig import optical_rotation
 from oebevseg_core.types import CAMERA_ORDER
 from oebevseg_ros.cli.training import BEV_FRAME_WORDS
-from tests.engine.conftest import WORLD
+from tests.core.engine.conftest import WORLD
 from tests.helpers.simplebev import fixture_config, write_imported_checkpoint
 
 CLI = [sys.executable, "-m", "oebevseg_ros.cli"]

@@ -7,16 +7,16 @@ from pathlib import Path
 
 import numpy as np
 
+from oebevseg_core.deploy.scoring import evaluate_checkpoints
 from oebevseg_core.engine.batch import predict
 from oebevseg_core.engine.checkpoint import load_checkpoint
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.data import open_split
-from oebevseg_core.engine.evaluate import evaluate_checkpoints
 from oebevseg_core.engine.instance_metric import InstanceCounts
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
 from oebevseg_core.instances import vehicles
 
-DEMO = Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt"
+DEMO = Path(__file__).resolve().parents[3] / "models" / "demo_cl.pt"
 
 
 def test_demo_checkpoint_is_small_loads_with_weights_only_and_records_its_run():

@@ -15,7 +15,7 @@ from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.data import open_split
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
 from tests.clitools import run_main
-from tests.engine.conftest import WORLD
+from tests.core.engine.conftest import WORLD
 
 CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
 

@@ -20,7 +20,7 @@ from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.runlog import read_log
 from oebevseg_core.engine.trainer import Trainer, one_cycle
 from tests.clitools import run_main
-from tests.engine.conftest import MODEL_ARGS, SMALL_MODEL, WORLD
+from tests.core.engine.conftest import MODEL_ARGS, SMALL_MODEL, WORLD
 
 CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
 
@@ -30,13 +30,14 @@ def losses(run_dir, key="total"):
 
 
 def test_one_step_changes_the_loss_and_every_parameter(train_cfg, tmp_path):
-    from oebevseg_core.engine.data import BevTrainingData, collate_numpy, open_split
+    from oebevseg_core.engine.data import BevTrainingData, open_split
+    from oebevseg_core.preprocess import collate
 
     cfg = replace(train_cfg, steps=1)
     t = Trainer(SMALL_MODEL, cfg, tmp_path, device="cpu", progress=False, tensorboard=False)
     data = BevTrainingData(open_split(cfg, SMALL_MODEL, "train"), SMALL_MODEL, cfg,
                            augment=False)
-    batch = to_device(collate_numpy([data[0]]), torch.device("cpu"))
+    batch = to_device(collate([data[0]]), torch.device("cpu"))
 
     def loss_now() -> float:
         with torch.no_grad():
@@ -256,7 +257,8 @@ def test_the_trainer_itself_refuses_a_resume_under_another_model_config(trained_
 
 
 def test_predict_is_run_batch_on_prepared_frames(train_cfg, tmp_path):
-    from oebevseg_core.engine.data import BevTrainingData, collate_numpy, open_split
+    from oebevseg_core.engine.data import BevTrainingData, open_split
+    from oebevseg_core.preprocess import collate
 
     torch.manual_seed(0)
     t = Trainer(SMALL_MODEL, train_cfg, tmp_path, device="cpu", progress=False,
@@ -267,7 +269,7 @@ def test_predict_is_run_batch_on_prepared_frames(train_cfg, tmp_path):
     frames = [data.sample(i).frame for i in range(2)]
     preds = predict(net, frames)
     with torch.no_grad():
-        out = run_batch(net, to_device(collate_numpy([data[0], data[1]]), torch.device("cpu")))
+        out = run_batch(net, to_device(collate([data[0], data[1]]), torch.device("cpu")))
     for i, p in enumerate(preds):
         np.testing.assert_allclose(p.vehicle_prob, torch.sigmoid(out.outputs["seg"][i, 0]),
                                    rtol=1e-5, atol=1e-6)
@@ -283,7 +285,7 @@ def test_a_world_without_validation_keyframes_trains_and_says_so_once(tmp_path, 
     its last.pt (it used to end in a StopIteration traceback after its last step)."""
     from oebevseg_core.engine.config import TrainConfig
     from oebevseg_core.synth.generate import generate
-    from tests.engine.conftest import WORLD
+    from tests.core.engine.conftest import WORLD
 
     world = generate(replace(WORLD, scenes=1, samples_per_scene=2, val_fraction=0.0),
                      tmp_path / "one", progress=False)

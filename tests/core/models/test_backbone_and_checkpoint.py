@@ -140,7 +140,7 @@ def test_checkpoints_from_before_the_sweeps_moved_into_the_model_config_load(tmp
 
 
 def test_the_committed_demo_checkpoint_loads_with_its_sweeps_in_the_model_config():
-    path = Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt"
+    path = Path(__file__).resolve().parents[3] / "models" / "demo_cl.pt"
     raw = torch.load(path, weights_only=True, mmap=True)
     model, extra = load_checkpoint(path)
     assert model.cfg.lidar_sweeps == raw["model_config"].get(

@@ -12,7 +12,7 @@ from oebevseg_core.models import OEBevSeg, preset
 from oebevseg_core.models.config import MODALITIES, TABLE_II_ROWS, ModelConfig
 from oebevseg_core.models.losses import OEBevSegLoss, balanced_mse
 from oebevseg_core.models.vovnet import VoVNetEncoder
-from tests.engine.conftest import SMALL_GRID
+from tests.core.engine.conftest import SMALL_GRID
 
 ROWS = [r[1:] for r in TABLE_II_ROWS]
 
@@ -138,7 +138,7 @@ def test_bf16_autocast_predicts_what_float32_does(synth_root, nusc):
     from oebevseg_core.engine.checkpoint import load_checkpoint
     from oebevseg_core.preprocess import prepare_frame
 
-    model, _ = load_checkpoint(Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt")
+    model, _ = load_checkpoint(Path(__file__).resolve().parents[3] / "models" / "demo_cl.pt")
     model.eval()
     ds = NuScenesBevDataset(synth_root, "v1.0-mini", "train", nusc=nusc)
     prepared = [prepare_frame(ds[0].frame, model.cfg)]

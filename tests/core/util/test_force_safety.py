@@ -14,7 +14,7 @@ from oebevseg_core.util.safety import RefusedPath, check_output_path
 from tests.helpers.files import intact, precious
 
 CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 @pytest.mark.parametrize("out", ["", ".", "..", "~", "/"])
