@@ -10,13 +10,15 @@ JPEG, with the ratio. Both give the same pixels (tests/core/test_images.py).
 from __future__ import annotations
 
 import argparse
+import signal
+import sys
 
 import cv2
 import numpy as np
 from common import host_line, interleaved_medians
 
 from oebevseg_core.images import REDUCTIONS, decode_rgb
-from oebevseg_core.util.argtypes import image_size, positive_int
+from oebevseg_core.util.argtypes import image_size, int_at_least, positive_int
 
 
 def camera_jpeg(w: int, h: int, quality: int) -> bytes:
@@ -30,9 +32,11 @@ def camera_jpeg(w: int, h: int, quality: int) -> bytes:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=image_size, default="1600x900", help="WxH")
-    ap.add_argument("--quality", type=positive_int, default=90)
+    ap.add_argument("--quality", type=int_at_least(1), default=90, help="JPEG quality, 1-100")
     ap.add_argument("--rounds", type=positive_int, default=15)
     args = ap.parse_args()
+    if args.quality > 100:
+        ap.error(f"argument --quality: must be at most 100, got {args.quality}")
     w, h = args.size
     data = camera_jpeg(w, h, args.quality)
     buf = np.frombuffer(data, np.uint8)
@@ -51,4 +55,9 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops like Ctrl-C
+    try:
+        raise SystemExit(main())
+    except KeyboardInterrupt:  # nothing is written: only figures on stdout
+        print("bench_decode.py: interrupted", file=sys.stderr)
+        raise SystemExit(130) from None

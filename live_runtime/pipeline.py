@@ -99,7 +99,7 @@ class LivePipeline:
         self.sync_wait_ms: deque = deque(maxlen=200)
         self.model_wait_ms: deque = deque(maxlen=200)
         self.motion: Counter = Counter()
-        self.short_stacks: Counter = Counter()  # point topic -> frames that lacked lost sweeps
+        self.lost_sweep_frames: Counter = Counter()  # point topic -> frames missing a sweep
         self._lock = threading.Lock()
         self._ready = threading.Condition(self._lock)
         self._pending: DecidedSet | None = None
@@ -310,7 +310,7 @@ class LivePipeline:
             self.sync_wait_ms.append((built.decided.decided_ns - built.decided.received_ns) / 1e6)
             self.model_wait_ms.append((out.model_started_ns - built.prepared_ns) / 1e6)
             self.motion.update(built.report.poses)
-            self.short_stacks.update(built.report.lost_sweeps.keys())
+            self.lost_sweep_frames.update(built.report.lost_sweeps.keys())
             # Ego motion was asked for (/tf or /odom) but this frame had none: said while it
             # lasts (until a frame is compensated again).
             asked = self.topics.tf is not None or self.topics.odom is not None
@@ -379,7 +379,7 @@ class LivePipeline:
                     f"{statistics.median(self.sync_wait_ms):.1f}"
                 values["latency: frame waits for the model p50 (ms)"] = \
                     f"{statistics.median(self.model_wait_ms):.1f}"
-            for t, n in sorted(self.short_stacks.items()):
+            for t, n in sorted(self.lost_sweep_frames.items()):
                 values[f"frames with sweeps lost on the way {t}"] = str(n)
             for kind, n in sorted(self.motion.items()):
                 values[f"motion compensation: {kind}"] = str(n)

@@ -293,6 +293,3 @@ class TfPoses:
             return self.tf.span_ns(self.world, self.base)
         except TfError:
             return None
-
-    def clear(self) -> None:
-        self.tf.clear_dynamic()

@@ -57,11 +57,6 @@ class PoseBuffer:
     def __len__(self) -> int:
         return len(self._stamps)
 
-    def clear(self) -> None:
-        with self._lock:
-            self._stamps.clear()
-            self._poses.clear()
-
     @property
     def span_ns(self) -> tuple[int, int] | None:
         with self._lock:

@@ -211,7 +211,7 @@ def test_training_stage_benchmark_refuses_a_set_malloc_and_an_unusable_grid():
         bad.stderr and "Traceback" not in bad.stderr, bad.stderr
 
 
-def test_decode_benchmark_times_both_decoders_at_every_reduction():
+def test_decode_benchmark_times_both_decoders_at_every_reduction_and_refuses_bad_sizes():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_decode.py"), "--size",
                           "320x180", "--rounds", "2"],
                          capture_output=True, text=True, timeout=120, cwd=ROOT)
@@ -219,3 +219,9 @@ def test_decode_benchmark_times_both_decoders_at_every_reduction():
     rows = [line.split() for line in out.stdout.splitlines() if line.startswith("1/")]
     assert [r[0] for r in rows] == ["1/1", "1/2", "1/4", "1/8"], out.stdout
     assert all(float(v) > 0 for r in rows for v in r[1:]), out.stdout
+    for args, said in ((["--quality", "101"], "--quality: must be at most 100"),
+                       (["--size", "0x0"], "image size must be at least 1x1")):
+        bad = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_decode.py"), *args],
+                             capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert bad.returncode == 2 and said in bad.stderr and "Traceback" not in bad.stderr, \
+            bad.stderr

@@ -9,12 +9,14 @@ from pathlib import Path
 
 
 def image_size(text: str) -> tuple[int, int]:
-    """'WxH' (e.g. 1600x900) -> (W, H)."""
+    """'WxH' (e.g. 1600x900) -> (W, H), both at least 1."""
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"image size must look like 1600x900, got {text!r}") from None
+    if w < 1 or h < 1:
+        raise argparse.ArgumentTypeError(f"image size must be at least 1x1, got {text!r}")
     return w, h
 
 

@@ -52,6 +52,13 @@ def test_image_size_is_width_x_height_everywhere():
     assert model_config_from(args).image_hw == (448, 800)
 
 
+def test_an_image_size_of_nothing_is_refused_in_one_line(capsys):
+    for size in ("0x900", "1600x-5"):
+        out = run_main(capsys, "synth", "--out", "x", "--image-size", size)
+        assert out.returncode == 2 and f"image size must be at least 1x1, got '{size}'" in \
+            out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
 def test_train_names_the_multiple_of_16_it_needs(capsys):
     out = run_main(capsys, "train", "--out", "x", "--image-size", "1600x900")
     assert out.returncode == 2 and "width and height must be positive multiples of 16" \
