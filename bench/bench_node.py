@@ -33,7 +33,7 @@ from pathlib import Path
 from common import timed
 
 from bags.convert import convert
-from live_runtime.pipeline import percentile
+from live_runtime.stats import percentile
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import generate
 from oebevseg_ros.listener import Listener

@@ -1,24 +1,15 @@
-"""The live loop's records: its configuration, a decided set, a prepared frame, an output;
-and the small counters the node's diagnostics use (arrival rates, nearest-rank
-percentiles)."""
+"""The live loop's records: its configuration, a decided set, a prepared frame, an output,
+and what a frame's status says of its quality."""
 
 from __future__ import annotations
 
-import math
-from collections import deque
 from dataclasses import dataclass, field
 
 from live_runtime.frame import FrameReport
+from live_runtime.stats import StageTimes
 from live_runtime.sync import SyncedSet
 from oebevseg_core.instances import InstanceConfig, Vehicle
 from oebevseg_core.types import BevPrediction
-
-
-def percentile(values, q: float) -> float:
-    """Nearest-rank percentile (``q`` in (0, 100]): the smallest value with at least q % of the
-    values at or below it."""
-    v = sorted(values)
-    return v[max(0, min(len(v), math.ceil(q / 100 * len(v))) - 1)]
 
 
 def frame_quality(report: FrameReport, masked: tuple[str, ...], motion_asked: bool
@@ -78,15 +69,10 @@ class LiveConfig:
 class LiveOutput:
     prediction: BevPrediction
     stamp_ns: int  # the reference message's stamp
-    processing_ms: float  # frame building + inference
-    latency_ms: float  # reference message received -> prediction ready
+    times: StageTimes  # where its time went
     report: FrameReport
     masked: tuple[str, ...] = ()
-    model_started_ns: int = 0  # by the pipeline's clock
     vehicles: list[Vehicle] = field(default_factory=list)  # grouped from the prediction
-    model_ms: float = 0.0  # inference
-    prepare_ms: float = 0.0  # decoding and preprocessing the frame
-    sync_wait_ms: float = 0.0  # reference message received -> its set decided
 
 
 @dataclass
@@ -126,25 +112,3 @@ class PreparedFrame:
     report: FrameReport
     started_ns: int = 0  # when its preparation began (the node's clock)
     prepared_ns: int = 0  # when it was ready for the model
-
-
-class _Rate:
-    """Arrivals per topic over a sliding window, bounded."""
-
-    def __init__(self, window_ns: int = 2_000_000_000, keep: int = 256) -> None:
-        self.window_ns, self.keep = window_ns, keep
-        self.times: dict[str, deque] = {}
-
-    def add(self, topic: str, now: int) -> None:
-        self.times.setdefault(topic, deque(maxlen=self.keep)).append(now)
-
-    def hz(self, topic: str, now: int) -> float:
-        q = self.times.get(topic)
-        if not q:
-            return 0.0
-        recent = [t for t in q if now - t <= self.window_ns]
-        return len(recent) / (self.window_ns / 1e9)
-
-    def last(self, topic: str) -> int | None:
-        q = self.times.get(topic)
-        return q[-1] if q else None

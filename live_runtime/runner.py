@@ -3,7 +3,8 @@ preprocessing) while ``infer_threads`` threads run the model on them.
 
 Between the two stages is a one-slot hand-off. A frame is prepared only when it would be
 taken as soon as it is ready: the slot is empty and an inference thread is free, or expected
-to be free within one preparation (from the recent model and preparation times). Sets decided
+to be free within one preparation (from the stage times of recent frames, the pipeline's
+``stats``). Sets decided
 meanwhile replace each other (the newest set wins, counted as superseded), so no work goes into
 frames nobody runs and a frame does not age in the slot. With more than one
 inference thread (each with its own model process) several frames are in flight; outputs
@@ -14,10 +15,8 @@ run backwards within a pass.
 
 from __future__ import annotations
 
-import statistics
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 
 from live_runtime.pipeline import LiveOutput, LivePipeline
@@ -51,9 +50,9 @@ class LiveRunner:
         self._slot_ready = threading.Condition()
         self._gate = threading.Lock()  # held while an output is published
         self._last_out = -1  # sequence number of the newest output published
-        self._busy_since: list[float | None] = [None] * infer_threads  # a model call's start
-        self._model_s: deque = deque(maxlen=20)  # recent model calls (monotonic seconds)
-        self._prepare_s: deque = deque(maxlen=20)  # recent preparations
+        # A model call's start, by the pipeline's clock (ns): its stage times say when it is
+        # due to end.
+        self._busy_since: list[int | None] = [None] * infer_threads
         self._threads = [threading.Thread(target=self._prepare_loop, name="bev_prepare",
                                           daemon=True)]
         self._threads += [threading.Thread(target=self._infer_loop, args=(i,),
@@ -85,10 +84,12 @@ class LiveRunner:
         if self._slot is not None:
             return False
         busy = [t for t in self._busy_since if t is not None]
-        if len(busy) < len(self._busy_since) or not self._model_s:
+        stats = self.pipeline.stats
+        model_ms = stats.median("inference")
+        if len(busy) < len(self._busy_since) or model_ms is None:
             return True
-        lead = statistics.median(self._model_s) - statistics.median(self._prepare_s or [0.0])
-        return time.monotonic() >= min(busy) + lead
+        lead_ns = (model_ms - stats.median("prepare")) * 1e6
+        return self.pipeline.clock() >= min(busy) + lead_ns
 
     def _prepare_loop(self) -> None:
         seq = 0
@@ -100,11 +101,9 @@ class LiveRunner:
             pending = self.pipeline.next_set(0.2)
             if pending is None:
                 continue
-            t0 = time.monotonic()
             built = self.pipeline.prepare(pending)
-            self._prepare_s.append(time.monotonic() - t0)
             if built is None:
-                self._warn_frame(f"skipped a frame: {self.pipeline.recent_errors[-1]}")
+                self._warn_frame(f"skipped a frame: {self.pipeline.stats.recent_errors[-1]}")
                 continue
             with self._slot_ready:
                 if self._slot is not None:
@@ -114,12 +113,11 @@ class LiveRunner:
             seq += 1
 
     def _run_model(self, index: int, built):
-        """The model on ``built`` in inference thread ``index``, timed for ``_wanted``."""
+        """The model on ``built`` in inference thread ``index``, which is busy meanwhile."""
         try:
             return self.pipeline.run_model(built)
         finally:
             with self._slot_ready:
-                self._model_s.append(time.monotonic() - self._busy_since[index])
                 self._busy_since[index] = None
                 self._slot_ready.notify_all()
 
@@ -130,7 +128,7 @@ class LiveRunner:
                     self._slot_ready.wait(0.2)
                 job, self._slot = self._slot, None
                 if job is not None:
-                    self._busy_since[index] = time.monotonic()
+                    self._busy_since[index] = self.pipeline.clock()
                     self._slot_ready.notify_all()  # the slot is free again
             if job is None:
                 continue

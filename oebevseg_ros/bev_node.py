@@ -33,6 +33,7 @@ from std_msgs.msg import Float64
 
 from live_runtime.records import frame_quality
 from live_runtime.runner import LiveRunner
+from live_runtime.stats import StageTimes
 from live_runtime.topics import OUTPUT_TOPICS
 from msg_adapters.common import LazyMessage, rclpy_lookup
 from msg_adapters.outputs import OUTPUTS, frame_status, output_messages
@@ -44,7 +45,8 @@ from oebevseg_ros.params import PARAMS, check_values
 
 SENSOR_DEPTH = 32  # reader history per sensor subscription (bounded: 32 messages)
 TF_DEPTH = 100  # as tf2_ros's listeners
-STAGES = ("sync_wait", "prepare", "inference", "publish")  # ~/debug/processing_time/<stage>_ms
+# ~/debug/processing_time/<stage>_ms: the parts of the latency, and publishing
+STAGES = (*StageTimes.STAGES, "publish")
 L = rclpy_lookup
 
 
@@ -180,14 +182,15 @@ class BevParts:
 
         self._subs = []
         for cam in t.images:
-            self._subs.append(raw(t.images[cam], img_type, functools.partial(
-                pl.on_message, t.images[cam])))
+            self._subs.append(raw(t.images[cam], img_type,
+                                  functools.partial(pl.feed, t.images[cam])))
             self._subs.append(raw(t.infos[cam], CameraInfo,
-                                  functools.partial(pl.on_camera_info, cam)))
-        self._subs += [raw(topic, PointCloud2, functools.partial(pl.on_message, topic))
+                                  functools.partial(pl.feed, t.infos[cam])))
+        self._subs += [raw(topic, PointCloud2, functools.partial(pl.feed, topic))
                        for topic in ([t.lidar] if t.lidar else []) + list(t.radars.values())]
         if t.odom:  # deserialised here, so that a bad pose is counted when it comes
-            self._subs.append(self.create_subscription(Odometry, t.odom, pl.on_odom, 50))
+            self._subs.append(self.create_subscription(
+                Odometry, t.odom, functools.partial(pl.feed, t.odom), 50))
         latched = QoSProfile(depth=TF_DEPTH, history=HistoryPolicy.KEEP_LAST,
                              reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -195,20 +198,18 @@ class BevParts:
             if topic:
                 self._subs.append(self.create_subscription(
                     transform_type(), topic,
-                    lambda m, topic=topic: pl.on_transforms(topic, m), qos_tf))
+                    functools.partial(pl.feed, topic), qos_tf))
 
     def _publish(self, out) -> None:
         """One frame's outputs, its ~/debug/* values, and its status with the same values
         stamped as its grid (Autoware's debug topics are unstamped Float64s)."""
         t0 = time.perf_counter()
-        # The stages; publish is the previous output's (this one's is not done).
-        stages = {"sync_wait": out.sync_wait_ms, "prepare": out.prepare_ms,
-                  "inference": out.model_ms, "publish": self._publish_ms}
+        # The stages (StageTimes), and publishing: the previous output's (this one's is not
+        # done).
+        times = out.times.as_dict() | {"publish": self._publish_ms}
         t = self.pipeline.topics
         degraded, values = frame_quality(out.report, out.masked, bool(t.tf or t.odom))
-        values |= {f"{stage} (ms)": f"{ms:.1f}" for stage, ms in stages.items()}
-        values |= {"processing (ms)": f"{out.processing_ms:.1f}",
-                   "pipeline latency (ms)": f"{out.latency_ms:.1f}"}
+        values |= {f"{stage} (ms)": f"{ms:.1f}" for stage, ms in times.items()}
         fid = self.values["frame_id"]
         status = frame_status(L, out.stamp_ns, fid, self.get_fully_qualified_name(), degraded,
                               values)
@@ -218,10 +219,10 @@ class BevParts:
                                          self.pipeline.model_cfg.grid, fid, status,
                                          skip).items():
             self.pubs[name].publish(msg)
-        for stage, ms in stages.items():
-            self.stage_pubs[stage].publish(Float64(data=float(ms)))
-        self.proc_pub.publish(Float64(data=float(out.processing_ms)))
-        self.lat_pub.publish(Float64(data=float(out.latency_ms)))
+        for stage, pub in self.stage_pubs.items():
+            pub.publish(Float64(data=float(times[stage])))
+        self.proc_pub.publish(Float64(data=float(out.times.processing)))
+        self.lat_pub.publish(Float64(data=float(out.times.latency)))
         self._publish_ms = (time.perf_counter() - t0) * 1e3
 
     def _publish_diagnostics(self) -> None:

@@ -135,9 +135,9 @@ def open_pipeline(v: dict, resolve=None):
                                     predictor=model.predict)
         except ValueError as e:
             raise StartupError(str(e)) from None
-        if cfg.reference not in pipeline.sync_topics():
+        if cfg.reference not in pipeline.loop.sync_topics():
             raise StartupError(f"reference {cfg.reference!r} is not one of the synchronised "
-                               f"topics {pipeline.sync_topics()}")
+                               f"topics {pipeline.loop.sync_topics()}")
     except BaseException:
         model.close()
         raise

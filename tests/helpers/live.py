@@ -1,5 +1,6 @@
 """What the live-runtime tests share: the converter's input topics, a bag's messages in
-order, and a child process that echoes shared-memory frames back."""
+order, a set run through the pipeline's entry points, and a child process that echoes
+shared-memory frames back."""
 
 from __future__ import annotations
 
@@ -20,6 +21,23 @@ def bag_messages(bag):
     with AnyReader([bag], default_typestore=TYPESTORE) as r:
         return [(c.topic, r.deserialize(raw, c.msgtype)) for c, _, raw in r.messages()
                 if not c.msgtype.startswith("tf2_msgs/")]
+
+
+def inputs_of(topics: LiveTopics) -> set[str]:
+    """Every topic a node with these ``topics`` subscribes."""
+    return {*topics.images.values(), *topics.infos.values(), *topics.radars.values()} | {
+        t for t in (topics.lidar, topics.odom, topics.tf, topics.tf_static) if t}
+
+
+def run_set(pipe, pending):
+    """A decided set through the runner's entry points in this thread: ``prepare``,
+    ``run_model``, ``record``; its output, or None for a frame that could not be built."""
+    built = pipe.prepare(pending)
+    if built is None:
+        return None
+    out = pipe.run_model(built)
+    pipe.record(built, out)
+    return out
 
 
 def echo_child(conn):

@@ -10,7 +10,7 @@ import torch
 
 from bags.eval_bag import evaluate_bags, rig_path_for
 from live_runtime.frame import MASKED_EGO_T_CAM
-from live_runtime.pipeline import WARN, LiveConfig, LivePipeline, LiveTopics
+from live_runtime.pipeline import LiveConfig, LivePipeline, LiveTopics
 from live_runtime.topics import (
     GT_TOPIC,
     LIDAR_TOPIC,
@@ -19,12 +19,13 @@ from live_runtime.topics import (
     radar_topic,
 )
 from msg_adapters.common import header_stamp_ns
+from msg_adapters.status import ERROR, OK, WARN
 from oebevseg_core.engine.batch import predict
 from oebevseg_core.engine.checkpoint import load_checkpoint, save_checkpoint
 from oebevseg_core.models import preset
 from oebevseg_core.models.oebevseg import OEBevSeg
 from oebevseg_core.rig_yaml import load_rig
-from tests.helpers.live import TOPICS, bag_messages
+from tests.helpers.live import TOPICS, bag_messages, inputs_of, run_set
 from tests.helpers.simplebev import write_imported_checkpoint
 
 DEMO = Path(__file__).resolve().parents[2] / "models" / "demo_cl.pt"
@@ -39,18 +40,14 @@ class Clock:
 
 
 def feed(pipe, msgs, skip=()):
+    """Every message the node would subscribe (less ``skip``) into the pipeline in order;
+    the sets it hands out, each taken at once."""
+    taken = inputs_of(pipe.topics) - set(skip)
     sets = []
     for topic, msg in msgs:
-        if topic in skip:
+        if topic not in taken:
             continue
-        if topic == ODOM_TOPIC:
-            pipe.on_odom(msg)  # may hand out a set that waited for this pose
-        elif topic.endswith("camera_info"):
-            pipe.on_camera_info(topic.split("/")[1], msg)
-        elif topic in pipe.sync.topics or topic in TOPICS.images.values():
-            pipe.on_message(topic, msg)
-        else:
-            continue
+        pipe.feed(topic, msg)  # odometry may hand out a set that waited for this pose
         p = pipe.next_set(0)
         if p is not None:
             sets.append(p)
@@ -83,7 +80,7 @@ def test_fed_in_order_a_bag_gives_eval_bag_s_predictions(bags_dir, tmp_path, mod
         time.sleep(0.15 + pipe.cfg.tick_grace_ns / 1e9)
         sets.append(pipe.next_set(0))
     assert len(sets) == 3  # (for cr, a radar message after the window closed it already)
-    outs = [pipe.process(p) for p in sets]
+    outs = [run_set(pipe, p) for p in sets]
     result, _ = evaluate_bags(ckpt, [bag], tmp_path / "out", device="cpu",
                               keep_predictions=True, progress=False)
     want = {s: p for (_, s), p in result.predictions.items()}
@@ -91,8 +88,8 @@ def test_fed_in_order_a_bag_gives_eval_bag_s_predictions(bags_dir, tmp_path, mod
     for o in outs:
         np.testing.assert_allclose(o.prediction.vehicle_prob, want[o.stamp_ns].vehicle_prob,
                                    atol=1e-6)
-        assert set(o.report.poses) == {"exact"} and o.processing_ms > 0
-    assert pipe.published == 3 and pipe.superseded == 0
+        assert set(o.report.poses) == {"exact"} and o.times.processing > 0
+    assert pipe.stats.published == 3 and pipe.stats.superseded == 0
 
 
 def test_the_newest_complete_set_wins(bags_dir):
@@ -102,24 +99,25 @@ def test_the_newest_complete_set_wins(bags_dir):
     pipe = LivePipeline(model, load_rig(rig_path_for(bag)), TOPICS,
                         LiveConfig(reference=LIDAR_TOPIC), clock=clock)
     for topic, msg in bag_messages(bag):  # nobody takes the sets while they come
-        if topic in pipe.sync.topics:
-            pipe.on_message(topic, msg)
+        if topic in pipe.loop.sync.topics:
+            pipe.feed(topic, msg)
     gt = sorted(header_stamp_ns(m) for t, m in bag_messages(bag) if t == GT_TOPIC)
     pending = pipe.next_set(0)  # two keyframes were complete: the second is kept
-    assert pending.synced.stamp_ns == gt[1] and pipe.superseded == 1
+    assert pending.synced.stamp_ns == gt[1] and pipe.stats.superseded == 1
     assert pipe.next_set(0) is None
     clock.t += 10**9  # a second without messages: the last keyframe's window has closed
     last = pipe.next_set(0)
     assert last.synced.stamp_ns == gt[2]
     for p in (pending, last):  # the clock stands still while they run
-        pipe.process(p)
+        run_set(pipe, p)
     level, _, values = pipe.diagnostics()
     assert values["sets superseded (newest wins)"] == "1"
     # Where the latency went: the last set waited the second for its window (the first none),
     # and neither frame waited for the model.
-    assert list(pipe.sync_wait_ms) == [0.0, 1000.0] and list(pipe.model_wait_ms) == [0.0, 0.0]
-    assert values["latency: sync window p50 (ms)"] == "500.0"
-    assert values["latency: frame waits for the model p50 (ms)"] == "0.0"
+    times = pipe.stats.times
+    assert [t.sync_wait for t in times] == [0.0, 1000.0] and [t.model_wait for t in times] == \
+        [0.0, 0.0]
+    assert values["sync_wait p50 (ms)"] == "500.0" and values["model_wait p50 (ms)"] == "0.0"
 
 
 def _two_sets_held_open(bags_dir):
@@ -137,11 +135,11 @@ def _two_sets_held_open(bags_dir):
     gt = sorted(header_stamp_ns(m) for t, m in msgs if t == GT_TOPIC)
     last = None
     for topic, msg in msgs:
-        if topic in pipe.sync.topics and header_stamp_ns(msg) <= gt[1] + 100_000_000:
+        if topic in pipe.loop.sync.topics and header_stamp_ns(msg) <= gt[1] + 100_000_000:
             clock.t = max(clock.t, header_stamp_ns(msg))
-            pipe.on_message(topic, msg)
+            pipe.feed(topic, msg)
             last = msg if topic == LIDAR_TOPIC else last
-    assert pipe._pending is None and pipe.superseded == 0  # nothing decided yet
+    assert pipe._pending is None and pipe.stats.superseded == 0  # nothing decided yet
     return pipe, clock, gt, last
 
 
@@ -153,16 +151,16 @@ def test_one_message_that_decides_two_sets_keeps_the_newer(bags_dir):
     stamp = dataclasses.replace(lidar.header.stamp, sec=later // 10**9,
                                 nanosec=later % 10**9)
     clock.t = later
-    pipe.on_message(LIDAR_TOPIC, dataclasses.replace(
+    pipe.feed(LIDAR_TOPIC, dataclasses.replace(
         lidar, header=dataclasses.replace(lidar.header, stamp=stamp)))
-    assert pipe._pending.stamp_ns == gt[1] and pipe.superseded == 1
+    assert pipe._pending.stamp_ns == gt[1] and pipe.stats.superseded == 1
 
 
 def test_one_tick_that_decides_two_sets_keeps_the_newer(bags_dir):
     pipe, clock, gt, _ = _two_sets_held_open(bags_dir)
     clock.t += 5 * 10**9  # no message, but the clock has passed both windows
     pending = pipe.next_set(0)
-    assert pending.stamp_ns == gt[1] and pipe.superseded == 1
+    assert pending.stamp_ns == gt[1] and pipe.stats.superseded == 1
     assert pipe.next_set(0) is None
 
 
@@ -186,11 +184,11 @@ def test_the_clock_decides_a_last_set_only_after_a_grace_for_late_messages(bags_
                             LiveConfig(reference=LIDAR_TOPIC), clock=clock)
         for topic, msg in last:
             if topic != late:
-                pipe.on_message(topic, msg)
+                pipe.feed(topic, msg)
         clock.t += 60_000_000 + 100_000_000  # the window closed 100 ms ago by the clock
         assert pipe.next_set(0) is None  # ... but within the grace: not decided yet
         if come_late:
-            pipe.on_message(*held[0])
+            pipe.feed(*held[0])
         clock.t += pipe.cfg.tick_grace_ns
         got = pipe.next_set(0)
         if come_late:
@@ -198,7 +196,7 @@ def test_the_clock_decides_a_last_set_only_after_a_grace_for_late_messages(bags_
             assert late in got.synced.messages
         else:
             assert got is None
-            assert pipe.sync.drop_counts[(LIDAR_TOPIC, "no partner")] == 1
+            assert pipe.loop.sync.drop_counts[(LIDAR_TOPIC, "no partner")] == 1
 
 
 def test_a_stale_camera_is_masked_out_in_degraded_mode(bags_dir):
@@ -211,9 +209,9 @@ def test_a_stale_camera_is_masked_out_in_degraded_mode(bags_dir):
                                    stale_timeout_ns=10**9), clock=clock)
     msgs = bag_messages(bag)
     clock.t = 5 * 10**9  # CAM_BACK never came: stale once the timeout has passed
-    for topic in pipe.sync_topics():
+    for topic in pipe.loop.sync_topics():
         if topic != image_topic("CAM_BACK"):
-            pipe.rates.add(topic, clock.t)
+            pipe.stats.rates.add(topic, clock.t)
     level, message, values = pipe.diagnostics()
     assert level == WARN and image_topic("CAM_BACK") in message
     assert values["masked cameras"] == "CAM_BACK"
@@ -221,7 +219,7 @@ def test_a_stale_camera_is_masked_out_in_degraded_mode(bags_dir):
     clock.t += 10**9
     sets.append(pipe.next_set(0))
     assert len(sets) == 3 and all(s.masked == ("CAM_BACK",) for s in sets)
-    out = pipe.process(sets[0])
+    out = run_set(pipe, sets[0])
     assert out is not None and out.masked == ("CAM_BACK",)
 
 
@@ -257,8 +255,6 @@ def test_a_masked_camera_contributes_nothing():
 def test_inputs_without_outputs_for_the_output_timeout_turn_diagnostics_error(bags_dir):
     """The model hangs: messages keep coming, nothing is published. ERROR once the output
     timeout has passed since the last output (or the first input), OK again after one."""
-    from live_runtime.pipeline import ERROR, OK
-
     bag = bags_dir / "scene-0001"
     torch.manual_seed(0)
     model = OEBevSeg(preset("tiny", modality="cl", image_hw=(64, 112))).eval()
@@ -270,14 +266,14 @@ def test_inputs_without_outputs_for_the_output_timeout_turn_diagnostics_error(ba
     sets = feed(pipe, msgs)  # inputs arrive (at clock 0); nothing is processed
     clock.t = 2 * 10**9
     for topic in pipe.watched_topics():
-        pipe.rates.add(topic, clock.t)
+        pipe.stats.rates.add(topic, clock.t)
     assert pipe.diagnostics()[0] != ERROR  # 2 s without output: not yet
     clock.t = 4 * 10**9
     for topic in pipe.watched_topics():
-        pipe.rates.add(topic, clock.t)
+        pipe.stats.rates.add(topic, clock.t)
     level, message = pipe.diagnostics()[:2]
     assert level == ERROR and "nothing was published for 4 s" in message, message
-    assert pipe.process(sets[0]) is not None  # an output: fine again
+    assert run_set(pipe, sets[0]) is not None  # an output: fine again
     assert pipe.diagnostics()[0] == OK
     clock.t = 20 * 10**9  # and no inputs for long: stale (WARN), not this ERROR
     assert pipe.diagnostics()[0] != ERROR
@@ -287,8 +283,6 @@ def test_frames_without_ego_motion_are_a_warning(bags_dir):
     """Odometry (or /tf) asked for but none comes: each frame goes out with static poses,
     and /diagnostics says so (WARN, the silent topic stale and the reason) instead of
     "running"; with odometry, not."""
-    from live_runtime.pipeline import WARN
-
     bag = bags_dir / "scene-0001"
     model, _ = load_checkpoint(DEMO)
     said = {}
@@ -299,7 +293,7 @@ def test_frames_without_ego_motion_are_a_warning(bags_dir):
                             LiveConfig(reference=LIDAR_TOPIC, stale_timeout_ns=10**12))
         sets = feed(pipe, bag_messages(bag), skip=skip)
         assert sets and pipe.diagnostics()[2]["ego motion of the last frame"] == "no frame yet"
-        pipe.process(sets[0])
+        run_set(pipe, sets[0])
         said[name] = pipe.diagnostics()
     level, message, values = said["without"]
     assert level == WARN and message == ("stale: /odom; no ego motion: the last frame was built "
@@ -319,7 +313,7 @@ def test_the_error_table_is_keyed_by_kind_bounded_and_the_level_recovers(bags_di
     """A flaky sensor's errors of one kind but ever new sizes are one key (the details in the
     value), the table never holds more than MAX_ERROR_KEYS, and once the inputs have been good
     for ERROR_HOLD_NS the level is OK again with the counts kept."""
-    from live_runtime.pipeline import ERROR_HOLD_NS, MAX_ERROR_KEYS, OK
+    from live_runtime.stats import ERROR_HOLD_NS, MAX_ERROR_KEYS
 
     bag = bags_dir / "scene-0001"
     clock = Clock()
@@ -333,7 +327,7 @@ def test_the_error_table_is_keyed_by_kind_bounded_and_the_level_recovers(bags_di
     for i in range(2 * MAX_ERROR_KEYS):
         pipe.count_error("/CAM_FRONT/image_rect_compressed", f"odd kind {'x' * i}")
     for topic in pipe.watched_topics():
-        pipe.rates.add(topic, clock.t)
+        pipe.stats.rates.add(topic, clock.t)
     level, message, values = pipe.diagnostics()
     errors = {k: v for k, v in values.items() if k.startswith("errors")}
     key = f"errors {LIDAR_TOPIC}: PointCloud2 of N points over max_cloud_points N, dropped " \
@@ -348,7 +342,7 @@ def test_the_error_table_is_keyed_by_kind_bounded_and_the_level_recovers(bags_di
     assert level == WARN and message.startswith(f"{100 + 2 * MAX_ERROR_KEYS} bad messages")
     clock.t += ERROR_HOLD_NS + 10**9
     for topic in pipe.watched_topics():
-        pipe.rates.add(topic, clock.t)
+        pipe.stats.rates.add(topic, clock.t)
     level, message, values = pipe.diagnostics()
     assert level == OK and message == (f"running ({100 + 2 * MAX_ERROR_KEYS} bad messages so "
                                        "far, none for 11 s)"), message

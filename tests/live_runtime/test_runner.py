@@ -9,13 +9,13 @@ import pytest
 from bags.eval_bag import rig_path_for
 from live_runtime.pipeline import LiveConfig, LivePipeline
 from live_runtime.runner import LiveRunner
-from live_runtime.topics import GT_TOPIC, LIDAR_TOPIC, ODOM_TOPIC
+from live_runtime.topics import GT_TOPIC, LIDAR_TOPIC
 from msg_adapters.common import header_stamp_ns
 from oebevseg_core.engine.batch import predict_prepared
 from oebevseg_core.models import preset
 from oebevseg_core.models.oebevseg import OEBevSeg
 from oebevseg_core.rig_yaml import load_rig
-from tests.helpers.live import TOPICS, bag_messages
+from tests.helpers.live import TOPICS, bag_messages, inputs_of
 
 
 class BagClock:
@@ -40,16 +40,13 @@ def wait_for(condition, what, timeout_s: float = 120.0) -> None:
 def feed_on_clock(pipe, clock, messages, before_lidar) -> None:
     """Each message into the pipeline at its own stamp on ``clock`` (``before_lidar()`` first
     for a LiDAR message), then the clock past every window: the last set is decided by it."""
+    inputs = inputs_of(pipe.topics)
     for topic, msg in messages:
         clock.t = max(clock.t, header_stamp_ns(msg))
-        if topic == ODOM_TOPIC:
-            pipe.on_odom(msg)
-        elif topic.endswith("camera_info"):
-            pipe.on_camera_info(topic.split("/")[1], msg)
-        elif topic in pipe.sync.topics:
+        if topic in inputs:
             if topic == LIDAR_TOPIC:
                 before_lidar()
-            pipe.on_message(topic, msg)
+            pipe.feed(topic, msg)
     clock.t += 10 * 10**9
 
 
@@ -81,9 +78,9 @@ def run_bag(bag, infer_threads: int, hold_first: bool):
     offered = []  # every set the sync decided, in order
     offer = pipe._offer
     pipe._offer = lambda sets, now: (offered.extend(s.stamp_ns for s in sets), offer(sets, now))
-    dropped = lambda: pipe.superseded + sum(pipe.errors.values())  # noqa: E731
-    left = lambda: pipe.published + dropped()  # noqa: E731
-    state = lambda: (calls, published, offered, pipe.recent_errors)  # noqa: E731
+    dropped = lambda: pipe.stats.superseded + sum(pipe.stats.errors.values())  # noqa: E731
+    left = lambda: pipe.stats.published + dropped()  # noqa: E731
+    state = lambda: (calls, published, offered, pipe.stats.recent_errors)  # noqa: E731
     runner = LiveRunner(pipe, publish, infer_threads=infer_threads)
     runner.start()
     try:
@@ -103,7 +100,7 @@ def keyframes(bags_dir):
 
 def test_one_inference_thread_publishes_every_frame_in_order(bags_dir, keyframes):
     published, pipe, runner, _ = run_bag(bags_dir / "scene-0001", 1, hold_first=False)
-    assert published == keyframes and pipe.published == 3 and pipe.superseded == 0
+    assert published == keyframes and pipe.stats.published == 3 and pipe.stats.superseded == 0
     assert runner.alive == []
 
 
@@ -113,7 +110,7 @@ def test_a_frame_that_finishes_after_a_newer_one_is_dropped_as_superseded(bags_d
     published, pipe, runner, calls = run_bag(bags_dir / "scene-0001", 2, hold_first=True)
     assert sorted(calls) == keyframes  # the model ran on all three
     assert published == keyframes[1:]
-    assert pipe.published == 2 and pipe.superseded == 1 and len(pipe.latency_ms) == 2
+    assert pipe.stats.published == 2 and pipe.stats.superseded == 1 and len(pipe.stats.times) == 2
     assert runner.alive == []
 
 
@@ -147,9 +144,10 @@ def test_frames_are_prepared_only_when_a_model_will_take_them(sweeps_bag):
     try:
         feed_on_clock(pipe, clock, messages, before_lidar=lambda: time.sleep(0.1))  # 10 Hz
         # The last set, decided by the clock, is the newest: nothing supersedes it.
-        wait_for(lambda: calls[-1:] == [last] and pipe.published == len(calls),
-                 lambda: (prepared, calls, pipe.published), 60)
+        wait_for(lambda: calls[-1:] == [last] and pipe.stats.published == len(calls),
+                 lambda: (prepared, calls, pipe.stats.published), 60)
     finally:
         runner.stop()
-    assert len(calls) >= 3 and pipe.superseded >= 2 * len(calls), (calls, pipe.superseded)
+    superseded = pipe.stats.superseded
+    assert len(calls) >= 3 and superseded >= 2 * len(calls), (calls, superseded)
     assert prepared == calls
