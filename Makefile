@@ -2,7 +2,8 @@
 #   make demo   the main job: synthetic world -> bags -> live bev_node -> recorded outputs ->
 #               IoU table and pictures (oebevseg demo)
 #   make test   run the test suite
-# Both create .venv from requirements.txt + constraints.txt the first time and reuse it afterwards;
+# Both create .venv from requirements.txt + constraints.txt the first time and reuse it afterwards
+# (installed by uv with pip's configuration, or by pip: oebevseg_ros/install_requirements.py);
 # the venv step also compiles the model's CPU kernels (oebevseg_core/ops/build.py; optional).
 
 PY      ?= python3
@@ -15,9 +16,9 @@ DEMO    ?= out/demo
 
 venv: $(STAMP)
 
-$(STAMP): requirements.txt constraints.txt setup.py setup.cfg $(wildcard interfaces/*/*.* interfaces/*/msg/*)
+$(STAMP): requirements.txt constraints.txt setup.py setup.cfg oebevseg_ros/install_requirements.py $(wildcard interfaces/*/*.* interfaces/*/msg/*)
 	test -x $(VPY) || $(PY) -m venv $(VENV)
-	$(VPY) -m pip install --quiet -r requirements.txt -c constraints.txt
+	$(VPY) -m oebevseg_ros.install_requirements requirements.txt constraints.txt
 	$(VPY) -m pip install --quiet --no-deps --no-build-isolation -e . --config-settings editable_mode=compat
 	$(VPY) -m oebevseg_core.ops.build
 	$(VPY) -m oebevseg_ros.build_interfaces
