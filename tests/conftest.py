@@ -10,6 +10,7 @@ import pytest
 
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import generate
+from tests.helpers.once import made_once
 from tests.lookup_fixture import lookup  # noqa: F401 - a fixture for every package's tests
 
 # The workers of a parallel run (pytest-xdist, `-n`) share the cores: each worker, and every
@@ -42,8 +43,10 @@ SMALL = SynthConfig(scenes=2, samples_per_scene=3, seed=3, image_width=480, imag
 
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory) -> Path:
-    """A 2-scene x 3-keyframe world at 480x270 with instance masks (about 5 s)."""
-    return generate(SMALL, tmp_path_factory.mktemp("synth") / "nuscenes", progress=False)
+    """A 2-scene x 3-keyframe world at 480x270 with instance masks (about 10 s)."""
+    made = made_once(tmp_path_factory, "synth",
+                     lambda out: generate(SMALL, out / "nuscenes", progress=False))
+    return made / "nuscenes"
 
 
 @pytest.fixture(scope="session")
@@ -53,12 +56,13 @@ def sweeps_bag(tmp_path_factory) -> Path:
     camera arrives, about 20 a second."""
     from bags.convert import convert
 
-    root = tmp_path_factory.mktemp("sweeps")
-    world = generate(SynthConfig(scenes=1, samples_per_scene=5, seed=7, image_width=320,
-                                 image_height=180, camera_hz=12.0, workers=1),
-                     root / "ns", progress=False)
-    convert(world, "v1.0-mini", root / "bags", workers=1, progress=False)
-    return root / "bags" / "scene-0001"
+    def make(root: Path) -> None:
+        world = generate(SynthConfig(scenes=1, samples_per_scene=5, seed=7, image_width=320,
+                                     image_height=180, camera_hz=12.0, workers=1),
+                         root / "ns", progress=False)
+        convert(world, "v1.0-mini", root / "bags", workers=1, progress=False)
+
+    return made_once(tmp_path_factory, "sweeps", make) / "bags" / "scene-0001"
 
 
 @pytest.fixture(scope="session")
@@ -73,9 +77,8 @@ def bags_dir(synth_root, tmp_path_factory):
     """The session world converted to bags (one per scene, with rig YAMLs)."""
     from bags.convert import convert
 
-    out = tmp_path_factory.mktemp("bags")
-    convert(synth_root, "v1.0-mini", out, workers=1, progress=False)
-    return out
+    return made_once(tmp_path_factory, "bags", lambda out: convert(
+        synth_root, "v1.0-mini", out, workers=1, progress=False))
 
 
 def require_cpu_kernels() -> None:

@@ -35,12 +35,15 @@ def frames(checkpoint, nusc, synth_root):
 
 
 def test_predictions_equal_the_in_process_ones(checkpoint, frames):
+    """The child sends the configs too, so that the node's process needs no copy of the
+    network to build its pipeline."""
     model, _ = load_checkpoint(checkpoint)
     model.eval()
     torch.set_num_threads(1)
     want = predict_prepared(model, frames, [1, 2])
     mp = ModelProcess(checkpoint, threads=1)
     try:
+        assert mp.model_config == model.cfg  # the sweep counts included
         got = mp.predict(frames, [1, 2])
         assert mp.threads == 1 and mp.last_model_s > 0 and mp.warm_up_s > 0
     finally:
@@ -136,17 +139,10 @@ def test_a_bad_checkpoint_fails_at_start_naming_it(tmp_path):
         ModelProcess(bad)
 
 
-def test_the_child_sends_the_configs_so_the_parent_needs_no_model(checkpoint, frames):
-    """The node builds its pipeline from these alone (its process holds no copy of the
-    network); a pipeline given only a ModelConfig refuses to run without a predictor."""
+def test_a_pipeline_given_only_a_model_config_needs_a_predictor(checkpoint):
     from live_runtime.pipeline import LiveConfig, LivePipeline, LiveTopics
 
     model, _ = load_checkpoint(checkpoint)
-    mp = ModelProcess(checkpoint, threads=1)
-    try:
-        assert mp.model_config == model.cfg  # the sweep counts included
-    finally:
-        mp.close()
     with pytest.raises(ValueError, match="needs a predictor"):
         LivePipeline(model.cfg, None, LiveTopics(images={}, infos={}), LiveConfig(reference="x"))
 

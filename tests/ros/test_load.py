@@ -20,7 +20,7 @@ from oebevseg_core.synth.generate import generate
 from oebevseg_ros.listener import Listener
 from tests.helpers.node import DEMO, params_file, start_node, values_of
 
-LOOP_S = 15.0
+LOOP_S = 10.0  # about 20 outputs at 2 cores' rate, several loops of the 4-keyframe bag
 
 
 def test_nuscenes_rates_newest_wins_and_published_keyframes_are_eval_bag_s(

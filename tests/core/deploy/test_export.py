@@ -30,11 +30,13 @@ def export_of(modality: str, tmp_path_factory):
     return _EXPORTS[modality]
 
 
-# Camera-only and camera + points: radar and LiDAR reach the model alike, as a points_bev of
-# their own channel count (each export takes half a minute or more on two cores).
-@pytest.fixture(scope="module", params=["c", "cl"])
-def exported(request, tmp_path_factory):
-    return export_of(request.param, tmp_path_factory)
+# Camera + points, the inputs of every fused row (radar and LiDAR reach the model alike, as a
+# points_bev of their own channel count). A camera-only model is exported and held to
+# PyTorch by the export command's test below; each export takes half a minute or more on two
+# cores, so the suite makes no third.
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    return export_of("cl", tmp_path_factory)
 
 
 def random_frame(cfg, seed):
@@ -270,10 +272,11 @@ def test_an_export_takes_its_camera_count_and_the_node_refuses_another(tmp_path_
     from oebevseg_ros.live_setup import StartupError, open_pipeline
     from oebevseg_ros.params import PARAMS
 
-    model, path = export_of("c", tmp_path_factory)
-    images, K, E, _ = random_inputs(model.cfg, seed=4)
+    model, path = export_of("cl", tmp_path_factory)
+    images, K, E, points = random_inputs(model.cfg, seed=4)
     with torch.no_grad():
-        five, six = model(images[:, :5], K[:, :5], E[:, :5]), model(images, K, E)
+        five = model(images[:, :5], K[:, :5], E[:, :5], points)
+        six = model(images, K, E, points)
     assert five["seg"].shape == six["seg"].shape and not torch.equal(five["seg"], six["seg"])
     assert required_cameras(model) is None and required_cameras(OnnxModel(path)) == 6
     values = {p.name: p.default for p in PARAMS} | {
@@ -288,7 +291,7 @@ def test_an_export_takes_its_camera_count_and_the_node_refuses_another(tmp_path_
 def test_an_export_renamed_pt_is_recognised_as_onnx(tmp_path_factory, tmp_path):
     from oebevseg_core.engine.checkpoint import CheckpointError, load_checkpoint
 
-    _, path = export_of("c", tmp_path_factory)
+    _, path = export_of("cl", tmp_path_factory)
     renamed = tmp_path / "model.pt"
     renamed.write_bytes(path.read_bytes())
     with pytest.raises(CheckpointError, match="an ONNX model .*not a checkpoint: name it "

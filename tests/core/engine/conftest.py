@@ -13,6 +13,7 @@ from oebevseg_core.grid import BevGrid
 from oebevseg_core.models import preset
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import generate
+from tests.helpers.once import made_once
 
 WORLD = SynthConfig(scenes=2, samples_per_scene=4, seed=11, image_width=480, image_height=270,
                     val_fraction=0.5, workers=1)
@@ -25,7 +26,9 @@ SMALL_MODEL = preset("tiny", modality="cl", image_hw=(64, 112), grid=SMALL_GRID)
 
 @pytest.fixture(scope="session")
 def train_world(tmp_path_factory) -> Path:
-    return generate(WORLD, tmp_path_factory.mktemp("train_world") / "nuscenes", progress=False)
+    made = made_once(tmp_path_factory, "train_world",
+                     lambda out: generate(WORLD, out / "nuscenes", progress=False))
+    return made / "nuscenes"
 
 
 @pytest.fixture

@@ -4,6 +4,7 @@ to the same losses, DDP ranks agree with one process, bad checkpoints are named.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -178,9 +179,8 @@ def test_ddp_two_ranks_equal_one_process_with_the_same_global_batch(train_cfg, t
         assert d[k] == pytest.approx(s[k], rel=1e-4)
 
 
-def test_bad_checkpoints_give_one_clear_line(train_cfg, tmp_path, capsys):
-    run = tmp_path / "run"
-    subprocess.run(_train_cli(train_cfg, run, 2), check=True, capture_output=True)
+def test_bad_checkpoints_give_one_clear_line(train_cfg, trained_run, tmp_path, capsys):
+    run = shutil.copytree(trained_run, tmp_path / "run")  # 3 steps; resumed below
     last = run / "last.pt"
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
@@ -207,10 +207,10 @@ def test_bad_checkpoints_give_one_clear_line(train_cfg, tmp_path, capsys):
     assert other.returncode == 2 and "model modality (the run has 'cl')" in other.stderr
     # --resume alone continues the run where it is, with the configs it carries; more steps
     # extend it.
-    more = run_main(capsys, "train", "--resume", str(last), "--steps", "3", "--quiet")
+    more = run_main(capsys, "train", "--resume", str(last), "--steps", "4", "--quiet")
     assert more.returncode == 0, more.stderr
-    assert "trained 3 steps" in more.stdout and str(run) in more.stdout
-    assert max(losses(run)) == 3
+    assert "trained 4 steps" in more.stdout and str(run) in more.stdout
+    assert max(losses(run)) == 4
     # Evaluation names the foreign file too.
     res = run_main(capsys, "eval", "--checkpoint", foreign, "--dataroot", train_cfg.dataroot,
                    "--version", train_cfg.version)

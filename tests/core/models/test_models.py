@@ -89,14 +89,14 @@ def test_tiny_every_ablation_and_modality(row, modality):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("row,modality", [(ROWS[0], "cr"), (ROWS[0], "cl"), (ROWS[-1], "c")])
+@pytest.mark.parametrize("row,modality", [(ROWS[0], "cl"), (ROWS[-1], "c")])
 def test_paper_widths(row, modality):
     """The paper preset's full widths, on small images and a 64 x 64 grid so that a CPU
     runs them in seconds: the same modules and channels as on the paper's 200 x 200 grid
     (a tenth of its cells, a quarter of the time a 128 x 128 one takes), every stride of the
-    decoder dividing it as it does 200. The full
-    model with each point branch, and the camera-only baseline (the camera-only full model
-    is the cr one without its radar input: test_tiny_every_ablation_and_modality runs it)."""
+    decoder dividing it as it does 200. The full model with a point branch (radar's differs
+    from LiDAR's only in its input channels: test_tiny_every_ablation_and_modality runs both),
+    and the camera-only baseline."""
     ebc, bev, pv = row
     check_forward_backward(preset("paper", image_hw=(64, 112), ebc=ebc, cioe_bev=bev,
                                   cioe_pv=pv, modality=modality,
