@@ -29,7 +29,16 @@ from live_runtime.topics import (
     image_topic,
     info_topic,
 )
-from msg_adapters.objects import T_DETECTIONS, ground_truth_array
+from msg_adapters.msg_types import (
+    T_CAMERA_INFO,
+    T_COMPRESSED_IMAGE,
+    T_DETECTION3D_ARRAY,
+    T_OCCUPANCY_GRID,
+    T_ODOMETRY,
+    T_POINT_CLOUD2,
+    T_TF_MESSAGE,
+)
+from msg_adapters.objects import ground_truth_array
 from oebevseg_core.data.nuscenes_dataset import NuScenesBevDataset, load_nuscenes
 from oebevseg_core.data.targets import make_target
 from oebevseg_core.geometry import make_transform
@@ -39,13 +48,6 @@ from oebevseg_core.types import CAMERA_ORDER, LIDAR_CHANNEL, CameraModel, Camera
 from oebevseg_core.util.files import process_alive
 from oebevseg_core.util.interrupt import signals_raise, worker_signals
 from oebevseg_core.util.safety import RefusedPath
-
-T_IMAGE = "sensor_msgs/msg/CompressedImage"
-T_INFO = "sensor_msgs/msg/CameraInfo"
-T_CLOUD = "sensor_msgs/msg/PointCloud2"
-T_TF = "tf2_msgs/msg/TFMessage"
-T_GRID = "nav_msgs/msg/OccupancyGrid"
-T_ODOM = "nav_msgs/msg/Odometry"
 
 
 @dataclass
@@ -236,7 +238,7 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
             if not sds:
                 raise ValueError(f"scene {scene_name}: no sample_data records")
             first = sm.us_to_ns(sds[0]["timestamp"])
-            bag.write("/tf_static", T_TF, first, sm.tf_static_message(calib, first))
+            bag.write("/tf_static", T_TF_MESSAGE, first, sm.tf_static_message(calib, first))
             seen_poses = set()
             for sd in sds:
                 stamp, ch, mod = sm.us_to_ns(sd["timestamp"]), sd["channel"], sd[
@@ -247,26 +249,26 @@ def convert_scene(dataroot: str | Path, version: str, scene_name: str, out: str 
                                      "translation or rotation")
                 if pose["timestamp"] not in seen_poses:
                     seen_poses.add(pose["timestamp"])
-                    bag.write("/tf", T_TF, sm.us_to_ns(pose["timestamp"]),
+                    bag.write("/tf", T_TF_MESSAGE, sm.us_to_ns(pose["timestamp"]),
                               sm.tf_pose_message(pose))
-                    bag.write(ODOM_TOPIC, T_ODOM, sm.us_to_ns(pose["timestamp"]),
+                    bag.write(ODOM_TOPIC, T_ODOMETRY, sm.us_to_ns(pose["timestamp"]),
                               sm.odom_message(pose))
                 if mod == "camera":
                     img, info = sm.camera_messages(dataroot, sd, K_by_cam[ch])
-                    bag.write(image_topic(ch), T_IMAGE, stamp, img)
-                    bag.write(info_topic(ch), T_INFO, stamp, info)
+                    bag.write(image_topic(ch), T_COMPRESSED_IMAGE, stamp, img)
+                    bag.write(info_topic(ch), T_CAMERA_INFO, stamp, info)
                 elif mod == "lidar":
-                    bag.write(f"/{ch}", T_CLOUD, stamp, sm.lidar_message(dataroot, sd))
+                    bag.write(f"/{ch}", T_POINT_CLOUD2, stamp, sm.lidar_message(dataroot, sd))
                     if sd["is_key_frame"]:
                         sample = nusc.get("sample", sd["sample_token"])
                         boxes = ds.vehicle_boxes(sample, ds.ego_T_global(sample))
-                        bag.write(GT_TOPIC, T_GRID, stamp,
+                        bag.write(GT_TOPIC, T_OCCUPANCY_GRID, stamp,
                                   sm.gt_grid_message(make_target(grid, boxes), grid, stamp))
-                        bag.write(GT_OBJECTS_TOPIC, T_DETECTIONS, stamp,
+                        bag.write(GT_OBJECTS_TOPIC, T_DETECTION3D_ARRAY, stamp,
                                   ground_truth_array(lookup, boxes, stamp))
                         keyframes += 1
                 else:
-                    bag.write(f"/{ch}", T_CLOUD, stamp, sm.radar_message(dataroot, sd))
+                    bag.write(f"/{ch}", T_POINT_CLOUD2, stamp, sm.radar_message(dataroot, sd))
         finish_bag(tmp, final)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

@@ -45,7 +45,7 @@ from live_runtime.topics import (
 )
 from msg_adapters.common import LazyMessage, message_stamp_ns
 from msg_adapters.errors import MessageError, PartlyUsedMessage
-from msg_adapters.objects import T_DETECTIONS
+from msg_adapters.msg_types import T_DETECTION3D_ARRAY
 from msg_adapters.outputs import OUTPUTS, frame_status, output_messages
 from oebevseg_core.engine.evaluate import Scores
 from oebevseg_core.engine.instance_metric import InstanceCounts
@@ -258,7 +258,7 @@ class BagEvaluator:
         result.counts.update(predicted_cells(pred.vehicle_prob), vehicle, visibility)
         if kf.objects_raw is not None:
             boxes, true_map = ground_truth_instances(
-                TYPESTORE.deserialize_cdr(kf.objects_raw, T_DETECTIONS), visibility,
+                TYPESTORE.deserialize_cdr(kf.objects_raw, T_DETECTION3D_ARRAY), visibility,
                 self.cfg.grid)
             result.instances.update(found, labels, boxes, true_map, visibility)
         result.motion.update(prepared.report.poses)

@@ -17,6 +17,19 @@ from msg_adapters.camera_info import make_camera_info
 from msg_adapters.common import make_header
 from msg_adapters.grid import GridInfo, occupancy_grid
 from msg_adapters.image import make_compressed_image
+from msg_adapters.msg_types import (
+    T_ODOMETRY,
+    T_POINT,
+    T_POSE,
+    T_POSE_WITH_COVARIANCE,
+    T_QUATERNION,
+    T_TF_MESSAGE,
+    T_TRANSFORM,
+    T_TRANSFORM_STAMPED,
+    T_TWIST,
+    T_TWIST_WITH_COVARIANCE,
+    T_VECTOR3,
+)
 from msg_adapters.pointcloud2 import array_to_pointcloud2
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.images import image_bytes_problem
@@ -71,16 +84,16 @@ def radar_message(dataroot: Path, sd: dict):
 def _transform(parent: str, child: str, stamp_ns: int, translation, rotation_wxyz):
     w, x, y, z = (float(v) for v in rotation_wxyz)
     tx, ty, tz = (float(v) for v in translation)
-    return lookup("geometry_msgs/msg/TransformStamped")(
+    return lookup(T_TRANSFORM_STAMPED)(
         header=make_header(lookup, stamp_ns, parent), child_frame_id=child,
-        transform=lookup("geometry_msgs/msg/Transform")(
-            translation=lookup("geometry_msgs/msg/Vector3")(x=tx, y=ty, z=tz),
-            rotation=lookup("geometry_msgs/msg/Quaternion")(x=x, y=y, z=z, w=w)))
+        transform=lookup(T_TRANSFORM)(
+            translation=lookup(T_VECTOR3)(x=tx, y=ty, z=tz),
+            rotation=lookup(T_QUATERNION)(x=x, y=y, z=z, w=w)))
 
 
 def tf_static_message(calibrations: list[tuple[str, str, dict]], stamp_ns: int):
     """base_link -> every sensor frame; ``calibrations`` are (channel, modality, record)."""
-    return lookup("tf2_msgs/msg/TFMessage")(transforms=[
+    return lookup(T_TF_MESSAGE)(transforms=[
         _transform("base_link", frame_id(ch, mod), stamp_ns, cs["translation"], cs["rotation"])
         for ch, mod, cs in calibrations])
 
@@ -88,7 +101,7 @@ def tf_static_message(calibrations: list[tuple[str, str, dict]], stamp_ns: int):
 def tf_pose_message(ego_pose: dict):
     """map -> base_link at one ego pose."""
     stamp = us_to_ns(ego_pose["timestamp"])
-    return lookup("tf2_msgs/msg/TFMessage")(transforms=[
+    return lookup(T_TF_MESSAGE)(transforms=[
         _transform("map", "base_link", stamp, ego_pose["translation"], ego_pose["rotation"])])
 
 
@@ -98,16 +111,16 @@ def odom_message(ego_pose: dict):
     stamp = us_to_ns(ego_pose["timestamp"])
     w, x, y, z = (float(v) for v in ego_pose["rotation"])
     tx, ty, tz = (float(v) for v in ego_pose["translation"])
-    vec = lookup("geometry_msgs/msg/Vector3")
-    pose = lookup("geometry_msgs/msg/Pose")(
-        position=lookup("geometry_msgs/msg/Point")(x=tx, y=ty, z=tz),
-        orientation=lookup("geometry_msgs/msg/Quaternion")(x=x, y=y, z=z, w=w))
-    return lookup("nav_msgs/msg/Odometry")(
+    vec = lookup(T_VECTOR3)
+    pose = lookup(T_POSE)(
+        position=lookup(T_POINT)(x=tx, y=ty, z=tz),
+        orientation=lookup(T_QUATERNION)(x=x, y=y, z=z, w=w))
+    return lookup(T_ODOMETRY)(
         header=make_header(lookup, stamp, "map"), child_frame_id="base_link",
-        pose=lookup("geometry_msgs/msg/PoseWithCovariance")(pose=pose,
+        pose=lookup(T_POSE_WITH_COVARIANCE)(pose=pose,
                                                             covariance=np.zeros(36)),
-        twist=lookup("geometry_msgs/msg/TwistWithCovariance")(
-            twist=lookup("geometry_msgs/msg/Twist")(linear=vec(x=0.0, y=0.0, z=0.0),
+        twist=lookup(T_TWIST_WITH_COVARIANCE)(
+            twist=lookup(T_TWIST)(linear=vec(x=0.0, y=0.0, z=0.0),
                                                     angular=vec(x=0.0, y=0.0, z=0.0)),
             covariance=np.zeros(36)))
 

@@ -34,6 +34,7 @@ from common import timed
 
 from bags.convert import convert
 from live_runtime.stats import percentile
+from msg_adapters.msg_types import T_DIAGNOSTIC_ARRAY, T_FLOAT64, T_OCCUPANCY_GRID
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import generate
 from oebevseg_ros.listener import Listener
@@ -149,10 +150,10 @@ def main() -> None:
                                  "-p", f"model_process:={args.model_process}",
                                  "-p", f"model_workers:={args.model_workers}"], env=env,
                                 stderr=subprocess.PIPE, text=True)
-        listener = Listener({"/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
-                             "/bev_node/debug/pipeline_latency_ms": "std_msgs/msg/Float64",
-                             "/bev_node/debug/processing_time_ms": "std_msgs/msg/Float64",
-                             "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+        listener = Listener({"/bev_node/output/vehicle_grid": T_OCCUPANCY_GRID,
+                             "/bev_node/debug/pipeline_latency_ms": T_FLOAT64,
+                             "/bev_node/debug/processing_time_ms": T_FLOAT64,
+                             "/diagnostics": T_DIAGNOSTIC_ARRAY})
         replay = None
         try:
             listener.wait_for("/diagnostics", timeout=120, proc=node)

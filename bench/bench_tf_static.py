@@ -13,6 +13,16 @@ import sys
 
 from common import host_line, interleaved_medians
 
+from msg_adapters.msg_types import (
+    T_HEADER,
+    T_QUATERNION,
+    T_TF_MESSAGE,
+    T_TIME,
+    T_TRANSFORM,
+    T_TRANSFORM_STAMPED,
+    T_VECTOR3,
+)
+
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -22,17 +32,17 @@ def main() -> int:
     from bags.typestore import lookup
     from live_runtime.tf_buffer import TfBuffer
 
-    T = lookup("geometry_msgs/msg/TransformStamped")
+    T = lookup(T_TRANSFORM_STAMPED)
     transforms = []
     for i in range(args.frames):  # a chain of frames, each 1 cm from its parent
-        t = T(header=lookup("std_msgs/msg/Header")(
-            stamp=lookup("builtin_interfaces/msg/Time")(sec=0, nanosec=0),
+        t = T(header=lookup(T_HEADER)(
+            stamp=lookup(T_TIME)(sec=0, nanosec=0),
             frame_id="base_link" if i == 0 else f"f{i - 1}"), child_frame_id=f"f{i}",
-            transform=lookup("geometry_msgs/msg/Transform")(
-                translation=lookup("geometry_msgs/msg/Vector3")(x=0.01, y=0.0, z=0.0),
-                rotation=lookup("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0)))
+            transform=lookup(T_TRANSFORM)(
+                translation=lookup(T_VECTOR3)(x=0.01, y=0.0, z=0.0),
+                rotation=lookup(T_QUATERNION)(x=0.0, y=0.0, z=0.0, w=1.0)))
         transforms.append(t)
-    msg = lookup("tf2_msgs/msg/TFMessage")(transforms=transforms)
+    msg = lookup(T_TF_MESSAGE)(transforms=transforms)
 
     def per_message():
         TfBuffer().add_message(msg, static=True)

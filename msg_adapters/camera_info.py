@@ -6,6 +6,7 @@ import numpy as np
 
 from msg_adapters.common import Lookup, make_header
 from msg_adapters.errors import MessageError
+from msg_adapters.msg_types import T_CAMERA_INFO, T_ROI
 
 
 def camera_info_to_intrinsics(msg) -> tuple[np.ndarray, tuple[int, int]]:
@@ -29,9 +30,9 @@ def make_camera_info(lookup: Lookup, K: np.ndarray, width: int, height: int, sta
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
     P = np.zeros((3, 4))
     P[:, :3] = K
-    roi = lookup("sensor_msgs/msg/RegionOfInterest")(x_offset=0, y_offset=0, height=0, width=0,
+    roi = lookup(T_ROI)(x_offset=0, y_offset=0, height=0, width=0,
                                                      do_rectify=False)
-    return lookup("sensor_msgs/msg/CameraInfo")(
+    return lookup(T_CAMERA_INFO)(
         header=make_header(lookup, stamp_ns, frame_id), height=int(height), width=int(width),
         distortion_model="plumb_bob", d=np.zeros(5), k=K.reshape(-1), r=np.eye(3).reshape(-1),
         p=P.reshape(-1), binning_x=0, binning_y=0, roi=roi)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from msg_adapters.errors import MessageError
+from msg_adapters.msg_types import T_HEADER, T_TIME
 
 Lookup = Callable[[str], Any]
 
@@ -44,12 +45,12 @@ def make_time(lookup: Lookup, stamp_ns: int):
     if not 0 <= stamp_ns <= MAX_STAMP_NS:
         raise MessageError(f"stamp {stamp_ns} ns is outside builtin_interfaces/Time's range "
                            f"[0, {MAX_STAMP_NS}] (int32 seconds)")
-    return lookup("builtin_interfaces/msg/Time")(sec=int(stamp_ns // 1_000_000_000),
+    return lookup(T_TIME)(sec=int(stamp_ns // 1_000_000_000),
                                                  nanosec=int(stamp_ns % 1_000_000_000))
 
 
 def make_header(lookup: Lookup, stamp_ns: int, frame_id: str):
-    return lookup("std_msgs/msg/Header")(stamp=make_time(lookup, stamp_ns), frame_id=frame_id)
+    return lookup(T_HEADER)(stamp=make_time(lookup, stamp_ns), frame_id=frame_id)
 
 
 def byte_field(cls, values: np.ndarray, typecode: str = "B"):

@@ -14,6 +14,7 @@ import numpy as np
 from msg_adapters.common import Lookup, byte_field, make_header, make_time
 from msg_adapters.errors import MessageError
 from msg_adapters.image import array_to_image, image_to_array
+from msg_adapters.msg_types import T_MAP_META_DATA, T_OCCUPANCY_GRID, T_POINT, T_POSE, T_QUATERNION
 from oebevseg_core.viz import bev_to_picture, picture_to_bev
 
 UNKNOWN = -1
@@ -64,14 +65,14 @@ def occupancy_grid(lookup: Lookup, values: np.ndarray, info: GridInfo, stamp_ns:
     if v.dtype != np.int8:
         raise MessageError(f"grid values must be int8, got {v.dtype}")
     _check_info(info)
-    pose = lookup("geometry_msgs/msg/Pose")(
-        position=lookup("geometry_msgs/msg/Point")(x=float(info.xmin), y=float(info.ymin),
+    pose = lookup(T_POSE)(
+        position=lookup(T_POINT)(x=float(info.xmin), y=float(info.ymin),
                                                    z=0.0),
-        orientation=lookup("geometry_msgs/msg/Quaternion")(x=0.0, y=0.0, z=0.0, w=1.0))
-    meta = lookup("nav_msgs/msg/MapMetaData")(
+        orientation=lookup(T_QUATERNION)(x=0.0, y=0.0, z=0.0, w=1.0))
+    meta = lookup(T_MAP_META_DATA)(
         map_load_time=make_time(lookup, stamp_ns), resolution=float(info.resolution),
         width=int(info.width), height=int(info.height), origin=pose)
-    cls = lookup("nav_msgs/msg/OccupancyGrid")
+    cls = lookup(T_OCCUPANCY_GRID)
     return cls(header=make_header(lookup, stamp_ns, frame_id), info=meta,
                data=byte_field(cls, v, "b"))
 

@@ -6,6 +6,7 @@ import numpy as np
 
 from msg_adapters.common import Lookup, as_bytes, byte_field, make_header
 from msg_adapters.errors import MessageError
+from msg_adapters.msg_types import T_COMPRESSED_IMAGE, T_IMAGE
 from oebevseg_core.images import decode_rgb
 
 # encoding -> (numpy dtype, channels)
@@ -81,7 +82,7 @@ def array_to_image(lookup: Lookup, arr: np.ndarray, encoding: str, stamp_ns: int
         a = np.clip(np.rint(a), 0, 255)  # out-of-range values saturate, never wrap
     a = np.ascontiguousarray(a, dtype=np.dtype(dtype).newbyteorder("<"))
     h, w = a.shape[:2]
-    cls = lookup("sensor_msgs/msg/Image")
+    cls = lookup(T_IMAGE)
     return cls(header=make_header(lookup, stamp_ns, frame_id), height=h, width=w,
                encoding=encoding, is_bigendian=0, step=w * ch * a.dtype.itemsize,
                data=byte_field(cls, a.reshape(-1).view(np.uint8)))
@@ -89,6 +90,6 @@ def array_to_image(lookup: Lookup, arr: np.ndarray, encoding: str, stamp_ns: int
 
 def make_compressed_image(lookup: Lookup, data: bytes, fmt: str, stamp_ns: int, frame_id: str):
     """CompressedImage carrying ``data`` as-is (e.g. the nuScenes JPEG bytes)."""
-    cls = lookup("sensor_msgs/msg/CompressedImage")
+    cls = lookup(T_COMPRESSED_IMAGE)
     return cls(header=make_header(lookup, stamp_ns, frame_id), format=fmt,
                data=byte_field(cls, np.frombuffer(data, dtype=np.uint8)))

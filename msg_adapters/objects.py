@@ -21,13 +21,29 @@ import numpy as np
 
 from msg_adapters.common import Lookup, byte_field, make_header
 from msg_adapters.errors import MessageError
+from msg_adapters.msg_types import (
+    T_BOUNDING_BOX3D,
+    T_COLOR,
+    T_COMPRESSED_IMAGE,
+    T_DETECTION3D,
+    T_DETECTION3D_ARRAY,
+    T_DURATION,
+    T_MARKER,
+    T_MARKER_ARRAY,
+    T_MESH_FILE,
+    T_OBJECT_HYPOTHESIS,
+    T_OBJECT_HYPOTHESIS_WITH_POSE,
+    T_POINT,
+    T_POSE,
+    T_POSE_WITH_COVARIANCE,
+    T_QUATERNION,
+    T_VECTOR3,
+)
 from oebevseg_core.instances import Vehicle
 
 VEHICLE_HEIGHT_M = 1.6
 CLASS_ID = "vehicle"
 NAMESPACE = "vehicles"
-T_MARKERS = "visualization_msgs/msg/MarkerArray"
-T_DETECTIONS = "vision_msgs/msg/Detection3DArray"
 ADD, DELETEALL, CUBE = 0, 3, 1
 COLOUR = (1.0, 0.55, 0.0, 0.6)  # orange, see-through
 # Three keyframe periods at nuScenes' 2 Hz (ours: long enough that a late frame does not
@@ -36,31 +52,31 @@ MARKER_LIFETIME_S = 1.5
 
 
 def _pose(lookup: Lookup, v: Vehicle, z: float = VEHICLE_HEIGHT_M / 2):
-    return lookup("geometry_msgs/msg/Pose")(
-        position=lookup("geometry_msgs/msg/Point")(x=float(v.x), y=float(v.y), z=float(z)),
-        orientation=lookup("geometry_msgs/msg/Quaternion")(
+    return lookup(T_POSE)(
+        position=lookup(T_POINT)(x=float(v.x), y=float(v.y), z=float(z)),
+        orientation=lookup(T_QUATERNION)(
             x=0.0, y=0.0, z=math.sin(v.yaw / 2), w=math.cos(v.yaw / 2)))
 
 
 def _size(lookup: Lookup, v: Vehicle, height: float = VEHICLE_HEIGHT_M):
-    return lookup("geometry_msgs/msg/Vector3")(x=float(v.length), y=float(v.width),
+    return lookup(T_VECTOR3)(x=float(v.length), y=float(v.width),
                                               z=float(height))
 
 
 def _marker(lookup: Lookup, header, marker_id: int, action: int, v: Vehicle | None):
-    cls = lookup("visualization_msgs/msg/Marker")
-    image = lookup("sensor_msgs/msg/CompressedImage")
-    mesh = lookup("visualization_msgs/msg/MeshFile")
+    cls = lookup(T_MARKER)
+    image = lookup(T_COMPRESSED_IMAGE)
+    mesh = lookup(T_MESH_FILE)
     blank = Vehicle(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, (0, 0))
     empty = np.zeros(0, dtype=np.uint8)
     return cls(
         header=header, ns=NAMESPACE, id=int(marker_id), type=CUBE, action=action,
         pose=_pose(lookup, v or blank),
-        scale=_size(lookup, v) if v else lookup("geometry_msgs/msg/Vector3")(x=0.0, y=0.0,
+        scale=_size(lookup, v) if v else lookup(T_VECTOR3)(x=0.0, y=0.0,
                                                                                z=0.0),
-        color=lookup("std_msgs/msg/ColorRGBA")(r=COLOUR[0], g=COLOUR[1], b=COLOUR[2],
+        color=lookup(T_COLOR)(r=COLOUR[0], g=COLOUR[1], b=COLOUR[2],
                                                a=COLOUR[3]),
-        lifetime=lookup("builtin_interfaces/msg/Duration")(
+        lifetime=lookup(T_DURATION)(
             sec=int(MARKER_LIFETIME_S), nanosec=int(round(MARKER_LIFETIME_S % 1 * 1e9))),
         frame_locked=False, points=[], colors=[], texture_resource="",
         texture=image(header=header, format="", data=byte_field(image, empty)),
@@ -75,7 +91,7 @@ def marker_array(lookup: Lookup, vehicles: list[Vehicle], stamp_ns: int,
     header = make_header(lookup, stamp_ns, frame_id)
     markers = [_marker(lookup, header, 0, DELETEALL, None)]
     markers += [_marker(lookup, header, i, ADD, v) for i, v in enumerate(vehicles)]
-    return lookup(T_MARKERS)(markers=markers)
+    return lookup(T_MARKER_ARRAY)(markers=markers)
 
 
 def detection_array(lookup: Lookup, vehicles: list[Vehicle], stamp_ns: int,
@@ -90,14 +106,14 @@ def detection_array(lookup: Lookup, vehicles: list[Vehicle], stamp_ns: int,
     zh = heights or [(VEHICLE_HEIGHT_M / 2, VEHICLE_HEIGHT_M)] * len(vehicles)
     for v, (z, height) in zip(vehicles, zh):
         pose = _pose(lookup, v, z)
-        hyp = lookup("vision_msgs/msg/ObjectHypothesisWithPose")(
-            hypothesis=lookup("vision_msgs/msg/ObjectHypothesis")(class_id=CLASS_ID,
+        hyp = lookup(T_OBJECT_HYPOTHESIS_WITH_POSE)(
+            hypothesis=lookup(T_OBJECT_HYPOTHESIS)(class_id=CLASS_ID,
                                                                   score=float(v.score)),
-            pose=lookup("geometry_msgs/msg/PoseWithCovariance")(pose=pose, covariance=cov))
-        box = lookup("vision_msgs/msg/BoundingBox3D")(center=pose, size=_size(lookup, v, height))
-        dets.append(lookup("vision_msgs/msg/Detection3D")(header=header, results=[hyp],
+            pose=lookup(T_POSE_WITH_COVARIANCE)(pose=pose, covariance=cov))
+        box = lookup(T_BOUNDING_BOX3D)(center=pose, size=_size(lookup, v, height))
+        dets.append(lookup(T_DETECTION3D)(header=header, results=[hyp],
                                                           bbox=box, id=""))
-    return lookup(T_DETECTIONS)(header=header, detections=dets)
+    return lookup(T_DETECTION3D_ARRAY)(header=header, detections=dets)
 
 
 def detections_to_boxes(msg) -> list[tuple[float, float, float, float, float, float]]:

@@ -7,13 +7,21 @@ from __future__ import annotations
 
 from msg_adapters.common import Lookup
 from msg_adapters.grid import GridInfo, bev_to_image32, occupancy_grid, probability_to_occupancy
-from msg_adapters.objects import T_DETECTIONS, T_MARKERS, detection_array, marker_array
-from msg_adapters.status import OK, T_DIAGNOSTICS, WARN, diagnostic_array
+from msg_adapters.msg_types import (
+    T_DETECTION3D_ARRAY,
+    T_DIAGNOSTIC_ARRAY,
+    T_IMAGE,
+    T_MARKER_ARRAY,
+    T_OCCUPANCY_GRID,
+)
+from msg_adapters.objects import detection_array, marker_array
+from msg_adapters.status import OK, WARN, diagnostic_array
 
 # output -> message type, in publishing order
-OUTPUTS = {"vehicle_grid": "nav_msgs/msg/OccupancyGrid",
-           "center_heatmap": "sensor_msgs/msg/Image",
-           "objects": T_MARKERS, "detections": T_DETECTIONS, "frame_status": T_DIAGNOSTICS}
+OUTPUTS = {"vehicle_grid": T_OCCUPANCY_GRID,
+           "center_heatmap": T_IMAGE,
+           "objects": T_MARKER_ARRAY, "detections": T_DETECTION3D_ARRAY,
+           "frame_status": T_DIAGNOSTIC_ARRAY}
 
 
 def frame_status(lookup: Lookup, stamp_ns: int, frame_id: str, who: str,

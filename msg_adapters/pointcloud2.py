@@ -14,6 +14,7 @@ import numpy as np
 
 from msg_adapters.common import Lookup, as_bytes, byte_field, make_header
 from msg_adapters.errors import MessageError
+from msg_adapters.msg_types import T_POINT_CLOUD2, T_POINT_FIELD
 
 # sensor_msgs/PointField datatypes
 INT8, UINT8, INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64 = range(1, 9)
@@ -119,7 +120,7 @@ def fields_for(dtype: np.dtype, lookup: Lookup) -> list:
         key = base.newbyteorder("<").str[1:]
         if key not in _FROM_NUMPY:
             raise MessageError(f"field {name!r} has dtype {base} that PointCloud2 cannot carry")
-        out.append(lookup("sensor_msgs/msg/PointField")(
+        out.append(lookup(T_POINT_FIELD)(
             name=name, offset=int(offset), datatype=_FROM_NUMPY[key], count=count))
     return out
 
@@ -149,7 +150,7 @@ def array_to_pointcloud2(lookup: Lookup, points: np.ndarray, stamp_ns: int, fram
     n, step = len(points), points.dtype.itemsize
     if payload.size != n * step:
         raise MessageError(f"payload of {payload.size} bytes does not hold {n} points of {step}")
-    cls = lookup("sensor_msgs/msg/PointCloud2")
+    cls = lookup(T_POINT_CLOUD2)
     return cls(header=make_header(lookup, stamp_ns, frame_id), height=1, width=n,
                fields=fields_for(points.dtype, lookup), is_bigendian=False, point_step=step,
                row_step=n * step, data=byte_field(cls, payload), is_dense=is_dense)

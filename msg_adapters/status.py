@@ -5,8 +5,8 @@ frame was whole, why not, and its timings), so that a consumer can tie both to a
 from __future__ import annotations
 
 from msg_adapters.common import Lookup, make_header
+from msg_adapters.msg_types import T_DIAGNOSTIC_ARRAY, T_DIAGNOSTIC_STATUS, T_KEY_VALUE
 
-T_DIAGNOSTICS = "diagnostic_msgs/msg/DiagnosticArray"
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
 
 
@@ -19,12 +19,12 @@ def _level(cls, level: int):
 def diagnostic_array(lookup: Lookup, stamp_ns: int, name: str, level: int, message: str,
                      values: dict[str, str], hardware_id: str = "", frame_id: str = ""):
     """One DiagnosticStatus of ``values`` (key -> text) in a DiagnosticArray at ``stamp_ns``."""
-    cls = lookup("diagnostic_msgs/msg/DiagnosticStatus")
-    kv = lookup("diagnostic_msgs/msg/KeyValue")
+    cls = lookup(T_DIAGNOSTIC_STATUS)
+    kv = lookup(T_KEY_VALUE)
     status = cls(level=_level(cls, level), name=name, message=message,
                  hardware_id=hardware_id,
                  values=[kv(key=str(k), value=str(v)) for k, v in values.items()])
-    return lookup(T_DIAGNOSTICS)(header=make_header(lookup, stamp_ns, frame_id),
+    return lookup(T_DIAGNOSTIC_ARRAY)(header=make_header(lookup, stamp_ns, frame_id),
                                  status=[status])
 
 

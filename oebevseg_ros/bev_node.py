@@ -36,6 +36,7 @@ from live_runtime.runner import LiveRunner
 from live_runtime.stats import StageTimes
 from live_runtime.topics import OUTPUT_TOPICS
 from msg_adapters.common import LazyMessage, rclpy_lookup
+from msg_adapters.msg_types import T_TF_MESSAGE
 from msg_adapters.outputs import OUTPUTS, frame_status, output_messages
 from msg_adapters.status import WARN, diagnostic_array
 from oebevseg_ros import ros_params
@@ -61,7 +62,7 @@ def optional_type(name: str):
 
 def transform_type():
     """tf2_msgs/msg/TFMessage, or StartupError saying how to get it."""
-    cls = optional_type("tf2_msgs/msg/TFMessage")
+    cls = optional_type(T_TF_MESSAGE)
     if cls is None:
         raise StartupError(
             "extrinsics_source / ego_motion_source tf need tf2_msgs, which does not import "

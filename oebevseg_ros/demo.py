@@ -39,18 +39,17 @@ from live_runtime.topics import (
     OUTPUTS_OF_NODE,
 )
 from msg_adapters.grid import occupied_cells
+from msg_adapters.msg_types import T_DIAGNOSTIC_ARRAY, T_FLOAT64
 from msg_adapters.outputs import OUTPUTS
 from oebevseg_core.deploy.agreement import BACKEND_TOLERANCE, backend_agreement
 from oebevseg_ros.demo_bags import camera_images, read_ground_truth, read_live, same_boxes
 from oebevseg_ros.live_run import LiveRunError, forget_unmarked_recording, run_live
 from oebevseg_ros.package_files import DEMO_CHECKPOINT
 
-T_FLOAT = "std_msgs/msg/Float64"
-T_DIAG = "diagnostic_msgs/msg/DiagnosticArray"
 RECORDED = {OUTPUTS_OF_NODE[name]: t for name, t in OUTPUTS.items()} | {
-            "/diagnostics": T_DIAG,
-            "/bev_node/debug/processing_time_ms": T_FLOAT,
-            "/bev_node/debug/pipeline_latency_ms": T_FLOAT}
+            "/diagnostics": T_DIAGNOSTIC_ARRAY,
+            "/bev_node/debug/processing_time_ms": T_FLOAT64,
+            "/bev_node/debug/pipeline_latency_ms": T_FLOAT64}
 
 
 # What eval-bag writes into its output bag (an earlier demo's, unmarked, is replaced).

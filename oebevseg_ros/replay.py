@@ -25,9 +25,17 @@ from pathlib import Path
 
 from bags.reading import checked_messages
 from msg_adapters.common import rclpy_lookup
+from msg_adapters.msg_types import (
+    T_CAMERA_INFO,
+    T_CLOCK,
+    T_COMPRESSED_IMAGE,
+    T_IMAGE,
+    T_POINT_CLOUD2,
+    T_TIME,
+)
 
-SENSOR_TYPES = {"sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image",
-                "sensor_msgs/msg/CameraInfo", "sensor_msgs/msg/PointCloud2"}
+SENSOR_TYPES = {T_COMPRESSED_IMAGE, T_IMAGE,
+                T_CAMERA_INFO, T_POINT_CLOUD2}
 
 
 @dataclass
@@ -146,8 +154,8 @@ class SimClock:
         from rclpy.qos import QoSProfile
 
         self.period_s = 1.0 / hz
-        self.cls = rclpy_lookup("rosgraph_msgs/msg/Clock")
-        self.time_cls = rclpy_lookup("builtin_interfaces/msg/Time")
+        self.cls = rclpy_lookup(T_CLOCK)
+        self.time_cls = rclpy_lookup(T_TIME)
         self.pub = node.create_publisher(self.cls, "/clock", QoSProfile(depth=1))
 
     def publish(self, t_ns: int) -> None:

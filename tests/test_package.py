@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from msg_adapters.msg_types import T_DETECTION3D_ARRAY, T_DIAGNOSTIC_ARRAY, T_OCCUPANCY_GRID
 from tests.domains import ros_domain
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -142,10 +143,10 @@ def _ros2_run_bev_node(install: Path, bags_dir: Path, tmp_path: Path) -> None:
             proc = subprocess.Popen([str(exe), "--ros-args", "--params-file", str(params),
                                      *extra], env=env, cwd=elsewhere, stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True)
-            listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-                                 "/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+            listener = Listener({"/diagnostics": T_DIAGNOSTIC_ARRAY,
+                                 "/bev_node/output/vehicle_grid": T_OCCUPANCY_GRID,
                                  "/bev_node/output/detections":
-                                     "vision_msgs/msg/Detection3DArray"})
+                                     T_DETECTION3D_ARRAY})
             try:
                 diag = listener.wait_for("/diagnostics", timeout=60, proc=proc)[0]
                 assert diag.status[0].name == "oebevseg: /bev_node"

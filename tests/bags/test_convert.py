@@ -18,6 +18,15 @@ from bags.typestore import TYPESTORE
 from msg_adapters.common import rclpy_lookup, stamp_to_ns
 from msg_adapters.grid import occupancy_to_array
 from msg_adapters.image import compressed_to_rgb
+from msg_adapters.msg_types import (
+    T_CAMERA_INFO,
+    T_COMPRESSED_IMAGE,
+    T_DETECTION3D_ARRAY,
+    T_OCCUPANCY_GRID,
+    T_ODOMETRY,
+    T_POINT_CLOUD2,
+    T_TF_MESSAGE,
+)
 from msg_adapters.pointcloud2 import pointcloud2_to_array
 from oebevseg_core.data import NuScenesBevDataset
 from oebevseg_core.data.targets import make_target
@@ -57,12 +66,12 @@ def test_topics_counts_and_stamps(bags_dir, nusc):
 def test_content_equals_the_nuscenes_source(bags_dir, nusc):
     root = Path(nusc.dataroot)
     for topic, msgtype, t, msg, _ in read_all(bags_dir / "scene-0001"):
-        if msgtype == "sensor_msgs/msg/CompressedImage":
+        if msgtype == T_COMPRESSED_IMAGE:
             cam = topic.split("/")[1]
             sd = sd_by_stamp(nusc, cam)[t]
             assert bytes(msg.data) == (root / sd["filename"]).read_bytes()  # JPEG as-is
             assert msg.header.frame_id == f"{cam}_optical" and msg.format == "jpeg"
-        elif msgtype == "sensor_msgs/msg/CameraInfo":
+        elif msgtype == T_CAMERA_INFO:
             cam = topic.split("/")[1]
             sd = sd_by_stamp(nusc, cam)[t]
             cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
@@ -153,16 +162,16 @@ def test_rclpy_deserialises_every_message_type_it_has(bags_dir):
     for _, msgtype, t, msg, raw in read_all(bags_dir / "scene-0001"):
         out = deserialize_message(bytes(raw), rclpy_lookup(msgtype))
         header = out.transforms[0].header if msgtype.startswith("tf2_msgs/") else out.header
-        if msgtype != "tf2_msgs/msg/TFMessage" or header.frame_id == "map":  # /tf: the pose
+        if msgtype != T_TF_MESSAGE or header.frame_id == "map":  # /tf: the pose
             assert stamp_to_ns(header.stamp) == t
-        if msgtype == "sensor_msgs/msg/PointCloud2":
+        if msgtype == T_POINT_CLOUD2:
             np.testing.assert_array_equal(pointcloud2_to_array(out)["x"],
                                           pointcloud2_to_array(msg)["x"])
         types_checked.add(msgtype)
-    assert types_checked == {"sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo",
-                             "sensor_msgs/msg/PointCloud2", "nav_msgs/msg/OccupancyGrid",
-                             "nav_msgs/msg/Odometry", "tf2_msgs/msg/TFMessage",
-                             "vision_msgs/msg/Detection3DArray"}
+    assert types_checked == {T_COMPRESSED_IMAGE, T_CAMERA_INFO,
+                             T_POINT_CLOUD2, T_OCCUPANCY_GRID,
+                             T_ODOMETRY, T_TF_MESSAGE,
+                             T_DETECTION3D_ARRAY}
 
 
 def test_rig_yaml_beside_each_bag(bags_dir, nusc, tmp_path):
@@ -238,7 +247,7 @@ def test_odom_carries_every_ego_pose_at_its_own_stamp(bags_dir, nusc):
         assert pose["timestamp"] == sd["timestamp"]  # nuScenes: one pose per sample_data
     odom = [(t, m) for topic, mt, t, m, _ in read_all(bags_dir / "scene-0001")
             if topic == "/odom"]
-    assert mt_of(bags_dir / "scene-0001", "/odom") == "nav_msgs/msg/Odometry"
+    assert mt_of(bags_dir / "scene-0001", "/odom") == T_ODOMETRY
     assert sorted(t for t, _ in odom) == sorted(poses)
     for t, m in odom:
         rec = poses[t]

@@ -7,7 +7,8 @@ import numpy as np
 from bags.ground_truth import ground_truth, ground_truth_instances
 from bags.scene_messages import gt_grid_message
 from bags.typestore import TYPESTORE, lookup
-from msg_adapters.objects import T_DETECTIONS, ground_truth_array
+from msg_adapters.msg_types import T_DETECTION3D_ARRAY, T_OCCUPANCY_GRID
+from msg_adapters.objects import ground_truth_array
 from oebevseg_core.data.targets import EgoBox, make_target
 from oebevseg_core.grid import BevGrid
 
@@ -18,10 +19,10 @@ STAMP = 1_533_000_000_000_000_000
 def read_back(boxes):
     """The boxes through the bag's two messages (serialised as the bag holds them) and back."""
     grid_msg = TYPESTORE.deserialize_cdr(TYPESTORE.serialize_cdr(
-        gt_grid_message(make_target(GRID, boxes), GRID, STAMP), "nav_msgs/msg/OccupancyGrid"),
-        "nav_msgs/msg/OccupancyGrid")
+        gt_grid_message(make_target(GRID, boxes), GRID, STAMP), T_OCCUPANCY_GRID),
+        T_OCCUPANCY_GRID)
     objects = TYPESTORE.deserialize_cdr(TYPESTORE.serialize_cdr(
-        ground_truth_array(lookup, boxes, STAMP), T_DETECTIONS), T_DETECTIONS)
+        ground_truth_array(lookup, boxes, STAMP), T_DETECTION3D_ARRAY), T_DETECTION3D_ARRAY)
     _, visibility = ground_truth(grid_msg, GRID, "bag")
     return ground_truth_instances(objects, visibility, GRID)
 

@@ -7,6 +7,15 @@ import numpy as np
 import pytest
 
 from live_runtime.tf_buffer import TfBuffer, TfError, TfPoses
+from msg_adapters.msg_types import (
+    T_HEADER,
+    T_QUATERNION,
+    T_TF_MESSAGE,
+    T_TIME,
+    T_TRANSFORM,
+    T_TRANSFORM_STAMPED,
+    T_VECTOR3,
+)
 
 
 def rot_z(deg: float) -> np.ndarray:
@@ -136,13 +145,13 @@ def tf_message(edges):
     from bags.typestore import TYPESTORE
 
     T = TYPESTORE.types
-    return T["tf2_msgs/msg/TFMessage"](transforms=[T["geometry_msgs/msg/TransformStamped"](
-        header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=5, nanosec=0),
+    return T[T_TF_MESSAGE](transforms=[T[T_TRANSFORM_STAMPED](
+        header=T[T_HEADER](stamp=T[T_TIME](sec=5, nanosec=0),
                                         frame_id=parent),
         child_frame_id=child,
-        transform=T["geometry_msgs/msg/Transform"](
-            translation=T["geometry_msgs/msg/Vector3"](x=t[0], y=t[1], z=t[2]),
-            rotation=T["geometry_msgs/msg/Quaternion"](w=q[0], x=q[1], y=q[2], z=q[3])))
+        transform=T[T_TRANSFORM](
+            translation=T[T_VECTOR3](x=t[0], y=t[1], z=t[2]),
+            rotation=T[T_QUATERNION](w=q[0], x=q[1], y=q[2], z=q[3])))
         for parent, child, t, q in edges])
 
 

@@ -23,6 +23,7 @@ from msg_adapters.image import (
     image_to_array,
     make_compressed_image,
 )
+from msg_adapters.msg_types import T_IMAGE, T_OCCUPANCY_GRID, T_POINT_CLOUD2, T_POINT_FIELD
 from msg_adapters.pointcloud2 import (
     FLOAT32,
     FLOAT64,
@@ -78,7 +79,7 @@ def test_raw_image_round_trip(lookup, encoding):
 
 
 def _raw(lookup, arr_bytes, h, w, enc, step, big=False):
-    return lookup("sensor_msgs/msg/Image")(header=make_header(lookup, 0, "f"), height=h, width=w,
+    return lookup(T_IMAGE)(header=make_header(lookup, 0, "f"), height=h, width=w,
                                            encoding=enc, is_bigendian=big, step=step,
                                            data=np.frombuffer(arr_bytes, np.uint8))
 
@@ -112,8 +113,8 @@ def test_camera_info(lookup):
 
 
 def _cloud(lookup, fields, data, width, height=1, point_step=None, row_step=None, big=False):
-    F = lookup("sensor_msgs/msg/PointField")
-    return lookup("sensor_msgs/msg/PointCloud2")(
+    F = lookup(T_POINT_FIELD)
+    return lookup(T_POINT_CLOUD2)(
         header=make_header(lookup, 0, "LIDAR_TOP"), height=height, width=width,
         fields=[F(name=n, offset=o, datatype=t, count=c) for n, o, t, c in fields],
         is_bigendian=big, point_step=point_step, row_step=row_step,
@@ -240,13 +241,13 @@ def test_same_bytes_in_both_worlds():
     pts = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
     pts["y"] = [1, 2, 3]
     rb = array_to_pointcloud2(rosbags_lookup, pts, 123_000_000_456, "LIDAR_TOP")
-    raw = TYPESTORE.serialize_cdr(rb, "sensor_msgs/msg/PointCloud2")
-    cls = rclpy_lookup("sensor_msgs/msg/PointCloud2")
+    raw = TYPESTORE.serialize_cdr(rb, T_POINT_CLOUD2)
+    cls = rclpy_lookup(T_POINT_CLOUD2)
     rc = deserialize_message(bytes(raw), cls)
     np.testing.assert_array_equal(pointcloud2_to_array(rc)["y"], pts["y"])
     assert rc.header.stamp.sec == 123 and rc.header.stamp.nanosec == 456
     # And back: rclpy's serialisation read by rosbags (padding bytes may differ, content not).
-    rb2 = TYPESTORE.deserialize_cdr(bytes(serialize_message(rc)), "sensor_msgs/msg/PointCloud2")
+    rb2 = TYPESTORE.deserialize_cdr(bytes(serialize_message(rc)), T_POINT_CLOUD2)
     np.testing.assert_array_equal(pointcloud2_to_array(rb2)["y"], pts["y"])
 
 
@@ -270,7 +271,7 @@ def test_byte_fields_are_what_each_world_stores():
         assert bytes(img.data) == bev_to_picture(values).tobytes()
         assert bytes(grid.data) == occ.tobytes()
     back = deserialize_message(serialize_message(occupancy_grid(rclpy_lookup, occ, info, 7)),
-                               rclpy_lookup("nav_msgs/msg/OccupancyGrid"))
+                               rclpy_lookup(T_OCCUPANCY_GRID))
     np.testing.assert_array_equal(occupancy_to_array(back)[0], occ)
 
 

@@ -8,11 +8,10 @@ import pytest
 from bags.typestore import TYPESTORE
 from msg_adapters.common import rclpy_lookup, stamp_to_ns
 from msg_adapters.errors import MessageError
+from msg_adapters.msg_types import T_DETECTION3D_ARRAY, T_MARKER_ARRAY
 from msg_adapters.objects import (
     DELETEALL,
     MARKER_LIFETIME_S,
-    T_DETECTIONS,
-    T_MARKERS,
     VEHICLE_HEIGHT_M,
     detection_array,
     detections_to_boxes,
@@ -37,7 +36,7 @@ def rclpy_roundtrip(msg, type_name):
 
 def test_markers_clear_the_last_frame_then_draw_one_box_per_vehicle():
     msg = marker_array(rclpy_lookup, CARS, STAMP, "base_link")
-    back, again = rclpy_roundtrip(msg, T_MARKERS)
+    back, again = rclpy_roundtrip(msg, T_MARKER_ARRAY)
     for m in (back, again):
         first, *boxes = m.markers
         assert first.action == DELETEALL
@@ -58,9 +57,9 @@ def test_markers_clear_the_last_frame_then_draw_one_box_per_vehicle():
 def test_detections_carry_class_score_pose_and_size_both_ways():
     built = {"rclpy": detection_array(rclpy_lookup, CARS, STAMP),
              "rosbags": detection_array(TYPESTORE.types.__getitem__, CARS, STAMP)}
-    back, again = rclpy_roundtrip(built["rclpy"], T_DETECTIONS)
+    back, again = rclpy_roundtrip(built["rclpy"], T_DETECTION3D_ARRAY)
     from_rosbags = TYPESTORE.deserialize_cdr(
-        bytes(TYPESTORE.serialize_cdr(built["rosbags"], T_DETECTIONS)), T_DETECTIONS)
+        bytes(TYPESTORE.serialize_cdr(built["rosbags"], T_DETECTION3D_ARRAY)), T_DETECTION3D_ARRAY)
     for m in (back, again, from_rosbags):
         assert stamp_to_ns(m.header.stamp) == STAMP and len(m.detections) == 2
         d = m.detections[1]

@@ -16,6 +16,16 @@ from bags.eval_bag import evaluate_bags, rig_path_for
 from live_runtime.topics import GRID_OUT, HEATMAP_OUT
 from msg_adapters.common import rclpy_lookup, stamp_to_ns
 from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
+from msg_adapters.msg_types import (
+    T_DETECTION3D_ARRAY,
+    T_DIAGNOSTIC_ARRAY,
+    T_FLOAT64,
+    T_IMAGE,
+    T_MARKER_ARRAY,
+    T_OCCUPANCY_GRID,
+    T_TF_MESSAGE,
+    T_TRANSFORM_STAMPED,
+)
 from msg_adapters.status import status_values
 from oebevseg_core.grid import BevGrid
 from oebevseg_ros.listener import Listener
@@ -32,13 +42,13 @@ from tests.helpers.node import (
     values_of,
 )
 
-TOPICS = {GRID_OUT: "nav_msgs/msg/OccupancyGrid",
-          HEATMAP_OUT: "sensor_msgs/msg/Image",
-          "/bev_node/output/objects": "visualization_msgs/msg/MarkerArray",
-          "/bev_node/output/detections": "vision_msgs/msg/Detection3DArray",
-          "/bev_node/output/frame_status": "diagnostic_msgs/msg/DiagnosticArray",
-          "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-          "/bev_node/debug/processing_time_ms": "std_msgs/msg/Float64"}
+TOPICS = {GRID_OUT: T_OCCUPANCY_GRID,
+          HEATMAP_OUT: T_IMAGE,
+          "/bev_node/output/objects": T_MARKER_ARRAY,
+          "/bev_node/output/detections": T_DETECTION3D_ARRAY,
+          "/bev_node/output/frame_status": T_DIAGNOSTIC_ARRAY,
+          "/diagnostics": T_DIAGNOSTIC_ARRAY,
+          "/bev_node/debug/processing_time_ms": T_FLOAT64}
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +204,7 @@ def test_garbage_on_every_input_is_counted_and_the_node_keeps_running(live):
     pts["x"] = np.nan
     cloud = array_to_pointcloud2(L, pts, stamp, "LIDAR_TOP")
     cloud.point_step = 4  # fields run past it
-    tf = L("tf2_msgs/msg/TFMessage")(transforms=[L("geometry_msgs/msg/TransformStamped")(
+    tf = L(T_TF_MESSAGE)(transforms=[L(T_TRANSFORM_STAMPED)(
         child_frame_id="base_link")])
     tf.transforms[0].header.frame_id = "map"
     tf.transforms[0].header.stamp.sec = stamp // 10**9

@@ -4,6 +4,7 @@ it built carries /tf_static between two rclpy endpoints' serialisation."""
 import sys
 from pathlib import Path
 
+from msg_adapters.msg_types import T_TF_MESSAGE
 from oebevseg_ros.build_interfaces import build
 
 
@@ -24,10 +25,10 @@ def test_the_built_type_round_trips_through_rclpy_and_rosbags():
 
     calib = [("CAM_FRONT", "camera", {"translation": [1.0, 2.0, 3.0],
                                       "rotation": [1.0, 0.0, 0.0, 0.0]})]
-    raw = TYPESTORE.serialize_cdr(tf_static_message(calib, 5), "tf2_msgs/msg/TFMessage")
-    msg = deserialize_message(bytes(raw), rclpy_lookup("tf2_msgs/msg/TFMessage"))
+    raw = TYPESTORE.serialize_cdr(tf_static_message(calib, 5), T_TF_MESSAGE)
+    msg = deserialize_message(bytes(raw), rclpy_lookup(T_TF_MESSAGE))
     t = msg.transforms[0]
     assert (t.header.frame_id, t.child_frame_id) == ("base_link", "CAM_FRONT_optical")
     assert (t.transform.translation.x, t.transform.translation.z) == (1.0, 3.0)
-    back = TYPESTORE.deserialize_cdr(bytes(serialize_message(msg)), "tf2_msgs/msg/TFMessage")
+    back = TYPESTORE.deserialize_cdr(bytes(serialize_message(msg)), T_TF_MESSAGE)
     assert back.transforms[0].child_frame_id == "CAM_FRONT_optical"

@@ -15,6 +15,7 @@ from bags.convert import convert
 from bags.eval_bag import evaluate_bags
 from msg_adapters.common import stamp_to_ns
 from msg_adapters.grid import occupancy_to_array, probability_to_occupancy
+from msg_adapters.msg_types import T_DIAGNOSTIC_ARRAY, T_OCCUPANCY_GRID
 from oebevseg_core.synth.config import SynthConfig
 from oebevseg_core.synth.generate import generate
 from oebevseg_ros.listener import Listener
@@ -35,8 +36,8 @@ def test_nuscenes_rates_newest_wins_and_published_keyframes_are_eval_bag_s(
     want = {s: p.vehicle_prob for (_, s), p in truth.predictions.items()}
     assert len(want) == 4
     proc = start_node(params_file(tmp_path, checkpoint=str(DEMO)), ros_env)
-    listener = Listener({"/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
-                         "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+    listener = Listener({"/bev_node/output/vehicle_grid": T_OCCUPANCY_GRID,
+                         "/diagnostics": T_DIAGNOSTIC_ARRAY})
     try:
         listener.wait_for("/diagnostics", proc=proc, timeout=60)
         replay = subprocess.Popen([sys.executable, "-m", "oebevseg_ros.cli", "replay", str(bag),

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from msg_adapters.common import rclpy_lookup
+from msg_adapters.msg_types import T_DIAGNOSTIC_ARRAY, T_OCCUPANCY_GRID
 from oebevseg_ros.listener import Listener
 from tests.helpers.node import DEMO, SCENE, params_file, replay, start_node
 
@@ -33,8 +34,8 @@ def children(pid: int) -> list[str]:
 def managed(ros_env, tmp_path):
     params = params_file(tmp_path, checkpoint=str(tmp_path / "missing.pt"), slop_ms=45.5)
     proc = start_node(params, ros_env, module="oebevseg_ros.managed_node")
-    listener = Listener({"/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
-                         "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+    listener = Listener({"/bev_node/output/vehicle_grid": T_OCCUPANCY_GRID,
+                         "/diagnostics": T_DIAGNOSTIC_ARRAY})
     try:
         yield proc, listener
     finally:

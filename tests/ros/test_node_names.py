@@ -6,6 +6,13 @@ import subprocess
 import sys
 import time
 
+from msg_adapters.msg_types import (
+    T_DETECTION3D_ARRAY,
+    T_DIAGNOSTIC_ARRAY,
+    T_FLOAT64,
+    T_IMAGE,
+    T_OCCUPANCY_GRID,
+)
 from oebevseg_core.grid import BevGrid
 from oebevseg_ros.listener import Listener
 from tests.helpers.node import (
@@ -47,10 +54,10 @@ def test_a_robot_that_is_not_nuscenes_runs_as_eval_bag_scores_its_bag(bags_dir, 
                          output_timeout_s=3600.0)
     proc = start_node(params, ros_env, "-r", "__ns:=/robot",
                       *[a for rule in rules for a in ("-r", rule)], converted=False)
-    listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-                         "/robot/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
+    listener = Listener({"/diagnostics": T_DIAGNOSTIC_ARRAY,
+                         "/robot/bev_node/output/vehicle_grid": T_OCCUPANCY_GRID,
                          "/robot/bev_node/output/detections":
-                             "vision_msgs/msg/Detection3DArray"})
+                             T_DETECTION3D_ARRAY})
     try:
         result, _ = evaluate_bags(
             DEMO, [bag], tmp_path / "eval_bag", device="cpu", keep_predictions=True,
@@ -90,13 +97,13 @@ def test_a_namespace_moves_every_output_and_replay_says_how_to_wait_for_it(bags_
     (After the other robot's node has stopped: one bev_node at a time in this domain.)"""
     params = params_file(tmp_path, checkpoint=str(DEMO), slop_ms=45.5)
     proc = start_node(params, ros_env, "-r", "__ns:=/perception")
-    listener = Listener({"/perception/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
-                         "/perception/bev_node/output/center_heatmap": "sensor_msgs/msg/Image",
+    listener = Listener({"/perception/bev_node/output/vehicle_grid": T_OCCUPANCY_GRID,
+                         "/perception/bev_node/output/center_heatmap": T_IMAGE,
                          "/perception/bev_node/debug/processing_time/inference_ms":
-                             "std_msgs/msg/Float64",
+                             T_FLOAT64,
                          "/perception/bev_node/debug/pipeline_latency_ms":
-                             "std_msgs/msg/Float64",
-                         "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray"})
+                             T_FLOAT64,
+                         "/diagnostics": T_DIAGNOSTIC_ARRAY})
     try:
         t0 = time.monotonic()  # another bev_node of this module may publish /diagnostics too
         while not any(d.status[0].name == "oebevseg: /perception/bev_node"

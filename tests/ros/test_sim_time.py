@@ -7,6 +7,7 @@ import time
 import pytest
 
 from msg_adapters.common import stamp_to_ns
+from msg_adapters.msg_types import T_CLOCK, T_DIAGNOSTIC_ARRAY, T_OCCUPANCY_GRID
 from oebevseg_ros.listener import Listener
 from tests.helpers.node import DEMO, SCENE, params_file, replay, ros_environment, start_node
 
@@ -22,9 +23,9 @@ def ros_env():
 def test_diagnostics_without_clock_then_bag_time_with_it(bags_dir, ros_env, tmp_path):
     params = params_file(tmp_path, checkpoint=str(DEMO), slop_ms=45.5)
     proc = start_node(params, ros_env, "-p", "use_sim_time:=true")
-    listener = Listener({"/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
-                         "/bev_node/output/vehicle_grid": "nav_msgs/msg/OccupancyGrid",
-                         "/clock": "rosgraph_msgs/msg/Clock"})
+    listener = Listener({"/diagnostics": T_DIAGNOSTIC_ARRAY,
+                         "/bev_node/output/vehicle_grid": T_OCCUPANCY_GRID,
+                         "/clock": T_CLOCK})
     try:
         # No /clock yet: simulated time stands at 0, and diagnostics still come every second.
         first = listener.wait_for("/diagnostics", n=2, proc=proc, timeout=60)
