@@ -26,7 +26,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bags.convert import T_GRID, rig_path_for
+from bags.convert import rig_path_for
 from bags.ground_truth import ground_truth, ground_truth_instances
 from bags.reading import BagError, checked_messages, count_mismatch, open_bag
 from bags.staged import StagedBag
@@ -41,11 +41,12 @@ from live_runtime.topics import (
     TF_TOPIC,
     BagLayout,
     LiveTopics,
+    missing_sensor,
     radar_topic,
 )
 from msg_adapters.common import LazyMessage, message_stamp_ns
 from msg_adapters.errors import MessageError, PartlyUsedMessage
-from msg_adapters.msg_types import T_DETECTION3D_ARRAY
+from msg_adapters.msg_types import T_DETECTION3D_ARRAY, T_OCCUPANCY_GRID
 from msg_adapters.outputs import OUTPUTS, frame_status, output_messages
 from oebevseg_core.engine.evaluate import Scores
 from oebevseg_core.engine.instance_metric import InstanceCounts
@@ -120,7 +121,7 @@ class _Output(StagedBag):
         for name, msg in output_messages(lookup, pred, found, stamp, grid, "base_link",
                                          status).items():
             self.write(OUTPUTS_OF_NODE[name], OUTPUTS[name], stamp, msg)
-        self.write_raw(GT_TOPIC, T_GRID, stamp, gt_raw)  # the bytes as they were
+        self.write_raw(GT_TOPIC, T_OCCUPANCY_GRID, stamp, gt_raw)  # the bytes as they were
 
 
 class _Inline:
@@ -195,10 +196,11 @@ class BagEvaluator:
         missing = [t for t in [*topics.images.values(), topics.lidar] if t not in present]
         if missing:
             raise BagError(f"bag {bag} lacks topics {missing}")
-        if self.cfg.modality.uses_radar and not topics.radars:
-            raise BagError(f"the checkpoint is a {self.cfg.modality.label} model but bag {bag} "
-                           "has no radar topics (/RADAR_*)" +
-                           (" its rig calibrates" if rig is not None else ""))
+        problem = missing_sensor(self.cfg.modality, topics, rig, "its rig")
+        if problem:
+            raise BagError(f"bag {bag}: {problem}" + (" (/RADAR_*, among those its rig "
+                                                      "calibrates)" if "radar topic" in problem
+                                                      else ""))
         cfg = LiveConfig(reference=topics.lidar, slop_ns=self.slop_ns, queue_size=100,
                          instances=self.instances)
         return LiveLoop(self.cfg, rig, topics, cfg, self.predictor)
@@ -248,13 +250,13 @@ class BagEvaluator:
         """Predict a keyframe's prepared frame through its loop, score it and write it out."""
         try:
             prepared = kf.future.result()
-            vehicle, visibility = ground_truth(TYPESTORE.deserialize_cdr(kf.gt_raw, T_GRID),
-                                               self.cfg.grid, Path(kf.bag))
+            gt = TYPESTORE.deserialize_cdr(kf.gt_raw, T_OCCUPANCY_GRID)
+            vehicle, visibility = ground_truth(gt, self.cfg.grid, Path(kf.bag))
         except MessageError as e:
             result.unscored.append(Unscored(kf.bag, kf.stamp_ns, str(e)))
             return
         pred = loop.predict([prepared])[0]
-        found, labels = loop.instances(pred)
+        found, labels = loop.vehicles(pred)
         result.counts.update(predicted_cells(pred.vehicle_prob), vehicle, visibility)
         if kf.objects_raw is not None:
             boxes, true_map = ground_truth_instances(

@@ -20,7 +20,7 @@ def ground_truth(msg, grid: BevGrid, bag: Path) -> tuple[np.ndarray, np.ndarray]
     """/gt/vehicle_grid -> (vehicle {0, 1}, visibility 0..4), both (Y, X), checked against the
     model's grid."""
     values, info = occupancy_to_array(msg)
-    want = GridInfo(grid.xmin, grid.ymin, grid.resolution, grid.nx, grid.ny)
+    want = GridInfo.of(grid)
     if (info.width, info.height) != (want.width, want.height) or not np.allclose(
             (info.xmin, info.ymin, info.resolution), (want.xmin, want.ymin, want.resolution)):
         raise BagError(f"bag {bag}: its ground truth grid ({info.width}x{info.height} cells of "

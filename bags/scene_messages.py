@@ -128,5 +128,5 @@ def odom_message(ego_pose: dict):
 def gt_grid_message(target: BevTarget, grid: BevGrid, stamp_ns: int):
     """/gt/vehicle_grid: visibility level per vehicle cell (see GT_SCALE)."""
     values = (target.visibility.astype(np.int16) * GT_SCALE).astype(np.int8)
-    info = GridInfo(grid.xmin, grid.ymin, grid.resolution, grid.nx, grid.ny)
+    info = GridInfo.of(grid)
     return occupancy_grid(lookup, values, info, stamp_ns, "base_link")

@@ -59,7 +59,7 @@ class LiveLoop:
     Calibration: ``rig`` (a rig YAML's) for every frame, or, with ``rig`` None, each set's
     own from the TF tree of ``topics.tf_static`` / ``topics.tf`` and the camera_infos
     (``live_runtime.tf_rig``). Ego motion: ``topics.odom`` when it is set, else
-    ``cfg.world_frame -> cfg.base_frame`` from ``topics.tf``, else none (static mountings).
+    ``cfg.world_frame -> cfg.frame_id`` from ``topics.tf``, else none (static mountings).
 
     A decided set is handed out once the ego poses cover its newest stamp (or a message
     ``cfg.pose_wait_ns`` newer came first), so that its frame does not depend on whether the
@@ -91,7 +91,7 @@ class LiveLoop:
         self.history = SweepHistory(max(model_cfg.lidar_sweeps, model_cfg.radar_sweeps)
                                     + HISTORY_MARGIN)
         self.poses = PoseBuffer(capacity=cfg.pose_capacity) if topics.odom else \
-            TfPoses(self.tf, cfg.world_frame, cfg.base_frame) if topics.tf else None
+            TfPoses(self.tf, cfg.world_frame, cfg.frame_id) if topics.tf else None
         self.infos: dict[str, object] = {}  # camera -> its newest camera_info
         self.masked: tuple[str, ...] = ()
         self.sync = self._make_sync()
@@ -198,7 +198,7 @@ class LiveLoop:
                     d.tf, d.static_tf = before, before.static_edges
                 decided = self._release(decided, None, everything=True)
             elif not static and isinstance(self.poses, TfPoses) and any(
-                    t.child_frame_id.lstrip("/") == self.cfg.base_frame
+                    t.child_frame_id.lstrip("/") == self.cfg.frame_id
                     and self._jumps_back(stamp_to_ns(t.header.stamp)) for t in msg.transforms):
                 self._previous = self.tf.snapshot()  # the base's own edge went back in time
             problems = self.tf.add_message(msg, static=static)
@@ -279,7 +279,7 @@ class LiveLoop:
         need = decided.newest_ns
         if span and span[0] <= need <= span[1]:
             return decided
-        old = TfPoses(previous, self.cfg.world_frame, self.cfg.base_frame) \
+        old = TfPoses(previous, self.cfg.world_frame, self.cfg.frame_id) \
             if isinstance(previous, TfBuffer) else previous
         covered = old.span_ns
         if covered and covered[0] <= need <= covered[1] + POSE_JUMP_BACK_NS:
@@ -328,9 +328,9 @@ class LiveLoop:
         builder = self.builder
         poses = self.poses if decided.poses is None else decided.poses
         if decided.tf is not None and isinstance(poses, TfPoses):
-            poses = TfPoses(decided.tf, self.cfg.world_frame, self.cfg.base_frame)
+            poses = TfPoses(decided.tf, self.cfg.world_frame, self.cfg.frame_id)
         if builder is None:  # this set's own calibration, from the tree it was decided under
-            rig = rig_from_tf(decided.tf or self.tf, self.cfg.base_frame,
+            rig = rig_from_tf(decided.tf or self.tf, self.cfg.frame_id,
                               tuple(self.topics.images), images, infos, lidar, radars,
                               decided.masked, decided.static_tf)
             builder = FrameBuilder(rig, self.model_cfg.modality, self.model_cfg.radar_reading,
@@ -343,14 +343,11 @@ class LiveLoop:
     def predict(self, frames: list[PreparedFrame]) -> list[BevPrediction]:
         return self.predictor([f.inputs for f in frames], [f.stamp_ns for f in frames])
 
-    def instances(self, pred: BevPrediction) -> tuple[list[Vehicle], np.ndarray]:
+    def vehicles(self, pred: BevPrediction) -> tuple[list[Vehicle], np.ndarray]:
         """The vehicles of a prediction (``oebevseg_core.instances``), strongest first, and
         their instance map: what the node and eval-bag publish beside the grid."""
         return vehicles(pred.vehicle_prob, pred.center, pred.offset, self.model_cfg.grid,
                         self.cfg.instances)
-
-    def objects(self, pred: BevPrediction) -> list[Vehicle]:
-        return self.instances(pred)[0]
 
     def blame(self, error: Exception) -> str:
         """The input topic a ``prepare`` error names (its camera's image topic, the LiDAR's or

@@ -177,7 +177,7 @@ class LivePipeline:
         pred = self.loop.predict([built])[0]
         inferred = self.clock()
         pred.vehicle_prob = threshold(pred.vehicle_prob, self.cfg.threshold)
-        found = self.loop.objects(pred)  # in the latency, not in the inference stage
+        found, _ = self.loop.vehicles(pred)  # in the latency, not in the inference stage
         done, decided = self.clock(), built.decided
         times = StageTimes(sync_wait=(decided.decided_ns - decided.received_ns) / 1e6,
                            prepare=(built.prepared_ns - built.started_ns) / 1e6,

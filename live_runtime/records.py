@@ -55,8 +55,8 @@ class LiveConfig:
     pose_wait_ns: int = 200_000_000
     max_cloud_points: int = 2_000_000  # a PointCloud2 with more is dropped unread
     output_timeout_ns: int = 10_000_000_000  # inputs but no output this long: ERROR
-    world_frame: str = "map"  # ego motion from /tf: world_frame -> base_frame
-    base_frame: str = "base_link"  # the ego frame: mountings and outputs are in it
+    world_frame: str = "map"  # ego motion from /tf: world_frame -> frame_id
+    frame_id: str = "base_link"  # the ego frame (parameter frame_id): mountings and outputs
     # How long after a window closes by the clock ``tick`` may decide it. The clock runs ahead
     # of the messages when the executor falls behind (they wait in the DDS reader) or a bag
     # replays slower than real time; without this margin the last set of a burst was decided

@@ -1,5 +1,5 @@
 """The rig of one synchronised set from the TF tree and the cameras' camera_info: each
-sensor's mounting is ``base_frame <- header.frame_id`` of its own message, each camera's
+sensor's mounting is ``frame_id <- header.frame_id`` of its own message, each camera's
 intrinsics and image size its camera_info's. What the frame builder gets from a rig YAML
 otherwise, taken from the robot's own /tf_static instead.
 

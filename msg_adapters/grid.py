@@ -22,13 +22,20 @@ UNKNOWN = -1
 
 @dataclass(frozen=True)
 class GridInfo:
-    """What an OccupancyGrid says about its grid (metres, cells)."""
+    """What an OccupancyGrid says about its grid (metres, cells): the plane of a
+    ``BevGrid``, without the heights a message does not carry. Read from a message
+    (``occupancy_to_array``), or ``of`` the model's grid."""
 
     xmin: float
     ymin: float
     resolution: float
     width: int
     height: int
+
+    @classmethod
+    def of(cls, grid) -> GridInfo:
+        """The plane of a ``oebevseg_core.grid.BevGrid``."""
+        return cls(grid.xmin, grid.ymin, grid.resolution, grid.nx, grid.ny)
 
 
 # A published cell is a vehicle when its value is above this: exactly the metric's decision

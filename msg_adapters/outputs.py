@@ -39,7 +39,7 @@ def output_messages(lookup: Lookup, prediction, vehicles, stamp_ns: int, grid, f
     """The messages of one frame's outputs (``OUTPUTS`` but those in ``skip``):
     ``prediction`` a BevPrediction, ``vehicles`` its grouped Vehicles, ``grid`` its BevGrid,
     ``status`` its ``frame_status`` message."""
-    info = GridInfo(grid.xmin, grid.ymin, grid.resolution, grid.nx, grid.ny)
+    info = GridInfo.of(grid)
     make = {
         "vehicle_grid": lambda: occupancy_grid(
             lookup, probability_to_occupancy(prediction.vehicle_prob), info, stamp_ns,

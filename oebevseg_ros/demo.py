@@ -157,7 +157,7 @@ def _checkpoint(opts: DemoOptions, stage, log) -> dict:
         cfg, _, scan = read_metadata(opts.checkpoint)
         log(f"  modality {cfg.modality}, input {cfg.image_hw[0]}x{cfg.image_hw[1]}, scan {scan}")
         return {"modality": cfg.modality, "grid": cfg.grid, "model": Path(opts.checkpoint),
-                "reference": None}
+                "pytorch_checkpoint": None}
     stage(f"checkpoint {opts.checkpoint}" + (", exported to ONNX" if backend == "onnxruntime"
                                              else ""))
     model, extra = load_checkpoint(opts.checkpoint, map_location="cpu")
@@ -170,14 +170,14 @@ def _checkpoint(opts: DemoOptions, stage, log) -> dict:
         f"{Path(opts.checkpoint).parent / 'README.md'})")
     if backend != "onnxruntime":
         return {"modality": cfg.modality, "grid": cfg.grid, "model": Path(opts.checkpoint),
-                "reference": None}
+                "pytorch_checkpoint": None}
     from oebevseg_core.deploy.onnx_export import export_onnx
 
     report = export_onnx(model, opts.out / "model.onnx", extra=extra)
     log(f"  exported to {report.path} ({report.bytes / 2**20:.1f} MiB, {report.nodes} ONNX "
         f"nodes) in {report.seconds:.0f} s; the node and eval-bag run it with onnxruntime")
     return {"modality": cfg.modality, "grid": cfg.grid, "model": report.path,
-            "reference": Path(opts.checkpoint)}
+            "pytorch_checkpoint": Path(opts.checkpoint)}
 
 
 def _live(opts: DemoOptions, model: Path, bags: list[Path], keyframes: int, stage, log,
@@ -206,34 +206,48 @@ def clear_pictures(pics: Path) -> None:
         f.unlink()
 
 
-def _score(opts: DemoOptions, model: Path, bags: list[Path], live: Path, grid, stage, log,
-           result: DemoResult) -> dict:
+@dataclass
+class _Recorded:
+    """The recorded live outputs beside the bags' truth and eval-bag's predictions."""
+
+    gt: dict  # stamp -> (bag, vehicle, visibility)
+    gt_objects: dict  # stamp -> (true boxes, true instance map)
+    grids: dict  # stamp -> the published grid's cell values
+    heat: dict  # stamp -> the published centre heatmap
+    live_boxes: dict  # stamp -> the published vehicles
+    scored: list[int]  # the keyframe stamps the node published
+    preds: dict = field(default_factory=dict)  # stamp -> eval-bag's prediction
+    rows: dict = field(default_factory=dict)  # table row -> Scores
+
+
+def _score(opts: DemoOptions, model: Path, bags: list[Path], live: Path, grid, stage,
+           result: DemoResult) -> _Recorded:
+    """The recorded grids and vehicles scored against the truth, and eval-bag on the same
+    bags scored beside them; how far the two differ goes into ``result``."""
     from bags.eval_bag import evaluate_bags
-    from oebevseg_core.engine.evaluate import Scores, format_tables, results_json
+    from oebevseg_core.engine.evaluate import Scores
     from oebevseg_core.engine.metric import predicted_cells
-    from oebevseg_core.engine.pictures import prediction_sheet
     from oebevseg_core.instances import Vehicle
-    from oebevseg_core.util.files import write_png, write_text_atomic
 
     stage("scoring the recorded outputs against the bags' ground truth, beside eval-bag")
     gt, gt_objects = read_ground_truth(bags, grid)
     grids, heat, diag, live_boxes = read_live(live)
-    scored = sorted(s for s in grids if s in gt)
-    result.keyframes, result.scored = len(gt), len(scored)
-    result.dropped = len(gt) - len(scored)
+    rec = _Recorded(gt, gt_objects, grids, heat, live_boxes, sorted(s for s in grids if s in gt))
+    result.keyframes, result.scored = len(gt), len(rec.scored)
+    result.dropped = len(gt) - len(rec.scored)
     result.node_counters = {k: v for k, v in diag.items() if k.startswith(
         ("sets superseded", "sync drops", "errors", "frames published", "latency"))}
-    if not scored:
+    if not rec.scored:
         raise DemoError(f"the node published no grid at a keyframe stamp ({len(grids)} grids "
                         f"recorded in {live}); see {opts.out / 'bev_node.log'}")
     forget_unmarked_recording(opts.out / "eval_bag", EVAL_BAG_TOPICS)
     ev, _ = evaluate_bags(model, bags, opts.out / "eval_bag", device="cpu",
                           force=True, keep_predictions=True, progress=opts.progress)
-    preds = {stamp: p for (_, stamp), p in ev.predictions.items()}
+    rec.preds = {stamp: p for (_, stamp), p in ev.predictions.items()}
     objects = {stamp: v for (_, stamp), v in ev.objects.items()}
     live_counts, same_counts = Scores.empty(grid), Scores.empty(grid)
     differing = differing_frames = 0
-    for s in scored:
+    for s in rec.scored:
         _, vehicle, vis = gt[s]
         cells = occupied_cells(grids[s])
         live_counts.iou.update(cells, vehicle, vis)
@@ -243,11 +257,11 @@ def _score(opts: DemoOptions, model: Path, bags: list[Path], live: Path, grid, s
             found = [Vehicle(x, y, yaw, length, width, score, 0, (0, 0))
                      for x, y, yaw, length, width, score in mine]
             live_counts.instances.update(found, None, boxes, true_map, vis)
-        if s in preds:
-            theirs = predicted_cells(preds[s].vehicle_prob)
+        if s in rec.preds:
+            theirs = predicted_cells(rec.preds[s].vehicle_prob)
             same_counts.iou.update(theirs, vehicle, vis)
             if s in gt_objects:
-                same_counts.add_instances(preds[s], *gt_objects[s], vis)
+                same_counts.add_instances(rec.preds[s], *gt_objects[s], vis)
             differing += int((theirs != cells).sum())
             differing_frames += not same_boxes(mine, objects[s])
         else:
@@ -259,51 +273,77 @@ def _score(opts: DemoOptions, model: Path, bags: list[Path], live: Path, grid, s
     # equal integer counts.
     result.equal_to_eval_bag = differing == 0
     result.objects_equal_to_eval_bag = differing_frames == 0
-    rows = {"bev_node (recorded live)": live_counts, "eval-bag, same keyframes": same_counts}
+    rec.rows = {"bev_node (recorded live)": live_counts, "eval-bag, same keyframes": same_counts}
     if result.dropped:
-        rows["eval-bag, every keyframe"] = Scores(ev.counts, ev.instances)
-    result.table = format_tables(rows, "center")
+        rec.rows["eval-bag, every keyframe"] = Scores(ev.counts, ev.instances)
+    return rec
+
+
+def _say_scores(rec: _Recorded, result: DemoResult, log) -> None:
+    """The tables and whether live equals eval-bag, as the demo prints them."""
+    from oebevseg_core.engine.evaluate import format_tables
+
+    result.table = format_tables(rec.rows, "center")
     log(result.table)
     log("  (the node publishes boxes, not instance masks: its PQ is eval-bag's, same keyframes)")
     log(f"  the node published {result.scored} of {result.keyframes} keyframes"
         + (f" ({result.dropped} dropped)" if result.dropped else " (none dropped)"))
     log("  live = eval-bag: " + ("the same cells on every published keyframe, so the same "
                                  "integer counts" if result.equal_to_eval_bag else
-                                 f"NO, {differing} cells differ"))
+                                 f"NO, {result.differing_cells} cells differ"))
     log("  live = eval-bag, vehicles: " + (
         "the same boxes on every published keyframe" if result.objects_equal_to_eval_bag
-        else f"NO, {differing_frames} keyframes' boxes differ"))
+        else f"NO, {result.differing_object_frames} keyframes' boxes differ"))
     for k, v in result.node_counters.items():
         log(f"  node: {k} = {v}")
-    write_text_atomic(opts.out / "results.json", results_json(
-        rows, "center", bags=[str(b) for b in bags], checkpoint=str(model),
-        keyframes=result.keyframes, published=result.scored, dropped=result.dropped,
-        live_equals_eval_bag=result.equal_to_eval_bag, differing_cells=differing,
-        live_objects_equal_eval_bag=result.objects_equal_to_eval_bag,
-        differing_object_frames=differing_frames, node=result.node_counters))
+
+
+def _pictures(opts: DemoOptions, rec: _Recorded, grid, log) -> Path:
+    """PNGs of a few published keyframes: cameras, the published grid and heatmap, the
+    published boxes against the true ones."""
+    from oebevseg_core.engine.pictures import prediction_sheet
+    from oebevseg_core.util.files import write_png
 
     pics = opts.out / "pictures"
     clear_pictures(pics)
+    scored = rec.scored
     chosen = [scored[int(i)] for i in np.unique(np.linspace(
         0, len(scored) - 1, min(opts.pictures, len(scored))).round().astype(int))]
     written = []
     for s in chosen:
-        bag, _, vis = gt[s]
-        values = grids[s]
+        bag, _, vis = rec.gt[s]
+        values = rec.grids[s]
         prob = np.where(values >= 0, values, 0).astype(np.float32) / 100
-        center = heat.get(s, np.zeros_like(prob))
+        center = rec.heat.get(s, np.zeros_like(prob))
         true_boxes = [(b.center[0], b.center[1], b.yaw, b.size[1], b.size[0])
-                      for b in gt_objects.get(s, ([], None))[0]]
+                      for b in rec.gt_objects.get(s, ([], None))[0]]
         sheet = prediction_sheet(camera_images(Path(bag), s), prob, center, grid, vis,
                                  title=f"{Path(bag).name} @ {s} ns: bev_node output as "
                                        "recorded", what="published grid / 100",
-                                 predicted_boxes=[b[:5] for b in live_boxes.get(s, [])],
+                                 predicted_boxes=[b[:5] for b in rec.live_boxes.get(s, [])],
                                  true_boxes=true_boxes)
         written.append(write_png(pics / f"{Path(bag).name}_{s}.png", sheet))
     log(f"  {len(written)} pictures in {pics}")
-    result.paths.update(results=opts.out / "results.json", pictures=pics,
-                        eval_bag=opts.out / "eval_bag")
-    return preds
+    return pics
+
+
+def _write_results(opts: DemoOptions, rec: _Recorded, model: Path, bags: list[Path],
+                   result: DemoResult) -> Path:
+    """results.json, once: the tables, live against eval-bag, the node's counters and, with
+    the onnxruntime backend, its agreement with PyTorch."""
+    from oebevseg_core.engine.evaluate import results_json
+    from oebevseg_core.util.files import write_text_atomic
+
+    extra = {} if result.backends is None else {"backends": result.backends}
+    path = opts.out / "results.json"
+    write_text_atomic(path, results_json(
+        rec.rows, "center", bags=[str(b) for b in bags], checkpoint=str(model),
+        keyframes=result.keyframes, published=result.scored, dropped=result.dropped,
+        live_equals_eval_bag=result.equal_to_eval_bag, differing_cells=result.differing_cells,
+        live_objects_equal_eval_bag=result.objects_equal_to_eval_bag,
+        differing_object_frames=result.differing_object_frames, node=result.node_counters,
+        **extra))
+    return path
 
 
 def _plan(opts: DemoOptions) -> tuple[str, bool]:
@@ -340,7 +380,6 @@ def _compare_backends(opts: DemoOptions, checkpoint: Path, bags: list[Path], onn
 
 
 def run_demo(opts: DemoOptions, log=print) -> DemoResult:
-    from oebevseg_core.util.files import write_text_atomic
     from oebevseg_core.util.interrupt import signals_raise
     from oebevseg_core.util.safety import check_output_path
 
@@ -366,16 +405,17 @@ def run_demo(opts: DemoOptions, log=print) -> DemoResult:
         info = _checkpoint(opts, stage, log)
         keyframes = opts.scenes * opts.samples_per_scene
         live = _live(opts, info["model"], bags, keyframes, stage, log, result)
-        preds = _score(opts, info["model"], bags, live, info["grid"], stage, log, result)
-        if info["reference"] is not None:
-            result.backends = _compare_backends(opts, info["reference"], bags, preds, stage,
-                                                log)
-            results = json.loads((opts.out / "results.json").read_text())
-            write_text_atomic(opts.out / "results.json", json.dumps(
-                results | {"backends": result.backends}, indent=1))
+        recorded = _score(opts, info["model"], bags, live, info["grid"], stage, result)
+        _say_scores(recorded, result, log)
+        pictures = _pictures(opts, recorded, info["grid"], log)
+        if info["pytorch_checkpoint"] is not None:
+            result.backends = _compare_backends(opts, info["pytorch_checkpoint"], bags,
+                                                recorded.preds, stage, log)
+        results = _write_results(opts, recorded, info["model"], bags, result)
     stage("done: everything is shut down")
     result.paths.update(world=world, bags=opts.out / "bags", live=live,
-                        node_log=opts.out / "bev_node.log")
+                        node_log=opts.out / "bev_node.log", results=results, pictures=pictures,
+                        eval_bag=opts.out / "eval_bag")
     for name, p in result.paths.items():
         log(f"  {name:<10} {p}")
     log(f"demo finished in {time.perf_counter() - t0:.0f} s")

@@ -7,7 +7,7 @@ import logging
 import os
 
 from live_runtime.pipeline import LiveConfig, LivePipeline
-from live_runtime.topics import LiveTopics
+from live_runtime.topics import LiveTopics, missing_sensor
 from oebevseg_core.instances import InstanceConfig
 from oebevseg_ros.package_files import resolve_package_url
 from oebevseg_ros.params import model_layout
@@ -72,19 +72,17 @@ def live_topics(v: dict, model_cfg, rig) -> LiveTopics:
     ``radars`` with calibration from TF, the rig's otherwise), /tf_static with calibration
     from TF. Ego motion: /tf or ~/input/odometry, as ``ego_motion_source`` says."""
     motion = v["ego_motion_source"]
-    if rig is not None:
-        if model_cfg.modality.uses_lidar and rig.ego_T_lidar is None:
-            raise StartupError(f"checkpoint {v['checkpoint']} is a camera + LiDAR model but "
-                               f"the rig {v['rig_calibration']} has no LiDAR mounting")
-        if model_cfg.modality.uses_radar and not rig.ego_T_radars:
-            raise StartupError(f"checkpoint {v['checkpoint']} is a camera + radar model but "
-                               f"the rig {v['rig_calibration']} has no radar mountings")
     radars = (v["radars"] if rig is None else list(rig.ego_T_radars)) \
         if model_cfg.modality.uses_radar else ()
-    return LiveTopics.node_inputs(v["cameras"], v["image_transport"],
-                                  lidar=uses_pointcloud(v, model_cfg, rig), radars=radars,
-                                  odom=motion == "odom", tf=motion == "tf",
-                                  tf_static=rig is None)
+    topics = LiveTopics.node_inputs(v["cameras"], v["image_transport"],
+                                    lidar=uses_pointcloud(v, model_cfg, rig), radars=radars,
+                                    odom=motion == "odom", tf=motion == "tf",
+                                    tf_static=rig is None)
+    problem = missing_sensor(model_cfg.modality, topics, rig,
+                             f"the rig {v['rig_calibration']}")
+    if problem:
+        raise StartupError(f"checkpoint {v['checkpoint']}: {problem}")
+    return topics
 
 
 def live_config(v: dict, topics: LiveTopics) -> LiveConfig:
@@ -99,7 +97,7 @@ def live_config(v: dict, topics: LiveTopics) -> LiveConfig:
                       max_delay_ns=int(v["max_delay_ms"] * 1e6), queue_size=v["queue_size"],
                       offsets_ns=offsets, stale_timeout_ns=int(v["stale_timeout_s"] * 1e9),
                       degraded_mode=v["degraded_mode"], threshold=v["threshold"],
-                      bf16=v["bf16"], world_frame=v["world_frame"], base_frame=v["frame_id"],
+                      bf16=v["bf16"], world_frame=v["world_frame"], frame_id=v["frame_id"],
                       max_cloud_points=v["max_cloud_points"],
                       output_timeout_ns=int(v["output_timeout_s"] * 1e9),
                       instances=InstanceConfig(kernel=v["peak_kernel"],

@@ -152,3 +152,40 @@ def make_target(grid: BevGrid, boxes: list[EgoBox], center_sigma_cells: float = 
             np.maximum(center[r0:r1, c0:c1], g, out=center[r0:r1, c0:c1])
     return BevTarget(vehicle=vehicle, visibility=visibility, center=center, offset=offset,
                      instance=instance)
+
+
+# -- packed for a batch (``oebevseg_core.engine.data.BevTrainingData``) ---------------
+
+def prepare_target(target: BevTarget, visibility_filter: bool) -> dict[str, np.ndarray]:
+    """BevTarget -> the loss's arrays: vehicle, valid, center (1, Y, X), offset (2, Y, X) and
+    visibility (Y, X) for the metric. ``visibility_filter`` sets valid = 0 on the cells of
+    visibility-1 vehicles (the filtered protocol, paper Table II)."""
+    return {"vehicle": target.vehicle[None].astype(np.float32),
+            "valid": target.valid_mask(visibility_filter)[None],
+            "center": target.center[None].astype(np.float32),
+            "offset": target.offset.astype(np.float32),
+            "visibility": target.visibility.astype(np.int64)}
+
+
+# Ground-truth boxes per keyframe in a batch: rows of (x, y, yaw, length, width,
+# visibility), NaN-padded to a fixed count so that frames stack.
+MAX_BOXES = 512
+BOX_COLUMNS = 6
+
+
+def prepare_instances(target: BevTarget, boxes) -> dict[str, np.ndarray]:
+    """The instance metric's ground truth: the instance map (Y, X) and the vehicle boxes
+    (MAX_BOXES, 6) of a keyframe (``EgoBox`` list; those beyond MAX_BOXES, the farthest
+    from the ego origin, are dropped)."""
+    rows = np.full((MAX_BOXES, BOX_COLUMNS), np.nan, dtype=np.float64)
+    order = sorted(boxes, key=lambda b: float(np.hypot(*b.center[:2])))[:MAX_BOXES]
+    for i, b in enumerate(order):
+        w, length, _ = b.size
+        rows[i] = (b.center[0], b.center[1], b.yaw, length, w, b.visibility)
+    return {"instance": target.instance.astype(np.int32), "boxes": rows}
+
+
+def boxes_from_rows(rows: np.ndarray) -> list:
+    """``prepare_instances``'s rows -> EgoBox list (the NaN padding dropped)."""
+    return [EgoBox((float(r[0]), float(r[1]), 0.0), (float(r[4]), float(r[3]), 0.0),
+                   float(r[2]), int(r[5])) for r in rows if np.isfinite(r[0])]

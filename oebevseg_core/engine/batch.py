@@ -1,5 +1,6 @@
 """The one inference path: ``run_batch`` under training, evaluation, bag evaluation and the
-node, and ``predict`` on top of it for SensorFrames."""
+node, and ``predict`` on top of it for SensorFrames. (The targets a batch carries are packed
+beside ``make_target``, in ``oebevseg_core.data.targets``.)"""
 
 from __future__ import annotations
 
@@ -18,47 +19,7 @@ from oebevseg_core.models.bev_resample import ego_plane_T, resample_outputs
 from oebevseg_core.models.losses import OEBevSegLoss
 from oebevseg_core.models.oebevseg import OEBevSeg
 from oebevseg_core.preprocess import collate, prepare_frame
-from oebevseg_core.types import BevPrediction, BevTarget, SensorFrame
-
-INPUT_KEYS = ("images", "pix_T_cams", "ego_T_cams", "points_bev")
-TARGET_KEYS = ("vehicle", "valid", "center", "offset", "visibility")
-
-
-def prepare_target(target: BevTarget, visibility_filter: bool) -> dict[str, np.ndarray]:
-    """BevTarget -> the loss's arrays: vehicle, valid, center (1, Y, X), offset (2, Y, X) and
-    visibility (Y, X) for the metric. ``visibility_filter`` sets valid = 0 on the cells of
-    visibility-1 vehicles (the filtered protocol, paper Table II)."""
-    return {"vehicle": target.vehicle[None].astype(np.float32),
-            "valid": target.valid_mask(visibility_filter)[None],
-            "center": target.center[None].astype(np.float32),
-            "offset": target.offset.astype(np.float32),
-            "visibility": target.visibility.astype(np.int64)}
-
-
-# Ground-truth boxes per keyframe in a batch: rows of (x, y, yaw, length, width,
-# visibility), NaN-padded to a fixed count so that frames stack.
-MAX_BOXES = 512
-BOX_COLUMNS = 6
-
-
-def prepare_instances(target: BevTarget, boxes) -> dict[str, np.ndarray]:
-    """The instance metric's ground truth: the instance map (Y, X) and the vehicle boxes
-    (MAX_BOXES, 6) of a keyframe (``EgoBox`` list; those beyond MAX_BOXES, the farthest
-    from the ego origin, are dropped)."""
-    rows = np.full((MAX_BOXES, BOX_COLUMNS), np.nan, dtype=np.float64)
-    order = sorted(boxes, key=lambda b: float(np.hypot(*b.center[:2])))[:MAX_BOXES]
-    for i, b in enumerate(order):
-        w, length, _ = b.size
-        rows[i] = (b.center[0], b.center[1], b.yaw, length, w, b.visibility)
-    return {"instance": target.instance.astype(np.int32), "boxes": rows}
-
-
-def boxes_from_rows(rows: np.ndarray) -> list:
-    """``prepare_instances``'s rows -> EgoBox list (the NaN padding dropped)."""
-    from oebevseg_core.data.targets import EgoBox
-
-    return [EgoBox((float(r[0]), float(r[1]), 0.0), (float(r[4]), float(r[3]), 0.0),
-                   float(r[2]), int(r[5])) for r in rows if np.isfinite(r[0])]
+from oebevseg_core.types import BevPrediction, SensorFrame
 
 
 @dataclass

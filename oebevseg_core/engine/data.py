@@ -18,13 +18,13 @@ import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from oebevseg_core.data.nuscenes_dataset import BevSample, NuScenesBevDataset
+from oebevseg_core.data.targets import prepare_instances, prepare_target
 from oebevseg_core.engine.augment import (
     check_mirrorable,
     draw_augmentation,
     mirror_frame,
     mirror_target,
 )
-from oebevseg_core.engine.batch import prepare_instances, prepare_target
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.geometry import scale_intrinsics
 from oebevseg_core.models.config import ModelConfig

@@ -10,7 +10,8 @@ from dataclasses import dataclass, replace
 import torch
 from torch.utils.data import DataLoader
 
-from oebevseg_core.engine.batch import boxes_from_rows, run_batch, to_device
+from oebevseg_core.data.targets import boxes_from_rows
+from oebevseg_core.engine.batch import run_batch, to_device
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.data import BevTrainingData, open_split
 from oebevseg_core.engine.instance_metric import InstanceCounts, format_instance_table

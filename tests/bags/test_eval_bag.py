@@ -271,7 +271,7 @@ def test_bad_input_is_one_line_and_leaves_no_output(bags_dir, tmp_path, capsys):
         ((DEMO, no_tf), "has no /tf_static to take its calibration from"),
         ((DEMO, miscounted), "pass --allow-count-mismatch"),
         ((DEMO, no_gt), "has no /gt/vehicle_grid"),
-        ((cr, no_radar), "camera + radar model but bag"),
+        ((cr, no_radar), "a camera + radar model needs radar, but there is no radar topic"),
         ((DEMO, damaged), "is damaged"),
         ((tmp_path / "foreign.pt", src), "cannot be read"),
         ((tmp_path / "missing.pt", src), "does not exist"),

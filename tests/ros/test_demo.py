@@ -139,14 +139,14 @@ def test_an_earlier_run_s_pictures_are_replaced_but_nothing_else_is_touched(tmp_
 def test_an_earlier_demo_recording_without_the_mark_is_replaced_and_nothing_else(tmp_path):
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from bags.convert import T_GRID
+    from msg_adapters.msg_types import T_OCCUPANCY_GRID
     from oebevseg_ros.demo import RECORDED
     from oebevseg_ros.live_run import forget_unmarked_recording
 
     def unmarked(path, topics):
         with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
             for t in topics:
-                w.add_connection(t, T_GRID, typestore=TYPESTORE)
+                w.add_connection(t, T_OCCUPANCY_GRID, typestore=TYPESTORE)
         return path
 
     old = unmarked(tmp_path / "live", [GRID_OUT, "/diagnostics"])

@@ -21,7 +21,9 @@ from oebevseg_core.synth.generate import generate
 from oebevseg_ros.listener import Listener
 from tests.helpers.node import DEMO, params_file, start_node, values_of
 
-LOOP_S = 10.0  # about 20 outputs at 2 cores' rate, several loops of the 4-keyframe bag
+LOOP_MIN_S = 8.0  # replayed at least this long: several passes of the 2.5 s bag
+LOOP_MAX_S = 60.0  # and at most this long, waiting for this many published keyframes:
+KEYFRAMES_WANTED = 2
 
 
 def test_nuscenes_rates_newest_wins_and_published_keyframes_are_eval_bag_s(
@@ -44,7 +46,16 @@ def test_nuscenes_rates_newest_wins_and_published_keyframes_are_eval_bag_s(
                                    "--loop", "--delay", "0.5", "--wait-for-node", "bev_node"],
                                   env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                   text=True)
-        time.sleep(LOOP_S)
+        # Until some keyframes are out: newest wins, so most published sets are the sweeps
+        # between keyframes (a keyframe is about one set in six), and how many go out in a
+        # given time depends on the host.
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < LOOP_MAX_S and replay.poll() is None:
+            grids = listener.messages("/bev_node/output/vehicle_grid")
+            if time.monotonic() - t0 >= LOOP_MIN_S and len(grids) >= 5 and sum(
+                    stamp_to_ns(g.header.stamp) in want for g in grids) >= KEYFRAMES_WANTED:
+                break
+            time.sleep(0.5)
         replay.send_signal(signal.SIGINT)
         _, err = replay.communicate(timeout=30)
         assert replay.returncode == 0, err
