@@ -128,7 +128,9 @@ def read_configs(path: str | Path) -> tuple[ModelConfig, dict]:
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"
                     ) -> tuple[OEBevSeg, dict]:
     """Rebuild the model from the checkpoint alone (OE-BevSeg or an imported SimpleBEV).
-    Returns (model, the rest of the payload)."""
+    Returns (model, the rest of the payload), the model in eval mode: a caller who predicts
+    with it gets BatchNorm's running statistics, not the batch's (the trainer, which takes
+    only its weights, sets train mode itself)."""
     from oebevseg_core.models import build_model
 
     payload = _read_payload(path, map_location)
@@ -137,4 +139,4 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"
         model.load_state_dict(payload.pop("state_dict"))
     except RuntimeError as e:
         raise CheckpointError(f"checkpoint {path} does not fit its own config: {e}") from e
-    return model.to(map_location), payload
+    return model.to(map_location).eval(), payload

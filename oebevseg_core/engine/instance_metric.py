@@ -6,10 +6,12 @@ vehicles, strongest score first, each take the nearest ground-truth box not yet 
 centre lies closer than the threshold (0.5, 1, 2, 4 m). Over the split: precision against
 recall at 101 recall points (linear interpolation, zero beyond the last recall), AP the mean
 of max(precision - 0.1, 0) / 0.9 over recall above 0.1, mAP the mean over the thresholds.
-For the true positives at 2 m: the mean centre distance (m), scale error 1 - IoU of the two
-boxes aligned on one centre and heading, and orientation error |yaw difference| modulo pi
-(rad; cells do not give a vehicle's front). Ground truth: the boxes whose centre lies on the
-grid.
+For the true positives at 2 m, as the devkit takes them (its running mean along the recall
+curve, ``true_positive_errors``): the centre distance (m), scale error 1 - IoU of the two
+boxes aligned on one centre and heading (on the plane: heights are taken as equal), and
+orientation error |yaw difference| modulo pi (rad; cells do not give a vehicle's front, where
+the devkit's car error is modulo 2 pi). Equal scores rank as in the devkit (the later
+detection first). Ground truth: the boxes whose centre lies on the grid.
 
 Panoptic quality: predicted and true instance masks on the grid match when their IoU exceeds
 0.5 (then at most one match each); PQ = SQ x RQ with SQ the matches' mean IoU and RQ = TP /
@@ -52,24 +54,73 @@ def yaw_error(a: float, b: float) -> float:
 
 
 def aligned_iou(l1: float, w1: float, l2: float, w2: float) -> float:
-    """IoU of two boxes on one centre and heading (nuScenes' scale error is 1 - this)."""
+    """IoU of two boxes on one centre and heading, on the plane (nuScenes' scale error is
+    1 - this where the heights are equal; the devkit's ``scale_iou`` takes them too)."""
     inter = min(l1, l2) * min(w1, w2)
     return inter / (l1 * w1 + l2 * w2 - inter)
 
 
+def devkit_order(scores: np.ndarray) -> np.ndarray:
+    """Detections strongest first, equal scores the later one first: the devkit's
+    ``sorted((score, index))[::-1]`` (nuscenes/eval/detection/algo.py, ``accumulate``)."""
+    return np.lexsort((-np.arange(len(scores)), -np.asarray(scores, dtype=np.float64)))
+
+
+def _curve(scores: np.ndarray, tp: np.ndarray, n_true: int):
+    """(order, hits, precision, recall) of the detections ranked as the devkit ranks them."""
+    order = devkit_order(scores)
+    hits = tp[order].astype(np.float64)
+    tps, fps = np.cumsum(hits), np.cumsum(1.0 - hits)
+    return order, hits, tps / (tps + fps), tps / n_true
+
+
 def average_precision(scores: np.ndarray, tp: np.ndarray, n_true: int) -> float:
-    """nuScenes' AP of detections (``scores``, ``tp`` flags) against ``n_true`` boxes."""
+    """nuScenes' AP of detections (``scores``, ``tp`` flags) against ``n_true`` boxes (the
+    devkit's ``calc_ap``). NaN without ground truth (the devkit says 0: nothing to find is
+    not the same as finding nothing)."""
     if n_true == 0:
         return float("nan")
     if len(scores) == 0:
         return 0.0
-    order = np.argsort(-scores, kind="stable")
-    hits = tp[order].astype(np.float64)
-    tps, fps = np.cumsum(hits), np.cumsum(1.0 - hits)
-    precision, recall = tps / (tps + fps), tps / n_true
+    _, _, precision, recall = _curve(scores, tp, n_true)
     at = np.interp(np.linspace(0.0, 1.0, RECALL_POINTS), recall, precision, right=0.0)
     kept = at[int(round(100 * MIN_RECALL)) + 1:] - MIN_PRECISION
     return float(np.clip(kept, 0.0, None).mean() / (1.0 - MIN_PRECISION))
+
+
+def _cummean(x: np.ndarray) -> np.ndarray:
+    """The running mean, NaNs left out (the devkit's ``cummean``)."""
+    sums, counts = np.nancumsum(x), np.cumsum(~np.isnan(x))
+    return np.divide(sums, counts, out=np.zeros_like(sums), where=counts != 0)
+
+
+def true_positive_errors(scores: np.ndarray, tp: np.ndarray, errors: np.ndarray,
+                         n_true: int) -> np.ndarray:
+    """nuScenes' TP errors (the devkit's ``accumulate`` and ``calc_tp``): each error's
+    running mean over the true positives, strongest first, taken along the recall curve
+    (through the confidence at each of the 101 recall points) and averaged from recall
+    0.1 to the highest recall reached. ``errors``: (N, k), one row per detection (only the
+    true positives' are read). 1 for each error where no recall above 0.1 is reached (the
+    devkit's value); NaN without ground truth."""
+    k = errors.shape[1]
+    if n_true == 0:
+        return np.full(k, np.nan)
+    if not tp.any():
+        return np.ones(k)
+    order, hits, _, recall = _curve(scores, tp, n_true)
+    conf = np.asarray(scores, dtype=np.float64)[order]
+    at_conf = np.interp(np.linspace(0.0, 1.0, RECALL_POINTS), recall, conf, right=0.0)
+    nonzero = np.nonzero(at_conf)[0]
+    last, first = (int(nonzero[-1]) if len(nonzero) else 0), int(round(100 * MIN_RECALL)) + 1
+    if last < first:
+        return np.ones(k)
+    matched = hits == 1
+    tp_conf, tp_err = conf[matched], errors[order][matched]
+    out = np.empty(k)
+    for j in range(k):
+        along = np.interp(at_conf[::-1], tp_conf[::-1], _cummean(tp_err[:, j])[::-1])[::-1]
+        out[j] = along[first:last + 1].mean()
+    return out
 
 
 @dataclass
@@ -81,7 +132,9 @@ class _Detections:
     # to a box the protocol ignores).
     state: list[list[int]] = field(default_factory=list)
     n_true: int = 0
-    errors: list[tuple[float, float, float]] = field(default_factory=list)  # TPs at 2 m
+    # Per detection: its (centre, scale, orientation) errors as a true positive at 2 m, NaN
+    # where it is none.
+    errors: list[tuple[float, float, float]] = field(default_factory=list)
 
 
 @dataclass
@@ -132,14 +185,20 @@ class InstanceCounts:
         g = self.grid
         truths = [box_params(b) + (int(b.visibility),) for b in boxes
                   if g.xmin <= b.center[0] < g.xmax and g.ymin <= b.center[1] < g.ymax]
-        preds = sorted(predicted, key=lambda v: -v.score)
+        # Matched strongest first, equal scores the later one first (the devkit's order);
+        # counted in the order given, as the devkit lists them.
+        rank = devkit_order(np.array([v.score for v in predicted], dtype=np.float64))
+        preds = [predicted[i] for i in rank]
+        position = np.empty(len(rank), dtype=np.int64)
+        position[rank] = np.arange(len(rank))
         for proto in PROTOCOLS:
             det = self.detections[proto]
             hidden = [proto == "filtered" and t[5] == 1 for t in truths]
             det.n_true += sum(not h for h in hidden)
             matches = [_match(preds, truths, d) for d in DISTANCES_M]
             i_tp = DISTANCES_M.index(TP_DISTANCE_M)
-            for i, p in enumerate(preds):
+            for i in position:
+                p = preds[i]
                 state = [-1 if m[i] is not None and hidden[m[i]] else int(m[i] is not None)
                          for m in matches]
                 det.scores.append(p.score)
@@ -149,6 +208,8 @@ class InstanceCounts:
                     det.errors.append((math.hypot(p.x - x, p.y - y),
                                        1.0 - aligned_iou(p.length, p.width, length, width),
                                        yaw_error(p.yaw, yaw)))
+                else:
+                    det.errors.append((math.nan, math.nan, math.nan))
             if predicted_map is not None:
                 self._panoptic(proto, predicted_map, true_map, true_visibility)
         self.frames += 1
@@ -211,7 +272,10 @@ class InstanceCounts:
                 ap[f"{d:g}"] = average_precision(scores[counted], state[counted, i] == 1,
                                                  det.n_true)
             err = np.array(det.errors, dtype=np.float64).reshape(-1, 3)
-            mean = err.mean(axis=0) if len(err) else np.full(3, np.nan)
+            at_tp = state[:, DISTANCES_M.index(TP_DISTANCE_M)]
+            counted = at_tp >= 0
+            mean = true_positive_errors(scores[counted], at_tp[counted] == 1, err[counted],
+                                        det.n_true)
             denom = pan.tp + 0.5 * pan.fp + 0.5 * pan.fn
             sq = pan.iou_sum / pan.tp if pan.tp else float("nan")
             rq = pan.tp / denom if denom else float("nan")

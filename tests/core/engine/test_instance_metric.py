@@ -147,3 +147,53 @@ def test_the_table_names_every_column():
     table = format_instance_table({"ck.pt": counts})
     assert "mAP" in table and "AP0.5" in table and "PQ" in table
     assert table.splitlines()[1].split()[:3] == ["ck.pt", "filtered", "100.0"]
+
+
+def test_ap_and_the_2m_errors_equal_the_devkits_with_tied_scores():
+    """nuscenes-devkit's own accumulate / calc_ap / calc_tp on the same boxes, random
+    layouts over several frames, scores from ten values so that many tie. Our orientation
+    error is modulo pi, the devkit's for cars modulo 2 pi: every heading here, of any box or
+    detection, lies within 0.8 rad of 0, so that any pair the matching makes differs by less
+    than pi / 2. Equal heights: our scale IoU is on the plane."""
+    from nuscenes.eval.common.data_classes import EvalBoxes
+    from nuscenes.eval.common.utils import center_distance
+    from nuscenes.eval.detection.algo import accumulate, calc_ap, calc_tp
+    from nuscenes.eval.detection.data_classes import DetectionBox
+
+    def quat(yaw):
+        return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+
+    rng = np.random.default_rng(7)
+    for trial in range(60):
+        counts, gt, pred = InstanceCounts(GRID), EvalBoxes(), EvalBoxes()
+        for f in range(int(rng.integers(1, 4))):
+            token = f"t{trial}f{f}"
+            boxes, cars = [], []
+            for _ in range(int(rng.integers(1, 7))):
+                x, y = rng.uniform(-45, 45, 2)
+                w, length, yaw = rng.uniform(1.5, 2.2), rng.uniform(3.5, 5.5), rng.uniform(-.4, .4)
+                boxes.append(box(x, y, yaw=yaw, length=length, width=w))
+                if rng.random() < 0.8:  # a detection near it, up to 3 m off
+                    dx, dy = rng.uniform(-2.2, 2.2, 2)
+                    cars.append(car(x + dx, y + dy, round(float(rng.integers(1, 11)) / 10, 1),
+                                    yaw=yaw + rng.uniform(-0.4, 0.4),
+                                    length=rng.uniform(3.5, 5.5), width=rng.uniform(1.5, 2.2)))
+            for _ in range(int(rng.integers(0, 3))):  # false positives
+                x, y = rng.uniform(-45, 45, 2)
+                cars.append(car(x, y, round(float(rng.integers(1, 11)) / 10, 1)))
+            counts.update(cars, None, boxes, EMPTY, EMPTY)
+            gt.add_boxes(token, [DetectionBox(token, (b.center[0], b.center[1], 0.8),
+                                              (b.size[0], b.size[1], 1.6), quat(b.yaw))
+                                 for b in boxes])
+            pred.add_boxes(token, [DetectionBox(token, (c.x, c.y, 0.8), (c.width, c.length, 1.6),
+                                                quat(c.yaw), detection_score=c.score)
+                                   for c in cars])
+        ours = counts.result()["unfiltered"]
+        for d in (0.5, 1.0, 2.0, 4.0):
+            md = accumulate(gt, pred, "car", center_distance, d)
+            assert ours["ap"][f"{d:g}"] == pytest.approx(calc_ap(md, 0.1, 0.1), abs=1e-12), \
+                (trial, d)
+        md = accumulate(gt, pred, "car", center_distance, 2.0)
+        for key, theirs in (("translation_error_m", "trans_err"), ("scale_error", "scale_err"),
+                            ("orientation_error_rad", "orient_err")):
+            assert ours[key] == pytest.approx(calc_tp(md, 0.1, theirs), abs=1e-9), (trial, key)

@@ -93,6 +93,25 @@ def test_config_round_trip_and_checkpoint_weights_only(tmp_path):
     assert not list(tmp_path.glob("*.partial"))
 
 
+def test_a_loaded_model_predicts_in_eval_mode(tmp_path):
+    """Through load_checkpoint and the PyTorch backend alike: in training mode BatchNorm
+    would normalise with the batch's statistics and give other probabilities."""
+    from oebevseg_core.deploy.backends import load_model
+    from oebevseg_core.engine.examples import random_inputs
+
+    torch.manual_seed(0)
+    model = OEBevSeg(preset("tiny", modality="c", image_hw=(64, 112)))
+    path = save_checkpoint(tmp_path / "ck.pt", model.train())
+    loaded, _ = load_checkpoint(path)
+    via_backend, _ = load_model(path, backend="pytorch")
+    assert not loaded.training and not via_backend.training
+    assert not any(m.training for m in loaded.modules())
+    inputs = random_inputs(loaded.cfg, seed=1)[:3]
+    with torch.no_grad():
+        want = model.eval()(*inputs)["seg"]
+        torch.testing.assert_close(loaded(*inputs)["seg"], want, rtol=0, atol=0)
+
+
 def test_bad_checkpoints_are_named(tmp_path):
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "nope.pt")
