@@ -18,10 +18,10 @@ MOVED_TO_MODEL_CONFIG = ("lidar_sweeps", "radar_sweeps")
 @dataclass(frozen=True)
 class TrainConfig:
     """Defaults are the paper's recipe (Sec. IV-B): AdamW at 5e-4, one-cycle schedule, 20k
-    iterations of batch 8 accumulated over 5 (= 40), gradients clipped at 5. Where the paper
-    is silent they follow the released code: the visibility-filtered target, the sum of the
-    accumulated gradients clipped, resize 0.8-1.2 with a crop offset, image and BEV flips
-    (``oebevseg_core.engine.augment``)."""
+    iterations of batch 8 accumulated over 5 (= 40). Where the paper is silent they follow
+    the released code (SimpleBEV's train_nuscenes.py): weight decay 1e-7, the sum of the
+    accumulated gradients clipped at 5, OneCycleLR's shape, the visibility-filtered target,
+    resize 0.8-1.2 with a crop offset, image and BEV flips (``oebevseg_core.engine.augment``)."""
 
     dataroot: str = "data/nuscenes"
     version: str = "v1.0-trainval"

@@ -5,7 +5,8 @@ Two key layouts are read:
 - timm's ``ese_vovnet99b`` (timm/models/vovnet.py): ``stem.{i}.conv`` / ``stem.{i}.bn`` for
   the three stem ConvNormAct; ``stages.{s}.blocks.{b}.conv_mid.{l}.conv|bn`` for the OSA
   layers, ``...conv_concat.conv|bn`` for the 1x1 aggregation and ``...attn.fc`` for eSE.
-- DD3D's V2-99 (the VoVNet of detectron2's CenterMask, as the paper starts from; also the
+- DD3D's V2-99 (the VoVNet of detectron2's CenterMask, the usual V2-99 start of camera 3-D
+  detectors; the paper does not say which weights it starts from; also the
   ``img_backbone.`` copies of DETR3D / PETR / BEVFormer): ``stem.stem_{1,2,3}/conv|norm``,
   ``stage{2,3,4}.OSA{s}_{b}.layers.{l}.OSA{s}_{b}_{l}/conv|norm``,
   ``...concat.OSA{s}_{b}_concat/conv|norm`` and ``...ese.fc``, under any prefix

@@ -1,4 +1,8 @@
-"""The paper's losses with learnable uncertainty weights (Kendall et al.)."""
+"""The three losses and their learnable uncertainty weights (Kendall et al.), as the released
+code computes them (SimpleBEV's train_nuscenes.py): BCE with pos_weight 2.13 over the valid
+cells, a balanced MSE for the centre, an L1 over the vehicle cells, weighted 10 e^-a, 0.5 e^-b,
+0.5 e^-c. The paper (Sec. III-E) names the same three terms in other words: cross-entropy for
+the segmentation, an L2 centre loss, an L1 offset loss, with learnable uncertainty weights."""
 
 from __future__ import annotations
 
@@ -29,8 +33,10 @@ def balanced_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 
 def offset_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The paper's L_off: the L1 norm of the 2-vector error per cell (|dx| + |dy|), averaged
-    over the cells of ``mask`` (vehicle x valid). pred/target (B, 2, Y, X), mask (B, 1, Y, X)."""
+    """The offset loss (the paper's L_off, an L1): the L1 norm of the 2-vector error per cell
+    (|dx| + |dy|), averaged over the cells of ``mask`` (vehicle x valid, as the released code
+    takes it; the paper writes a mean over all N pixels). pred/target (B, 2, Y, X), mask
+    (B, 1, Y, X)."""
     per_cell = (pred - target).abs().sum(1, keepdim=True)
     return (per_cell * mask).sum() / mask.sum().clamp(min=1.0)
 
