@@ -102,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     missing = [a for a in argv if not Path(a).is_file()]
     if missing:
-        print(f"install_requirements: {missing[0]} is not a file", file=sys.stderr)
+        print(f"install_requirements: {missing[0] or 'an empty path'!s} is not a file",
+              file=sys.stderr)
         return 2
     try:
         return install(Path(argv[0]), Path(argv[1]))

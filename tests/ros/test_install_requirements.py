@@ -45,3 +45,4 @@ def test_bad_arguments_are_one_line(tmp_path, capsys):
     assert main([]) == 2 and "usage:" in capsys.readouterr().err
     assert main([str(tmp_path / "none.txt"), str(tmp_path)]) == 2
     assert f"{tmp_path / 'none.txt'} is not a file" in capsys.readouterr().err
+    assert main(["", ""]) == 2 and "an empty path is not a file" in capsys.readouterr().err
