@@ -133,8 +133,11 @@ class LiveStats:
         self.no_motion = no_motion
 
     def median(self, stage: str) -> float | None:
-        """The p50 of a stage over the recent published frames (ms), None before the first."""
-        return statistics.median(getattr(t, stage) for t in self.times) if self.times else None
+        """The p50 of a stage over the recent published frames (ms), None before the first.
+        Safe without the pipeline's lock (the runner asks from its own thread): it reads a
+        copy of the ring, taken in one step."""
+        times = list(self.times)  # one C call: no append can come in between
+        return statistics.median(getattr(t, stage) for t in times) if times else None
 
     def values(self, now: int, watched: list[str]) -> dict[str, str]:
         """The rates, counts, times and degradations, as /diagnostics' key -> value."""
