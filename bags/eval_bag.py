@@ -196,11 +196,10 @@ class BagEvaluator:
         missing = [t for t in [*topics.images.values(), topics.lidar] if t not in present]
         if missing:
             raise BagError(f"bag {bag} lacks topics {missing}")
-        problem = missing_sensor(self.cfg.modality, topics, rig, "its rig")
+        problem = missing_sensor(self.cfg.modality, topics, rig, "its rig", "/RADAR_*" + (
+            ", among those its rig calibrates" if rig is not None else ""))
         if problem:
-            raise BagError(f"bag {bag}: {problem}" + (" (/RADAR_*, among those its rig "
-                                                      "calibrates)" if "radar topic" in problem
-                                                      else ""))
+            raise BagError(f"bag {bag}: {problem}")
         cfg = LiveConfig(reference=topics.lidar, slop_ns=self.slop_ns, queue_size=100,
                          instances=self.instances)
         return LiveLoop(self.cfg, rig, topics, cfg, self.predictor)

@@ -117,11 +117,10 @@ def odom_message(ego_pose: dict):
         orientation=lookup(T_QUATERNION)(x=x, y=y, z=z, w=w))
     return lookup(T_ODOMETRY)(
         header=make_header(lookup, stamp, "map"), child_frame_id="base_link",
-        pose=lookup(T_POSE_WITH_COVARIANCE)(pose=pose,
-                                                            covariance=np.zeros(36)),
+        pose=lookup(T_POSE_WITH_COVARIANCE)(pose=pose, covariance=np.zeros(36)),
         twist=lookup(T_TWIST_WITH_COVARIANCE)(
             twist=lookup(T_TWIST)(linear=vec(x=0.0, y=0.0, z=0.0),
-                                                    angular=vec(x=0.0, y=0.0, z=0.0)),
+                                  angular=vec(x=0.0, y=0.0, z=0.0)),
             covariance=np.zeros(36)))
 
 

@@ -13,7 +13,7 @@ import math
 import re
 import statistics
 from collections import Counter, deque
-from dataclasses import astuple, dataclass, fields
+from dataclasses import asdict, dataclass
 
 from msg_adapters.status import ERROR, OK, WARN
 
@@ -63,7 +63,7 @@ class StageTimes:
     STAGES = ("sync_wait", "prepare", "model_wait", "inference")  # the parts of the latency
 
     def as_dict(self) -> dict[str, float]:
-        return dict(zip((f.name for f in fields(self)), astuple(self)))
+        return asdict(self)
 
 
 class Rates:

@@ -161,19 +161,21 @@ class LiveTopics:
                           odom=one(self.odom), tf=one(self.tf), tf_static=one(self.tf_static))
 
 
-def missing_sensor(modality, topics: LiveTopics, rig=None, rig_name: str = "the rig"
-                   ) -> str | None:
+def missing_sensor(modality, topics: LiveTopics, rig=None, rig_name: str = "the rig",
+                   radar_topics: str = "") -> str | None:
     """Why ``topics`` (and ``rig``, the calibration when given) cannot feed a model of
     ``modality``: a LiDAR or radar model without its sensor's mounting or topic. One text
-    for the node's start and eval-bag's bags; None when nothing is missing."""
-    for used, what, mounted, subscribed in (
+    for the node's start and eval-bag's bags (``radar_topics``: which topics would have
+    counted as radar, said in parentheses); None when nothing is missing."""
+    for used, what, mounted, subscribed, which in (
             (modality.uses_lidar, "LiDAR", rig is None or rig.ego_T_lidar is not None,
-             bool(topics.lidar)),
+             bool(topics.lidar), ""),
             (modality.uses_radar, "radar", rig is None or bool(rig.ego_T_radars),
-             bool(topics.radars))):
+             bool(topics.radars), radar_topics)):
         if used and not mounted:
             return f"a {modality.label} model needs {what}, but {rig_name} has no {what} " \
                    "mounting"
         if used and not subscribed:
-            return f"a {modality.label} model needs {what}, but there is no {what} topic"
+            return f"a {modality.label} model needs {what}, but there is no {what} topic" + \
+                (f" ({which})" if which else "")
     return None

@@ -30,8 +30,7 @@ def make_camera_info(lookup: Lookup, K: np.ndarray, width: int, height: int, sta
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
     P = np.zeros((3, 4))
     P[:, :3] = K
-    roi = lookup(T_ROI)(x_offset=0, y_offset=0, height=0, width=0,
-                                                     do_rectify=False)
+    roi = lookup(T_ROI)(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
     return lookup(T_CAMERA_INFO)(
         header=make_header(lookup, stamp_ns, frame_id), height=int(height), width=int(width),
         distortion_model="plumb_bob", d=np.zeros(5), k=K.reshape(-1), r=np.eye(3).reshape(-1),

@@ -46,7 +46,7 @@ def make_time(lookup: Lookup, stamp_ns: int):
         raise MessageError(f"stamp {stamp_ns} ns is outside builtin_interfaces/Time's range "
                            f"[0, {MAX_STAMP_NS}] (int32 seconds)")
     return lookup(T_TIME)(sec=int(stamp_ns // 1_000_000_000),
-                                                 nanosec=int(stamp_ns % 1_000_000_000))
+                          nanosec=int(stamp_ns % 1_000_000_000))
 
 
 def make_header(lookup: Lookup, stamp_ns: int, frame_id: str):

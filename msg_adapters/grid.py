@@ -73,8 +73,7 @@ def occupancy_grid(lookup: Lookup, values: np.ndarray, info: GridInfo, stamp_ns:
         raise MessageError(f"grid values must be int8, got {v.dtype}")
     _check_info(info)
     pose = lookup(T_POSE)(
-        position=lookup(T_POINT)(x=float(info.xmin), y=float(info.ymin),
-                                                   z=0.0),
+        position=lookup(T_POINT)(x=float(info.xmin), y=float(info.ymin), z=0.0),
         orientation=lookup(T_QUATERNION)(x=0.0, y=0.0, z=0.0, w=1.0))
     meta = lookup(T_MAP_META_DATA)(
         map_load_time=make_time(lookup, stamp_ns), resolution=float(info.resolution),

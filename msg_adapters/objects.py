@@ -59,8 +59,7 @@ def _pose(lookup: Lookup, v: Vehicle, z: float = VEHICLE_HEIGHT_M / 2):
 
 
 def _size(lookup: Lookup, v: Vehicle, height: float = VEHICLE_HEIGHT_M):
-    return lookup(T_VECTOR3)(x=float(v.length), y=float(v.width),
-                                              z=float(height))
+    return lookup(T_VECTOR3)(x=float(v.length), y=float(v.width), z=float(height))
 
 
 def _marker(lookup: Lookup, header, marker_id: int, action: int, v: Vehicle | None):
@@ -72,10 +71,8 @@ def _marker(lookup: Lookup, header, marker_id: int, action: int, v: Vehicle | No
     return cls(
         header=header, ns=NAMESPACE, id=int(marker_id), type=CUBE, action=action,
         pose=_pose(lookup, v or blank),
-        scale=_size(lookup, v) if v else lookup(T_VECTOR3)(x=0.0, y=0.0,
-                                                                               z=0.0),
-        color=lookup(T_COLOR)(r=COLOUR[0], g=COLOUR[1], b=COLOUR[2],
-                                               a=COLOUR[3]),
+        scale=_size(lookup, v) if v else lookup(T_VECTOR3)(x=0.0, y=0.0, z=0.0),
+        color=lookup(T_COLOR)(r=COLOUR[0], g=COLOUR[1], b=COLOUR[2], a=COLOUR[3]),
         lifetime=lookup(T_DURATION)(
             sec=int(MARKER_LIFETIME_S), nanosec=int(round(MARKER_LIFETIME_S % 1 * 1e9))),
         frame_locked=False, points=[], colors=[], texture_resource="",
@@ -107,12 +104,10 @@ def detection_array(lookup: Lookup, vehicles: list[Vehicle], stamp_ns: int,
     for v, (z, height) in zip(vehicles, zh):
         pose = _pose(lookup, v, z)
         hyp = lookup(T_OBJECT_HYPOTHESIS_WITH_POSE)(
-            hypothesis=lookup(T_OBJECT_HYPOTHESIS)(class_id=CLASS_ID,
-                                                                  score=float(v.score)),
+            hypothesis=lookup(T_OBJECT_HYPOTHESIS)(class_id=CLASS_ID, score=float(v.score)),
             pose=lookup(T_POSE_WITH_COVARIANCE)(pose=pose, covariance=cov))
         box = lookup(T_BOUNDING_BOX3D)(center=pose, size=_size(lookup, v, height))
-        dets.append(lookup(T_DETECTION3D)(header=header, results=[hyp],
-                                                          bbox=box, id=""))
+        dets.append(lookup(T_DETECTION3D)(header=header, results=[hyp], bbox=box, id=""))
     return lookup(T_DETECTION3D_ARRAY)(header=header, detections=dets)
 
 

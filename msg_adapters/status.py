@@ -25,7 +25,7 @@ def diagnostic_array(lookup: Lookup, stamp_ns: int, name: str, level: int, messa
                  hardware_id=hardware_id,
                  values=[kv(key=str(k), value=str(v)) for k, v in values.items()])
     return lookup(T_DIAGNOSTIC_ARRAY)(header=make_header(lookup, stamp_ns, frame_id),
-                                 status=[status])
+                                      status=[status])
 
 
 def status_values(msg) -> dict[str, str]:

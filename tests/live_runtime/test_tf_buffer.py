@@ -146,8 +146,7 @@ def tf_message(edges):
 
     T = TYPESTORE.types
     return T[T_TF_MESSAGE](transforms=[T[T_TRANSFORM_STAMPED](
-        header=T[T_HEADER](stamp=T[T_TIME](sec=5, nanosec=0),
-                                        frame_id=parent),
+        header=T[T_HEADER](stamp=T[T_TIME](sec=5, nanosec=0), frame_id=parent),
         child_frame_id=child,
         transform=T[T_TRANSFORM](
             translation=T[T_VECTOR3](x=t[0], y=t[1], z=t[2]),

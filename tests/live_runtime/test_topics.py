@@ -32,4 +32,7 @@ def test_a_radar_model_needs_mountings_and_topics_and_a_camera_model_nothing():
         "a camera + radar model needs radar, but the rig has no radar mounting"
     assert missing_sensor(Modality("cr"), LiveTopics(CAMERAS, INFOS), None) == \
         "a camera + radar model needs radar, but there is no radar topic"
+    assert missing_sensor(Modality("cr"), LiveTopics(CAMERAS, INFOS), None,
+                          radar_topics="/RADAR_*") == \
+        "a camera + radar model needs radar, but there is no radar topic (/RADAR_*)"
     assert missing_sensor(Modality("c"), LiveTopics(CAMERAS, INFOS), rig(False)) is None

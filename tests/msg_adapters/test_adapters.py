@@ -80,8 +80,8 @@ def test_raw_image_round_trip(lookup, encoding):
 
 def _raw(lookup, arr_bytes, h, w, enc, step, big=False):
     return lookup(T_IMAGE)(header=make_header(lookup, 0, "f"), height=h, width=w,
-                                           encoding=enc, is_bigendian=big, step=step,
-                                           data=np.frombuffer(arr_bytes, np.uint8))
+                           encoding=enc, is_bigendian=big, step=step,
+                           data=np.frombuffer(arr_bytes, np.uint8))
 
 
 def test_image_step_padding_and_big_endian(lookup):
