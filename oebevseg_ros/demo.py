@@ -396,6 +396,9 @@ def run_demo(opts: DemoOptions, log=print) -> DemoResult:
                             "write; name a new directory (the demo replaces what it wrote "
                             "there on every run)")
     opts.out.mkdir(parents=True, exist_ok=True)
+    # An earlier run's results would otherwise outlive a run stopped before it writes its own
+    # (results.json is written last, once everything is scored).
+    (opts.out / "results.json").unlink(missing_ok=True)
     result = DemoResult()
     stage = _Stages(7 if _plan(opts)[1] else 6, log)
     t0 = time.perf_counter()
