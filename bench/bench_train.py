@@ -3,7 +3,8 @@ number of steps), evaluate it on held-out scenes, print the IoU tables
 and draw the learning curves into one PNG.
 
 Each row is a real `oebevseg train` run (the trainer's own data pipeline, schedule and
-checkpoints) followed by `oebevseg eval` of its last checkpoint. The step count of each row
+checkpoints) followed by `oebevseg eval` of its last checkpoint, on base_link's grid and on
+CAM_FRONT's (SimpleBEV's protocol, the paper's tables). The step count of each row
 is set from a short calibration run so that the one-cycle schedule ends near the budget;
 ``--max-minutes`` stops a row that runs slower than calibrated. ``--steps N`` gives every row
 N steps instead, for comparing rows step for step on a host whose speed changes.
@@ -24,6 +25,7 @@ import time
 from pathlib import Path
 
 from oebevseg_ros.cli.data import SUMMARY_PRESETS  # the presets, without importing torch
+from oebevseg_ros.cli.training import BEV_FRAME_WORDS  # every frame eval scores in
 
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "oebevseg_ros.cli"]
@@ -68,13 +70,17 @@ def run_row(args, row: str, seed: int, out: Path) -> dict:
     t0 = time.monotonic()
     subprocess.run(train_args(args, row, seed, steps, out) + limit, check=True, cwd=ROOT)
     wall = time.monotonic() - t0
-    iou_json = out / "iou.json"
-    subprocess.run(CLI + ["eval", "--checkpoint", str(out / "last.pt"), "--dataroot",
-                          args.dataroot, "--version", args.version, "--split", "val",
-                          "--json", str(iou_json), "--quiet"], check=True, cwd=ROOT)
-    result = json.loads(iou_json.read_text())["checkpoints"][str(out / "last.pt")]
+    iou, frames = {}, 0
+    for frame in BEV_FRAME_WORDS:
+        iou_json = out / f"iou_{frame}.json"
+        subprocess.run(CLI + ["eval", "--checkpoint", str(out / "last.pt"), "--dataroot",
+                              args.dataroot, "--version", args.version, "--split", "val",
+                              "--bev-frame", frame, "--json", str(iou_json), "--quiet"],
+                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        result = json.loads(iou_json.read_text())["checkpoints"][str(out / "last.pt")]
+        iou[frame], frames = result["iou"], result["frames"]
     return {"row": row, "seed": seed, "steps": steps, "s_per_step": cal, "wall_s": wall,
-            "iou": result["iou"], "frames": result["frames"]}
+            "iou": iou, "frames": frames}
 
 
 def plot_curves(runs: list[dict], out_png: Path) -> None:
@@ -106,15 +112,17 @@ def plot_curves(runs: list[dict], out_png: Path) -> None:
 
 
 def table(runs: list[dict]) -> str:
+    """One line per row and BEV frame it was scored in (``eval --bev-frame``)."""
     zones = ("0-20", "20-35", "35-50", "all")
-    lines = ["| row | seed | steps | wall | " + " | ".join(f"filt. {z}" for z in zones) + " | "
-             + " | ".join(f"unfilt. {z}" for z in zones) + " |",
-             "|" + " --- |" * 12]
+    lines = ["| row | seed | steps | wall | grid | " + " | ".join(f"filt. {z}" for z in zones)
+             + " | " + " | ".join(f"unfilt. {z}" for z in zones) + " |",
+             "|" + " --- |" * 13]
     for r in runs:
-        cells = [f"{100 * r['iou'][p][z]:.1f}" for p in ("filtered", "unfiltered")
-                 for z in zones]
-        lines.append(f"| {r['row']} | {r['seed']} | {r['steps']} | {r['wall_s'] / 60:.1f} min | "
-                     + " | ".join(cells) + " |")
+        for frame, iou in r["iou"].items():
+            cells = [f"{100 * iou[p][z]:.1f}" for p in ("filtered", "unfiltered")
+                     for z in zones]
+            lines.append(f"| {r['row']} | {r['seed']} | {r['steps']} | "
+                         f"{r['wall_s'] / 60:.1f} min | {frame} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from oebevseg_core.data.targets import (
     BEV_FRAMES,
+    CENTER_SIGMA_CELLS,
     EgoBox,
     bev_frame_pose,
     boxes_in_frame,
@@ -142,7 +143,7 @@ class NuScenesBevDataset:
                  grid: BevGrid = BevGrid(),
                  use_lidar: bool = True, use_radar: bool = True, lidar_sweeps: int = 1,
                  radar_sweeps: int = 3, radar: RadarReading = RadarReading(),
-                 center_sigma_cells: float = 3.0, rasterization: str = "center",
+                 center_sigma_cells: float = CENTER_SIGMA_CELLS, rasterization: str = "center",
                  image_hw: tuple[int, int] | None = None, zoom_max: float = 1.0,
                  nusc=None, bev_frame: str = "ego") -> None:
         if bev_frame not in BEV_FRAMES:

@@ -47,8 +47,18 @@ RASTERIZATIONS = ("center", "simplebev")
 # columns along x right and rows along z forward; ``geometry.cam_T_plane``). The paper's
 # Table numbers are on the latter, as the released code evaluates with SimpleBEV's dataset.
 BEV_FRAMES = ("ego", "front-camera")
+# The centre heatmap's Gaussian sigma in cells (3, as SimpleBEV's nuscenesdataset.py draws its
+# centre circles with radius 3).
+CENTER_SIGMA_CELLS = 3.0
 FRONT_CAMERA = "CAM_FRONT"
 SIMPLEBEV_CENTROID = (0.0, 1.0, 0.0)
+
+
+def camera_plane_pose(ego_T_cams: np.ndarray, camera: int) -> np.ndarray:
+    """ego_T_plane (4, 4) of camera ``camera``'s BEV plane as SimpleBEV lays a reference
+    camera's grid out (``geometry.cam_T_plane`` at SimpleBEV's scene centroid)."""
+    cam = np.asarray(ego_T_cams, dtype=np.float64)[camera]
+    return cam @ cam_T_plane(SIMPLEBEV_CENTROID)
 
 
 def bev_frame_pose(ego_T_cams: np.ndarray, bev_frame: str) -> np.ndarray:
@@ -58,8 +68,7 @@ def bev_frame_pose(ego_T_cams: np.ndarray, bev_frame: str) -> np.ndarray:
         return np.eye(4)
     if bev_frame != "front-camera":
         raise ValueError(f"bev_frame must be one of {BEV_FRAMES}, got {bev_frame!r}")
-    cam = np.asarray(ego_T_cams, dtype=np.float64)[CAMERA_ORDER.index(FRONT_CAMERA)]
-    return cam @ cam_T_plane(SIMPLEBEV_CENTROID)
+    return camera_plane_pose(ego_T_cams, CAMERA_ORDER.index(FRONT_CAMERA))
 
 
 def boxes_in_frame(boxes: list[EgoBox], ego_T_bev: np.ndarray) -> list[EgoBox]:
@@ -117,7 +126,8 @@ def footprint_mask(grid: BevGrid, box: EgoBox, rasterization: str = "center") ->
     return mask
 
 
-def make_target(grid: BevGrid, boxes: list[EgoBox], center_sigma_cells: float = 3.0,
+def make_target(grid: BevGrid, boxes: list[EgoBox],
+                center_sigma_cells: float = CENTER_SIGMA_CELLS,
                 rasterization: str = "center") -> BevTarget:
     """Rasterise vehicle boxes onto the grid (grid order: [Y, X], origin xmin, ymin).
 

@@ -10,6 +10,10 @@ from oebevseg_core.data.targets import RASTERIZATIONS
 SCHEDULES = ("onecycle", "constant")
 CROPS = ("offset", "slack", "none")
 CLIP_OF = ("sum", "mean")
+# The plane each training sample's scene is laid out in (``engine.augment``): base_link
+# (ours), CAM_FRONT's BEV plane, or a random camera's each sample (the released code's:
+# SimpleBEV's dataset, refcam drawn per sample; its evaluation uses CAM_FRONT's).
+REFERENCE_FRAMES = ("ego", "front-camera", "random-camera")
 # Fields that older checkpoints kept in the train config; they shape the model's input and
 # live in ModelConfig now (``oebevseg_core.engine.checkpoint`` moves them on load).
 MOVED_TO_MODEL_CONFIG = ("lidar_sweeps", "radar_sweeps")
@@ -21,7 +25,8 @@ class TrainConfig:
     iterations of batch 8 accumulated over 5 (= 40). Where the paper is silent they follow
     the released code (SimpleBEV's train_nuscenes.py): weight decay 1e-7, the sum of the
     accumulated gradients clipped at 5, OneCycleLR's shape, the visibility-filtered target,
-    resize 0.8-1.2 with a crop offset, image and BEV flips (``oebevseg_core.engine.augment``)."""
+    resize 0.8-1.2 with a crop offset, image and BEV flips, and each sample laid out in a
+    random camera's BEV plane (``oebevseg_core.engine.augment``)."""
 
     dataroot: str = "data/nuscenes"
     version: str = "v1.0-trainval"
@@ -42,6 +47,7 @@ class TrainConfig:
     bf16: bool = False  # bf16 autocast (CUDA, or CPUs with AMX)
     visibility_filter: bool = True  # the filtered protocol in the training target
     rasterization: str = "center"
+    reference_frame: str = "random-camera"  # REFERENCE_FRAMES: the plane a sample is laid out in
     aug_zoom_min: float = 0.8  # resize jitter: zoom of the smallest cover, uniform in [min, max]
     aug_zoom_max: float = 1.2
     aug_crop: str = "offset"  # offset: evaluation's place moved; slack: anywhere; none
@@ -77,7 +83,8 @@ class TrainConfig:
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"TrainConfig.{name} is a probability in [0, 1], "
                                  f"got {getattr(self, name)}")
-        for name, allowed in (("aug_crop", CROPS), ("grad_clip_of", CLIP_OF)):
+        for name, allowed in (("aug_crop", CROPS), ("grad_clip_of", CLIP_OF),
+                              ("reference_frame", REFERENCE_FRAMES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"TrainConfig.{name} must be one of {allowed}, "
                                  f"got {getattr(self, name)!r}")
@@ -94,6 +101,13 @@ class TrainConfig:
     def val_protocol(self) -> str:
         """The protocol that picks the best checkpoint: the one the target trains for."""
         return "filtered" if self.visibility_filter else "unfiltered"
+
+    @property
+    def val_frame(self) -> str:
+        """The grid validation scores on (data.targets.BEV_FRAMES): base_link for a run laid
+        out in base_link; CAM_FRONT's plane for one laid out in camera planes, the inputs in
+        it too, as the released code validates (SimpleBEV's dataset, refcam_id 1)."""
+        return "ego" if self.reference_frame == "ego" else "front-camera"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -119,6 +133,7 @@ def upgrade_saved(d: dict) -> dict:
     with what that run really did: a field added since was at its default then, except those
     of the released recipe, which an older run did not have."""
     d = dict(d)
+    d.setdefault("reference_frame", "ego")  # every run before the field was laid out in base_link
     if "aug_zoom" in d:
         zoom = d.pop("aug_zoom")
         d.setdefault("aug_zoom_min", 1.0)
@@ -127,6 +142,14 @@ def upgrade_saved(d: dict) -> dict:
             d["aug_crop"] = "slack" if d["aug_crop"] else "none"
         d = _BEFORE_RELEASED_RECIPE | d
     return TrainConfig().to_dict() | d
+
+
+def trained_reference_frame(extra: dict) -> str:
+    """The plane the run behind a checkpoint's ``extra`` payload laid its samples out in:
+    its train config's; base_link for a run from before the field or a model trained
+    elsewhere (an import)."""
+    train = extra.get("train_config") if isinstance(extra, dict) else None
+    return upgrade_saved(train)["reference_frame"] if isinstance(train, dict) else "ego"
 
 
 # Fields that may differ between a run and the checkpoint it resumes: where it runs and for

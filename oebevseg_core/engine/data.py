@@ -18,18 +18,26 @@ import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from oebevseg_core.data.nuscenes_dataset import BevSample, NuScenesBevDataset
-from oebevseg_core.data.targets import prepare_instances, prepare_target
+from oebevseg_core.data.targets import (
+    CENTER_SIGMA_CELLS,
+    boxes_in_frame,
+    camera_plane_pose,
+    make_target,
+    prepare_instances,
+    prepare_target,
+)
 from oebevseg_core.engine.augment import (
     check_mirrorable,
     draw_augmentation,
+    frame_in_plane,
     mirror_frame,
     mirror_target,
 )
 from oebevseg_core.engine.config import TrainConfig
-from oebevseg_core.geometry import scale_intrinsics
+from oebevseg_core.geometry import invert_rigid, scale_intrinsics
 from oebevseg_core.models.config import ModelConfig
 from oebevseg_core.preprocess import ResizeCrop, collate, prepare_frame, resize_crop_plan
-from oebevseg_core.types import SensorFrame
+from oebevseg_core.types import BevTarget, SensorFrame
 
 
 def open_split(cfg: TrainConfig, model_cfg: ModelConfig, split: str, nusc=None,
@@ -68,20 +76,23 @@ class BevTrainingData(Dataset):
     """Index ``epoch * len(self) + i`` -> prepared inputs + targets of keyframe i (numpy);
     with ``instances``, also the instance metric's ground truth (evaluation only); where the
     targets are in another plane than base_link, its pose ``ego_T_bev`` (4, 4), which
-    ``run_batch`` puts the outputs into."""
+    ``run_batch`` puts the outputs into, or with ``inputs_in_plane`` the inputs moved into
+    that plane too (for a model trained in camera planes: ``TrainConfig.reference_frame``),
+    and no ``ego_T_bev``."""
 
     def __init__(self, dataset: NuScenesBevDataset, model_cfg: ModelConfig, cfg: TrainConfig,
-                 augment: bool, instances: bool = False) -> None:
+                 augment: bool, instances: bool = False, inputs_in_plane: bool = False
+                 ) -> None:
         if augment:
             check_mirrorable(model_cfg.grid, cfg)
         if augment and getattr(dataset, "bev_frame", "ego") != "ego":
-            raise ValueError(f"BevTrainingData: augmentation mirrors base_link; targets in "
-                             f"{dataset.bev_frame!r} are for evaluation")
-        if augment and instances:
-            raise ValueError("BevTrainingData: the instance ground truth is for evaluation "
-                             "(unaugmented) data")
+            raise ValueError(f"BevTrainingData: augmentation lays base_link's scene out "
+                             f"itself; targets in {dataset.bev_frame!r} are for evaluation")
+        if augment and (instances or inputs_in_plane):
+            raise ValueError("BevTrainingData: the instance ground truth and inputs in the "
+                             "targets' plane are for evaluation (unaugmented) data")
         self.dataset, self.model_cfg, self.cfg, self.augment = dataset, model_cfg, cfg, augment
-        self.instances = instances
+        self.instances, self.inputs_in_plane = instances, inputs_in_plane
         self._cache: list[BevSample] | None = None
 
     def __len__(self) -> int:
@@ -111,16 +122,30 @@ class BevTrainingData(Dataset):
         if self.augment:
             aug = draw_augmentation(np.random.default_rng([self.cfg.seed, epoch, i]), self.cfg,
                                     len(frame.images), self.model_cfg.image_hw)
+            if aug.reference_camera is not None:
+                frame, target = self._in_camera_plane(s, aug.reference_camera)
             frame = mirror_frame(frame, aug.flip_x, aug.flip_y)
             target = mirror_target(target, aug.flip_x, aug.flip_y)
             place = aug.cameras
+        elif self.inputs_in_plane and s.ego_T_bev is not None:
+            frame = frame_in_plane(frame, invert_rigid(s.ego_T_bev))
         out = prepare_frame(frame, self.model_cfg, place) | prepare_target(
             target, self.cfg.visibility_filter)
         if self.instances:
             out |= prepare_instances(target, s.boxes)
-        if s.ego_T_bev is not None:
+        if s.ego_T_bev is not None and not self.inputs_in_plane:
             out["ego_T_bev"] = s.ego_T_bev.astype(np.float32)
         return out
+
+    def _in_camera_plane(self, s: BevSample, camera: int) -> tuple[SensorFrame, BevTarget]:
+        """The sample's frame and target laid out in camera ``camera``'s BEV plane: the
+        sensors moved, the target drawn again from the boxes moved (as the dataset draws
+        base_link's)."""
+        ego_T_plane = camera_plane_pose(s.frame.ego_T_cams, camera)
+        sigma = getattr(self.dataset, "center_sigma_cells", CENTER_SIGMA_CELLS)
+        target = make_target(self.model_cfg.grid, boxes_in_frame(s.boxes, ego_T_plane), sigma,
+                             self.cfg.rasterization)
+        return frame_in_plane(s.frame, invert_rigid(ego_T_plane)), target
 
 
 class EpochSampler(DistributedSampler):

@@ -93,11 +93,14 @@ def eval_config(dataroot: str, version: str, rasterization: str = "center") -> T
 
 
 def eval_loader(model: OEBevSeg, cfg: TrainConfig, split: str, batch_size: int = 1,
-                workers: int = 0, nusc=None, bev_frame: str = "ego") -> DataLoader:
+                workers: int = 0, nusc=None, bev_frame: str = "ego",
+                inputs_in_plane: bool = False) -> DataLoader:
     """Keyframes of ``split`` in order, without augmentation, prepared as the model needs,
-    their ground truth in ``bev_frame`` (data.targets.BEV_FRAMES)."""
+    their ground truth in ``bev_frame`` (data.targets.BEV_FRAMES); with ``inputs_in_plane``
+    the inputs are in that plane too (``BevTrainingData``)."""
     data = BevTrainingData(open_split(cfg, model.cfg, split, nusc=nusc, bev_frame=bev_frame),
-                           model.cfg, cfg, augment=False, instances=True)
+                           model.cfg, cfg, augment=False, instances=True,
+                           inputs_in_plane=inputs_in_plane)
     return DataLoader(data, batch_size=batch_size, shuffle=False, num_workers=workers,
                       collate_fn=collate)
 

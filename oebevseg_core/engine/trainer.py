@@ -278,7 +278,8 @@ class Trainer:
         val_loader = None
         if ctx.main:
             val_loader = eval_loader(self.trainable.net, cfg, cfg.val_split,
-                                     nusc=train.dataset.nusc)
+                                     nusc=train.dataset.nusc, bev_frame=cfg.val_frame,
+                                     inputs_in_plane=cfg.val_frame != "ego")
             if len(val_loader.dataset) == 0:  # a one-scene world: training goes on
                 print(f"oebevseg train: split {cfg.val_split!r} of {cfg.dataroot} has no "
                       "keyframes: nothing to validate (no best.pt)", file=sys.stderr)

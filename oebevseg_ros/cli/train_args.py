@@ -14,6 +14,7 @@ from oebevseg_core.data.targets import RASTERIZATIONS
 from oebevseg_core.engine.config import (
     CLIP_OF,
     CROPS,
+    REFERENCE_FRAMES,
     RESUMABLE_FIELDS,
     SCHEDULES,
     TrainConfig,
@@ -74,6 +75,9 @@ HELP = {
     "workers": "DataLoader processes", "bf16": "bf16 autocast (CUDA, or CPUs with AMX)",
     "visibility_filter": "ignore cells of visibility-1 vehicles in the training target",
     "rasterization": "ground truth: center (cell centre in footprint) or simplebev (fillPoly)",
+    "reference_frame": "the plane each sample is laid out in: ego (base_link), front-camera "
+                       "(CAM_FRONT's BEV plane) or random-camera (a camera's drawn per sample, "
+                       "as the released code; validation then on CAM_FRONT's)",
     "aug_zoom_min": "resize jitter: zoom of the smallest cover drawn from [min, max]; below 1 "
                     "the rest is black",
     "aug_zoom_max": "resize jitter's largest zoom",
@@ -90,7 +94,7 @@ HELP = {
     "max_minutes": "stop with a checkpoint after this wall time (0: no limit)",
 }
 CHOICES = {"rasterization": RASTERIZATIONS, "schedule": SCHEDULES, "aug_crop": CROPS,
-           "grad_clip_of": CLIP_OF}
+           "grad_clip_of": CLIP_OF, "reference_frame": REFERENCE_FRAMES}
 # Model flags -> the ModelConfig fields they set.
 MODEL_FLAGS = ("modality", "ebc", "cioe_bev", "cioe_pv", "lidar_sweeps", "radar_sweeps")
 

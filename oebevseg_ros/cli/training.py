@@ -58,7 +58,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
                                    batch_size=args.batch_size, workers=args.workers,
                                    bf16=args.bf16, progress=not args.quiet,
                                    instances=instance_config(args), backend=args.backend,
-                                   bev_frame=args.bev_frame)
+                                   bev_frame=args.bev_frame, say=print)
     print(f"split {args.split} of {args.dataroot} ({version}), BEV grid in "
           f"{BEV_FRAME_WORDS[args.bev_frame]}")
     print(format_tables(results, args.rasterization))

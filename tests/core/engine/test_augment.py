@@ -167,7 +167,7 @@ def test_training_data_applies_the_draw():
     boxes = [EgoBox((10.2, 5.3, 0.8), (1.9, 4.6, 1.6), 0.4, 3)]
     target = make_target(cfg.grid, boxes)
     always = TrainConfig(aug_image_flip=1, aug_bev_flip=1, aug_zoom_min=1, aug_zoom_max=1,
-                         aug_crop="none", visibility_filter=False)
+                         aug_crop="none", visibility_filter=False, reference_frame="ego")
     got = BevTrainingData([BevSample(frame, target, "t")], cfg, always, augment=True)[0]
     plain = BevTrainingData([BevSample(frame, target, "t")], cfg, always, augment=False)[0]
     np.testing.assert_array_equal(got["images"], plain["images"][..., ::-1])

@@ -23,11 +23,13 @@ from oebevseg_core.data.targets import (
     boxes_in_frame,
 )
 from oebevseg_core.deploy.simplebev_reference import example_inputs
+from oebevseg_core.engine.augment import frame_in_plane
 from oebevseg_core.engine.batch import outputs_in_frame, predict
-from oebevseg_core.engine.checkpoint import load_checkpoint
+from oebevseg_core.engine.checkpoint import load_checkpoint, save_checkpoint
 from oebevseg_core.engine.config import TrainConfig
 from oebevseg_core.engine.data import BevTrainingData, open_split
 from oebevseg_core.engine.metric import IoUCounts, predicted_cells
+from oebevseg_core.geometry import invert_rigid
 from oebevseg_core.grid import BevGrid
 from oebevseg_core.models import build_model, preset
 from oebevseg_core.models.bev_resample import ego_plane_T, resample_outputs
@@ -145,39 +147,53 @@ def test_a_simplebev_model_scores_on_its_own_grid_and_others_are_resampled():
         assert torch.allclose(same[k], out[k], atol=1e-5), k  # base_link onto itself
 
 
-def test_eval_front_camera_scores_resampled_outputs_against_camera_truth(train_world,
-                                                                          trained_run, tmp_path):
-    ckpt = str(trained_run / "last.pt")
+def test_eval_front_camera_scores_each_model_as_it_was_trained(train_world, trained_run,
+                                                               tmp_path):
+    """The session's run trained in camera planes (the default): on CAM_FRONT's grid it is
+    given its inputs in that plane and predicts on the grid. The same weights said to be
+    trained in base_link: their base_link outputs are resampled onto the grid. Both counts
+    are held to predict() done by hand."""
+    camera = str(trained_run / "last.pt")
+    model, extra = load_checkpoint(camera)
+    assert extra["train_config"]["reference_frame"] == "random-camera"
+    ego = str(save_checkpoint(tmp_path / "ego.pt", model, train_config=extra["train_config"]
+                              | {"reference_frame": "ego"}))
     out = tmp_path / "front.json"
-    res = subprocess.run(CLI + ["eval", "--checkpoint", ckpt, "--dataroot", str(train_world),
-                                "--version", WORLD.version, "--bev-frame", "front-camera",
-                                "--rasterization", "simplebev", "--json", str(out), "--quiet"],
+    res = subprocess.run(CLI + ["eval", "--checkpoint", camera, ego, "--dataroot",
+                                str(train_world), "--version", WORLD.version, "--bev-frame",
+                                "front-camera", "--rasterization", "simplebev", "--json",
+                                str(out), "--quiet"],
                          capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert "CAM_FRONT's frame" in res.stdout and "SimpleBEV (fillPoly)" in res.stdout
+    assert f"{camera}: inputs given in the grid's plane (trained in camera planes)" in \
+        res.stdout, res.stdout
+    assert f"{ego}: outputs in base_link, resampled onto the grid" in res.stdout, res.stdout
     data = json.loads(out.read_text())
     assert data["bev_frame"] == "front-camera" and data["rasterization"] == "simplebev"
-    got = data["checkpoints"][ckpt]
-    # The same counts from predict() in base_link, resampled onto each keyframe's camera grid.
-    model, _ = load_checkpoint(ckpt)
-    model.eval()
     cfg = TrainConfig(dataroot=str(train_world), version=WORLD.version,
                       rasterization="simplebev")
     ds = open_split(cfg, model.cfg, "val", bev_frame="front-camera")
-    counts = IoUCounts(model.cfg.grid)
+    in_plane, resampled = IoUCounts(model.cfg.grid), IoUCounts(model.cfg.grid)
     for i in range(len(ds)):
         s = ds[i]
+        moved = frame_in_plane(s.frame, invert_rigid(s.ego_T_bev))
+        p = predict(model, [moved])[0]
+        in_plane.update(predicted_cells(p.vehicle_prob), s.target.vehicle, s.target.visibility)
         p = predict(model, [s.frame])[0]
         logit = torch.logit(torch.from_numpy(p.vehicle_prob).double(), eps=1e-12).float()
         base = {"seg": logit[None, None], "center": torch.zeros_like(logit)[None, None],
                 "offset": torch.zeros(1, 2, *logit.shape)}
         on = resample_outputs(base, model.cfg.grid, ego_plane_T(1), model.cfg.grid,
                               torch.from_numpy(s.ego_T_bev).float()[None])
-        counts.update(predicted_cells(torch.sigmoid(on["seg"][0, 0]).numpy()),
-                      s.target.vehicle, s.target.visibility)
-    assert counts.to_dict()["intersection"] == got["intersection"]
-    assert counts.to_dict()["union"] == got["union"]
-    assert got["frames"] == len(ds)
+        resampled.update(predicted_cells(torch.sigmoid(on["seg"][0, 0]).numpy()),
+                         s.target.vehicle, s.target.visibility)
+    for path, counts in ((camera, in_plane), (ego, resampled)):
+        got = data["checkpoints"][path]
+        assert counts.to_dict()["intersection"] == got["intersection"], path
+        assert counts.to_dict()["union"] == got["union"], path
+        assert got["frames"] == len(ds)
+    assert in_plane.to_dict()["intersection"] != resampled.to_dict()["intersection"]
 
 
 def test_eval_scores_an_imported_simplebev_model_on_its_own_grid(train_world, tmp_path):

@@ -105,4 +105,6 @@ def test_an_older_checkpoints_config_reads_as_what_that_run_did():
     assert no_crop.aug_crop == "none"
     # Today's layout passes through; a partial dict fills today's defaults.
     assert upgrade_saved(TrainConfig(seed=3).to_dict()) == TrainConfig(seed=3).to_dict()
-    assert TrainConfig.from_dict(upgrade_saved({"steps": 3})) == TrainConfig(steps=3)
+    # (A dict without reference_frame was written before runs were laid out elsewhere.)
+    assert TrainConfig.from_dict(upgrade_saved({"steps": 3})) == \
+        TrainConfig(steps=3, reference_frame="ego")
