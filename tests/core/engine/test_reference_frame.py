@@ -21,7 +21,7 @@ from oebevseg_core.models import preset
 from oebevseg_core.rasterize import rasterize_radar
 from oebevseg_core.rig import optical_rotation
 from oebevseg_core.types import CAMERA_ORDER, RADAR_COLUMNS
-from tests.core.engine.test_augment import lift, sensor_frame
+from tests.helpers.scenes import lift, sensor_frame
 
 FRONT = CAMERA_ORDER.index("CAM_FRONT")
 POSITION = (4.0, -2.0, 1.0)  # the plane's origin: 1 m below the camera, on z = 0
