@@ -31,9 +31,10 @@ def timed(fn: Callable[[], object], repeat: int = 3, warmup: int = 1,
     return statistics.median(times)
 
 
-def interleaved_medians(fns: dict[str, Callable[[], object]], rounds: int = 5,
-                        warmup: int = 1) -> dict[str, float]:
-    """Median wall time (s) of each function, timed round-robin (a, b, c, a, b, c, ...).
+def interleaved_times(fns: dict[str, Callable[[], object]], rounds: int = 5,
+                      warmup: int = 1) -> dict[str, list[float]]:
+    """Wall times (s) of each function over ``rounds``, timed round-robin (a, b, c, a, b,
+    c, ...) after ``warmup`` untimed rounds.
 
     On a noisy machine this is how ratios between the functions stay meaningful: each one
     sees the same spread of machine states.
@@ -47,7 +48,13 @@ def interleaved_medians(fns: dict[str, Callable[[], object]], rounds: int = 5,
             t = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t)
-    return {k: statistics.median(v) for k, v in times.items()}
+    return times
+
+
+def interleaved_medians(fns: dict[str, Callable[[], object]], rounds: int = 5,
+                        warmup: int = 1) -> dict[str, float]:
+    """Median of each function's ``interleaved_times``."""
+    return {k: statistics.median(v) for k, v in interleaved_times(fns, rounds, warmup).items()}
 
 
 def _peak_child(setup, run, queue) -> None:

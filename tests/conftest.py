@@ -31,6 +31,14 @@ LONG_MODULES = ("tests/ros/test_bev_node.py", "tests/core/engine/test_training.p
                 "tests/ros/test_replay.py", "tests/ros/test_load.py", "tests/ros/test_demo.py")
 
 
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto`: one worker more than the cores (setup.cfg caps it at four). A worker spends
+    about a fifth of its time waiting (on a child's start-up, DDS discovery, a node's reply, a
+    deadline), which on two cores left about 0.4 of a core idle through the run; a third worker
+    fills it."""
+    return len(os.sched_getaffinity(0)) + 1
+
+
 def pytest_collection_modifyitems(config, items):
     if os.environ.get("PYTEST_XDIST_WORKER"):  # a worker: every worker sorts alike
         rank = {m: i for i, m in enumerate(LONG_MODULES)}
