@@ -2,6 +2,7 @@
 #   make demo   the main job: synthetic world -> bags -> live bev_node -> recorded outputs ->
 #               IoU table and pictures (oebevseg demo)
 #   make test   run the test suite
+#   make test-bench   the benchmark scripts end to end at small sizes (not in make test)
 # Both create .venv from requirements.txt + constraints.txt the first time and reuse it afterwards
 # (installed by uv with pip's configuration, or by pip: oebevseg_ros/install_requirements.py);
 # the venv step also compiles the model's CPU kernels (oebevseg_core/ops/build.py; optional).
@@ -12,7 +13,7 @@ VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
 DEMO    ?= out/demo
 
-.PHONY: demo test venv clean
+.PHONY: demo test test-bench venv clean
 
 venv: $(STAMP)
 
@@ -29,6 +30,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(VPY) -m pytest -q
+
+test-bench: $(STAMP)
+	$(VPY) -m pytest -q -m bench
 
 clean:
 	rm -rf $(VENV) out build install log

@@ -283,7 +283,7 @@ def report(args, times: dict, counts: dict, stages: dict, rss: dict, peak: dict)
     for name in times["forward"]:
         f, s = times["forward"][name], times["step"][name]
         cf, cs = counts[name]["forward"]["total"] / 1e9, counts[name]["step"]["total"] / 1e9
-        line = (f"| {name} | {spread(f)} | {spread(s)} | {cf:.1f} | {cs:.1f} | "
+        line = (f"| {name} | {spread(f)} | {spread(s)} | {cf:.2f} | {cs:.2f} | "
                 f"{cf / med(f):.1f} | {cs / med(s):.1f} | {rss[name]:.0f} |")
         if ref:
             line += (f" {med(f) / med(times['forward'][ref]):.2f}x | "
@@ -339,6 +339,9 @@ def main() -> int:
     if args.child:
         child(args)
         return 0
+    if "simplebev" in args.models and not args.simplebev:
+        p.error("the 'simplebev' model needs --simplebev CHECKOUT (a clone of "
+                "aharley/simple_bev), or leave it out of --models")
     from oebevseg_core.deploy.simplebev_reference import (
         ReferenceCodeError,
         check_checkout,
@@ -350,9 +353,6 @@ def main() -> int:
         p.error(f"--malloc kept: the environment sets glibc's malloc "
                 f"({user_malloc_settings()}); unset it, or use --malloc system")
     if "simplebev" in args.models:
-        if not args.simplebev:
-            p.error("the 'simplebev' model needs --simplebev CHECKOUT (a clone of "
-                    "aharley/simple_bev), or leave it out of --models")
         try:
             check_checkout(args.simplebev)
         except ReferenceCodeError as e:

@@ -1,4 +1,6 @@
-"""The benchmark scripts run (small sizes on CPU) and print their figures."""
+"""The benchmark scripts run (small sizes on CPU) and print their figures. The end-to-end
+runs are marked ``bench``: `make test-bench` runs them, `make test` leaves them out (they are
+about a fifth of the suite's time); the refusals and the IoU-threshold check run in both."""
 
 import os
 import subprocess
@@ -10,6 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.bench
 def test_gpu_check_runs_on_cpu_with_small_sizes():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "gpu_check.py"), "--small"],
                          capture_output=True, text=True, timeout=300, cwd=ROOT)
@@ -19,6 +22,7 @@ def test_gpu_check_runs_on_cpu_with_small_sizes():
         assert needle in out.stdout, out.stdout
 
 
+@pytest.mark.bench
 def test_model_benchmark_runs_at_small_sizes():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_model.py"), "--small"],
                          capture_output=True, text=True, timeout=300, cwd=ROOT)
@@ -30,6 +34,7 @@ def test_model_benchmark_runs_at_small_sizes():
         assert needle in out.stdout, out.stdout
 
 
+@pytest.mark.bench
 def test_training_stage_benchmark_runs_at_small_sizes():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_train_stages.py"),
                           "--presets", "tiny", "--rounds", "1", "--steps", "1",
@@ -48,6 +53,7 @@ def test_training_stage_benchmark_runs_at_small_sizes():
     assert base_f == base_b == 0.0 and full_f > 0 and full_b > 0  # only the full model has it
 
 
+@pytest.mark.bench
 def test_bf16_training_benchmark_runs_two_real_trainings(synth_root, tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_bf16_train.py"),
                           "--dataroot", str(synth_root), "--steps", "5", "--image-size", "112x64",
@@ -102,6 +108,7 @@ def run_forward_benchmark(*argv):
                           timeout=300, cwd=ROOT)
 
 
+@pytest.mark.bench
 @pytest.mark.parametrize("argv", [(), ("--preset", "cpu", "--modality", "c")],
                          ids=["demo checkpoint", "cpu preset"])
 def test_forward_benchmark_times_every_stage(argv):
@@ -156,6 +163,7 @@ def test_training_benchmark_refuses_bad_arguments_in_one_line(tmp_path):
     assert not (tmp_path / "fixed" / "baseline_seed2" / "calibration").exists()
 
 
+@pytest.mark.bench
 def test_frame_transport_benchmark_checks_what_the_child_got():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_frame_transport.py"),
                           "--rounds", "2", "--image-size", "48x32"],
@@ -168,6 +176,7 @@ def test_frame_transport_benchmark_checks_what_the_child_got():
         assert float(row.split("wall")[1].split("ms")[0]) > 0, row
 
 
+@pytest.mark.bench
 def test_instance_benchmark_times_the_forward_and_the_grouping(synth_root):
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_instances.py"),
                           "--dataroot", str(synth_root), "--frames", "1"],
@@ -185,6 +194,7 @@ def test_node_benchmark_refuses_a_bag_directory_that_is_not_a_bag(tmp_path):
     assert f"--bag {tmp_path}: not a bag written by `oebevseg convert`" in out.stderr
 
 
+@pytest.mark.bench
 def test_bev_backward_benchmark_checks_and_times_both_passes():
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_bev_backward.py"),
                           "--rounds", "1"], capture_output=True, text=True, timeout=300,
@@ -225,3 +235,40 @@ def test_decode_benchmark_times_both_decoders_at_every_reduction_and_refuses_bad
                              capture_output=True, text=True, timeout=60, cwd=ROOT)
         assert bad.returncode == 2 and said in bad.stderr and "Traceback" not in bad.stderr, \
             bad.stderr
+
+
+@pytest.mark.bench
+def test_the_side_by_side_benchmark_counts_flops_and_refuses_careless_calls(tmp_path):
+    """Our full model and baseline at tiny sizes (SimpleBEV's own too where SIMPLEBEV_CHECKOUT
+    names a checkout): the table, its FLOPs (a step's are a forward's and more), the stages;
+    then each refusal in one line."""
+    def run(*argv):
+        return subprocess.run([sys.executable, str(ROOT / "bench" / "bench_vs_simplebev.py"),
+                               *argv], capture_output=True, text=True, timeout=300, cwd=ROOT)
+
+    checkout = os.environ.get("SIMPLEBEV_CHECKOUT")
+    models = ["ours-full", "ours-baseline"] + (["simplebev"] if checkout else [])
+    out = run("--models", *models, "--preset", "tiny", "--image-size", "112x64", "--grid",
+              "16x2x16", "--rounds", "1", *(["--simplebev", checkout] if checkout else []))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith("host: ") and "machine: sgemm 2048^3" in out.stdout
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in out.stdout.splitlines() if line.startswith("| ") and "---" not in line
+            and not line.startswith("| model")}
+    assert set(rows) == set(models), out.stdout
+    for name, cells in rows.items():
+        fwd_gflop, step_gflop, rss = float(cells[2]), float(cells[3]), float(cells[6])
+        assert 0 < fwd_gflop < step_gflop and rss > 0, (name, cells)
+    assert float(rows["ours-full"][3]) > float(rows["ours-baseline"][3])  # EBC and CIOE
+    stages = [line.split()[1] for line in out.stdout.splitlines()
+              if line.startswith("  ours-full ")]
+    assert {"encoder", "lifting", "ebc", "decoder", "pv_enhance"} <= set(stages), out.stdout
+
+    for argv, message in [(("--models", "simplebev"), "needs --simplebev CHECKOUT"),
+                          (("--simplebev", str(tmp_path)), "is not a checkout of "
+                                                           "aharley/simple_bev"),
+                          (("--grid", "32x4"), "write ZxYxX"),
+                          (("--grid", "32x4x16"), "Z and X must be equal")]:
+        bad = run(*argv)
+        assert bad.returncode == 2 and message in bad.stderr, (argv, bad.stderr)
+        assert "Traceback" not in bad.stderr
