@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -107,7 +108,7 @@ def _wait_for_step(run_dir, step, proc, timeout=120):
     raise AssertionError(f"no step {step} within {timeout} s")
 
 
-KILLED_RUN_STEPS = 6
+KILLED_RUN_STEPS = 8
 
 
 @pytest.fixture(scope="module")
@@ -120,33 +121,50 @@ def uninterrupted_losses(train_world, tmp_path_factory) -> dict:
     return losses(ref)
 
 
-@pytest.mark.parametrize("how", ["SIGTERM", "SIGKILL"])
-def test_killed_run_resumes_to_the_uninterrupted_losses(train_cfg, uninterrupted_losses,
-                                                        tmp_path, how):
-    steps, want = KILLED_RUN_STEPS, uninterrupted_losses
-    run = tmp_path / "run"
-    proc = subprocess.Popen(_train_cli(train_cfg, run, steps, ["--checkpoint-every", "2"]),
+def _killed_at(train_cfg, run, step, how, extra) -> tuple[int, Path]:
+    """Start (or resume) the run, stop it with ``how`` once its log reaches ``step``, check
+    how it ended; (the step its last.pt holds, a stale partial left as a cut write leaves
+    one)."""
+    proc = subprocess.Popen(_train_cli(train_cfg, run, KILLED_RUN_STEPS,
+                                       ["--checkpoint-every", "2", *extra]),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    _wait_for_step(run, 3, proc)
+    _wait_for_step(run, step, proc)
     proc.send_signal(getattr(signal, how))
     _, err = proc.communicate(timeout=120)
     if how == "SIGTERM":  # stops after the current step with a checkpoint and one line
         assert proc.returncode == 128 + signal.SIGTERM, err
         assert "stopped by SIGTERM" in err and "Traceback" not in err
+        assert not list(run.glob("*.partial"))
     else:
         assert proc.returncode == -signal.SIGKILL
-    assert not list(run.glob("*.partial")) or how == "SIGKILL"
-    _, extra = load_checkpoint(run / "last.pt")  # whole, whatever the kill interrupted
-    done = extra["step"]
-    assert 2 <= done < steps
+    _, saved = load_checkpoint(run / "last.pt")  # whole, whatever the kill interrupted
     stale = run / f".last.pt.{proc.pid}.k1ll3d.partial"  # a write the kill cut short
     stale.touch()
-    res = subprocess.run(_train_cli(train_cfg, run, steps, ["--resume", str(run / "last.pt")]),
-                         capture_output=True, text=True)
+    return saved["step"], stale
+
+
+def test_killed_runs_resume_to_the_uninterrupted_losses(train_cfg, uninterrupted_losses,
+                                                        tmp_path):
+    """SIGTERM at step 3, resumed; that run SIGKILLed two steps later, resumed to the end:
+    the losses after each resume are the uninterrupted run's, and each start removes the
+    partial writes of processes that are gone."""
+    steps, want = KILLED_RUN_STEPS, uninterrupted_losses
+    run = tmp_path / "run"
+    resume = ["--resume", str(run / "last.pt")]
+    term, stale = _killed_at(train_cfg, run, 3, "SIGTERM", [])
+    assert 3 <= term < steps
+    kill, stale2 = _killed_at(train_cfg, run, term + 2, "SIGKILL", resume)
+    assert not stale.exists()  # its process was gone: removed when the resumed run started
+    assert term <= kill < steps
+    logged = losses(run)
+    for s in range(term + 1, term + 3):  # what the SIGKILLed run logged before its end
+        assert logged[s] == pytest.approx(want[s], rel=1e-5, abs=1e-6), (s, logged[s], want[s])
+    res = subprocess.run(_train_cli(train_cfg, run, steps, resume), capture_output=True,
+                         text=True)
     assert res.returncode == 0, res.stderr
-    assert not stale.exists()  # its process is gone: removed on start
+    assert not stale2.exists() and not list(run.glob("*.partial"))
     got = losses(run)  # later lines for a step win: the resumed run's
-    for s in range(done + 1, steps + 1):
+    for s in range(kill + 1, steps + 1):
         assert got[s] == pytest.approx(want[s], rel=1e-5, abs=1e-6), (s, got[s], want[s])
 
 
