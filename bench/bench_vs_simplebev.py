@@ -22,7 +22,9 @@ project's ``keep_freed_memory()`` (``kept``, what `oebevseg train` sets). FLOPs 
 sampling included, counts zero), per top-level module, forward and training step. The
 machine's peak is a 2048^3 sgemm and a 3x3 convolution of 256 channels at 56 x 100, at the
 same threads. Peak resident memory (VmHWM) of each model comes from a fresh process that
-builds it and runs one forward and two training steps.
+builds it and runs one forward and two training steps. At the paper's sizes each model holds
+about 5 GB in the timing process (two models: 10 GB under glibc's default; three under
+``kept`` went past 20 GB), and a run of two models takes about half an hour on two cores.
 """
 
 from __future__ import annotations
@@ -305,14 +307,22 @@ def report(args, times: dict, counts: dict, stages: dict, rss: dict, peak: dict)
 
 
 def run(args, sb_code) -> None:
+    def say(what: str) -> None:  # a paper-size run takes half an hour on two cores
+        print(f"bench_vs_simplebev.py: {what}", file=sys.stderr, flush=True)
+
     subjects = {name: build(name, args, sb_code) for name in args.models}
+    say("counting FLOPs")
     counts = {name: flops(s) for name, s in subjects.items()}
+    say("timing forwards")
     times = {"forward": interleaved_times({k: s.forward for k, s in subjects.items()},
-                                          args.rounds, args.warmup),
-             "step": interleaved_times({k: s.step for k, s in subjects.items()},
-                                       args.rounds, args.warmup)}
+                                          args.rounds, args.warmup)}
+    say("timing training steps")
+    times["step"] = interleaved_times({k: s.step for k, s in subjects.items()}, args.rounds,
+                                      args.warmup)
+    say("timing the stages")
     stages = {name: stage_times(s, max(args.rounds // 2, 1)) for name, s in subjects.items()}
     del subjects
+    say("peak memory, a fresh process per model")
     rss = {name: peak_rss_child(name, args) for name in args.models}
     report(args, times, counts, stages, rss, machine_peak(args.threads))
 
