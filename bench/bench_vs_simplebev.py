@@ -24,7 +24,7 @@ machine's peak is a 2048^3 sgemm and a 3x3 convolution of 256 channels at 56 x 1
 same threads. Peak resident memory (VmHWM) of each model comes from a fresh process that
 builds it and runs one forward and two training steps. At the paper's sizes each model holds
 about 5 GB in the timing process (two models: 10 GB under glibc's default; three under
-``kept`` went past 20 GB), and a run of two models takes about half an hour on two cores.
+``kept`` went past 20 GB), and a run of two models takes about an hour on two cores.
 """
 
 from __future__ import annotations
@@ -307,7 +307,7 @@ def report(args, times: dict, counts: dict, stages: dict, rss: dict, peak: dict)
 
 
 def run(args, sb_code) -> None:
-    def say(what: str) -> None:  # a paper-size run takes half an hour on two cores
+    def say(what: str) -> None:  # a paper-size run takes about an hour on two cores
         print(f"bench_vs_simplebev.py: {what}", file=sys.stderr, flush=True)
 
     subjects = {name: build(name, args, sb_code) for name in args.models}
